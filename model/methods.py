@@ -1,0 +1,113 @@
+"""The one registry of segmentation methods, and the entry point that runs one on a cloud.
+
+Methods register themselves with `@register(name)` in the module that implements them.
+`get_method` imports those modules on first use, so looking up a classic baseline does not
+import torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from model.io import PointCloud
+
+
+class SegmentationCancelled(Exception):
+    """Raised by a method when its progress callback asked it to stop."""
+
+
+class UnknownMethodError(ValueError):
+    """Raised for a method name that is not registered."""
+
+
+# (fraction of working points labelled, info such as {"regions": 12}) -> True to cancel
+ProgressFn = Callable[[float, dict], bool | None]
+
+
+@dataclass
+class SegmentResult:
+    """Labels for the points a method was given (int32, 0..K-1) and run statistics."""
+
+    labels: np.ndarray
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+MethodFn = Callable[..., SegmentResult]
+
+# Modules whose import registers methods. Order is the order `method_names` lists them.
+_PROVIDERS: dict[str, str] = {
+    "region-transformer": "model.grow",
+    "lrgnet": "model.grow",
+    "region-growing": "model.baselines",
+    "smoothness": "model.baselines",
+    "fpfh": "model.baselines",
+    "dbscan": "model.baselines",
+}
+_REGISTRY: dict[str, MethodFn] = {}
+_DEFAULTS: dict[str, dict[str, Any]] = {}
+
+
+def register(name: str, defaults: dict[str, Any] | None = None) -> Callable[[MethodFn], MethodFn]:
+    """Return a decorator that registers a method under `name` with its documented defaults."""
+
+    def decorator(fn: MethodFn) -> MethodFn:
+        _REGISTRY[name] = fn
+        _DEFAULTS[name] = dict(defaults or {})
+        return fn
+
+    return decorator
+
+
+def method_names() -> list[str]:
+    """Return every method name that can be passed to `get_method`."""
+    return list(_PROVIDERS)
+
+
+def get_method(name: str) -> MethodFn:
+    """Return the registered function for `name`; raises UnknownMethodError otherwise."""
+    if name not in _REGISTRY:
+        provider = _PROVIDERS.get(name)
+        if provider is None:
+            raise UnknownMethodError(
+                f"unknown method {name!r}; choose one of: {', '.join(method_names())}"
+            )
+        importlib.import_module(provider)
+    if name not in _REGISTRY:
+        raise UnknownMethodError(f"method {name!r} is not available in this installation")
+    return _REGISTRY[name]
+
+
+def method_defaults(name: str) -> dict[str, Any]:
+    """Return a copy of the documented default options of method `name`."""
+    get_method(name)
+    return dict(_DEFAULTS.get(name, {}))
+
+
+def segment_cloud(cloud: PointCloud, method: str, **options: Any) -> SegmentResult:
+    """Run `method` on the finite points of `cloud`; returns labels for every input point.
+
+    Points with non-finite coordinates are left out of processing, counted in
+    `stats["invalid_points"]`, and get label -1, so the labels stay aligned with the input.
+    """
+    fn = get_method(method)
+    started = time.perf_counter()
+    valid = cloud.finite_mask()
+    n_valid = int(valid.sum())
+    labels = np.full(len(cloud), -1, dtype=np.int32)
+    stats: dict[str, Any] = {"points": len(cloud), "invalid_points": len(cloud) - n_valid}
+    if n_valid:
+        xyz = np.ascontiguousarray(cloud.xyz[valid], dtype=np.float64)
+        rgb = None if cloud.rgb is None else np.ascontiguousarray(cloud.rgb[valid])
+        result = fn(xyz, rgb, **options)
+        labels[valid] = result.labels.astype(np.int32, copy=False)
+        stats.update(result.stats)
+    stats["instances"] = int(np.unique(labels[labels >= 0]).size)
+    stats["seconds"] = time.perf_counter() - started
+    return SegmentResult(labels=labels, stats=stats)

@@ -1,0 +1,1 @@
+"""regiontx HTTP front end (FastAPI). Never imports torch."""

@@ -1,0 +1,1 @@
+"""regiontx Celery worker: wraps model/ in idempotent tasks that take job ids."""
