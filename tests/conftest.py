@@ -1,0 +1,58 @@
+"""Shared pytest fixtures: where the real scans are, and a skip when they are absent."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_RAW = REPO.parent / "shared" / "data" / "raw"
+SCANNET_DIR = SHARED_RAW / "picwoon__votenet" / "scannet" / "scannet_train_detection_data"
+SCANNET_ALL_DIR = (
+    SHARED_RAW
+    / "open-mmlab__mmdetection3d"
+    / "tests"
+    / "data"
+    / "scannet"
+    / "scannet_train_instance_data"
+)
+SCANNET_RAW_DIR = SHARED_RAW / "LouYJ__Matching"
+MOSD_DIR = SHARED_RAW / "PointCloudLibrary__data" / "segmentation" / "mOSD" / "test"
+S3DIS_DIR = SHARED_RAW / "open-mmlab__mmdetection3d" / "tests" / "data" / "s3dis"
+
+
+def _need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"real scans not available: {path} is absent (a fresh clone has no ../shared)")
+    return path
+
+
+@pytest.fixture
+def scannet_dir() -> Path:
+    """Directory of the 50,000-point ScanNet npy exports (skips when absent)."""
+    return _need(SCANNET_DIR)
+
+
+@pytest.fixture
+def scannet_all_dir() -> Path:
+    """Directory of the full-resolution ScanNet *_vert_all.npy exports (skips when absent)."""
+    return _need(SCANNET_ALL_DIR)
+
+
+@pytest.fixture
+def scannet_raw_dir() -> Path:
+    """Directory of the ScanNet raw release files of scene0000_00 (skips when absent)."""
+    return _need(SCANNET_RAW_DIR)
+
+
+@pytest.fixture
+def mosd_dir() -> Path:
+    """Directory of the mOSD PCD scans (skips when absent)."""
+    return _need(MOSD_DIR)
+
+
+@pytest.fixture
+def s3dis_dir() -> Path:
+    """Directory of the 100-point S3DIS .bin fixture (skips when absent)."""
+    return _need(S3DIS_DIR)
