@@ -1,0 +1,864 @@
+"""Procedural, seeded, instance-labelled scenes (rooms, industrial halls); `regiontx generate`.
+
+A scene is a list of primitive surfaces (rectangles, open cylinders, discs, torus sections
+for pipe elbows), each owned by one instance. Points are drawn in chunks: surfaces are
+picked by area-weighted multinomial allocation, points are placed on them uniformly, then
+thinned by a scanner-distance density (points far from one or two virtual scanner
+positions are kept less often) and dropped inside random occluder spheres and slabs
+(occlusion gaps). Gaussian sensor noise is added and every point gets its instance's colour
+with per-point jitter. The layout depends on the seed only, so the same seed at different
+point counts gives the same scene at different densities.
+
+No torch here: training-data simulation, tests, benchmarks and the demo all import this.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from model.scene import Scene
+
+SCENE_KINDS = ("room", "industrial")
+
+# Most candidates drawn per sampling round: bounds the temporaries at ~100 MB.
+_CHUNK_POINTS = 2_000_000
+MIN_POINTS = 100
+MAX_POINTS = 200_000_000
+
+
+class SceneParameterError(ValueError):
+    """Raised for an unknown scene kind or an unusable point count; str(e) is for a user."""
+
+
+@dataclass
+class _Surfaces:
+    """Primitive surfaces of a scene being built; every surface belongs to one instance."""
+
+    # rectangles: origin + u*e1 + v*e2, u, v in [0, 1]
+    rect: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = field(default_factory=list)
+    # open cylinders: base centre, unit axis, radius, height
+    cyl: list[tuple[np.ndarray, np.ndarray, float, float, int]] = field(default_factory=list)
+    # discs: centre, unit normal, radius
+    disc: list[tuple[np.ndarray, np.ndarray, float, int]] = field(default_factory=list)
+    # torus sections (elbows): centre, unit b1 (phi = 0), unit b2 (phi = 90 deg), major R,
+    # minor r, swept angle
+    torus: list[tuple[np.ndarray, np.ndarray, np.ndarray, float, float, float, int]] = field(
+        default_factory=list
+    )
+    colors: list[np.ndarray] = field(default_factory=list)  # base colour per instance id - 1
+
+    def new_instance(self, color: np.ndarray) -> int:
+        """Register a new instance with its base colour; returns its id (>= 1)."""
+        self.colors.append(np.clip(np.asarray(color, dtype=np.float64), 0, 255))
+        return len(self.colors)
+
+    def add_rect(self, origin, e1, e2, inst: int) -> None:
+        self.rect.append((_v(origin), _v(e1), _v(e2), inst))
+
+    def add_box(
+        self,
+        center,
+        half,
+        yaw: float,
+        inst: int,
+        bottom: bool = False,
+        top: bool = True,
+    ) -> None:
+        """Add the faces of a yaw-rotated box (centre, half extents); bottom/top optional."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        axes = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        center = _v(center)
+        half = _v(half)
+        for a in range(3):
+            b, d = [i for i in range(3) if i != a]
+            for sign in (-1.0, 1.0):
+                if a == 2 and ((sign < 0 and not bottom) or (sign > 0 and not top)):
+                    continue
+                origin = center + sign * half[a] * axes[a] - half[b] * axes[b] - half[d] * axes[d]
+                self.add_rect(origin, 2 * half[b] * axes[b], 2 * half[d] * axes[d], inst)
+
+    def add_cylinder(self, base, axis, radius: float, height: float, inst: int) -> None:
+        axis = _v(axis)
+        self.cyl.append((_v(base), axis / np.linalg.norm(axis), float(radius), float(height), inst))
+
+    def add_disc(self, center, normal, radius: float, inst: int) -> None:
+        normal = _v(normal)
+        self.disc.append((_v(center), normal / np.linalg.norm(normal), float(radius), inst))
+
+    def add_torus(self, center, b1, b2, major: float, minor: float, sweep: float, inst: int):
+        self.torus.append((_v(center), _v(b1), _v(b2), float(major), float(minor), sweep, inst))
+
+
+def _v(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
+
+
+def _perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return two unit vectors (M,3) each perpendicular to the unit axes (M,3) and each other."""
+    helper = np.where(np.abs(axis[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    b1 = np.cross(axis, helper)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    return b1, np.cross(axis, b1)
+
+
+@dataclass
+class _Layout:
+    """A scene's surfaces plus its scanner positions and occluders."""
+
+    name: str
+    surfaces: _Surfaces
+    scanners: np.ndarray  # (S,3)
+    density_ref: float  # distance (m) under which a scanner samples at full density
+    density_min: float  # density floor far from every scanner
+    spheres: np.ndarray  # (K,4) centre, radius
+    slabs: np.ndarray  # (L,7) centre(3), half extents(3), yaw
+    noise_sigma: float
+
+
+# ----------------------------------------------------------------------------- layouts
+
+
+class _Footprints:
+    """Axis-aligned xy footprints of placed objects, to keep new objects from overlapping."""
+
+    def __init__(self) -> None:
+        self.boxes: list[tuple[float, float, float, float]] = []
+
+    def free(self, xmin: float, ymin: float, xmax: float, ymax: float, margin: float) -> bool:
+        return all(
+            xmin - margin >= b[2]
+            or xmax + margin <= b[0]
+            or ymin - margin >= b[3]
+            or ymax + margin <= b[1]
+            for b in self.boxes
+        )
+
+    def add(self, xmin: float, ymin: float, xmax: float, ymax: float) -> None:
+        self.boxes.append((xmin, ymin, xmax, ymax))
+
+
+def _yaw_aabb(cx: float, cy: float, hx: float, hy: float, yaw: float):
+    ex = abs(hx * np.cos(yaw)) + abs(hy * np.sin(yaw))
+    ey = abs(hx * np.sin(yaw)) + abs(hy * np.cos(yaw))
+    return cx - ex, cy - ey, cx + ex, cy + ey
+
+
+def _jitter_color(rng: np.random.Generator, base, spread: float = 18.0) -> np.ndarray:
+    return np.clip(np.asarray(base, dtype=np.float64) + rng.normal(0, spread, 3), 0, 255)
+
+
+_ROOM_COLORS = {
+    "floor": [(150, 120, 90), (120, 120, 125), (180, 160, 130), (90, 70, 55)],
+    "wall": [(225, 220, 205), (200, 210, 215), (230, 215, 190), (210, 200, 200)],
+    "ceiling": [(240, 240, 235)],
+    "wood": [(160, 110, 60), (120, 80, 45), (190, 150, 100), (230, 230, 225)],
+    "chair": [(40, 40, 45), (180, 40, 40), (40, 80, 160), (200, 170, 60), (90, 140, 80)],
+    "box": [(190, 150, 100), (170, 130, 80), (220, 220, 220), (60, 110, 170)],
+    "bin": [(60, 60, 60), (30, 120, 60), (200, 200, 200), (180, 60, 30)],
+}
+
+
+def _pick(rng: np.random.Generator, palette: list) -> np.ndarray:
+    return _jitter_color(rng, palette[int(rng.integers(len(palette)))])
+
+
+def _add_table(s: _Surfaces, rng, cx, cy, yaw, hx, hy, height) -> None:
+    inst = s.new_instance(_pick(rng, _ROOM_COLORS["wood"]))
+    top_t = 0.02
+    s.add_box((cx, cy, height - top_t), (hx, hy, top_t), yaw, inst, bottom=True)
+    leg = 0.025
+    leg_h = (height - 2 * top_t) / 2
+    c, si = np.cos(yaw), np.sin(yaw)
+    for lx, ly in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        ox, oy = lx * (hx - 0.06), ly * (hy - 0.06)
+        s.add_box(
+            (cx + c * ox - si * oy, cy + si * ox + c * oy, leg_h),
+            (leg, leg, leg_h),
+            yaw,
+            inst,
+            top=False,
+        )
+
+
+def _add_chair(s: _Surfaces, rng, cx, cy, yaw) -> None:
+    inst = s.new_instance(_pick(rng, _ROOM_COLORS["chair"]))
+    seat_z = float(rng.uniform(0.42, 0.48))
+    half = float(rng.uniform(0.2, 0.25))
+    s.add_box((cx, cy, seat_z), (half, half, 0.025), yaw, inst, bottom=True)
+    c, si = np.cos(yaw), np.sin(yaw)
+    leg_h = (seat_z - 0.025) / 2
+    for lx, ly in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        ox, oy = lx * (half - 0.03), ly * (half - 0.03)
+        s.add_box(
+            (cx + c * ox - si * oy, cy + si * ox + c * oy, leg_h),
+            (0.018, 0.018, leg_h),
+            yaw,
+            inst,
+            top=False,
+        )
+    back_h = float(rng.uniform(0.18, 0.25))
+    ox = -(half - 0.02)  # backrest on the chair's local -x side
+    s.add_box(
+        (cx + c * ox, cy + si * ox, seat_z + 0.025 + back_h),
+        (0.02, half, back_h),
+        yaw,
+        inst,
+        bottom=True,
+    )
+
+
+def _add_shelf(s: _Surfaces, rng, cx, cy, yaw, width, depth, height) -> None:
+    inst = s.new_instance(_pick(rng, _ROOM_COLORS["wood"]))
+    c, si = np.cos(yaw), np.sin(yaw)
+    t = 0.015
+    hw, hd = width / 2, depth / 2
+
+    def at(ox: float, oy: float) -> tuple[float, float]:
+        return cx + c * ox - si * oy, cy + si * ox + c * oy
+
+    for side in (-1, 1):  # side panels at local y = +-hw
+        x, y = at(0.0, side * (hw - t))
+        s.add_box((x, y, height / 2), (hd, t, height / 2), yaw, inst)
+    x, y = at(-(hd - t), 0.0)  # back panel
+    s.add_box((x, y, height / 2), (t, hw - 2 * t, height / 2), yaw, inst)
+    n_boards = int(rng.integers(3, 6))
+    for z in np.linspace(0.05, height - t, n_boards):
+        s.add_box((cx, cy, z), (hd - 2 * t, hw - 2 * t, t), yaw, inst, bottom=True)
+
+
+def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _Layout:
+    s = _Surfaces()
+    lx, ly = rng.uniform(4.0, 8.0, 2)
+    hz = float(rng.uniform(2.5, 3.1))
+    floor = s.new_instance(_pick(rng, _ROOM_COLORS["floor"]))
+    s.add_rect((0, 0, 0), (lx, 0, 0), (0, ly, 0), floor)
+    wall_color = _pick(rng, _ROOM_COLORS["wall"])
+    for origin, edge in (
+        ((0, 0, 0), (lx, 0, 0)),
+        ((lx, 0, 0), (0, ly, 0)),
+        ((lx, ly, 0), (-lx, 0, 0)),
+        ((0, ly, 0), (0, -ly, 0)),
+    ):
+        s.add_rect(origin, edge, (0, 0, hz), s.new_instance(_jitter_color(rng, wall_color, 6)))
+    has_ceiling = bool(rng.random() < 0.6) if ceiling is None else ceiling
+    if has_ceiling:
+        s.add_rect((0, 0, hz), (lx, 0, 0), (0, ly, 0), s.new_instance(_ROOM_COLORS["ceiling"][0]))
+
+    feet = _Footprints()
+    gap = 0.05
+    # shelves against walls, backs to the wall
+    for _ in range(int(rng.integers(1, 4))):
+        width, depth, height = rng.uniform(0.7, 1.4), rng.uniform(0.3, 0.45), rng.uniform(1.2, 2.2)
+        for _try in range(20):
+            wall = int(rng.integers(4))
+            yaw = (0.0, np.pi / 2, np.pi, -np.pi / 2)[wall]
+            along = rng.uniform(width / 2 + 0.1, (ly if wall % 2 == 0 else lx) - width / 2 - 0.1)
+            d = depth / 2 + 0.01
+            cx, cy = ((d, along), (along, d), (lx - d, along), (along, ly - d))[wall]
+            box = _yaw_aabb(cx, cy, depth / 2, width / 2, yaw)
+            if feet.free(*box, gap):
+                feet.add(*box)
+                _add_shelf(s, rng, cx, cy, yaw, width, depth, height)
+                break
+    # tables with chairs around them
+    table_tops: list[tuple[float, float, float, float, float, float]] = []
+    for _ in range(int(rng.integers(1, 3))):
+        hx, hy = rng.uniform(0.5, 0.9), rng.uniform(0.35, 0.5)
+        height = float(rng.uniform(0.72, 0.76))
+        for _try in range(30):
+            yaw = float(rng.choice([0.0, np.pi / 2]) + rng.normal(0, 0.1))
+            cx, cy = rng.uniform(1.0, lx - 1.0), rng.uniform(1.0, ly - 1.0)
+            box = _yaw_aabb(cx, cy, hx, hy, yaw)
+            if feet.free(*box, 0.15):
+                _add_table(s, rng, cx, cy, yaw, hx, hy, height)
+                table_tops.append((cx, cy, yaw, hx, hy, height))
+                # chairs on the long sides, facing the table, seats reaching a little under
+                # the top: they are checked against everything but their own table
+                c, si = np.cos(yaw), np.sin(yaw)
+                for side in (-1.0, 1.0):
+                    for off in rng.uniform(-hx * 0.6, hx * 0.6, int(rng.integers(1, 3))):
+                        dist = hy + float(rng.uniform(0.15, 0.35))
+                        ox, oy = off, side * dist
+                        px, py = cx + c * ox - si * oy, cy + si * ox + c * oy
+                        # the backrest (local -x) points away from the table
+                        chair_yaw = yaw - side * np.pi / 2 + float(rng.normal(0, 0.15))
+                        cb = _yaw_aabb(px, py, 0.25, 0.25, chair_yaw)
+                        inside = cb[0] > 0.05 and cb[1] > 0.05 and cb[2] < lx - 0.05
+                        if inside and cb[3] < ly - 0.05 and feet.free(*cb, gap):
+                            feet.add(*cb)
+                            _add_chair(s, rng, px, py, chair_yaw)
+                feet.add(*box)
+                break
+
+    # loose chairs, boxes and bins on the floor
+    def place(hx: float, hy: float, yaw: float) -> tuple[float, float] | None:
+        for _try in range(30):
+            cx, cy = rng.uniform(hx + 0.1, lx - hx - 0.1), rng.uniform(hy + 0.1, ly - hy - 0.1)
+            box = _yaw_aabb(cx, cy, hx, hy, yaw)
+            if feet.free(*box, gap):
+                feet.add(*box)
+                return cx, cy
+        return None
+
+    for _ in range(int(rng.integers(0, 3))):
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        if (p := place(0.25, 0.25, yaw)) is not None:
+            _add_chair(s, rng, p[0], p[1], yaw)
+    for _ in range(int(rng.integers(2, 7))):
+        half = rng.uniform(0.1, 0.35, 3)
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        if (p := place(half[0], half[1], yaw)) is not None:
+            inst = s.new_instance(_pick(rng, _ROOM_COLORS["box"]))
+            s.add_box((p[0], p[1], half[2]), half, yaw, inst)
+    for _ in range(int(rng.integers(1, 4))):
+        radius, height = float(rng.uniform(0.12, 0.3)), float(rng.uniform(0.35, 1.0))
+        if (p := place(radius, radius, 0.0)) is not None:
+            inst = s.new_instance(_pick(rng, _ROOM_COLORS["bin"]))
+            s.add_cylinder((p[0], p[1], 0.0), (0, 0, 1), radius, height, inst)
+            s.add_disc((p[0], p[1], height), (0, 0, 1), radius, inst)
+    # small boxes resting on table tops
+    for cx, cy, yaw, hx, hy, height in table_tops:
+        for _ in range(int(rng.integers(0, 3))):
+            half = rng.uniform(0.05, 0.15, 3)
+            ox, oy = (
+                rng.uniform(-hx + half[0], hx - half[0]),
+                rng.uniform(-hy + half[1], hy - half[1]),
+            )
+            c, si = np.cos(yaw), np.sin(yaw)
+            inst = s.new_instance(_pick(rng, _ROOM_COLORS["box"]))
+            s.add_box(
+                (cx + c * ox - si * oy, cy + si * ox + c * oy, height + half[2]), half, yaw, inst
+            )
+
+    n_scanners = int(rng.integers(1, 3))
+    scanners = np.column_stack(
+        [
+            rng.uniform(1.0, lx - 1.0, n_scanners),
+            rng.uniform(1.0, ly - 1.0, n_scanners),
+            np.full(n_scanners, 1.5),
+        ]
+    )
+    spheres = np.column_stack(
+        [
+            rng.uniform(0, lx, 6),
+            rng.uniform(0, ly, 6),
+            rng.uniform(0, hz, 6),
+            rng.uniform(0.1, 0.35, 6),
+        ]
+    )
+    n_slabs = 3
+    slabs = np.column_stack(
+        [
+            rng.uniform(0, lx, n_slabs),
+            rng.uniform(0, ly, n_slabs),
+            rng.uniform(0.3, hz, n_slabs),
+            rng.uniform(0.03, 0.08, n_slabs),
+            rng.uniform(0.3, 1.0, n_slabs),
+            rng.uniform(0.3, 1.0, n_slabs),
+            rng.uniform(-np.pi, np.pi, n_slabs),
+        ]
+    )
+    return _Layout(
+        name=f"room-{seed}",
+        surfaces=s,
+        scanners=scanners,
+        density_ref=1.5,
+        density_min=0.12,
+        spheres=spheres,
+        slabs=slabs,
+        noise_sigma=float(rng.uniform(0.003, 0.005)),
+    )
+
+
+_IND_COLORS = {
+    "floor": [(130, 130, 125), (150, 145, 135), (110, 115, 110)],
+    "wall": [(190, 195, 200), (170, 175, 165), (200, 190, 175)],
+    "roof": [(160, 165, 170)],
+    "column": [(230, 190, 40), (140, 140, 145), (60, 90, 150)],
+    "beam": [(60, 90, 150), (180, 50, 40), (140, 140, 145)],
+    "pipe": [(40, 140, 70), (200, 60, 40), (220, 220, 215), (230, 190, 40), (120, 120, 125)],
+    "tank": [(225, 225, 220), (180, 185, 190), (70, 110, 170)],
+    "tray": [(175, 178, 182)],
+    "machine": [(40, 120, 80), (60, 100, 170), (230, 120, 30), (120, 120, 120)],
+}
+
+
+def _add_pipe(s: _Surfaces, rng, points: np.ndarray, radius: float) -> None:
+    """Add one pipe run through the corner `points` (right-angle turns) with torus elbows."""
+    inst = s.new_instance(_pick(rng, _IND_COLORS["pipe"]))
+    bend = 2.5 * radius
+    dirs = np.diff(points, axis=0)
+    lengths = np.linalg.norm(dirs, axis=1)
+    units = dirs / lengths[:, None]
+    for i in range(len(units)):
+        start = points[i] + (bend * units[i] if i > 0 else 0.0)
+        end = points[i + 1] - (bend * units[i] if i < len(units) - 1 else 0.0)
+        length = float(np.linalg.norm(end - start))
+        if length > 1e-3:
+            s.add_cylinder(start, units[i], radius, length, inst)
+        if i < len(units) - 1:
+            # quarter torus centred at corner - bend*u_in + bend*u_out
+            u_in, u_out = units[i], units[i + 1]
+            center = points[i + 1] - bend * u_in + bend * u_out
+            s.add_torus(center, -u_out, u_in, bend, radius, np.pi / 2, inst)
+
+
+def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _Layout:
+    s = _Surfaces()
+    lx, ly = rng.uniform(20.0, 60.0), rng.uniform(20.0, 45.0)
+    hz = float(rng.uniform(7.0, 12.0))
+    floor = s.new_instance(_pick(rng, _IND_COLORS["floor"]))
+    s.add_rect((0, 0, 0), (lx, 0, 0), (0, ly, 0), floor)
+    wall_color = _pick(rng, _IND_COLORS["wall"])
+    for origin, edge in (
+        ((0, 0, 0), (lx, 0, 0)),
+        ((lx, 0, 0), (0, ly, 0)),
+        ((lx, ly, 0), (-lx, 0, 0)),
+        ((0, ly, 0), (0, -ly, 0)),
+    ):
+        s.add_rect(origin, edge, (0, 0, hz), s.new_instance(_jitter_color(rng, wall_color, 6)))
+    has_roof = bool(rng.random() < 0.4) if ceiling is None else ceiling
+    if has_roof:
+        s.add_rect((0, 0, hz), (lx, 0, 0), (0, ly, 0), s.new_instance(_IND_COLORS["roof"][0]))
+
+    feet = _Footprints()
+    # column grid; beams along x between neighbouring columns under the roof
+    spacing = float(rng.uniform(6.0, 10.0))
+    xs = np.arange(spacing, lx - spacing / 2, spacing)
+    ys = np.arange(spacing, ly - spacing / 2, spacing)
+    col_half = float(rng.uniform(0.15, 0.3))
+    col_color = _pick(rng, _IND_COLORS["column"])
+    beam_color = _pick(rng, _IND_COLORS["beam"])
+    beam_z = hz - 0.6
+    beam_half = (0.15, 0.3)
+    for y in ys:
+        for x in xs:
+            inst = s.new_instance(_jitter_color(rng, col_color, 5))
+            s.add_box(
+                (x, y, (beam_z - beam_half[1]) / 2),
+                (col_half, col_half, (beam_z - beam_half[1]) / 2),
+                0.0,
+                inst,
+                top=False,
+            )
+            feet.add(x - col_half, y - col_half, x + col_half, y + col_half)
+        for x0, x1 in itertools.pairwise(xs):
+            inst = s.new_instance(_jitter_color(rng, beam_color, 5))
+            length = x1 - x0 - 2 * col_half
+            s.add_box(
+                ((x0 + x1) / 2, y, beam_z),
+                (length / 2, beam_half[0], beam_half[1]),
+                0.0,
+                inst,
+                bottom=True,
+            )
+    # lanes half-way between column lines carry pipes and trays
+    lane_x = (
+        np.concatenate([[spacing / 2], (xs[:-1] + xs[1:]) / 2]) if len(xs) else np.array([lx / 2])
+    )
+    lane_y = (
+        np.concatenate([[spacing / 2], (ys[:-1] + ys[1:]) / 2]) if len(ys) else np.array([ly / 2])
+    )
+
+    # tanks and machinery on the floor, away from columns and lanes' crossings
+    def place(hx: float, hy: float, margin: float) -> tuple[float, float] | None:
+        for _try in range(40):
+            cx, cy = rng.uniform(hx + 0.5, lx - hx - 0.5), rng.uniform(hy + 0.5, ly - hy - 0.5)
+            if feet.free(cx - hx, cy - hy, cx + hx, cy + hy, margin):
+                feet.add(cx - hx, cy - hy, cx + hx, cy + hy)
+                return cx, cy
+        return None
+
+    area_scale = lx * ly / 900.0
+    for _ in range(int(rng.integers(2, 4 + int(3 * area_scale)))):
+        radius, height = float(rng.uniform(0.8, 2.2)), float(rng.uniform(2.0, min(6.0, hz - 2)))
+        if (p := place(radius, radius, 0.6)) is not None:
+            inst = s.new_instance(_pick(rng, _IND_COLORS["tank"]))
+            s.add_cylinder((p[0], p[1], 0.0), (0, 0, 1), radius, height, inst)
+            s.add_disc((p[0], p[1], height), (0, 0, 1), radius, inst)
+    for _ in range(int(rng.integers(3, 6 + int(5 * area_scale)))):
+        base = np.array([rng.uniform(0.6, 2.0), rng.uniform(0.5, 1.5), rng.uniform(0.4, 1.0)])
+        if (p := place(base[0], base[1], 0.5)) is not None:
+            inst = s.new_instance(_pick(rng, _IND_COLORS["machine"]))
+            s.add_box((p[0], p[1], base[2]), base, 0.0, inst)
+            upper = base * np.array(
+                [rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.7)]
+            )
+            ox = rng.uniform(-(base[0] - upper[0]), base[0] - upper[0])
+            s.add_box((p[0] + ox, p[1], 2 * base[2] + upper[2]), upper, 0.0, inst, bottom=False)
+            if rng.random() < 0.5:  # a motor: horizontal cylinder lying on the base
+                r = float(min(base[1], base[2]) * rng.uniform(0.3, 0.5))
+                s.add_cylinder(
+                    (p[0] - base[0] * 0.9, p[1], 2 * base[2] + r), (1, 0, 0), r, base[0] * 0.6, inst
+                )
+
+    # pipe runs: riser from the floor at a lane crossing, elbow, along x, elbow, along y,
+    # elbow, down; each pipe at its own height so runs do not cross
+    n_pipes = int(rng.integers(3, 6 + int(4 * area_scale)))
+    levels = np.linspace(3.0, beam_z - beam_half[1] - 0.6, n_pipes)
+    rng.shuffle(levels)
+    for i in range(n_pipes):
+        radius = float(rng.uniform(0.05, 0.2))
+        x0 = float(rng.choice(lane_x)) + float(rng.uniform(-0.8, 0.8))
+        y0 = float(rng.choice(lane_y)) + float(rng.uniform(-0.8, 0.8))
+        x1 = float(rng.uniform(1.0, lx - 1.0))
+        y1 = float(rng.choice(lane_y)) + float(rng.uniform(-0.8, 0.8))
+        x1 = float(rng.choice(lane_x)) + float(rng.uniform(-0.8, 0.8)) if abs(x1 - x0) < 3 else x1
+        z = float(levels[i])
+        corners = [(x0, y0, 0.0), (x0, y0, z), (x1, y0, z)]
+        if abs(y1 - y0) > 3:
+            corners += [(x1, y1, z), (x1, y1, 0.0)] if rng.random() < 0.5 else [(x1, y1, z)]
+        elif rng.random() < 0.5:
+            corners.append((x1, y0, 0.0))
+        _add_pipe(s, rng, np.array(corners), radius)
+    # cable trays: U channels along x in lanes, just under the beams
+    tray_color = _pick(rng, _IND_COLORS["tray"])
+    for y in rng.choice(lane_y, size=min(len(lane_y), int(rng.integers(1, 4))), replace=False):
+        inst = s.new_instance(_jitter_color(rng, tray_color, 4))
+        width, side = float(rng.uniform(0.3, 0.6)), float(rng.uniform(0.08, 0.15))
+        x0, x1 = 0.5, lx - 0.5
+        z = beam_z - beam_half[1] - 0.3
+        y = float(y) + float(rng.uniform(-1.0, 1.0))
+        s.add_rect((x0, y - width / 2, z), (x1 - x0, 0, 0), (0, width, 0), inst)
+        s.add_rect((x0, y - width / 2, z), (x1 - x0, 0, 0), (0, 0, side), inst)
+        s.add_rect((x0, y + width / 2, z), (x1 - x0, 0, 0), (0, 0, side), inst)
+
+    n_scanners = int(rng.integers(1, 3))
+    scanners = np.column_stack(
+        [
+            rng.uniform(0.2 * lx, 0.8 * lx, n_scanners),
+            rng.uniform(0.2 * ly, 0.8 * ly, n_scanners),
+            np.full(n_scanners, 1.8),
+        ]
+    )
+    n_spheres, n_slabs = 12, 6
+    spheres = np.column_stack(
+        [
+            rng.uniform(0, lx, n_spheres),
+            rng.uniform(0, ly, n_spheres),
+            rng.uniform(0, hz, n_spheres),
+            rng.uniform(0.3, 1.2, n_spheres),
+        ]
+    )
+    slabs = np.column_stack(
+        [
+            rng.uniform(0, lx, n_slabs),
+            rng.uniform(0, ly, n_slabs),
+            rng.uniform(0.5, hz, n_slabs),
+            rng.uniform(0.05, 0.2, n_slabs),
+            rng.uniform(0.5, 3.0, n_slabs),
+            rng.uniform(0.5, 3.0, n_slabs),
+            rng.uniform(-np.pi, np.pi, n_slabs),
+        ]
+    )
+    return _Layout(
+        name=f"industrial-{seed}",
+        surfaces=s,
+        scanners=scanners,
+        density_ref=6.0,
+        density_min=0.08,
+        spheres=spheres,
+        slabs=slabs,
+        noise_sigma=float(rng.uniform(0.003, 0.005)),
+    )
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+@dataclass
+class _SurfaceArrays:
+    """All surfaces of a layout as stacked float arrays, one group per primitive type."""
+
+    kinds: list[str]
+    areas: np.ndarray  # (S,) every surface, groups in `kinds` order
+    group_start: dict[str, int]
+    params: dict[str, dict[str, np.ndarray]]
+
+
+def _stack(s: _Surfaces) -> _SurfaceArrays:
+    params: dict[str, dict[str, np.ndarray]] = {}
+    areas: list[np.ndarray] = []
+    group_start: dict[str, int] = {}
+    offset = 0
+    if s.rect:
+        o, e1, e2, inst = (np.array(c) for c in zip(*s.rect, strict=True))
+        params["rect"] = {"o": o, "e1": e1, "e2": e2, "inst": inst}
+        areas.append(np.linalg.norm(np.cross(e1, e2), axis=1))
+    if s.cyl:
+        base, axis, r, h, inst = (np.array(c) for c in zip(*s.cyl, strict=True))
+        b1, b2 = _perpendicular_basis(axis)
+        params["cyl"] = {
+            "base": base,
+            "axis": axis,
+            "b1": b1,
+            "b2": b2,
+            "r": r,
+            "h": h,
+            "inst": inst,
+        }
+        areas.append(2 * np.pi * r * h)
+    if s.disc:
+        c, n, r, inst = (np.array(col) for col in zip(*s.disc, strict=True))
+        b1, b2 = _perpendicular_basis(n)
+        params["disc"] = {"c": c, "b1": b1, "b2": b2, "r": r, "inst": inst}
+        areas.append(np.pi * r**2)
+    if s.torus:
+        c, b1, b2, big, small, sweep, inst = (np.array(col) for col in zip(*s.torus, strict=True))
+        normal = np.cross(b1, b2)
+        params["torus"] = {
+            "c": c,
+            "b1": b1,
+            "b2": b2,
+            "n": normal,
+            "R": big,
+            "r": small,
+            "sweep": sweep,
+            "inst": inst,
+        }
+        areas.append(2 * np.pi * small * big * sweep)
+    kinds = list(params)
+    for kind, a in zip(kinds, areas, strict=True):
+        group_start[kind] = offset
+        offset += len(a)
+    return _SurfaceArrays(kinds, np.concatenate(areas), group_start, params)
+
+
+def _sample_surfaces(
+    arrays: _SurfaceArrays, counts: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Place counts[i] uniform points on surface i; returns xyz float32 (M,3), instance (M,)."""
+    xyz_parts, inst_parts = [], []
+    f32 = np.float32
+    for kind in arrays.kinds:
+        p = arrays.params[kind]
+        start = arrays.group_start[kind]
+        k = len(p["inst"])
+        idx = np.repeat(np.arange(k), counts[start : start + k])
+        m = len(idx)
+        if m == 0:
+            continue
+        if kind == "rect":
+            u = rng.random((m, 1), dtype=f32)
+            v = rng.random((m, 1), dtype=f32)
+            pts = (
+                p["o"][idx].astype(f32)
+                + u * p["e1"][idx].astype(f32)
+                + v * p["e2"][idx].astype(f32)
+            )
+        elif kind == "cyl":
+            theta = rng.random(m, dtype=f32) * f32(2 * np.pi)
+            t = rng.random(m, dtype=f32)
+            r = p["r"][idx].astype(f32)
+            pts = (
+                p["base"][idx].astype(f32)
+                + (r * np.cos(theta))[:, None] * p["b1"][idx].astype(f32)
+                + (r * np.sin(theta))[:, None] * p["b2"][idx].astype(f32)
+                + (t * p["h"][idx].astype(f32))[:, None] * p["axis"][idx].astype(f32)
+            )
+        elif kind == "disc":
+            theta = rng.random(m, dtype=f32) * f32(2 * np.pi)
+            rad = np.sqrt(rng.random(m, dtype=f32)) * p["r"][idx].astype(f32)
+            pts = (
+                p["c"][idx].astype(f32)
+                + (rad * np.cos(theta))[:, None] * p["b1"][idx].astype(f32)
+                + (rad * np.sin(theta))[:, None] * p["b2"][idx].astype(f32)
+            )
+        else:  # torus section; theta around the tube drawn with density ~ (R + r cos theta)
+            big, small = p["R"][idx].astype(f32), p["r"][idx].astype(f32)
+            theta = _torus_tube_angles(rng, big / small)
+            phi = rng.random(m, dtype=f32) * p["sweep"][idx].astype(f32)
+            ring = big + small * np.cos(theta)
+            pts = (
+                p["c"][idx].astype(f32)
+                + (ring * np.cos(phi))[:, None] * p["b1"][idx].astype(f32)
+                + (ring * np.sin(phi))[:, None] * p["b2"][idx].astype(f32)
+                + (small * np.sin(theta))[:, None] * p["n"][idx].astype(f32)
+            )
+        xyz_parts.append(pts)
+        inst_parts.append(p["inst"][idx])
+    return np.concatenate(xyz_parts), np.concatenate(inst_parts)
+
+
+def _torus_tube_angles(rng: np.random.Generator, ratio: np.ndarray) -> np.ndarray:
+    """Tube angles, area-uniform on a torus of major/minor `ratio` (vectorized rejection)."""
+    m = len(ratio)
+    out = np.empty(m, dtype=np.float32)
+    todo = np.arange(m)
+    while len(todo):
+        theta = rng.random(len(todo), dtype=np.float32) * np.float32(2 * np.pi)
+        accept = rng.random(len(todo), dtype=np.float32) * (ratio[todo] + 1) <= ratio[
+            todo
+        ] + np.cos(theta)
+        out[todo[accept]] = theta[accept]
+        todo = todo[~accept]
+    return out
+
+
+def _keep_mask(layout: _Layout, xyz: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Which candidates survive scanner-distance thinning and the occlusion gaps."""
+    scanners = layout.scanners.astype(np.float32)
+    d2 = np.min(np.stack([np.sum((xyz - sc) ** 2, axis=1) for sc in scanners]), axis=0)
+    ref2 = np.float32(layout.density_ref**2)
+    density = np.maximum(ref2 / np.maximum(d2, ref2), np.float32(layout.density_min))
+    keep = rng.random(len(xyz), dtype=np.float32) < density
+    for cx, cy, cz, r in layout.spheres:
+        keep &= np.sum((xyz - np.array([cx, cy, cz], np.float32)) ** 2, axis=1) > np.float32(r * r)
+    for cx, cy, cz, hx, hy, hz, yaw in layout.slabs:
+        dx, dy = xyz[:, 0] - np.float32(cx), xyz[:, 1] - np.float32(cy)
+        c, s = np.float32(np.cos(yaw)), np.float32(np.sin(yaw))
+        inside = (
+            (np.abs(c * dx + s * dy) < hx)
+            & (np.abs(-s * dx + c * dy) < hy)
+            & (np.abs(xyz[:, 2] - np.float32(cz)) < hz)
+        )
+        keep &= ~inside
+    return keep
+
+
+def _color_points(colors: np.ndarray, inst: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Per-point colour: the instance colour with brightness and channel jitter; uint8 (M,3)."""
+    base = colors[inst - 1].astype(np.float32)
+    shade = np.float32(1.0) + np.float32(0.06) * rng.standard_normal(
+        (len(inst), 1), dtype=np.float32
+    )
+    noisy = base * shade + np.float32(5.0) * rng.standard_normal((len(inst), 3), dtype=np.float32)
+    return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
+def _check_request(kind: str, n_points: int) -> None:
+    if kind not in SCENE_KINDS:
+        raise SceneParameterError(
+            f"unknown scene kind {kind!r}; choose one of: {', '.join(SCENE_KINDS)}"
+        )
+    if isinstance(n_points, bool) or not isinstance(n_points, int | np.integer):
+        raise SceneParameterError(f"the point count must be an integer, got {n_points!r}")
+    if not MIN_POINTS <= n_points <= MAX_POINTS:
+        raise SceneParameterError(
+            f"the point count must be between {MIN_POINTS} and {MAX_POINTS:,}, got {n_points:,}"
+        )
+
+
+def generate_scene(
+    kind: str, n_points: int, seed: int = 0, *, ceiling: bool | None = None
+) -> Scene:
+    """Return a seeded synthetic scene of exactly `n_points` points with instance ids 1..K.
+
+    `kind` is "room" (4-8 m room: floor, walls, optional ceiling, tables, chairs, shelves,
+    boxes, bins) or "industrial" (20-60 m hall: floor, walls, optional roof, columns,
+    beams, pipe runs with elbows, tanks, cable trays, machinery). `ceiling` forces the
+    ceiling/roof on or off; by default the seed decides. Every point has an instance id
+    >= 1 (ids are consecutive in creation order: floor first), colours are uint8, and the
+    same (kind, n_points, seed) always gives the same scene.
+    """
+    _check_request(kind, n_points)
+    layout_rng = np.random.default_rng([int(seed), 0, SCENE_KINDS.index(kind)])
+    point_rng = np.random.default_rng([int(seed), 1, SCENE_KINDS.index(kind)])
+    build = _room_layout if kind == "room" else _industrial_layout
+    layout = build(layout_rng, int(seed), ceiling)
+    arrays = _stack(layout.surfaces)
+    weights = arrays.areas / arrays.areas.sum()
+    colors = np.array(layout.surfaces.colors)
+
+    xyz_parts: list[np.ndarray] = []
+    inst_parts: list[np.ndarray] = []
+    kept = 0
+    rate = 0.5  # running estimate of the fraction of candidates that survive
+    while kept < n_points:
+        want = int(np.ceil((n_points - kept) / rate * 1.1)) + 64
+        m = min(_CHUNK_POINTS, want)
+        counts = point_rng.multinomial(m, weights)
+        xyz, inst = _sample_surfaces(arrays, counts, point_rng)
+        keep = _keep_mask(layout, xyz, point_rng)
+        xyz_parts.append(xyz[keep])
+        inst_parts.append(inst[keep])
+        kept += int(keep.sum())
+        rate = max(0.01, 0.5 * rate + 0.5 * float(keep.mean()))
+
+    xyz = np.concatenate(xyz_parts)
+    inst = np.concatenate(inst_parts)
+    del xyz_parts, inst_parts
+    pick = point_rng.permutation(len(xyz))[:n_points]  # random subset, random order
+    xyz = xyz[pick]
+    inst = inst[pick]
+    rgb = _color_points(colors, inst, point_rng)
+    xyz = xyz.astype(np.float64)
+    xyz += point_rng.normal(0.0, layout.noise_sigma, xyz.shape)
+    # consecutive ids 1..K, in creation order (an instance can vanish in an occlusion gap)
+    present, instances = np.unique(inst, return_inverse=True)
+    del present
+    return Scene(name=layout.name, xyz=xyz, rgb=rgb, instances=instances.astype(np.int64) + 1)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    """Add the `regiontx generate` options to `parser`."""
+    parser.add_argument("--kind", choices=SCENE_KINDS, default="room", help="scene kind")
+    parser.add_argument("--points", type=int, default=100_000, help="number of points")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (same seed, same scene)")
+    parser.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        type=Path,
+        help="point cloud to write (.ply, .las, .laz, .npy, .csv); its instance field "
+        "carries the ground truth ids (1..K)",
+    )
+    parser.add_argument(
+        "--labels",
+        type=Path,
+        default=None,
+        help="also write the ground truth instance ids here as an int64 .npy (1..K)",
+    )
+    ceiling = parser.add_mutually_exclusive_group()
+    ceiling.add_argument(
+        "--ceiling",
+        dest="ceiling",
+        action="store_true",
+        default=None,
+        help="always include the ceiling / roof",
+    )
+    ceiling.add_argument(
+        "--no-ceiling",
+        dest="ceiling",
+        action="store_false",
+        help="never include the ceiling / roof",
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    """Generate a scene and write it (and optionally its ground truth); returns the exit code.
+
+    The point cloud gets the ground truth as its instance labels (1..K, written through
+    `model.io.write_point_cloud`), so a viewer shows the objects; `--labels` writes the same
+    ids as an int64 .npy for `regiontx eval` / `regiontx segment --labels`.
+    """
+    started = time.perf_counter()
+    try:
+        if args.labels is not None and args.labels.suffix.lower() != ".npy":
+            raise SceneParameterError(f"--labels must name a .npy file, got {args.labels}")
+        scene = generate_scene(args.kind, args.points, args.seed, ceiling=args.ceiling)
+        from model.io import PointCloud, write_point_cloud
+
+        cloud = PointCloud(xyz=scene.xyz, rgb=scene.rgb)
+        write_point_cloud(args.output, cloud, labels=scene.instances.astype(np.int32))
+        if args.labels is not None:
+            np.save(args.labels, scene.instances.astype(np.int64))
+    except (ValueError, OSError) as exc:  # PointCloudError is a ValueError
+        print(f"regiontx generate: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {args.output}: {len(scene):,} points, {int(scene.instances.max())} instances "
+        f"({scene.name}) in {time.perf_counter() - started:.1f} s"
+        + (f"; ground truth {args.labels}" if args.labels is not None else "")
+    )
+    return 0
