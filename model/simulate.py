@@ -1,0 +1,474 @@
+"""Training-data simulation: noisy ground-truth growth trajectories written as shards.
+
+Spec: docs ALGORITHM.md section 4. For every augmented copy of an instance-labelled scan,
+seeds are taken in random order; each grows towards its ground-truth instance with the
+step geometry of `model.region` (the same rule inference uses), with decisions taken from
+ground truth and flipped with a per-region mistake probability that decays by 0.01 per step
+and drops to 0 once the region's box stops growing. Every step with a non-empty neighbour
+set is one training sample; its labels are always exact ground truth.
+
+`regiontx simulate --dataset scannet --split train --out runs/shards/train --augment 8`
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from model.features import compute_features
+from model.region import (
+    FAST_RULE,
+    FREE,
+    REFERENCE_RULE,
+    StepRule,
+    VoxelGrid,
+    apply_step,
+    neighbour_set,
+    normalized_batch,
+    sample_fixed,
+    spread_decisions,
+)
+from model.scene import Scene
+
+MISTAKE_PROBABILITIES = (0.2, 0.3, 0.4)
+MISTAKE_DECAY = 0.01
+STEP_CAP = 500
+DEFAULT_POINTS = 128
+DEFAULT_VOXEL = 0.1
+SHARD_SAMPLES = 4096
+SYNTHETIC_DATASETS = {"synthetic-room": "room", "synthetic-industrial": "industrial"}
+# Rules drawn per simulated region: LRGNet's one-voxel rule and the fast inference rule,
+# so a network trained on the shards has seen the inputs of both growth loops.
+SIMULATION_RULES = (REFERENCE_RULE, StepRule(margin=2), FAST_RULE)
+_ACTIVE = -2
+
+
+class SimulationError(ValueError):
+    """Raised for simulation inputs that cannot be used; str(e) is a user message."""
+
+
+@dataclass
+class Trajectories:
+    """Samples of one simulated scene: working-point indices of every step and its target."""
+
+    inlier_index: np.ndarray  # (S, Ni) int32
+    neighbour_index: np.ndarray  # (S, Nn) int32
+    target: np.ndarray  # (S,) int64 ground-truth instance the region grew towards
+    regions: int = 0
+
+
+@dataclass
+class ShardWriter:
+    """Accumulates samples and writes `shard-XXXXX.npz` files plus `meta.json` into `out`."""
+
+    out: Path
+    inlier_points: int
+    neighbour_points: int
+    voxel_size: float
+    settings: dict
+    shard_samples: int = SHARD_SAMPLES
+    seed: int = 0
+    append: bool = False
+    meta: dict = field(default_factory=dict)
+    _buffer: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    _buffered: int = 0
+
+    def __post_init__(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        meta_path = self.out / "meta.json"
+        existing = sorted(self.out.glob("shard-*.npz"))
+        if existing and not self.append:
+            raise SimulationError(
+                f"{self.out} already holds {len(existing)} shards; "
+                "pass --append to add to them or choose an empty directory"
+            )
+        if self.append and meta_path.exists():
+            self.meta = json.loads(meta_path.read_text())
+            if (self.meta["inlier_points"], self.meta["neighbour_points"]) != (
+                self.inlier_points,
+                self.neighbour_points,
+            ):
+                raise SimulationError(
+                    f"{self.out} holds shards of {self.meta['inlier_points']}+"
+                    f"{self.meta['neighbour_points']} points; cannot append "
+                    f"{self.inlier_points}+{self.neighbour_points}"
+                )
+        else:
+            self.meta = {
+                "format_version": 1,
+                "inlier_points": self.inlier_points,
+                "neighbour_points": self.neighbour_points,
+                "voxel_size": self.voxel_size,
+                "features": 13,
+                "samples": 0,
+                "shards": 0,
+                "sources": [],
+                **self.settings,
+            }
+        self._next = len(existing)
+        self._rng = np.random.default_rng(self.seed + 7919 * self._next)
+        self._buffer = {"inliers": [], "neighbours": [], "remove": [], "add": []}
+
+    def start_source(self, description: dict) -> None:
+        """Record a new source (dataset, scenes, voxel size) in the metadata."""
+        self.meta["sources"].append({**description, "samples": 0})
+
+    def add(self, inliers: np.ndarray, neighbours: np.ndarray, remove: np.ndarray, add: np.ndarray):
+        """Buffer samples; writes full shards as they fill."""
+        self._buffer["inliers"].append(inliers.astype(np.float16))
+        self._buffer["neighbours"].append(neighbours.astype(np.float16))
+        self._buffer["remove"].append(remove.astype(np.uint8))
+        self._buffer["add"].append(add.astype(np.uint8))
+        self._buffered += len(inliers)
+        self.meta["sources"][-1]["samples"] += len(inliers)
+        while self._buffered >= self.shard_samples:
+            self._write(self.shard_samples)
+
+    def close(self) -> None:
+        """Write the remaining buffered samples and the final metadata."""
+        if self._buffered:
+            self._write(self._buffered)
+        self._write_meta()
+
+    def _write(self, count: int) -> None:
+        arrays = {k: np.concatenate(v) for k, v in self._buffer.items()}
+        order = self._rng.permutation(len(arrays["inliers"]))
+        take, rest = order[:count], order[count:]
+        path = self.out / f"shard-{self._next:05d}.npz"
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **{k: a[take] for k, a in arrays.items()})
+        tmp.rename(path)
+        self._next += 1
+        self._buffer = {k: [a[rest]] for k, a in arrays.items()}
+        self._buffered = len(rest)
+        self.meta["samples"] += count
+        self.meta["shards"] = self._next
+        self._write_meta()
+
+    def _write_meta(self) -> None:
+        tmp = self.out / "meta.json.tmp"
+        tmp.write_text(json.dumps(self.meta, indent=2))
+        tmp.rename(self.out / "meta.json")
+
+
+def augment_xyz(xyz: np.ndarray, code: int, angle: float) -> np.ndarray:
+    """Return `xyz` flipped/swapped by `code` (bit 0: flip x, 1: flip y, 2: swap x and y)
+    about its xy centre, then rotated by `angle` radians about the vertical axis."""
+    centre = np.array([*((xyz[:, :2].min(axis=0) + xyz[:, :2].max(axis=0)) / 2), 0.0])
+    out = xyz - centre
+    if code & 1:
+        out[:, 0] = -out[:, 0]
+    if code & 2:
+        out[:, 1] = -out[:, 1]
+    if code & 4:
+        out = out[:, [1, 0, 2]]
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = out[:, 0].copy(), out[:, 1].copy()
+    out[:, 0] = c * x - s * y
+    out[:, 1] = s * x + c * y
+    return out + centre
+
+
+def simulate_trajectories(
+    keys: np.ndarray,
+    xyz: np.ndarray,
+    gt: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    inlier_points: int = DEFAULT_POINTS,
+    neighbour_points: int = DEFAULT_POINTS,
+    rules: tuple[StepRule, ...] = SIMULATION_RULES,
+    step_cap: int = STEP_CAP,
+) -> Trajectories:
+    """Return the training samples of noisy ground-truth growth over one working set.
+
+    `keys` (M,3) are the working points' voxel keys, `xyz` their coordinates, `gt` (M,)
+    their instance ids (0 = unannotated: never a seed, never a target).
+    """
+    m = len(keys)
+    grid = VoxelGrid(keys)
+    owner = np.full(m, FREE, dtype=np.int64)
+    inl_rows: list[np.ndarray] = []
+    nb_rows: list[np.ndarray] = []
+    targets: list[int] = []
+    regions = 0
+    for seed in rng.permutation(m):
+        if owner[seed] != FREE or gt[seed] == 0:
+            continue
+        target = gt[seed]
+        available = int(np.count_nonzero((gt == target) & (owner == FREE)))
+        rule = rules[int(rng.integers(len(rules)))]
+        p_add, p_remove = rng.choice(MISTAKE_PROBABILITIES, size=2)
+        region = np.array([seed], dtype=np.int64)
+        owner[seed] = _ACTIVE
+        prev_box: tuple[np.ndarray, np.ndarray] | None = None
+        exact = False
+        stalled = 0
+        for step in range(step_cap):
+            in_target = gt[region] == target
+            if in_target.all() and len(region) == available:
+                break
+            box = (keys[region].min(axis=0), keys[region].max(axis=0))
+            if prev_box is not None and all(
+                np.array_equal(a, b) for a, b in zip(box, prev_box, strict=True)
+            ):
+                exact = True
+            prev_box = box
+            nb = neighbour_set(grid, owner, region, rule)
+            if len(nb) == 0:
+                break
+            in_pos = sample_fixed(len(region), inlier_points, rng)
+            nb_pos = sample_fixed(len(nb), neighbour_points, rng)
+            inl_rows.append(region[in_pos].astype(np.int32))
+            nb_rows.append(nb[nb_pos].astype(np.int32))
+            targets.append(int(target))
+            nb_target = gt[nb] == target
+            if not nb_target.any() and in_target.all():
+                break
+            decay = 0.0 if exact else MISTAKE_DECAY * step
+            flip_add = max(0.0, p_add - decay) if not exact else 0.0
+            flip_remove = max(0.0, p_remove - decay) if not exact else 0.0
+            add_dec = nb_target[nb_pos] ^ (rng.random(neighbour_points) < flip_add)
+            rem_dec = ~in_target[in_pos] ^ (rng.random(inlier_points) < flip_remove)
+            add_all = spread_decisions(xyz[nb], nb_pos, add_dec)
+            rem_all = spread_decisions(xyz[region], in_pos, rem_dec)
+            new_region = apply_step(region, nb, rem_all, add_all)
+            # Inference's third termination rule: no growth for two consecutive steps.
+            stalled = stalled + 1 if len(new_region) <= len(region) else 0
+            if exact and (stalled >= 2 or np.array_equal(new_region, region)):
+                break
+            owner[region] = FREE
+            owner[new_region] = _ACTIVE
+            region = new_region
+        owner[region] = regions
+        regions += 1
+    if not inl_rows:
+        return Trajectories(
+            np.empty((0, inlier_points), np.int32),
+            np.empty((0, neighbour_points), np.int32),
+            np.empty(0, np.int64),
+            regions,
+        )
+    return Trajectories(
+        np.stack(inl_rows), np.stack(nb_rows), np.asarray(targets, dtype=np.int64), regions
+    )
+
+
+def simulate_scene(
+    scene: Scene,
+    voxel_size: float,
+    copies: int,
+    rng: np.random.Generator,
+    *,
+    rotate: bool = True,
+    inlier_points: int = DEFAULT_POINTS,
+    neighbour_points: int = DEFAULT_POINTS,
+    rules: tuple[StepRule, ...] = SIMULATION_RULES,
+    step_cap: int = STEP_CAP,
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]]:
+    """Yield, per augmented copy of `scene`, the normalized samples of its trajectories.
+
+    Each item is (inliers (S,Ni,13) f32, neighbours (S,Nn,13) f32, remove (S,Ni) u8,
+    add (S,Nn) u8, regions). Copy c uses flip/swap code c % 8 and, if `rotate`, a random
+    rotation about z.
+    """
+    for copy in range(copies):
+        angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
+        xyz = augment_xyz(scene.xyz, copy % 8, angle)
+        features, vox = compute_features(xyz, scene.rgb, voxel_size)
+        gt = scene.instances[vox.representative]
+        traj = simulate_trajectories(
+            vox.keys,
+            features[:, :3].astype(np.float64),
+            gt,
+            rng,
+            inlier_points=inlier_points,
+            neighbour_points=neighbour_points,
+            rules=rules,
+            step_cap=step_cap,
+        )
+        if len(traj.target) == 0:
+            yield (
+                np.empty((0, inlier_points, 13), np.float32),
+                np.empty((0, neighbour_points, 13), np.float32),
+                np.empty((0, inlier_points), np.uint8),
+                np.empty((0, neighbour_points), np.uint8),
+                traj.regions,
+            )
+            continue
+        inl, nb = normalized_batch(features, traj.inlier_index, traj.neighbour_index)
+        remove = gt[traj.inlier_index] != traj.target[:, None]
+        add = gt[traj.neighbour_index] == traj.target[:, None]
+        yield inl, nb, remove.astype(np.uint8), add.astype(np.uint8), traj.regions
+
+
+def _scene_sources(args: argparse.Namespace) -> tuple[list[str], callable]:
+    """Return the scene names to simulate and a function that loads one by name."""
+    if args.dataset in SYNTHETIC_DATASETS:
+        from model.synthetic import generate_scene
+
+        kind = SYNTHETIC_DATASETS[args.dataset]
+        base = {"train": 0, "val": 100_000, "all": 0}[args.split]
+        seeds = [base + i for i in range(args.scenes)]
+        names = [f"{kind}-{args.scene_points}-seed{s}" for s in seeds]
+        by_name = dict(zip(names, seeds, strict=True))
+        return names, lambda name: generate_scene(kind, args.scene_points, seed=by_name[name])
+    try:
+        from model import datasets
+    except ImportError as exc:
+        raise SimulationError(
+            f"unknown dataset {args.dataset!r}: the dataset loaders are not installed ({exc})"
+        ) from exc
+    if args.dataset not in datasets.DATASETS:
+        raise SimulationError(
+            f"unknown dataset {args.dataset!r}; choose one of: "
+            f"{', '.join((*datasets.DATASETS, *SYNTHETIC_DATASETS))}"
+        )
+    data_dir = Path(args.data_dir) if args.data_dir else datasets.shared_data_dir(args.dataset)
+    if args.names:
+        names = [n.strip() for n in args.names.split(",") if n.strip()]
+    elif args.split == "all":
+        names = datasets.list_scenes(args.dataset, data_dir)
+    else:
+        names = list(datasets.SPLITS.get(args.dataset, {}).get(args.split, []))
+        if not names:
+            raise SimulationError(f"dataset {args.dataset!r} has no {args.split!r} split")
+    if args.scenes:
+        names = names[: args.scenes]
+    return names, lambda name: datasets.load_scene(args.dataset, data_dir, name)
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    """Add the `regiontx simulate` options to `parser`."""
+    parser.add_argument(
+        "--dataset",
+        required=True,
+        help="dataset loader name or synthetic-room / synthetic-industrial",
+    )
+    parser.add_argument("--data-dir", help="dataset directory (default: ../shared/data/raw/...)")
+    parser.add_argument("--split", choices=("train", "val", "all"), default="train")
+    parser.add_argument("--names", help="comma-separated scene names (overrides --split)")
+    parser.add_argument(
+        "--scenes",
+        type=int,
+        default=0,
+        help="number of scenes (synthetic: how many to generate; else a cap)",
+    )
+    parser.add_argument(
+        "--scene-points",
+        type=int,
+        default=100_000,
+        help="points per generated scene (synthetic datasets)",
+    )
+    parser.add_argument("--out", required=True, help="output directory for shards + meta.json")
+    parser.add_argument("--append", action="store_true", help="add shards to an existing dir")
+    parser.add_argument(
+        "--augment", type=int, default=8, help="augmented copies per scene (flip/swap code c %% 8)"
+    )
+    parser.add_argument(
+        "--rotate",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="random rotation about z per copy",
+    )
+    parser.add_argument(
+        "--voxel-size",
+        type=float,
+        default=DEFAULT_VOXEL,
+        help="working voxel size in metres (rooms 0.1; tabletops ~0.025)",
+    )
+    parser.add_argument(
+        "--points", type=int, default=DEFAULT_POINTS, help="inlier and neighbour set size"
+    )
+    parser.add_argument("--step-cap", type=int, default=STEP_CAP)
+    parser.add_argument("--shard-samples", type=int, default=SHARD_SAMPLES)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Simulate the scenes the arguments name into shards; returns the final metadata."""
+    for name in ("augment", "points", "step_cap", "shard_samples"):
+        if getattr(args, name) < 1:
+            raise SimulationError(f"--{name.replace('_', '-')} must be at least 1")
+    if not args.voxel_size > 0:
+        raise SimulationError("--voxel-size must be a positive number of metres")
+    names, load = _scene_sources(args)
+    if not names:
+        raise SimulationError(f"no scenes selected from {args.dataset!r}")
+    settings = {
+        "mistake_probabilities": list(MISTAKE_PROBABILITIES),
+        "mistake_decay": MISTAKE_DECAY,
+        "step_cap": args.step_cap,
+        "step_rules": [r.describe() for r in SIMULATION_RULES],
+        "decision_spread": "nearest sampled point",
+    }
+    writer = ShardWriter(
+        Path(args.out),
+        args.points,
+        args.points,
+        args.voxel_size,
+        settings,
+        shard_samples=args.shard_samples,
+        seed=args.seed,
+        append=args.append,
+    )
+    writer.start_source(
+        {
+            "dataset": args.dataset,
+            "scenes": names,
+            "voxel_size": args.voxel_size,
+            "augment": args.augment,
+            "rotate": bool(args.rotate),
+            "seed": args.seed,
+        }
+    )
+    from tqdm import tqdm
+
+    started = time.perf_counter()
+    bar = tqdm(
+        total=len(names) * args.augment, disable=args.no_progress, unit="copy", file=sys.stderr
+    )
+    for i, name in enumerate(names):
+        scene = load(name)
+        rng = np.random.default_rng([args.seed, i, len(writer.meta["sources"])])
+        for inl, nb, remove, add, _regions in simulate_scene(
+            scene,
+            args.voxel_size,
+            args.augment,
+            rng,
+            rotate=args.rotate,
+            inlier_points=args.points,
+            neighbour_points=args.points,
+            step_cap=args.step_cap,
+        ):
+            if len(inl):
+                writer.add(inl, nb, remove, add)
+            bar.update(1)
+            bar.set_postfix(scene=name, samples=writer.meta["sources"][-1]["samples"])
+    bar.close()
+    writer.meta["sources"][-1]["seconds"] = round(time.perf_counter() - started, 1)
+    writer.close()
+    return writer.meta
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run `regiontx simulate`; returns the exit code (2 on bad input)."""
+    try:
+        meta = run(args)
+    except (ValueError, FileNotFoundError, OSError) as exc:
+        print(f"regiontx simulate: {exc}", file=sys.stderr)
+        return 2
+    src = meta["sources"][-1]
+    print(
+        f"wrote {src['samples']} samples from {len(src['scenes'])} scenes to {args.out} "
+        f"({meta['samples']} in total, {meta['shards']} shards)"
+    )
+    return 0
