@@ -1,0 +1,269 @@
+"""Working set (voxel equalization) and the 13-D per-point features of the method spec.
+
+Spec: docs ALGORITHM.md section 1. Everything here is vectorized over points and voxels:
+per-voxel sums are accumulated with `np.bincount`, the 3x3x3 neighbourhood of every voxel
+is found by binary search in the sorted voxel codes, and the PCA is one batched `eigh`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import product
+
+import numpy as np
+
+FEATURE_NAMES = (
+    "x",
+    "y",
+    "z",
+    "room_x",
+    "room_y",
+    "room_z",
+    "r",
+    "g",
+    "b",
+    "nx",
+    "ny",
+    "nz",
+    "curvature",
+)
+N_FEATURES = len(FEATURE_NAMES)
+# Columns that region normalization re-centres on the inlier median (x, y, rgb, normal, curv).
+NORMALIZED_COLUMNS = np.array([0, 1, 6, 7, 8, 9, 10, 11, 12])
+
+# Voxels whose 3x3x3 block holds fewer points than this have no defined surface; they get
+# the highest possible raw curvature (1/3) so that they are never picked as seeds first.
+_MIN_PCA_POINTS = 3
+_MAX_RAW_CURVATURE = 1.0 / 3.0
+_UPPER_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+class FeatureError(ValueError):
+    """Raised for inputs the feature computation cannot use; str(e) is a user message."""
+
+
+@dataclass
+class Voxelization:
+    """Occupied voxels of a cloud and the maps between voxels and input points.
+
+    `keys` are the integer voxel coordinates floor(xyz / voxel_size), sorted
+    lexicographically; `representative[v]` is the input point closest to the centroid of
+    voxel v's points (ties: the earliest in input order); `inverse[i]` is the voxel of input
+    point i, so `labels_working[inverse]` propagates working-set labels to every point.
+    """
+
+    voxel_size: float
+    keys: np.ndarray
+    representative: np.ndarray
+    inverse: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def counts(self) -> np.ndarray:
+        """Return the number of input points in every voxel, (M,) int64."""
+        return np.bincount(self.inverse, minlength=len(self.keys)).astype(np.int64)
+
+
+def _check_xyz(xyz: np.ndarray) -> np.ndarray:
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise FeatureError(f"expected xyz of shape (N, 3), got {xyz.shape}")
+    if len(xyz) == 0:
+        raise FeatureError("the point cloud is empty")
+    if not np.isfinite(xyz).all():
+        raise FeatureError("xyz contains non-finite coordinates; drop them first")
+    return xyz
+
+
+def _check_voxel_size(voxel_size: float) -> float:
+    voxel_size = float(voxel_size)
+    if not np.isfinite(voxel_size) or voxel_size <= 0:
+        raise FeatureError(f"voxel size must be a positive number of metres, got {voxel_size}")
+    return voxel_size
+
+
+class _VoxelCodes:
+    """Packs integer voxel keys into one sortable int64 code, with room for a +-1 offset."""
+
+    def __init__(self, keys: np.ndarray) -> None:
+        self.origin = keys.min(axis=0) - 1
+        extent = keys.max(axis=0) - self.origin + 2
+        if float(np.prod(extent.astype(np.float64))) >= 2.0**62:
+            raise FeatureError(
+                "the voxel size is too small for the extent of this cloud "
+                f"({' x '.join(str(int(e)) for e in extent)} voxels); use a larger voxel size"
+            )
+        self.stride = np.array([extent[1] * extent[2], extent[2], 1], dtype=np.int64)
+
+    def encode(self, keys: np.ndarray) -> np.ndarray:
+        return (keys - self.origin) @ self.stride
+
+
+def voxelize(xyz: np.ndarray, voxel_size: float) -> Voxelization:
+    """Return the voxel equalization of `xyz` at `voxel_size` metres (one point per voxel).
+
+    The representative of a voxel is its input point nearest to the voxel's centroid, so
+    the working point is a real measured point (with its real colour).
+    """
+    xyz = _check_xyz(xyz)
+    voxel_size = _check_voxel_size(voxel_size)
+    point_keys = np.floor(xyz / voxel_size).astype(np.int64)
+    point_codes = _VoxelCodes(point_keys).encode(point_keys)
+    order = np.argsort(point_codes, kind="stable")  # stable: input order inside a voxel
+    sorted_codes = point_codes[order]
+    is_start = np.empty(len(order), dtype=bool)
+    is_start[0] = True
+    np.not_equal(sorted_codes[1:], sorted_codes[:-1], out=is_start[1:])
+    starts = np.flatnonzero(is_start)
+    group = np.cumsum(is_start) - 1  # voxel index of every sorted point
+    inverse = np.empty(len(order), dtype=np.int64)
+    inverse[order] = group
+    keys = point_keys[order[starts]]
+    counts = np.diff(np.append(starts, len(order))).astype(np.float64)
+    # Centroid in voxel-local coordinates keeps precision for large absolute coordinates.
+    local = xyz[order] - keys[group] * voxel_size
+    centroid = np.add.reduceat(local, starts, axis=0) / counts[:, None]
+    offset = local - centroid[group]
+    dist = np.einsum("ij,ij->i", offset, offset)
+    nearest = dist == np.minimum.reduceat(dist, starts)[group]
+    candidates = np.flatnonzero(nearest)
+    first_candidate = np.ones(len(candidates), dtype=bool)
+    np.not_equal(group[candidates[1:]], group[candidates[:-1]], out=first_candidate[1:])
+    representative = order[candidates[first_candidate]].astype(np.int64)
+    return Voxelization(
+        voxel_size=voxel_size, keys=keys, representative=representative, inverse=inverse
+    )
+
+
+def _block_moments(xyz: np.ndarray, vox: Voxelization) -> np.ndarray:
+    """Return (M,10) moments of the points in every voxel's 3x3x3 block.
+
+    Columns: count, sum of x, y, z, and sums of xx, xy, xz, yy, yz, zz. Coordinates are
+    taken relative to the scene centre so that E[xx] - E[x]^2 keeps its precision even for
+    georeferenced clouds (the error is ~1e-16 * extent^2, far below a voxel's variance).
+    """
+    m = len(vox.keys)
+    p = xyz - 0.5 * (xyz.min(axis=0) + xyz.max(axis=0))
+    columns = [np.ones(len(p)), p[:, 0], p[:, 1], p[:, 2]]
+    columns += [p[:, a] * p[:, b] for a, b in _UPPER_PAIRS]
+    own = np.stack([np.bincount(vox.inverse, weights=c, minlength=m) for c in columns], axis=1)
+
+    codes = _VoxelCodes(vox.keys)
+    voxel_codes = codes.encode(vox.keys)
+    # voxelize() returns keys in code order; a hand-built Voxelization may not be sorted.
+    order = np.argsort(voxel_codes, kind="stable")
+    sorted_codes = voxel_codes[order]
+    n_cols = own.shape[1]
+    padded = np.vstack([own[order], np.zeros((3, n_cols))])
+    # windows[c, i] = sum of the c sorted entries starting at i (c = 0..3).
+    windows = np.empty((4, m + 1, n_cols))
+    windows[0] = 0.0
+    windows[1] = padded[: m + 1]
+    np.add(windows[1], padded[1 : m + 2], out=windows[2])
+    np.add(windows[2], padded[2 : m + 3], out=windows[3])
+    flat = windows.reshape(-1, n_cols)
+    block = np.zeros((m, n_cols))
+    # z has stride 1 and a free margin, so the voxels (x+dx, y+dy, z-1..z+1) are the codes
+    # t-1..t+1: at most three consecutive sorted entries, summed by one window lookup.
+    for dx, dy in product((-1, 0, 1), repeat=2):
+        t = sorted_codes + dx * codes.stride[0] + dy * codes.stride[1]
+        first = np.searchsorted(sorted_codes, t - 1, side="left")
+        count = np.searchsorted(sorted_codes, t + 1, side="right") - first
+        block += np.take(flat, count * (m + 1) + first, axis=0)
+    result = np.empty_like(block)
+    result[order] = block
+    return result
+
+
+def normals_and_curvature(xyz: np.ndarray, vox: Voxelization) -> tuple[np.ndarray, np.ndarray]:
+    """Return per-voxel |normal| (M,3) float64 and curvature (M,) in [0, 1].
+
+    PCA over all input points in the 3x3x3 voxel block around each voxel; the normal is the
+    absolute value of the smallest-eigenvalue eigenvector, curvature is
+    l_min / (l0 + l1 + l2) divided by its maximum over the scene. Blocks with fewer than 3
+    points (no surface) get normal (0, 0, 1) and the highest raw curvature.
+    """
+    xyz = _check_xyz(xyz)
+    if len(vox.inverse) != len(xyz):
+        raise FeatureError(
+            f"voxelization is of {len(vox.inverse)} points but xyz has {len(xyz)} points"
+        )
+    moments = _block_moments(xyz, vox)
+    n = moments[:, 0]
+    mean = moments[:, 1:4] / n[:, None]
+    cov = np.empty((len(n), 3, 3))
+    for column, (a, b) in enumerate(_UPPER_PAIRS, start=4):
+        cov[:, a, b] = moments[:, column] / n - mean[:, a] * mean[:, b]
+        cov[:, b, a] = cov[:, a, b]
+    eigval, eigvec = np.linalg.eigh(cov)
+    eigval = np.clip(eigval, 0.0, None)
+    normals = np.abs(eigvec[:, :, 0])
+    total = eigval.sum(axis=1)
+    degenerate = (n < _MIN_PCA_POINTS) | (total <= 1e-12 * vox.voxel_size**2)
+    curvature = np.full(len(n), _MAX_RAW_CURVATURE)
+    ok = ~degenerate
+    curvature[ok] = eigval[ok, 0] / total[ok]
+    normals[degenerate] = (0.0, 0.0, 1.0)
+    top = curvature.max()
+    if top > 0:
+        curvature = curvature / top
+    return normals, curvature
+
+
+def room_coordinates(xyz: np.ndarray) -> np.ndarray:
+    """Return (xyz - min) / (max - min) per axis over the given points; 0 on a flat axis."""
+    lo = xyz.min(axis=0)
+    span = xyz.max(axis=0) - lo
+    safe = np.where(span > 0, span, 1.0)
+    return np.where(span > 0, (xyz - lo) / safe, 0.0)
+
+
+def compute_features(
+    xyz: np.ndarray, rgb: np.ndarray | None, voxel_size: float
+) -> tuple[np.ndarray, Voxelization]:
+    """Return the (M,13) float32 features of the working set and its Voxelization.
+
+    Columns are FEATURE_NAMES: the representative's xyz, room coordinates of the working
+    set, rgb/255 - 0.5 (zeros without colour), |normal| and normalized curvature.
+    """
+    xyz = _check_xyz(xyz)
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != xyz.shape:
+            raise FeatureError(f"rgb has shape {rgb.shape} but xyz has shape {xyz.shape}")
+    vox = voxelize(xyz, voxel_size)
+    normals, curvature = normals_and_curvature(xyz, vox)
+    work = xyz[vox.representative]
+    features = np.empty((len(vox), N_FEATURES), dtype=np.float32)
+    features[:, 0:3] = work
+    features[:, 3:6] = room_coordinates(work)
+    if rgb is None:
+        features[:, 6:9] = 0.0
+    else:
+        features[:, 6:9] = rgb[vox.representative].astype(np.float32) / 255.0 - 0.5
+    features[:, 9:12] = normals
+    features[:, 12] = curvature
+    return features, vox
+
+
+def normalize_region(inliers: np.ndarray, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return copies of inlier and neighbour features re-centred on the inlier median.
+
+    The median of the inliers over the point axis (axis -2, so (N,13) and batched (B,N,13)
+    both work) is subtracted from columns 0, 1 and 6..12 of both sets; columns 2..5 are kept.
+    """
+    inliers = np.asarray(inliers)
+    neighbours = np.asarray(neighbours)
+    if inliers.shape[-1] != N_FEATURES or neighbours.shape[-1] != N_FEATURES:
+        raise FeatureError(
+            f"expected {N_FEATURES} feature columns, got {inliers.shape} and {neighbours.shape}"
+        )
+    if inliers.shape[-2] == 0:
+        raise FeatureError("the inlier set is empty")
+    centre = np.median(inliers[..., NORMALIZED_COLUMNS], axis=-2, keepdims=True)
+    out_in = inliers.copy()
+    out_nb = neighbours.copy()
+    out_in[..., NORMALIZED_COLUMNS] -= centre.astype(out_in.dtype)
+    out_nb[..., NORMALIZED_COLUMNS] -= centre.astype(out_nb.dtype)
+    return out_in, out_nb
