@@ -625,6 +625,10 @@ def _stack(s: _Surfaces) -> _SurfaceArrays:
         }
         areas.append(2 * np.pi * small * big * sweep)
     kinds = list(params)
+    for group in params.values():  # float32 for sampling speed; mm accuracy is plenty
+        for key, value in group.items():
+            if key != "inst":
+                group[key] = value.astype(np.float32)
     for kind, a in zip(kinds, areas, strict=True):
         group_start[kind] = offset
         offset += len(a)
@@ -648,39 +652,35 @@ def _sample_surfaces(
         if kind == "rect":
             u = rng.random((m, 1), dtype=f32)
             v = rng.random((m, 1), dtype=f32)
-            pts = (
-                p["o"][idx].astype(f32)
-                + u * p["e1"][idx].astype(f32)
-                + v * p["e2"][idx].astype(f32)
-            )
+            pts = p["o"][idx] + u * p["e1"][idx] + v * p["e2"][idx]
         elif kind == "cyl":
             theta = rng.random(m, dtype=f32) * f32(2 * np.pi)
             t = rng.random(m, dtype=f32)
-            r = p["r"][idx].astype(f32)
+            r = p["r"][idx]
             pts = (
-                p["base"][idx].astype(f32)
-                + (r * np.cos(theta))[:, None] * p["b1"][idx].astype(f32)
-                + (r * np.sin(theta))[:, None] * p["b2"][idx].astype(f32)
-                + (t * p["h"][idx].astype(f32))[:, None] * p["axis"][idx].astype(f32)
+                p["base"][idx]
+                + (r * np.cos(theta))[:, None] * p["b1"][idx]
+                + (r * np.sin(theta))[:, None] * p["b2"][idx]
+                + (t * p["h"][idx])[:, None] * p["axis"][idx]
             )
         elif kind == "disc":
             theta = rng.random(m, dtype=f32) * f32(2 * np.pi)
-            rad = np.sqrt(rng.random(m, dtype=f32)) * p["r"][idx].astype(f32)
+            rad = np.sqrt(rng.random(m, dtype=f32)) * p["r"][idx]
             pts = (
-                p["c"][idx].astype(f32)
-                + (rad * np.cos(theta))[:, None] * p["b1"][idx].astype(f32)
-                + (rad * np.sin(theta))[:, None] * p["b2"][idx].astype(f32)
+                p["c"][idx]
+                + (rad * np.cos(theta))[:, None] * p["b1"][idx]
+                + (rad * np.sin(theta))[:, None] * p["b2"][idx]
             )
         else:  # torus section; theta around the tube drawn with density ~ (R + r cos theta)
-            big, small = p["R"][idx].astype(f32), p["r"][idx].astype(f32)
+            big, small = p["R"][idx], p["r"][idx]
             theta = _torus_tube_angles(rng, big / small)
-            phi = rng.random(m, dtype=f32) * p["sweep"][idx].astype(f32)
+            phi = rng.random(m, dtype=f32) * p["sweep"][idx]
             ring = big + small * np.cos(theta)
             pts = (
-                p["c"][idx].astype(f32)
-                + (ring * np.cos(phi))[:, None] * p["b1"][idx].astype(f32)
-                + (ring * np.sin(phi))[:, None] * p["b2"][idx].astype(f32)
-                + (small * np.sin(theta))[:, None] * p["n"][idx].astype(f32)
+                p["c"][idx]
+                + (ring * np.cos(phi))[:, None] * p["b1"][idx]
+                + (ring * np.sin(phi))[:, None] * p["b2"][idx]
+                + (small * np.sin(theta))[:, None] * p["n"][idx]
             )
         xyz_parts.append(pts)
         inst_parts.append(p["inst"][idx])
@@ -703,23 +703,34 @@ def _torus_tube_angles(rng: np.random.Generator, ratio: np.ndarray) -> np.ndarra
 
 
 def _keep_mask(layout: _Layout, xyz: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Which candidates survive scanner-distance thinning and the occlusion gaps."""
-    scanners = layout.scanners.astype(np.float32)
-    d2 = np.min(np.stack([np.sum((xyz - sc) ** 2, axis=1) for sc in scanners]), axis=0)
-    ref2 = np.float32(layout.density_ref**2)
-    density = np.maximum(ref2 / np.maximum(d2, ref2), np.float32(layout.density_min))
-    keep = rng.random(len(xyz), dtype=np.float32) < density
+    """Return a bool mask of the candidates that survive density thinning and occlusion gaps.
+
+    Density: a point at distance d from its nearest scanner is kept with probability
+    (density_ref / d)^2, at least density_min. Gaps: points inside an occluder sphere or
+    slab are dropped. The occluder tests run only on the thinning's survivors.
+    """
+    f32 = np.float32
+    x, y, z = (np.ascontiguousarray(xyz[:, i]) for i in range(3))
+    d2 = np.full(len(xyz), np.inf, dtype=f32)
+    for sx, sy, sz in layout.scanners:
+        np.minimum(d2, (x - f32(sx)) ** 2 + (y - f32(sy)) ** 2 + (z - f32(sz)) ** 2, out=d2)
+    ref2 = f32(layout.density_ref**2)
+    density = np.maximum(ref2 / np.maximum(d2, ref2), f32(layout.density_min))
+    idx = np.flatnonzero(rng.random(len(xyz), dtype=f32) < density)
+    x, y, z = x[idx], y[idx], z[idx]
+    ok = np.ones(len(idx), dtype=bool)
     for cx, cy, cz, r in layout.spheres:
-        keep &= np.sum((xyz - np.array([cx, cy, cz], np.float32)) ** 2, axis=1) > np.float32(r * r)
+        ok &= (x - f32(cx)) ** 2 + (y - f32(cy)) ** 2 + (z - f32(cz)) ** 2 > f32(r * r)
     for cx, cy, cz, hx, hy, hz, yaw in layout.slabs:
-        dx, dy = xyz[:, 0] - np.float32(cx), xyz[:, 1] - np.float32(cy)
-        c, s = np.float32(np.cos(yaw)), np.float32(np.sin(yaw))
-        inside = (
+        dx, dy = x - f32(cx), y - f32(cy)
+        c, s = f32(np.cos(yaw)), f32(np.sin(yaw))
+        ok &= ~(
             (np.abs(c * dx + s * dy) < hx)
-            & (np.abs(-s * dx + c * dy) < hy)
-            & (np.abs(xyz[:, 2] - np.float32(cz)) < hz)
+            & (np.abs(c * dy - s * dx) < hy)
+            & (np.abs(z - f32(cz)) < hz)
         )
-        keep &= ~inside
+    keep = np.zeros(len(xyz), dtype=bool)
+    keep[idx[ok]] = True
     return keep
 
 
@@ -792,9 +803,9 @@ def generate_scene(
     xyz = xyz.astype(np.float64)
     xyz += point_rng.normal(0.0, layout.noise_sigma, xyz.shape)
     # consecutive ids 1..K, in creation order (an instance can vanish in an occlusion gap)
-    present, instances = np.unique(inst, return_inverse=True)
-    del present
-    return Scene(name=layout.name, xyz=xyz, rgb=rgb, instances=instances.astype(np.int64) + 1)
+    present = np.bincount(inst, minlength=len(colors) + 1) > 0
+    new_id = np.cumsum(present).astype(np.int64)  # old id -> 1..K over the present ids
+    return Scene(name=layout.name, xyz=xyz, rgb=rgb, instances=new_id[inst])
 
 
 # ----------------------------------------------------------------------------- CLI
