@@ -9,6 +9,7 @@ with travel in its weights file's meta.
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -245,8 +246,9 @@ def save_weights(path: str | Path, net: nn.Module, meta: dict[str, Any]) -> None
     if not isinstance(net, RegionTransformer | LrgNet):
         raise TypeError(f"not a regiontx network: {type(net).__name__}")
     arch = "region-transformer" if isinstance(net, RegionTransformer) else "lrgnet"
+    # plain JSON types only, so the file loads with torch.load(weights_only=True)
     full_meta = {
-        **meta,
+        **json.loads(json.dumps(meta, default=str)),
         "format_version": FORMAT_VERSION,
         "arch": arch,
         "net_config": _config_dict(net.cfg),
