@@ -1,0 +1,255 @@
+"""Text point files (.xyz .txt .csv .pts): one point per line, whitespace or comma separated.
+
+Columns are x y z [r g b] [more]. An optional header line names the columns (e.g.
+`x,y,z,r,g,b,label` or CloudCompare's `//X,Y,Z,R,G,B`); with names, x/y/z and
+r/g/b|red/green/blue are found by name and every other column becomes a field. Without names:
+3 columns = xyz; 4 = xyz + `intensity` for .pts, else xyz + `label`; 6 = xyz rgb; 7 = xyz
+rgb + `label` (.pts: xyz intensity rgb, the Leica order); more columns are `field_<k>`. A
+first line holding a single integer is a point count (PTS); it is checked against the body.
+Lines starting with # or // are comments.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from itertools import islice
+from pathlib import Path
+
+import numpy as np
+
+from model.io.cloud import CloudInfo, PathLike, PointCloud
+from model.io.common import checked_file, field_name, find_color_names, to_uint8_colors
+from model.io.errors import CorruptFileError, EmptyCloudError
+
+_SNIFF_BYTES = 1 << 16
+_COUNT_CHUNK = 1 << 24
+_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$", re.I)
+
+
+@dataclass
+class TextLayout:
+    """How a text point file is laid out: delimiter, lines before data, column names."""
+
+    delimiter: str | None  # None = any whitespace
+    skip_lines: int
+    names: list[str]
+    declared_points: int | None  # from a PTS count line
+    is_pts: bool
+    nonblank_before: int  # header, comment and count lines before the first point
+
+
+def _is_number(word: str) -> bool:
+    return bool(_NUMBER.match(word))
+
+
+def _split(line: str, delimiter: str | None) -> list[str]:
+    return [w.strip() for w in line.split(delimiter)] if delimiter else line.split()
+
+
+def _default_names(columns: int, is_pts: bool) -> list[str]:
+    if is_pts and columns in (4, 7):
+        return ["x", "y", "z", "intensity", "r", "g", "b"][:columns]
+    names = ["x", "y", "z"]
+    if columns >= 6:
+        names += ["r", "g", "b"]
+    extra = columns - len(names)
+    names += ["label"] if extra == 1 else [f"field_{k}" for k in range(extra)]
+    return names
+
+
+def sniff(path: PathLike) -> TextLayout:
+    """Return the layout of a text point file from its first lines; CorruptFileError if garbled."""
+    checked_file(path)
+    with open(path, "rb") as f:
+        head = f.read(_SNIFF_BYTES)
+    if b"\x00" in head:
+        raise CorruptFileError(f"{path}: binary data in a text point file")
+    lines = head.decode("latin-1").splitlines()
+    if len(head) == _SNIFF_BYTES and len(lines) > 1:
+        lines = lines[:-1]  # the last line may be cut by the sniff window
+    is_pts = Path(path).suffix.lower() == ".pts"
+    declared = None
+    before: list[tuple[int, str]] = []  # non-numeric lines before the data
+    for number, line in enumerate(lines):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        delimiter = "," if "," in stripped else (";" if ";" in stripped else None)
+        words = _split(stripped, delimiter)
+        if not all(_is_number(w) for w in words):
+            before.append((number, stripped))
+            if len(before) > 16:
+                break
+            continue
+        if len(words) == 1 and declared is None and not before:
+            declared = int(float(words[0]))
+            continue
+        if len(words) < 3:
+            raise CorruptFileError(
+                f"{path}: line {number + 1} has {len(words)} value(s); a point needs x y z"
+            )
+        header = None
+        for _, text in reversed(before):
+            names = [w.lower() for w in _split(text.lstrip("/#").strip(), delimiter)]
+            if len(names) == len(words):
+                header = names
+                break
+        for where, text in before:
+            is_comment = text.startswith(("#", "//"))
+            if (not is_comment and header is None) or (not is_comment and where != before[-1][0]):
+                raise CorruptFileError(
+                    f"{path}: line {where + 1} is not a line of numbers: {text[:80]!r}"
+                )
+        names = header or _default_names(len(words), is_pts)
+        nonblank = len(before) + (declared is not None)
+        return TextLayout(delimiter, number, names, declared, is_pts, nonblank)
+    if not before and declared is None:
+        raise EmptyCloudError(f"{path}: no point lines found")
+    if before:
+        where, text = before[0]
+        raise CorruptFileError(f"{path}: line {where + 1} is not a line of numbers: {text[:80]!r}")
+    raise EmptyCloudError(f"{path}: the file declares {declared} points but has no point lines")
+
+
+def _count_lines(path: PathLike) -> int:
+    """Return the number of non-blank lines, scanning the file in 16 MiB blocks."""
+    total = 0
+    previous_end = -1  # offset of the last newline seen
+    offset = 0
+    last = b"\n"
+    with open(path, "rb") as f:
+        while block := f.read(_COUNT_CHUNK):
+            raw = np.frombuffer(block, dtype=np.uint8)
+            newlines = np.flatnonzero(raw == 10) + offset
+            if len(newlines):
+                starts = np.concatenate(([previous_end + 1], newlines[:-1] + 1))
+                lengths = newlines - starts
+                carriage = np.zeros(len(newlines), dtype=bool)
+                local = newlines - offset - 1
+                inside = local >= 0
+                carriage[inside] = raw[local[inside]] == 13
+                total += int(np.count_nonzero(lengths - carriage > 0))
+                previous_end = int(newlines[-1])
+            offset += len(block)
+            last = block[-1:]
+    if last != b"\n" and offset - previous_end > 1:
+        total += 1
+    return total
+
+
+def _positions(layout: TextLayout, where: str) -> tuple[list[int], list[int] | None]:
+    names = layout.names
+    index = {name: k for k, name in enumerate(names)}
+    xyz = [index[a] for a in "xyz"] if all(a in index for a in "xyz") else [0, 1, 2]
+    colors = find_color_names(names)
+    rgb = [index[c] for c in colors] if colors else None
+    if len(set(xyz)) != 3:
+        raise CorruptFileError(f"{where}: cannot tell which columns are x, y, z")
+    return xyz, rgb
+
+
+def inspect(path: PathLike) -> CloudInfo:
+    """Return the summary of a text point file (sniffs the head, counts lines in one scan)."""
+    layout = sniff(path)
+    points = _count_lines(path) - layout.nonblank_before
+    if points <= 0:
+        raise EmptyCloudError(f"{path}: no point lines found")
+    if layout.declared_points is not None and layout.declared_points != points:
+        raise CorruptFileError(
+            f"{path}: the count line declares {layout.declared_points:,} points but the file "
+            f"has {points:,} point lines (truncated or lying header)"
+        )
+    xyz, rgb = _positions(layout, str(path))
+    used = set(xyz) | set(rgb or ())
+    fields = [field_name(n) for k, n in enumerate(layout.names) if k not in used]
+    return CloudInfo("xyz", points, rgb is not None, fields)
+
+
+def _parse(path: PathLike, layout: TextLayout, start: int, count: int | None) -> np.ndarray:
+    with open(path, "rb") as raw:
+        text = io.TextIOWrapper(raw, encoding="latin-1")
+        stop = None if count is None else layout.skip_lines + start + count
+        lines = islice(text, layout.skip_lines + start, stop)
+        try:
+            values = np.loadtxt(
+                lines, dtype=np.float64, delimiter=layout.delimiter, comments=("#", "//"),
+                ndmin=2,
+            )  # fmt: skip
+        except ValueError as err:
+            raise CorruptFileError(f"{path}: malformed point line: {err}") from err
+    if values.size and values.shape[1] != len(layout.names):
+        raise CorruptFileError(
+            f"{path}: lines have {values.shape[1]} values, expected {len(layout.names)}"
+        )
+    return values
+
+
+def _cloud(values: np.ndarray, layout: TextLayout, where: str) -> PointCloud:
+    xyz_cols, rgb_cols = _positions(layout, where)
+    rgb = to_uint8_colors(values[:, rgb_cols]) if rgb_cols else None
+    used = set(xyz_cols) | set(rgb_cols or ())
+    fields: dict[str, np.ndarray] = {}
+    for k, name in enumerate(layout.names):
+        if k in used:
+            continue
+        column = values[:, k]
+        finite = np.isfinite(column)
+        if finite.all() and np.all(column == np.round(column)):
+            column = column.astype(np.int64)
+        fields[field_name(name)] = column
+    return PointCloud(xyz=values[:, xyz_cols], rgb=rgb, fields=fields)
+
+
+def read(path: PathLike) -> PointCloud:
+    """Return the points of a text point file as a PointCloud (layout in the module docstring)."""
+    info = inspect(path)
+    layout = sniff(path)
+    values = _parse(path, layout, 0, None)
+    if len(values) == 0:
+        raise EmptyCloudError(f"{path}: no point lines found")
+    if info.points > len(values) and layout.declared_points is not None:
+        raise CorruptFileError(f"{path}: parsed {len(values):,} of {info.points:,} points")
+    return _cloud(values, layout, str(path))
+
+
+def iter_chunks(path: PathLike, chunk_points: int) -> Iterator[PointCloud]:
+    """Yield the points of a text file in PointClouds of at most chunk_points lines each."""
+    layout = sniff(path)
+    with open(path, "rb") as raw:
+        text = io.TextIOWrapper(raw, encoding="latin-1")
+        lines = islice(text, layout.skip_lines, None)
+        while True:
+            block = list(islice(lines, chunk_points))
+            if not block:
+                return
+            try:
+                values = np.loadtxt(
+                    block, dtype=np.float64, delimiter=layout.delimiter, comments=("#", "//"),
+                    ndmin=2,
+                )  # fmt: skip
+            except ValueError as err:
+                raise CorruptFileError(f"{path}: malformed point line: {err}") from err
+            if len(values):
+                yield _cloud(values, layout, str(path))
+
+
+def write_csv(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> None:
+    """Write `x,y,z[,r,g,b][,label]` with a header line; coordinates with 17 significant digits."""
+    columns = [cloud.xyz]
+    names = ["x", "y", "z"]
+    formats = ["%.17g"] * 3
+    if cloud.rgb is not None:
+        columns.append(cloud.rgb.astype(np.float64))
+        names += ["r", "g", "b"]
+        formats += ["%d"] * 3
+    if labels is not None:
+        columns.append(np.asarray(labels, dtype=np.float64)[:, None])
+        names.append("label")
+        formats.append("%d")
+    table = np.concatenate(columns, axis=1)
+    delimiter = "," if Path(path).suffix.lower() == ".csv" else " "
+    np.savetxt(path, table, fmt=formats, delimiter=delimiter, header=delimiter.join(names),
+               comments="")  # fmt: skip
