@@ -168,14 +168,17 @@ class SampleSource:
         self, batch_size: int, rng: np.random.Generator | None, limit: int = 0
     ) -> Iterator[Batch]:
         """Yield batches of at most `batch_size` samples, at most `limit` samples in all
-        (0 = all). Shuffled with `rng`; in file order when rng is None."""
+        (0 = all). Shuffled with `rng`; when rng is None, in file order (cached: an evenly
+        spaced subset of `limit` samples)."""
         total = self.shards.samples if limit <= 0 else min(limit, self.shards.samples)
         if self.cached is not None:
-            order = rng.permutation(len(self.cached)) if rng is not None else None
+            n = len(self.cached)
+            if rng is not None:
+                order = rng.permutation(n)[:total]
+            else:  # unshuffled: an evenly spread subset when limited, so it covers every shard
+                order = np.linspace(0, n - 1, total).round().astype(np.int64)
             for start in range(0, total, batch_size):
-                stop = min(start + batch_size, total)
-                index = order[start:stop] if order is not None else np.arange(start, stop)
-                yield _take(self.cached, index)
+                yield _take(self.cached, order[start : start + batch_size])
             return
         yield from self._streamed(batch_size, rng, total)
 

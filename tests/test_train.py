@@ -231,3 +231,12 @@ def test_augment_is_a_symmetry_of_the_square() -> None:
     torch.testing.assert_close(augment(swapped, no, no, yes), x)
     mixed = augment(x, torch.tensor([True, False, True, False]), no, no)
     torch.testing.assert_close(mixed[1], x[1])
+
+
+def test_unshuffled_limited_batches_spread_over_every_shard(shard_dirs: tuple[Path, Path]) -> None:
+    shards = open_shards(shard_dirs[0])
+    source = SampleSource(shards)
+    picked = np.concatenate([b.inliers[:, 0, 0] for b in source.batches(8, None, limit=12)])
+    assert len(picked) == 12
+    last_shard = shards.load(2).inliers[:, 0, 0]
+    assert np.isin(picked, last_shard).any()
