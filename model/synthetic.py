@@ -431,8 +431,8 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
     feet = _Footprints()
     # column grid; beams along x between neighbouring columns under the roof
     spacing = float(rng.uniform(6.0, 10.0))
-    xs = np.arange(spacing, lx - spacing / 2, spacing)
-    ys = np.arange(spacing, ly - spacing / 2, spacing)
+    xs = np.linspace(0.0, lx, max(2, round(lx / spacing)) + 1)[1:-1]
+    ys = np.linspace(0.0, ly, max(2, round(ly / spacing)) + 1)[1:-1]
     col_half = float(rng.uniform(0.15, 0.3))
     col_color = _pick(rng, _IND_COLORS["column"])
     beam_color = _pick(rng, _IND_COLORS["beam"])
@@ -460,12 +460,8 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
                 bottom=True,
             )
     # lanes half-way between column lines carry pipes and trays
-    lane_x = (
-        np.concatenate([[spacing / 2], (xs[:-1] + xs[1:]) / 2]) if len(xs) else np.array([lx / 2])
-    )
-    lane_y = (
-        np.concatenate([[spacing / 2], (ys[:-1] + ys[1:]) / 2]) if len(ys) else np.array([ly / 2])
-    )
+    edges_x, edges_y = np.concatenate([[0.0], xs, [lx]]), np.concatenate([[0.0], ys, [ly]])
+    lane_x, lane_y = (edges_x[:-1] + edges_x[1:]) / 2, (edges_y[:-1] + edges_y[1:]) / 2
 
     # tanks and machinery on the floor, away from columns and lanes' crossings
     def place(hx: float, hy: float, margin: float) -> tuple[float, float] | None:
@@ -477,9 +473,11 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
         return None
 
     area_scale = lx * ly / 900.0
+    tallest = 0.0  # top of the highest floor object: pipes run above it
     for _ in range(int(rng.integers(2, 4 + int(3 * area_scale)))):
-        radius, height = float(rng.uniform(0.8, 2.2)), float(rng.uniform(2.0, min(6.0, hz - 2)))
+        radius, height = float(rng.uniform(0.8, 2.2)), float(rng.uniform(2.0, 0.45 * hz))
         if (p := place(radius, radius, 0.6)) is not None:
+            tallest = max(tallest, height)
             inst = s.new_instance(_pick(rng, _IND_COLORS["tank"]))
             s.add_cylinder((p[0], p[1], 0.0), (0, 0, 1), radius, height, inst)
             s.add_disc((p[0], p[1], height), (0, 0, 1), radius, inst)
@@ -492,6 +490,7 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
                 [rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.7)]
             )
             ox = rng.uniform(-(base[0] - upper[0]), base[0] - upper[0])
+            tallest = max(tallest, float(2 * base[2] + 2 * upper[2]))
             s.add_box((p[0] + ox, p[1], 2 * base[2] + upper[2]), upper, 0.0, inst, bottom=False)
             if rng.random() < 0.5:  # a motor: horizontal cylinder lying on the base
                 r = float(min(base[1], base[2]) * rng.uniform(0.3, 0.5))
@@ -501,22 +500,36 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
 
     # pipe runs: riser from the floor at a lane crossing, elbow, along x, elbow, along y,
     # elbow, down; each pipe at its own height so runs do not cross
+    low, high = tallest + 0.5, hz - 1.5  # trays and beams are above `high`
     n_pipes = int(rng.integers(3, 6 + int(4 * area_scale)))
-    levels = np.linspace(3.0, beam_z - beam_half[1] - 0.6, n_pipes)
+    n_pipes = max(1, min(n_pipes, int((high - low) / 0.45) + 1))  # levels >= 2 radii apart
+    levels = np.linspace(low, high, n_pipes)
     rng.shuffle(levels)
+
+    def floor_free(x: float, y: float, r: float) -> bool:
+        return feet.free(x - r, y - r, x + r, y + r, 0.2)
+
     for i in range(n_pipes):
         radius = float(rng.uniform(0.05, 0.2))
-        x0 = float(rng.choice(lane_x)) + float(rng.uniform(-0.8, 0.8))
-        y0 = float(rng.choice(lane_y)) + float(rng.uniform(-0.8, 0.8))
+        for _try in range(10):  # a riser must not stand inside a tank or machine
+            x0 = float(rng.choice(lane_x)) + float(rng.uniform(-0.8, 0.8))
+            y0 = float(rng.choice(lane_y)) + float(rng.uniform(-0.8, 0.8))
+            if floor_free(x0, y0, radius):
+                break
+        else:
+            continue
         x1 = float(rng.uniform(1.0, lx - 1.0))
         y1 = float(rng.choice(lane_y)) + float(rng.uniform(-0.8, 0.8))
         x1 = float(rng.choice(lane_x)) + float(rng.uniform(-0.8, 0.8)) if abs(x1 - x0) < 3 else x1
         z = float(levels[i])
         corners = [(x0, y0, 0.0), (x0, y0, z), (x1, y0, z)]
         if abs(y1 - y0) > 3:
-            corners += [(x1, y1, z), (x1, y1, 0.0)] if rng.random() < 0.5 else [(x1, y1, z)]
-        elif rng.random() < 0.5:
+            corners.append((x1, y1, z))
+            if rng.random() < 0.5 and floor_free(x1, y1, radius):
+                corners.append((x1, y1, 0.0))
+        elif rng.random() < 0.5 and floor_free(x1, y0, radius):
             corners.append((x1, y0, 0.0))
+        feet.add(x0 - radius, y0 - radius, x0 + radius, y0 + radius)
         _add_pipe(s, rng, np.array(corners), radius)
     # cable trays: U channels along x in lanes, just under the beams
     tray_color = _pick(rng, _IND_COLORS["tray"])
