@@ -862,9 +862,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Generate a scene and write it (and optionally its ground truth); returns the exit code.
 
-    The point cloud gets the ground truth as its instance labels (1..K, written through
-    `model.io.write_point_cloud`), so a viewer shows the objects; `--labels` writes the same
-    ids as an int64 .npy for `regiontx eval` / `regiontx segment --labels`.
+    The point cloud keeps the scene's own colours and carries the ground truth (1..K) as its
+    `instance` field (PLY `scalar_instance`, LAS extra dimension, ...), so a viewer can show
+    the objects; `--labels` writes the same ids as an int64 .npy for evaluation.
     """
     started = time.perf_counter()
     try:
@@ -873,8 +873,11 @@ def main(args: argparse.Namespace) -> int:
         scene = generate_scene(args.kind, args.points, args.seed, ceiling=args.ceiling)
         from model.io import PointCloud, write_point_cloud
 
-        cloud = PointCloud(xyz=scene.xyz, rgb=scene.rgb)
-        write_point_cloud(args.output, cloud, labels=scene.instances.astype(np.int32))
+        # Ground truth travels as the `instance` field, not as `labels`: labelled writers
+        # replace rgb by per-instance colours, which would hand the answer to any method
+        # that reads colour.
+        cloud = PointCloud(xyz=scene.xyz, rgb=scene.rgb, fields={"instance": scene.instances})
+        write_point_cloud(args.output, cloud, labels=None)
         if args.labels is not None:
             np.save(args.labels, scene.instances.astype(np.int64))
     except (ValueError, OSError) as exc:  # PointCloudError is a ValueError

@@ -153,6 +153,8 @@ def test_cli_writes_cloud_and_ground_truth(tmp_path: Path) -> None:
     np.testing.assert_allclose(cloud.xyz, expected.xyz, atol=1e-4)
     instance_field = next(v for k, v in cloud.fields.items() if "instance" in k)
     assert np.array_equal(instance_field.astype(np.int64), expected.instances)
+    # the colours are the scene's, not per-instance colours that would leak the answer
+    assert np.array_equal(cloud.rgb, expected.rgb)
 
 
 def test_cli_rejects_bad_arguments(tmp_path: Path) -> None:
