@@ -176,14 +176,23 @@ def _block_moments(xyz: np.ndarray, vox: Voxelization) -> np.ndarray:
     return result
 
 
-def normals_and_curvature(xyz: np.ndarray, vox: Voxelization) -> tuple[np.ndarray, np.ndarray]:
-    """Return per-voxel |normal| (M,3) float64 and curvature (M,) in [0, 1].
+@dataclass
+class LocalShape:
+    """PCA of the 3x3x3 voxel block around every voxel.
 
-    PCA over all input points in the 3x3x3 voxel block around each voxel; the normal is the
-    absolute value of the smallest-eigenvalue eigenvector, curvature is
-    l_min / (l0 + l1 + l2) divided by its maximum over the scene. Blocks with fewer than 3
-    points (no surface) get normal (0, 0, 1) and the highest raw curvature.
+    `eigenvalues` (M,3) ascending, in m^2 (variances); `normal` (M,3) signed unit eigenvector
+    of the smallest eigenvalue; `points` (M,) number of input points in the block;
+    `degenerate` (M,) True where the block has fewer than 3 points or no spread.
     """
+
+    eigenvalues: np.ndarray
+    normal: np.ndarray
+    points: np.ndarray
+    degenerate: np.ndarray
+
+
+def local_shape(xyz: np.ndarray, vox: Voxelization) -> LocalShape:
+    """Return the LocalShape (block PCA) of every voxel of `vox` over the input points `xyz`."""
     xyz = _check_xyz(xyz)
     if len(vox.inverse) != len(xyz):
         raise FeatureError(
@@ -198,17 +207,34 @@ def normals_and_curvature(xyz: np.ndarray, vox: Voxelization) -> tuple[np.ndarra
         cov[:, b, a] = cov[:, a, b]
     eigval, eigvec = np.linalg.eigh(cov)
     eigval = np.clip(eigval, 0.0, None)
-    normals = np.abs(eigvec[:, :, 0])
-    total = eigval.sum(axis=1)
-    degenerate = (n < _MIN_PCA_POINTS) | (total <= 1e-12 * vox.voxel_size**2)
-    curvature = np.full(len(n), _MAX_RAW_CURVATURE)
-    ok = ~degenerate
-    curvature[ok] = eigval[ok, 0] / total[ok]
-    normals[degenerate] = (0.0, 0.0, 1.0)
+    normal = np.ascontiguousarray(eigvec[:, :, 0])
+    degenerate = (n < _MIN_PCA_POINTS) | (eigval.sum(axis=1) <= 1e-12 * vox.voxel_size**2)
+    normal[degenerate] = (0.0, 0.0, 1.0)
+    return LocalShape(eigenvalues=eigval, normal=normal, points=n, degenerate=degenerate)
+
+
+def raw_curvature(shape: LocalShape) -> np.ndarray:
+    """Return l_min / (l0 + l1 + l2) per voxel (0..1/3); degenerate blocks get 1/3."""
+    curvature = np.full(len(shape.points), _MAX_RAW_CURVATURE)
+    ok = ~shape.degenerate
+    curvature[ok] = shape.eigenvalues[ok, 0] / shape.eigenvalues[ok].sum(axis=1)
+    return curvature
+
+
+def normals_and_curvature(xyz: np.ndarray, vox: Voxelization) -> tuple[np.ndarray, np.ndarray]:
+    """Return per-voxel |normal| (M,3) float64 and curvature (M,) in [0, 1].
+
+    PCA over all input points in the 3x3x3 voxel block around each voxel; the normal is the
+    absolute value of the smallest-eigenvalue eigenvector, curvature is
+    l_min / (l0 + l1 + l2) divided by its maximum over the scene. Blocks with fewer than 3
+    points (no surface) get normal (0, 0, 1) and the highest raw curvature.
+    """
+    shape = local_shape(xyz, vox)
+    curvature = raw_curvature(shape)
     top = curvature.max()
     if top > 0:
         curvature = curvature / top
-    return normals, curvature
+    return np.abs(shape.normal), curvature
 
 
 def room_coordinates(xyz: np.ndarray) -> np.ndarray:
@@ -267,3 +293,28 @@ def normalize_region(inliers: np.ndarray, neighbours: np.ndarray) -> tuple[np.nd
     out_in[..., NORMALIZED_COLUMNS] -= centre.astype(out_in.dtype)
     out_nb[..., NORMALIZED_COLUMNS] -= centre.astype(out_nb.dtype)
     return out_in, out_nb
+
+
+def voxel_neighbour_pairs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (i, j) int64 index pairs of occupied voxels that touch (26-neighbourhood).
+
+    Each unordered pair appears once (i != j); `keys` are (M,3) integer voxel coordinates.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    m = len(keys)
+    if m < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    codes = _VoxelCodes(keys)
+    voxel_codes = codes.encode(keys)
+    order = np.argsort(voxel_codes, kind="stable")
+    sorted_codes = voxel_codes[order]
+    offsets = np.array(list(product((-1, 0, 1), repeat=3)), dtype=np.int64)
+    shifts = offsets @ codes.stride
+    firsts, seconds = [], []
+    for shift in shifts[shifts > 0]:  # one of each +-offset pair
+        target = sorted_codes + shift
+        pos = np.minimum(np.searchsorted(sorted_codes, target), m - 1)
+        hit = np.flatnonzero(sorted_codes[pos] == target)
+        firsts.append(order[hit])
+        seconds.append(order[pos[hit]])
+    return np.concatenate(firsts), np.concatenate(seconds)
