@@ -377,3 +377,71 @@ class JobStore:
                 pipe.hincrby(key, repr(bound), 1)
         pipe.hincrby(key, "count", 1)
         pipe.hincrbyfloat(key, "sum", seconds)
+
+
+def _upload_key(upload_id: str) -> str:
+    return _key("upload", upload_id)
+
+
+_UPLOAD_EXPIRY_KEY = _key("uploads", "expiry")
+
+
+class UploadStore:
+    """Records of files sent with `POST /v1/uploads`, waiting to be named by a job.
+
+    An upload is consumed by the job that uses it (its file moves into the job's folder).
+    Unused uploads expire after `ttl` seconds like results do (`expired` lists them).
+    """
+
+    def __init__(self, redis_client: redis.Redis, ttl: int) -> None:
+        self.redis = redis_client
+        self.ttl = int(ttl)
+
+    def create(
+        self, owner: str, key: str, filename: str, size: int, upload_id: str | None = None
+    ) -> dict[str, Any]:
+        """Store and return a new upload record (under `upload_id` when given)."""
+        now = utcnow()
+        record = {
+            "id": upload_id or new_job_id(),
+            "owner": owner,
+            "key": key,
+            "filename": filename,
+            "bytes": int(size),
+            "created_at": isoformat(now),
+            "expires_at": isoformat(now + timedelta(seconds=self.ttl)),
+        }
+        pipe = self.redis.pipeline(transaction=True)
+        pipe.set(_upload_key(record["id"]), json.dumps(record))
+        pipe.zadd(_UPLOAD_EXPIRY_KEY, {record["id"]: _score(record["expires_at"])})
+        pipe.execute()
+        return record
+
+    def get(self, upload_id: str) -> dict[str, Any] | None:
+        """Return the upload record, or None."""
+        raw = self.redis.get(_upload_key(upload_id))
+        return None if raw is None else json.loads(raw)
+
+    def delete(self, upload_id: str) -> bool:
+        """Remove the upload record; returns whether it existed (its file stays)."""
+        pipe = self.redis.pipeline(transaction=True)
+        pipe.delete(_upload_key(upload_id))
+        pipe.zrem(_UPLOAD_EXPIRY_KEY, upload_id)
+        removed, _ = pipe.execute()
+        return bool(removed)
+
+    def claim(self, upload_id: str) -> dict[str, Any] | None:
+        """Atomically take an upload for a job (one job per upload); None if already taken."""
+        pipe = self.redis.pipeline(transaction=True)
+        pipe.getdel(_upload_key(upload_id))
+        pipe.zrem(_UPLOAD_EXPIRY_KEY, upload_id)
+        raw, _ = pipe.execute()
+        return None if raw is None else json.loads(raw)
+
+    def expired(self, now: datetime | None = None) -> list[str]:
+        """Return the ids of uploads whose `expires_at` is at or before `now`."""
+        moment = now or utcnow()
+        return [
+            _text(raw)
+            for raw in self.redis.zrangebyscore(_UPLOAD_EXPIRY_KEY, "-inf", moment.timestamp())
+        ]

@@ -89,6 +89,10 @@ class Storage:
         """Store `data` under `key`."""
         self.put_stream(key, [data])
 
+    def move(self, source_key: str, target_key: str) -> None:
+        """Move the object `source_key` to `target_key`; raises ObjectNotFoundError."""
+        raise NotImplementedError
+
     def open_read(self, key: str) -> BinaryIO:
         """Return a binary file object reading `key`; raises ObjectNotFoundError."""
         raise NotImplementedError
@@ -174,6 +178,14 @@ class LocalStorage(Storage):
             tmp.unlink(missing_ok=True)
             raise
         return total
+
+    def move(self, source_key: str, target_key: str) -> None:
+        """Rename the file of `source_key` to `target_key`."""
+        source, target = self.path(source_key), self.path(target_key)
+        if not source.is_file():
+            raise ObjectNotFoundError(source_key)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(source, target)
 
     def open_read(self, key: str) -> BinaryIO:
         """Return the open file of `key`; raises ObjectNotFoundError."""
@@ -282,6 +294,14 @@ class S3Storage(Storage):
         finally:
             tmp.unlink(missing_ok=True)
         return total
+
+    def move(self, source_key: str, target_key: str) -> None:
+        """Copy the object to `target_key` (multipart for large ones), then delete it."""
+        if not self.exists(source_key):
+            raise ObjectNotFoundError(source_key)
+        source = {"Bucket": self.bucket, "Key": self._name(source_key)}
+        self.client.copy(source, self.bucket, self._name(target_key), Config=self.transfer)
+        self.delete(source_key)
 
     def open_read(self, key: str) -> BinaryIO:
         """Return the streaming body of the object; raises ObjectNotFoundError."""

@@ -132,3 +132,13 @@ def test_safe_filename_and_bad_url(tmp_path: Path) -> None:
         from service.storage import parse_s3_url
 
         parse_s3_url("s3:///nobucket")
+
+
+def test_move_between_keys(storage: Storage) -> None:
+    storage.put_bytes("uploads/u5/scan.laz", b"laz bytes")
+    storage.move("uploads/u5/scan.laz", "jobs/j5/input.laz")
+    assert not storage.exists("uploads/u5/scan.laz")
+    with storage.open_read("jobs/j5/input.laz") as handle:
+        assert handle.read() == b"laz bytes"
+    with pytest.raises(ObjectNotFoundError):
+        storage.move("uploads/u5/scan.laz", "jobs/j5/again.laz")
