@@ -50,16 +50,18 @@ def read_labels(
 ) -> np.ndarray:
     """Return int64 labels, one per point, from .npy, .txt/.csv (one per line), .json or .label.
 
-    `.json` is `{"labels": [...]}` or a bare list; `.label` is SemanticKITTI's uint32 binary.
+    `.json` is `{"labels": [...]}` or a bare list; `.label` is SemanticKITTI's uint32 binary
+    (raw packed values; 4294967295 reads as -1, which is how write_labels stores -1).
     Raises LabelLengthError when `n_points` is given and the count differs.
     """
-    checked_file(path)
     fmt = _label_format(path, format)
+    checked_file(path)
     try:
         if fmt == "npy":
             values = np.load(path, allow_pickle=False)
         elif fmt == "label":
-            values = np.fromfile(path, dtype="<u4")
+            raw = np.fromfile(path, dtype="<u4")
+            values = np.where(raw == 0xFFFFFFFF, -1, raw.astype(np.int64))
         elif fmt == "json":
             data = json.loads(Path(path).read_text())
             values = np.asarray(data["labels"] if isinstance(data, dict) else data)
