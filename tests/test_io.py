@@ -387,6 +387,14 @@ def test_lying_and_truncated_las(tmp_path: Path) -> None:
         mio.read_point_cloud(tmp_path / "junk.las")
 
 
+def test_highly_compressible_laz_is_not_mistaken_for_a_lying_header(tmp_path: Path) -> None:
+    path = tmp_path / "flat.laz"
+    mio.write_point_cloud(path, mio.PointCloud(np.zeros((120_000, 3))), np.zeros(120_000, int))
+    assert path.stat().st_size < 120_000  # under one byte per point
+    assert mio.inspect_point_cloud(path).points == 120_000
+    assert (mio.read_point_cloud(path).fields["instance"] == 0).all()
+
+
 def test_truncated_laz_body_is_a_clear_error(tmp_path: Path) -> None:
     path = tmp_path / "cut.laz"
     mio.write_point_cloud(path, make_cloud(20000, nan_rows=()), None)

@@ -26,7 +26,8 @@ def _open(path: PathLike):
     try:
         return pye57.E57(str(path))
     except Exception as err:
-        raise CorruptFileError(f"{path}: not a valid E57 file ({err})") from err
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CorruptFileError(f"{path}: not a valid E57 file ({reason})") from err
 
 
 def inspect(path: PathLike) -> CloudInfo:

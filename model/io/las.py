@@ -16,6 +16,7 @@ and instance 4294967295, which keeps the output aligned point for point with the
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,9 +28,9 @@ from model.io.errors import CorruptFileError, EmptyCloudError
 
 CHUNK_POINTS = 1_000_000
 UNPROCESSED = np.uint32(0xFFFFFFFF)
-# A LAZ point takes at least this many bytes (real files: 3-10); a header whose count needs
-# fewer bytes than the file has is lying.
-_MIN_LAZ_BYTES_PER_POINT = 0.5
+_LASZIP_USER_ID = b"laszip encoded"
+_LASZIP_RECORD_ID = 22204
+_VARIABLE_CHUNKS = 0xFFFFFFFF
 _STANDARD = ("intensity", "classification")
 
 
@@ -40,6 +41,48 @@ def _open(path: PathLike):
         return laspy.open(str(path))
     except Exception as err:
         raise CorruptFileError(f"{path}: not a valid LAS/LAZ file ({err})") from err
+
+
+def _laz_chunk_problem(path: PathLike, size: int, count: int) -> str | None:
+    """Return why a LAZ file's point count cannot match its chunk table, or None if it can.
+
+    LAZ bodies are split into chunks of `chunk_size` points (laszip VLR); the chunk table,
+    whose offset is the first 8 bytes of the point data, starts with the number of chunks.
+    Declared points must fit those chunks. Only headers and the table's 8-byte start are read.
+    """
+    with open(path, "rb") as f:
+        head = f.read(375)
+        if len(head) < 104:
+            return "the LAS header is truncated"
+        header_size, offset, n_vlrs = struct.unpack_from("<HII", head, 94)
+        f.seek(header_size)
+        chunk_size = None
+        for _ in range(min(n_vlrs, 1000)):
+            vlr = f.read(54)
+            if len(vlr) < 54:
+                return "the VLR block is truncated"
+            user_id = vlr[2:18].rstrip(b"\0")
+            record_id, length = struct.unpack_from("<HH", vlr, 18)
+            data = f.read(length)
+            if user_id == _LASZIP_USER_ID and record_id == _LASZIP_RECORD_ID and length >= 16:
+                chunk_size = struct.unpack_from("<I", data, 12)[0]
+        if chunk_size is None or chunk_size in (0, _VARIABLE_CHUNKS):
+            return None
+        f.seek(offset)
+        prefix = f.read(8)
+        if len(prefix) < 8:
+            return "the point data is missing"
+        table = struct.unpack("<q", prefix)[0]
+        if table == -1:  # writer could not seek back: the table offset is the file's last 8 bytes
+            f.seek(size - 8)
+            table = struct.unpack("<q", f.read(8))[0]
+        if not offset + 8 <= table <= size - 8:
+            return f"its chunk table offset {table:,} lies outside the file ({size:,} bytes)"
+        f.seek(table)
+        _, chunks = struct.unpack("<II", f.read(8))
+    if not (chunks - 1) * chunk_size < count <= chunks * chunk_size:
+        return f"its chunk table holds {chunks:,} chunks of up to {chunk_size:,} points"
+    return None
 
 
 def inspect(path: PathLike) -> CloudInfo:
@@ -56,11 +99,16 @@ def inspect(path: PathLike) -> CloudInfo:
     if count == 0:
         raise EmptyCloudError(f"{path}: the LAS header declares 0 points")
     body = size - offset
-    needed = count * (_MIN_LAZ_BYTES_PER_POINT if compressed else record)
-    if body < needed:
+    if not compressed and body < count * record:
         raise CorruptFileError(
             f"{path}: the LAS header declares {count:,} points but the file has only "
             f"{max(body, 0):,} bytes of point data (truncated or lying header)"
+        )
+    problem = _laz_chunk_problem(path, size, count) if compressed else None
+    if problem is not None:
+        raise CorruptFileError(
+            f"{path}: the LAZ header declares {count:,} points but {problem} "
+            "(truncated or lying header)"
         )
     fmt = "laz" if compressed else "las"
     return CloudInfo(fmt, count, "red" in names, [*_STANDARD, *(field_name(n) for n in extra)])
@@ -191,7 +239,13 @@ def write(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> None:
         rgb16 = cloud.rgb.astype(np.uint16) * 257
         las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
     if "intensity" in cloud.fields:
-        las.intensity = np.clip(cloud.fields["intensity"], 0, 65535).astype(np.uint16)
+        intensity = np.nan_to_num(cloud.fields["intensity"].astype(np.float64))
+        if (
+            cloud.fields["intensity"].dtype.kind == "f"
+            and 0 <= intensity.min() <= intensity.max() <= 1
+        ):
+            intensity = intensity * 65535.0  # normalized intensity -> the 16-bit LAS range
+        las.intensity = np.clip(np.round(intensity), 0, 65535).astype(np.uint16)
     if "classification" in cloud.fields:
         las.classification = np.clip(cloud.fields["classification"], 0, 255).astype(np.uint8)
     las.withheld = (~finite).astype(np.uint8)
