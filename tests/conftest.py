@@ -56,3 +56,24 @@ def mosd_dir() -> Path:
 def s3dis_dir() -> Path:
     """Directory of the 100-point S3DIS .bin fixture (skips when absent)."""
     return _need(S3DIS_DIR)
+
+
+# -- real-process service stack (tests/stack.py) ----------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def worker_stack(tmp_path_factory: pytest.TempPathFactory):
+    """A session-wide embedded Redis plus one `regiontx worker` process (no API yet)."""
+    from stack import start_stack
+
+    stack = start_stack(tmp_path_factory.mktemp("stack"), workers=1, api=False)
+    yield stack
+    stack.stop()
+
+
+@pytest.fixture(scope="session")
+def service_stack(worker_stack):
+    """The worker stack plus the API under uvicorn on a loopback port (`.api_url`)."""
+    if worker_stack.api_url is None:
+        worker_stack.start_api()
+    return worker_stack

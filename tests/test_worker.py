@@ -1,0 +1,377 @@
+"""The Celery worker against a real Redis and a real `regiontx worker` process.
+
+Jobs are created here directly in the job store and storage (what the API does at submit
+time) and sent by task name, so these tests check the worker alone: outputs, metrics,
+progress, cancellation, the attempt counter, time limits, webhooks and the expiry sweep.
+"""
+
+from __future__ import annotations
+
+import http.server
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from datetime import timedelta
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pytest
+from stack import MAX_ATTEMPTS, REPO, WEBHOOK_SECRET, Stack, wait_until
+
+from model.io import PointCloud, read_point_cloud, write_point_cloud
+from model.metrics import evaluate
+from model.synthetic import generate_scene
+from service.jobs import UploadStore, isoformat, new_record, utcnow
+from worker import webhooks
+from worker.queues import SEGMENT_QUEUE, SEGMENT_TASK, SWEEP_TASK
+
+N_POINTS = 3000
+
+
+@pytest.fixture(scope="module")
+def scene_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """A small synthetic room as a binary PLY (with an `instance` field) and a GT .npy."""
+    root = tmp_path_factory.mktemp("scene")
+    scene = generate_scene("room", N_POINTS, seed=1)
+    cloud = PointCloud(scene.xyz, scene.rgb)
+    ply = root / "room.ply"
+    write_point_cloud(ply, cloud, scene.instances.astype(np.int32))
+    gt = root / "gt.npy"
+    np.save(gt, scene.instances)
+    return {"ply": ply, "gt": gt, "instances": scene.instances, "xyz": scene.xyz}
+
+
+def submit_direct(
+    stack: Stack,
+    path: Path,
+    fmt: str,
+    *,
+    method: str = "region-growing",
+    options: dict[str, Any] | None = None,
+    gt_path: Path | None = None,
+    gt_field: str | None = None,
+    webhook_url: str | None = None,
+    send: bool = True,
+    **task_options: Any,
+) -> str:
+    """Create a queued job for `path` the way the API does and enqueue it; returns its id."""
+    store, storage = stack.store(), stack.storage()
+    record = new_record("tests", store.ttl)
+    job_id = record["id"]
+    key = f"jobs/{job_id}/input.{fmt}"
+    storage.put_file(key, path)
+    summary: dict[str, Any] = {
+        "key": key,
+        "filename": path.name,
+        "format": fmt,
+        "points": N_POINTS,
+        "bytes": path.stat().st_size,
+    }
+    if gt_path is not None:
+        summary["ground_truth_key"] = f"jobs/{job_id}/ground_truth.npy"
+        storage.put_file(summary["ground_truth_key"], gt_path)
+    if gt_field is not None:
+        summary["ground_truth_field"] = gt_field
+    record["input"] = summary
+    record["params"] = {
+        "method": method,
+        "voxel_size": None,
+        "min_region_points": 8,
+        "device": None,
+        "seed": 0,
+        "options": options or {},
+        "webhook_url": webhook_url,
+    }
+    store.create(record)
+    if send:
+        enqueue(stack, job_id, **task_options)
+    return job_id
+
+
+def enqueue(stack: Stack, job_id: str, **task_options: Any) -> None:
+    """Send the segment task of `job_id` the way service/queue.py does."""
+    stack.celery.send_task(
+        SEGMENT_TASK,
+        args=[job_id],
+        queue=SEGMENT_QUEUE,
+        task_id=job_id,
+        ignore_result=True,
+        **task_options,
+    )
+
+
+def test_job_succeeds_with_every_output_and_metrics(
+    worker_stack: Stack, scene_files: dict[str, Any], tmp_path: Path
+) -> None:
+    job_id = submit_direct(worker_stack, scene_files["ply"], "ply", gt_path=scene_files["gt"])
+    record = worker_stack.wait_for_job(job_id)
+    assert record["status"] == "succeeded", record["error"]
+    assert record["progress"] == 1.0 and record["stage"] == "done"
+    assert record["attempts"] == 1
+    assert record["started_at"] and record["finished_at"]
+    assert record["points"] == N_POINTS
+    storage = worker_stack.storage()
+    assert set(record["results"]) == {"labels_npy", "result_ply", "result_las", "result_laz"}
+    with storage.local_path(record["results"]["labels_npy"]) as path:
+        labels = np.load(path)
+    assert labels.dtype == np.int32 and labels.shape == (N_POINTS,)
+    assert labels.min() == 0 and record["instances"] == len(np.unique(labels)) > 1
+    for fmt in ("ply", "las", "laz"):
+        with storage.local_path(record["results"][f"result_{fmt}"]) as path:
+            result = read_point_cloud(path)
+        assert len(result) == N_POINTS
+        np.testing.assert_array_equal(result.fields["instance"], labels)
+        np.testing.assert_allclose(result.xyz, scene_files["xyz"], atol=1e-3)
+    metrics = record["metrics"]
+    for name in ("ari", "ami", "nmi", "precision", "recall", "miou"):
+        assert 0.0 <= metrics[name] <= 1.0, name
+    expected = evaluate(labels, scene_files["instances"])
+    for name in ("ari", "ami", "nmi", "precision", "recall", "miou"):
+        assert metrics[name] == pytest.approx(expected[name]), name
+    assert metrics["ari"] > 0.1  # far from a random labelling
+    assert metrics["instances"] == record["instances"]
+    assert metrics["instance_size"]["max"] >= metrics["instance_size"]["min"] >= 1
+    assert metrics["method"] == "region-growing"
+
+
+def test_ground_truth_from_a_field_and_non_finite_points(
+    worker_stack: Stack, scene_files: dict[str, Any], tmp_path: Path
+) -> None:
+    cloud = read_point_cloud(scene_files["ply"])
+    cloud.xyz[:10] = np.nan
+    path = tmp_path / "holes.ply"
+    write_point_cloud(path, PointCloud(cloud.xyz, cloud.rgb), cloud.fields["instance"])
+    job_id = submit_direct(worker_stack, path, "ply", gt_field="instance")
+    record = worker_stack.wait_for_job(job_id)
+    assert record["status"] == "succeeded", record["error"]
+    with worker_stack.storage().local_path(record["results"]["labels_npy"]) as labels_path:
+        labels = np.load(labels_path)
+    assert (labels[:10] == -1).all() and (labels[10:] >= 0).all()
+    assert record["metrics"]["unlabelled_points"] == 10
+    assert "ari" in record["metrics"]
+
+
+@pytest.mark.parametrize(
+    ("method", "slug", "needle"),
+    [
+        ("test-error", "segmentation-failed", "blew up on purpose"),
+        ("no-such-method", "unknown-method", "no-such-method"),
+    ],
+)
+def test_failures_inside_the_job_end_failed_with_a_readable_error(
+    worker_stack: Stack, scene_files: dict[str, Any], method: str, slug: str, needle: str
+) -> None:
+    job_id = submit_direct(worker_stack, scene_files["ply"], "ply", method=method)
+    record = worker_stack.wait_for_job(job_id)
+    assert record["status"] == "failed"
+    assert record["error"]["type"].endswith(slug)
+    assert needle in record["error"]["detail"]
+    assert record["results"] == {} and record["finished_at"]
+
+
+def test_unreadable_input_fails_as_invalid_input(worker_stack: Stack, tmp_path: Path) -> None:
+    path = tmp_path / "lying.ply"
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex 1000\n"
+    header += "property float x\nproperty float y\nproperty float z\nend_header\n"
+    path.write_bytes(header.encode() + b"\x00" * 120)  # 10 points' worth, header says 1000
+    record = worker_stack.wait_for_job(submit_direct(worker_stack, path, "ply"))
+    assert record["status"] == "failed"
+    assert record["error"]["type"].endswith("invalid-input"), record["error"]
+
+
+def test_canceled_queued_job_never_starts(worker_stack: Stack, scene_files: dict[str, Any]) -> None:
+    store = worker_stack.store()
+    canceled = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
+    assert store.request_cancel(canceled)["status"] == "canceled"
+    # Cancel requested but the record still says queued (the API died between the two).
+    flagged = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
+    store.update(flagged, cancel_requested=True)
+    enqueue(worker_stack, canceled)
+    enqueue(worker_stack, flagged)
+    after = submit_direct(worker_stack, scene_files["ply"], "ply")
+    assert worker_stack.wait_for_job(after)["status"] == "succeeded"  # one worker: FIFO
+    for job_id in (canceled, flagged):
+        record = worker_stack.wait_for_job(job_id)
+        assert record["status"] == "canceled"
+        assert record["attempts"] == 0 and record["started_at"] is None
+        assert record["results"] == {}
+        assert worker_stack.storage().list_keys(f"jobs/{job_id}") == [f"jobs/{job_id}/input.ply"]
+
+
+def test_running_job_stops_at_the_next_step_when_canceled(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    options = {"seconds": 30.0, "steps": 300}
+    job_id = submit_direct(
+        worker_stack, scene_files["ply"], "ply", method="test-slow", options=options
+    )
+    store = worker_stack.store()
+    running = worker_stack.wait_for_job(job_id, statuses=frozenset({"running"}))
+    assert running["attempts"] == 1
+
+    def segmenting() -> dict | None:
+        record = store.get(job_id)
+        return record if record and record["stage"] == "segmenting" else None
+
+    moving = wait_until(segmenting, 30, "the job to report segmentation progress")
+    assert 0.05 <= moving["progress"] < 0.9
+    asked = time.monotonic()
+    assert store.request_cancel(job_id)["cancel_requested"] is True
+    record = worker_stack.wait_for_job(job_id, timeout_s=10)
+    assert record["status"] == "canceled"
+    assert time.monotonic() - asked < 5  # well before the 30 s the method would take
+    assert record["results"] == {} and record["finished_at"]
+
+
+def test_job_that_kills_its_worker_fails_after_max_attempts(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    job_id = submit_direct(worker_stack, scene_files["ply"], "ply", method="test-crash")
+    record = worker_stack.wait_for_job(job_id, timeout_s=90)
+    assert record["status"] == "failed"
+    assert record["error"]["type"].endswith("worker-lost")
+    assert record["attempts"] == MAX_ATTEMPTS
+    assert f"REGIONTX_MAX_ATTEMPTS={MAX_ATTEMPTS}" in record["error"]["detail"]
+    # The worker replaced its dead pool process and still runs jobs.
+    after = submit_direct(worker_stack, scene_files["ply"], "ply")
+    assert worker_stack.wait_for_job(after)["status"] == "succeeded"
+
+
+def test_soft_time_limit_fails_the_job(worker_stack: Stack, scene_files: dict[str, Any]) -> None:
+    job_id = submit_direct(
+        worker_stack,
+        scene_files["ply"],
+        "ply",
+        method="test-slow",
+        options={"seconds": 30.0, "steps": 30},
+        soft_time_limit=1,
+        time_limit=20,
+    )
+    record = worker_stack.wait_for_job(job_id, timeout_s=30)
+    assert record["status"] == "failed"
+    assert record["error"]["type"].endswith("time-limit"), record["error"]
+
+
+def test_hard_time_limit_fails_the_job_instead_of_leaving_it_running(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    job_id = submit_direct(
+        worker_stack,
+        scene_files["ply"],
+        "ply",
+        method="test-hang",
+        soft_time_limit=1,
+        time_limit=3,
+    )
+    record = worker_stack.wait_for_job(job_id, timeout_s=30)
+    assert record["status"] == "failed"
+    assert record["error"]["type"].endswith("time-limit"), record["error"]
+    assert record["attempts"] == 1  # a time-limit kill is final, not redelivered
+    after = submit_direct(worker_stack, scene_files["ply"], "ply")
+    assert worker_stack.wait_for_job(after)["status"] == "succeeded"
+
+
+class _Receiver(http.server.BaseHTTPRequestHandler):
+    """Webhook receiver: answers 500 to the first POST, 200 afterwards; records them all."""
+
+    deliveries: ClassVar[list[tuple[dict[str, str], bytes]]] = []
+
+    def do_POST(self) -> None:
+        body = self.rfile.read(int(self.headers["Content-Length"]))
+        self.deliveries.append((dict(self.headers.items()), body))
+        self.send_response(500 if len(self.deliveries) == 1 else 200)
+        self.send_header("Content-Length", "0")
+        self.end_headers()
+
+    def log_message(self, *args: Any) -> None:
+        return
+
+
+def test_webhook_is_signed_and_retried_until_delivered(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Receiver)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}/hook"
+    try:
+        job_id = submit_direct(worker_stack, scene_files["ply"], "ply", webhook_url=url)
+        assert worker_stack.wait_for_job(job_id)["status"] == "succeeded"
+        wait_until(lambda: len(_Receiver.deliveries) >= 2, 30, "the retried webhook")
+    finally:
+        server.shutdown()
+    (first_headers, _), (headers, body) = _Receiver.deliveries[:2]
+    assert first_headers[webhooks.DELIVERY_HEADER] == headers[webhooks.DELIVERY_HEADER]
+    assert headers[webhooks.EVENT_HEADER] == "job.succeeded"
+    timestamp = headers[webhooks.TIMESTAMP_HEADER]
+    signature = headers[webhooks.SIGNATURE_HEADER]
+    assert webhooks.verify_signature(WEBHOOK_SECRET, timestamp, body, signature)
+    assert not webhooks.verify_signature("another-secret", timestamp, body, signature)
+    assert not webhooks.verify_signature(WEBHOOK_SECRET, timestamp, body + b" ", signature)
+    payload = json.loads(body)
+    assert payload["id"] == job_id and payload["status"] == "succeeded"
+    assert "owner" not in payload and "results" not in payload  # the public job view
+
+
+def test_expiry_sweep_removes_expired_jobs_and_uploads(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    store, storage = worker_stack.store(), worker_stack.storage()
+    expired = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
+    kept = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
+    past = isoformat(utcnow() - timedelta(seconds=5))
+    store.update(expired, status="canceled", expires_at=past)
+    uploads = UploadStore(store.redis, store.ttl)
+    upload = uploads.create("tests", "uploads/u1/room.ply", "room.ply", 10, upload_id="u1")
+    storage.put_file(upload["key"], scene_files["ply"])
+    store.redis.zadd("regiontx:uploads:expiry", {"u1": time.time() - 5})
+    removed = worker_stack.celery.send_task(SWEEP_TASK).get(timeout=30)
+    assert removed["jobs"] >= 1 and removed["uploads"] >= 1
+    assert store.get(expired) is None and storage.list_keys(f"jobs/{expired}") == []
+    assert uploads.get("u1") is None and storage.list_keys("uploads/u1") == []
+    assert store.get(kept) is not None and storage.exists(f"jobs/{kept}/input.ply")
+
+
+def test_worker_modules_do_not_import_torch() -> None:
+    code = (
+        "import sys, worker.celery_app, worker.tasks, worker.main; "
+        "print('torch' in sys.modules, 'model.grow' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_worker_command_without_redis_url_says_why() -> None:
+    env = {k: v for k, v in os.environ.items() if k != "REDIS_URL"}
+    out = subprocess.run(
+        [sys.executable, "-m", "service.cli", "worker"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2
+    assert "REDIS_URL is not set" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.skipif(
+    not (REPO / "model" / "weights" / "region-transformer.pt").exists(),
+    reason="model/weights/region-transformer.pt not trained yet",
+)
+def test_region_transformer_job(worker_stack: Stack, scene_files: dict[str, Any]) -> None:
+    job_id = submit_direct(
+        worker_stack,
+        scene_files["ply"],
+        "ply",
+        method="region-transformer",
+        gt_path=scene_files["gt"],
+    )
+    record = worker_stack.wait_for_job(job_id, timeout_s=300)
+    assert record["status"] == "succeeded", record["error"]
+    assert record["instances"] > 1 and record["metrics"]["ari"] > 0.0

@@ -1,0 +1,71 @@
+"""Test-only segmentation methods, loaded into test workers via REGIONTX_WORKER_PLUGINS.
+
+They exercise the worker's failure paths, which no real method triggers on purpose: a slow
+method that reports progress (cancel of a running job), one that kills its process (the
+attempt counter), one that ignores the soft time limit (the hard limit), one that raises.
+Their labels are a coarse xy grid, so a succeeding run still produces real, checkable output.
+Never imported by the service or by production workers.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+import numpy as np
+from celery.exceptions import SoftTimeLimitExceeded
+
+from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, register
+
+
+def grid_labels(xyz: np.ndarray, cell: float) -> np.ndarray:
+    """Return int32 labels 0..K-1 numbering the occupied `cell`-sized xy grid squares."""
+    keys = np.floor(xyz[:, :2] / cell).astype(np.int64)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    return inverse.reshape(-1).astype(np.int32)
+
+
+@register("test-slow", defaults={"seconds": 5.0, "steps": 50, "cell": 1.0})
+def slow(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    progress: ProgressFn | None = None,
+    seconds: float = 5.0,
+    steps: int = 50,
+    cell: float = 1.0,
+    **_: Any,
+) -> SegmentResult:
+    """Return grid labels after `seconds`, reporting progress `steps` times (cancellable)."""
+    for step in range(steps):
+        time.sleep(seconds / steps)
+        if progress is not None and progress((step + 1) / steps, {"step": step}):
+            raise SegmentationCancelled(f"canceled at step {step}")
+    return SegmentResult(labels=grid_labels(xyz, cell), stats={"steps": steps})
+
+
+@register("test-crash")
+def crash(xyz: np.ndarray, rgb: np.ndarray | None, **_: Any) -> SegmentResult:
+    """Kill the worker process outright (like an OOM kill or a segfault); never returns."""
+    os._exit(17)
+
+
+@register("test-hang", defaults={"seconds": 60.0})
+def hang(
+    xyz: np.ndarray, rgb: np.ndarray | None, *, seconds: float = 60.0, **_: Any
+) -> SegmentResult:
+    """Sleep `seconds`, swallowing the soft time limit, so only the hard limit stops it."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            time.sleep(0.1)
+        except SoftTimeLimitExceeded:
+            continue
+    return SegmentResult(labels=grid_labels(xyz, 1.0))
+
+
+@register("test-error")
+def error(xyz: np.ndarray, rgb: np.ndarray | None, **_: Any) -> SegmentResult:
+    """Raise a RuntimeError from inside the method (a bug in model code)."""
+    raise RuntimeError("test-error: the model blew up on purpose")
