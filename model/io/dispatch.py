@@ -85,7 +85,8 @@ def inspect_point_cloud(path: PathLike, format: str | None = None) -> CloudInfo:
     fmt = detect_format(path, format)
     checked_file(path)
     info = _INSPECT[fmt](path)
-    info.format = fmt if fmt != "laz" or info.format == "laz" else info.format
+    if fmt not in ("las", "laz"):  # las/laz: report what the header says, not the extension
+        info.format = fmt
     return info
 
 

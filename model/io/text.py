@@ -237,7 +237,10 @@ def iter_chunks(path: PathLike, chunk_points: int) -> Iterator[PointCloud]:
 
 
 def write_csv(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> None:
-    """Write `x,y,z[,r,g,b][,label]` with a header line; coordinates with 17 significant digits."""
+    """Write `x,y,z[,r,g,b][,label][,fields...]` with a header line (17 digits for xyz).
+
+    Comma separated for .csv, space separated otherwise; numeric fields follow the label.
+    """
     columns = [cloud.xyz]
     names = ["x", "y", "z"]
     formats = ["%.17g"] * 3
@@ -249,6 +252,12 @@ def write_csv(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> N
         columns.append(np.asarray(labels, dtype=np.float64)[:, None])
         names.append("label")
         formats.append("%d")
+    for name, values in cloud.fields.items():
+        if name in names or values.dtype.kind not in "biuf" or not name.isidentifier():
+            continue
+        columns.append(values.astype(np.float64)[:, None])
+        names.append(name)
+        formats.append("%d" if values.dtype.kind in "biu" else "%.9g")
     table = np.concatenate(columns, axis=1)
     delimiter = "," if Path(path).suffix.lower() == ".csv" else " "
     np.savetxt(path, table, fmt=formats, delimiter=delimiter, header=delimiter.join(names),
