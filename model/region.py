@@ -128,16 +128,21 @@ def neighbour_set(
     owner: np.ndarray,
     region: np.ndarray,
     rule: StepRule,
+    self_code: int | None = None,
 ) -> np.ndarray:
     """Return the free working points (int64) in the region's box expanded by the rule's margin.
 
-    Points of the region itself, of other growing regions and of finished regions are all
-    non-free in `owner` (owner != FREE), so they never appear in the result.
+    Points of the region itself and of finished regions (owner >= 0) never appear. Points of
+    other growing regions (owner codes <= -2) appear only when `self_code`, the region's own
+    code, is given: batched growth lets a region claim another growing region's points.
     """
     lo, hi = region_box(grid.keys, region)
     margin = rule.margin_for((hi - lo + 1).max())
     cand = grid.in_box(lo - margin, hi + margin)
-    return cand[owner[cand] == FREE]
+    own = owner[cand]
+    if self_code is None:
+        return cand[own == FREE]
+    return cand[(own == FREE) | ((own <= -2) & (own != self_code))]
 
 
 def sample_fixed(n_available: int, size: int, rng: np.random.Generator) -> np.ndarray:

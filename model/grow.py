@@ -1,0 +1,657 @@
+"""Growth inference: the faithful one-region loop and batched multi-region growing.
+
+Spec: docs ALGORITHM.md sections 2 and 5. Both loops share the step geometry of
+`model.region` with the training simulation (`model.simulate`):
+
+- `grow_reference`: one region at a time, one network call per step, seeds by lowest
+  curvature, LRGNet's one-voxel margin, the three termination rules.
+- `grow_batched`: K regions grow at once, their sets stacked into one forward pass. A new
+  seed is never taken inside another growing region's neighbour box, a point claimed by
+  several regions in the same step goes to the one that predicted it with the highest
+  probability (ties: the lower slot), and finished slots are refilled at once. A region
+  whose neighbour set is empty finishes without a network call.
+
+The growth policy is any callable `(inliers, neighbours, inlier_index, neighbour_index) ->
+(p_remove, p_add)`; `NetworkPolicy` wraps a trained network, tests can pass an oracle.
+The methods `region-transformer` and `lrgnet` are registered at the bottom.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model.features import compute_features
+from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, register
+from model.region import (
+    FAST_RULE,
+    FREE,
+    REFERENCE_RULE,
+    StepRule,
+    VoxelGrid,
+    apply_step,
+    neighbour_set,
+    normalized_batch,
+    sample_fixed,
+    spread_decisions,
+)
+
+# (inliers (B,Ni,13), neighbours (B,Nn,13), inlier_index (B,Ni), neighbour_index (B,Nn))
+#   -> (p_remove (B,Ni), p_add (B,Nn)), probabilities in [0, 1]
+Policy = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+SAMPLING_MODES = ("threshold", "bernoulli")
+DEFAULT_BATCH_CPU = 8
+DEFAULT_BATCH_GPU = 128
+_ACTIVE = -2
+_SEED_CANDIDATES = 4096
+_REPORT_INTERVAL = 0.05  # seconds between progress callbacks
+
+
+class GrowthError(ValueError):
+    """Raised for growth options that cannot be used; str(e) is a user message."""
+
+
+@dataclass(frozen=True)
+class GrowthConfig:
+    """Options of one growth run (the step rule, set sizes, decisions, termination)."""
+
+    inlier_points: int = 128
+    neighbour_points: int = 128
+    rule: StepRule = REFERENCE_RULE
+    threshold: float = 0.5
+    sampling: str = "threshold"
+    patience: int = 2  # finish after this many consecutive steps without expansion
+    step_cap: int = 500
+    batch_regions: int = 1
+    local_search: int = 0  # LRGNet's random restarts per seed (reference loop only)
+
+    def __post_init__(self) -> None:
+        if self.sampling not in SAMPLING_MODES:
+            raise GrowthError(
+                f"sampling must be one of {', '.join(SAMPLING_MODES)}, got {self.sampling!r}"
+            )
+        if not 0.0 < self.threshold < 1.0:
+            raise GrowthError(f"threshold must be between 0 and 1, got {self.threshold}")
+        for name in ("inlier_points", "neighbour_points", "patience", "step_cap", "batch_regions"):
+            if getattr(self, name) < 1:
+                raise GrowthError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.local_search < 0:
+            raise GrowthError(f"local_search must be >= 0, got {self.local_search}")
+
+
+@dataclass
+class GrowthResult:
+    """Working-set labels (int64, 0..R-1 before small-segment merging) and counters."""
+
+    labels: np.ndarray
+    regions: int = 0
+    network_calls: int = 0
+    steps: int = 0
+    evaluations: int = 0  # region-steps evaluated (sum of batch sizes)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class NetworkPolicy:
+    """Growth policy of a trained network: sigmoid of its remove and add logits."""
+
+    def __init__(self, net: torch.nn.Module, device: torch.device) -> None:
+        self.net = net.eval()
+        self.device = device
+
+    def __call__(
+        self,
+        inliers: np.ndarray,
+        neighbours: np.ndarray,
+        inlier_index: np.ndarray,
+        neighbour_index: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return (p_remove (B,Ni), p_add (B,Nn)) as float32 numpy arrays."""
+        with torch.inference_mode():
+            inl = torch.from_numpy(np.ascontiguousarray(inliers, dtype=np.float32))
+            nb = torch.from_numpy(np.ascontiguousarray(neighbours, dtype=np.float32))
+            remove_logits, add_logits = self.net(inl.to(self.device), nb.to(self.device))
+            return (
+                torch.sigmoid(remove_logits).float().cpu().numpy(),
+                torch.sigmoid(add_logits).float().cpu().numpy(),
+            )
+
+
+@dataclass
+class _Growth:
+    """State shared by both loops: working set, owners, seed order, counters."""
+
+    features: np.ndarray
+    grid: VoxelGrid
+    xyz: np.ndarray
+    policy: Policy
+    config: GrowthConfig
+    rng: np.random.Generator
+    progress: ProgressFn | None
+    owner: np.ndarray = field(init=False)
+    order: np.ndarray = field(init=False)
+    ptr: int = 0
+    regions: int = 0
+    calls: int = 0
+    steps: int = 0
+    evaluations: int = 0
+    labelled: int = 0
+    last_report: float = -1.0
+
+    def __post_init__(self) -> None:
+        m = len(self.features)
+        self.owner = np.full(m, FREE, dtype=np.int64)
+        # Seeds by lowest curvature; ties by index, so the order is deterministic.
+        self.order = np.lexsort((np.arange(m), self.features[:, 12]))
+
+    def free_candidates(self, limit: int) -> np.ndarray:
+        """Return up to `limit` free points in seed order, advancing past assigned ones."""
+        m = len(self.order)
+        found: list[np.ndarray] = []
+        count = 0
+        pos = self.ptr
+        chunk = max(limit, 1024)
+        while pos < m and count < limit:
+            part = self.order[pos : pos + chunk]
+            is_free = self.owner[part] == FREE
+            if count == 0:
+                # Everything before the first free point is assigned for good.
+                self.ptr = pos + (int(np.argmax(is_free)) if is_free.any() else len(part))
+            found.append(part[is_free])
+            count += int(is_free.sum())
+            pos += len(part)
+        if count == 0:
+            return np.empty(0, dtype=np.int64)
+        return np.concatenate(found)[:limit]
+
+    def decide(self, p: np.ndarray) -> np.ndarray:
+        """Return the boolean decisions for probabilities `p` (threshold or Bernoulli)."""
+        if self.config.sampling == "bernoulli":
+            return self.rng.random(p.shape) < p
+        return p > self.config.threshold
+
+    def evaluate(
+        self, regions: list[np.ndarray], neighbours: list[np.ndarray]
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """Run the policy once on a batch of regions; returns per region
+        (inlier positions, neighbour positions, p_remove, p_add)."""
+        cfg = self.config
+        in_pos = [sample_fixed(len(r), cfg.inlier_points, self.rng) for r in regions]
+        nb_pos = [sample_fixed(len(n), cfg.neighbour_points, self.rng) for n in neighbours]
+        inl_index = np.stack([r[p] for r, p in zip(regions, in_pos, strict=True)])
+        nb_index = np.stack([n[p] for n, p in zip(neighbours, nb_pos, strict=True)])
+        inl, nb = normalized_batch(self.features, inl_index, nb_index)
+        p_remove, p_add = self.policy(inl, nb, inl_index, nb_index)
+        self.calls += 1
+        self.steps += 1
+        self.evaluations += len(regions)
+        return in_pos, nb_pos, list(p_remove), list(p_add)
+
+    def finish(self, region: np.ndarray) -> None:
+        """Give `region` the next instance label and report progress (may cancel)."""
+        self.owner[region] = self.regions
+        self.regions += 1
+        self.labelled += len(region)
+        self.report()
+
+    def report(self) -> None:
+        """Call the progress callback; raises SegmentationCancelled when it asks to stop."""
+        if self.progress is None:
+            return
+        now = time.perf_counter()
+        if self.last_report >= 0 and now - self.last_report < _REPORT_INTERVAL:
+            return
+        self.last_report = now
+        info = {"regions": self.regions, "network_calls": self.calls, "steps": self.steps}
+        if self.progress(min(1.0, self.labelled / len(self.owner)), info):
+            raise SegmentationCancelled("growth cancelled by the progress callback")
+
+
+def _grow_one(g: _Growth, seed: int) -> tuple[np.ndarray, int]:
+    """Grow one region from `seed` with one policy call per step; returns (region, steps).
+
+    The region's points are left owned as _ACTIVE; the caller finishes or releases them.
+    """
+    cfg = g.config
+    region = np.array([seed], dtype=np.int64)
+    g.owner[seed] = _ACTIVE
+    stalled = 0
+    steps = 0
+    for _ in range(cfg.step_cap):
+        nb = neighbour_set(g.grid, g.owner, region, cfg.rule)
+        if len(nb) == 0:  # rule 1: no neighbours left
+            break
+        [in_pos], [nb_pos], [p_remove], [p_add] = g.evaluate([region], [nb])
+        steps += 1
+        add = spread_decisions(g.xyz[nb], nb_pos, g.decide(p_add))
+        remove = spread_decisions(g.xyz[region], in_pos, g.decide(p_remove))
+        new_region = apply_step(region, nb, remove, add)
+        stalled = stalled + 1 if len(new_region) <= len(region) else 0
+        g.owner[region] = FREE
+        g.owner[new_region] = _ACTIVE
+        region = new_region
+        if not add.any() or stalled >= cfg.patience:  # rules 2 and 3
+            break
+    return region, steps
+
+
+def grow_reference(g: _Growth) -> None:
+    """The faithful loop: one region at a time from the lowest-curvature free point.
+
+    With `local_search` restarts, every seed is grown 1 + restarts times (each with its
+    own random sampling) and the largest region is kept.
+    """
+    restarts = g.config.local_search
+    while True:
+        cand = g.free_candidates(1)
+        if len(cand) == 0:
+            return
+        seed = int(cand[0])
+        best, _ = _grow_one(g, seed)
+        for _ in range(restarts):
+            g.owner[best] = FREE
+            region, _ = _grow_one(g, seed)
+            if len(region) > len(best):
+                best = region
+            g.owner[region] = FREE
+            g.owner[best] = _ACTIVE
+        g.finish(best)
+
+
+@dataclass
+class _Slot:
+    region: np.ndarray
+    code: int  # owner code of this growing region's points (<= -2, unique per region)
+    stalled: int = 0
+    steps: int = 0
+
+
+def _expanded_boxes(g: _Growth, slots: list[_Slot]) -> tuple[np.ndarray, np.ndarray]:
+    """Return (lo, hi) (S,3) of every slot's neighbour box (its box plus its margin)."""
+    if not slots:
+        return np.empty((0, 3), np.int64), np.empty((0, 3), np.int64)
+    lo = np.stack([g.grid.keys[s.region].min(axis=0) for s in slots])
+    hi = np.stack([g.grid.keys[s.region].max(axis=0) for s in slots])
+    margin = g.config.rule.margin_for((hi - lo + 1).max(axis=1))[:, None]
+    return lo - margin, hi + margin
+
+
+def _refill(g: _Growth, slots: list[_Slot], next_code: int) -> int:
+    """Add seeds until K slots grow: lowest curvature first, never inside another slot's
+    neighbour box (so seeds do not compete); with no slot left, the next free point.
+    Returns the next unused owner code."""
+    want = g.config.batch_regions - len(slots)
+    if want <= 0:
+        return next_code
+    cand = g.free_candidates(_SEED_CANDIDATES)
+    if len(cand) == 0:
+        return next_code
+    keys = g.grid.keys[cand]
+    lo, hi = _expanded_boxes(g, slots)
+    blocked = np.zeros(len(cand), dtype=bool)
+    if len(lo):
+        blocked = np.any(
+            np.all((keys[:, None, :] >= lo[None]) & (keys[:, None, :] <= hi[None]), axis=2),
+            axis=1,
+        )
+    seed_margin = g.config.rule.margin_for(1)
+    for _ in range(want):
+        open_ = np.flatnonzero(~blocked)
+        if len(open_) == 0:
+            if slots:
+                break
+            open_ = np.array([0])
+        pick = int(open_[0])
+        seed = int(cand[pick])
+        slots.append(_Slot(region=np.array([seed], dtype=np.int64), code=next_code))
+        g.owner[seed] = next_code
+        next_code -= 1
+        # The new region's own neighbour box blocks later seeds of this refill.
+        blocked |= np.all(np.abs(keys - keys[pick]) <= 2 * seed_margin, axis=1)
+        blocked[pick] = True
+    return next_code
+
+
+def _merge_groups(
+    live: list[_Slot], owner: np.ndarray, neighbours: list[np.ndarray], adds: list[np.ndarray]
+) -> list[int]:
+    """Return for every live slot the slot it merges into (itself if none).
+
+    Slot i asks to merge with growing region j when it adds at least half of j's points in
+    its neighbour set; requests are symmetric, groups are connected components, and every
+    group merges into its lowest slot index.
+    """
+    index = {s.code: i for i, s in enumerate(live)}
+    parent = list(range(len(live)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, nb in enumerate(neighbours):
+        codes = owner[nb]
+        other = codes <= -2
+        if not other.any():
+            continue
+        seen, seen_count = np.unique(codes[other], return_counts=True)
+        added = codes[other & adds[i]]
+        if len(added) == 0:
+            continue
+        added_codes, added_count = np.unique(added, return_counts=True)
+        total = dict(zip(seen.tolist(), seen_count.tolist(), strict=True))
+        for code, count in zip(added_codes.tolist(), added_count.tolist(), strict=True):
+            j = index.get(code)
+            if j is not None and 2 * count >= total[code]:
+                a, b = root(i), root(j)
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+    return [root(i) for i in range(len(live))]
+
+
+def grow_batched(g: _Growth) -> None:
+    """Grow K regions per policy call until every working point is labelled.
+
+    A region may claim points of other growing regions; when it takes at least half of
+    another region's points in its neighbour set, the two regions merge (so two seeds on one
+    large object do not split it).
+    """
+    cfg = g.config
+    slots: list[_Slot] = []
+    next_code = -2
+    while True:
+        next_code = _refill(g, slots, next_code)
+        if not slots:
+            return
+        live: list[_Slot] = []
+        neighbours: list[np.ndarray] = []
+        for slot in slots:
+            nb = neighbour_set(g.grid, g.owner, slot.region, cfg.rule, self_code=slot.code)
+            if len(nb) == 0 or slot.steps >= cfg.step_cap:  # rule 1 (or the step cap)
+                g.finish(slot.region)
+            else:
+                live.append(slot)
+                neighbours.append(nb)
+        # Slots finished above may have been in the neighbour sets of later ones.
+        keep = [i for i, nb in enumerate(neighbours) if (g.owner[nb] < 0).any()]
+        neighbours = [nb[g.owner[nb] < 0] for nb in (neighbours[i] for i in keep)]
+        for i in sorted(set(range(len(live))) - set(keep)):
+            g.finish(live[i].region)
+        live = [live[i] for i in keep]
+        if not live:
+            slots = []
+            continue
+        in_pos, nb_pos, p_remove, p_add = g.evaluate([s.region for s in live], neighbours)
+        adds: list[np.ndarray] = []
+        add_probs: list[np.ndarray] = []
+        removes: list[np.ndarray] = []
+        for i, slot in enumerate(live):
+            nb = neighbours[i]
+            adds.append(spread_decisions(g.xyz[nb], nb_pos[i], g.decide(p_add[i])))
+            add_probs.append(spread_decisions(g.xyz[nb], nb_pos[i], p_add[i]))
+            removes.append(spread_decisions(g.xyz[slot.region], in_pos[i], g.decide(p_remove[i])))
+        groups = _merge_groups(live, g.owner, neighbours, adds)
+        free_adds = [a & (g.owner[nb] == FREE) for a, nb in zip(adds, neighbours, strict=True)]
+        won = _resolve_claims(neighbours, free_adds, add_probs)
+        grown = [
+            apply_step(s.region, neighbours[i], removes[i], won[i]) for i, s in enumerate(live)
+        ]
+        for slot in live:
+            g.owner[slot.region] = FREE
+        slots = []
+        for i, slot in enumerate(live):
+            if groups[i] != i:
+                continue
+            members = [j for j, r in enumerate(groups) if r == i]
+            new_region = (
+                grown[i]
+                if len(members) == 1
+                else np.sort(np.concatenate([grown[j] for j in members]))
+            )
+            slot.stalled = slot.stalled + 1 if len(new_region) <= len(slot.region) else 0
+            slot.steps += 1
+            slot.region = new_region
+            g.owner[new_region] = slot.code
+            if len(members) == 1 and (not adds[i].any() or slot.stalled >= cfg.patience):
+                g.finish(slot.region)  # rules 2 and 3
+            else:
+                slots.append(slot)
+
+
+def _resolve_claims(
+    neighbours: list[np.ndarray], adds: list[np.ndarray], probs: list[np.ndarray]
+) -> list[np.ndarray]:
+    """Return per slot the additions it keeps: a point several slots want goes to the slot
+    with the highest add probability (ties: the lowest slot index)."""
+    points = np.concatenate([n[a] for n, a in zip(neighbours, adds, strict=True)])
+    if len(points) == 0:
+        return adds
+    prob = np.concatenate([p[a] for p, a in zip(probs, adds, strict=True)])
+    slot = np.concatenate([np.full(int(a.sum()), i) for i, a in enumerate(adds)])
+    order = np.lexsort((slot, -prob, points))
+    first = np.r_[True, points[order][1:] != points[order][:-1]]
+    keep = np.zeros(len(points), dtype=bool)
+    keep[order[first]] = True
+    out: list[np.ndarray] = []
+    start = 0
+    for a in adds:
+        n_add = int(a.sum())
+        kept = a.copy()
+        kept[np.flatnonzero(a)] = keep[start : start + n_add]
+        out.append(kept)
+        start += n_add
+    return out
+
+
+def grow(
+    features: np.ndarray,
+    keys: np.ndarray,
+    policy: Policy,
+    config: GrowthConfig,
+    *,
+    reference: bool = False,
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> GrowthResult:
+    """Return the working-set labels of growing regions over `features` (M,13).
+
+    `keys` are the working points' voxel keys. `reference=True` (or local search) runs the
+    faithful one-region loop; otherwise `config.batch_regions` regions grow per call.
+    Every working point ends with a region label 0..R-1 (small regions not yet merged).
+    """
+    if len(features) == 0:
+        raise GrowthError("the working set is empty")
+    g = _Growth(
+        features=features,
+        grid=VoxelGrid(keys),
+        xyz=features[:, :3].astype(np.float64),
+        policy=policy,
+        config=config,
+        rng=np.random.default_rng(seed),
+        progress=progress,
+    )
+    g.report()
+    if reference or config.local_search > 0:
+        grow_reference(g)
+    else:
+        grow_batched(g)
+    return GrowthResult(
+        labels=g.owner.copy(),
+        regions=g.regions,
+        network_calls=g.calls,
+        steps=g.steps,
+        evaluations=g.evaluations,
+    )
+
+
+def merge_small_regions(xyz: np.ndarray, labels: np.ndarray, min_points: int) -> np.ndarray:
+    """Return labels 0..K-1 where regions under `min_points` points took the label of the
+    nearest point of a kept region (all kept if none is large enough)."""
+    from model.postprocess import merge_small_segments
+
+    return merge_small_segments(xyz, labels, min_points=min_points).astype(np.int64)
+
+
+# ---- the registered methods -------------------------------------------------------------
+
+
+def _config_from_options(meta: dict, net_cfg: Any, options: dict, on_gpu: bool) -> GrowthConfig:
+    reference = bool(options.get("reference", False))
+    default_rule = REFERENCE_RULE if reference else FAST_RULE
+    rule = StepRule(
+        margin=int(options.get("margin", default_rule.margin)),
+        margin_ratio=float(options.get("margin_ratio", default_rule.margin_ratio)),
+        max_margin=int(options.get("max_margin", default_rule.max_margin)),
+    )
+    batch = options.get("batch_regions")
+    if batch is None:
+        batch = DEFAULT_BATCH_GPU if on_gpu else DEFAULT_BATCH_CPU
+    return GrowthConfig(
+        inlier_points=int(meta.get("inlier_points") or getattr(net_cfg, "inlier_points", 128)),
+        neighbour_points=int(
+            meta.get("neighbour_points") or getattr(net_cfg, "neighbour_points", 128)
+        ),
+        rule=rule,
+        threshold=float(options.get("threshold", 0.5)),
+        sampling=str(options.get("sampling", "threshold")),
+        patience=int(options.get("patience", 2)),
+        step_cap=int(options.get("step_cap", 500)),
+        batch_regions=int(batch),
+        local_search=int(options.get("local_search", 0)),
+    )
+
+
+_KNOWN_OPTIONS = {
+    "weights",
+    "batch_regions",
+    "threshold",
+    "sampling",
+    "local_search",
+    "reference",
+    "margin",
+    "margin_ratio",
+    "max_margin",
+    "patience",
+    "step_cap",
+    "threads",
+}
+
+
+def segment_with_network(
+    arch: str,
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    voxel_size: float | None = None,
+    min_region_points: int = 8,
+    device: str = "auto",
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    policy: Policy | None = None,
+    **options: Any,
+) -> SegmentResult:
+    """Return labels for every point of `xyz` grown with the `arch` network (or `policy`).
+
+    Features on the voxel working set, growth (batched unless `reference=True`), merging of
+    regions under `min_region_points`, propagation to every input point.
+    """
+    from model.network import DEFAULT_WEIGHTS, load_weights, resolve_device
+
+    unknown = set(options) - _KNOWN_OPTIONS
+    if unknown:
+        raise GrowthError(
+            f"unknown option(s) for {arch}: {', '.join(sorted(unknown))}; "
+            f"known: {', '.join(sorted(_KNOWN_OPTIONS))}"
+        )
+    started = time.perf_counter()
+    if options.get("threads"):
+        torch.set_num_threads(int(options["threads"]))
+    meta: dict = {}
+    net_cfg = None
+    on_gpu = False
+    if policy is None:
+        path = Path(options.get("weights") or DEFAULT_WEIGHTS[arch])
+        dev = resolve_device(device)
+        net, meta = load_weights(path, device=dev, arch=arch)
+        net_cfg = getattr(net, "cfg", None)
+        policy = NetworkPolicy(net, dev)
+        on_gpu = dev.type == "cuda"
+    config = _config_from_options(meta, net_cfg, options, on_gpu)
+    vs = float(voxel_size or meta.get("voxel_size") or 0.1)
+    t0 = time.perf_counter()
+    features, vox = compute_features(xyz, rgb, vs)
+    t1 = time.perf_counter()
+    result = grow(
+        features,
+        vox.keys,
+        policy,
+        config,
+        reference=bool(options.get("reference", False)),
+        seed=seed,
+        progress=progress,
+    )
+    t2 = time.perf_counter()
+    working = merge_small_regions(
+        features[:, :3].astype(np.float64), result.labels, min_region_points
+    )
+    labels = working[vox.inverse].astype(np.int32)
+    if progress is not None:
+        progress(1.0, {"regions": int(working.max()) + 1, "network_calls": result.network_calls})
+    stats = {
+        "working_points": len(features),
+        "voxel_size": vs,
+        "regions": result.regions,
+        "instances": int(working.max()) + 1,
+        "network_calls": result.network_calls,
+        "steps": result.steps,
+        "evaluations": result.evaluations,
+        "batch_regions": 1 if options.get("reference") else config.batch_regions,
+        "feature_seconds": t1 - t0,
+        "growth_seconds": t2 - t1,
+        "seconds": time.perf_counter() - started,
+    }
+    return SegmentResult(labels=labels, stats=stats)
+
+
+_DEFAULTS = {
+    "weights": None,
+    "batch_regions": None,  # None: DEFAULT_BATCH_CPU on CPU, DEFAULT_BATCH_GPU on CUDA
+    "threshold": 0.5,
+    "sampling": "threshold",
+    "local_search": 0,
+    "reference": False,
+    "margin": FAST_RULE.margin,
+    "margin_ratio": FAST_RULE.margin_ratio,
+    "max_margin": FAST_RULE.max_margin,
+    "patience": 2,
+    "step_cap": 500,
+}
+
+
+@register("region-transformer", defaults=_DEFAULTS)
+def region_transformer(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
+    """Return Region-Transformer labels for `xyz` (see `segment_with_network`)."""
+    return segment_with_network("region-transformer", xyz, rgb, **kwargs)
+
+
+@register("lrgnet", defaults=_DEFAULTS)
+def lrgnet(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
+    """Return LRGNet labels for `xyz` (see `segment_with_network`)."""
+    return segment_with_network("lrgnet", xyz, rgb, **kwargs)
+
+
+__all__ = [
+    "GrowthConfig",
+    "GrowthResult",
+    "NetworkPolicy",
+    "Policy",
+    "grow",
+    "segment_with_network",
+]

@@ -1,0 +1,292 @@
+"""Growth inference: reference and batched loops, termination rules, merging, cancellation,
+determinism, real networks and a real scan."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.features import compute_features, voxelize
+from model.grow import GrowthConfig, GrowthError, grow, segment_with_network
+from model.methods import SegmentationCancelled, get_method
+from model.metrics import evaluate
+from model.region import REFERENCE_RULE
+from model.synthetic import generate_scene
+
+
+class Oracle:
+    """Policy answering from ground truth: the region's target is its inliers' majority."""
+
+    def __init__(self, gt: np.ndarray) -> None:
+        self.gt = gt
+        self.calls = 0
+        self.batch_sizes: list[int] = []
+
+    def __call__(self, inl, nb, inlier_index, neighbour_index):
+        self.calls += 1
+        self.batch_sizes.append(len(inl))
+        g_in, g_nb = self.gt[inlier_index], self.gt[neighbour_index]
+        target = np.array([np.bincount(row).argmax() for row in g_in])
+        remove = (g_in != target[:, None]).astype(np.float32)
+        add = (g_nb == target[:, None]).astype(np.float32)
+        return remove, add
+
+
+def _oracle_for(scene, voxel_size: float) -> Oracle:
+    vox = voxelize(scene.xyz, voxel_size)
+    return Oracle(scene.instances[vox.representative])
+
+
+@pytest.fixture(scope="module")
+def room():
+    return generate_scene("room", 30_000, seed=3)
+
+
+@pytest.mark.parametrize("kind", ["room", "industrial"])
+@pytest.mark.parametrize("options", [{"reference": True}, {"batch_regions": 16}])
+def test_oracle_growth_recovers_generated_instances(kind: str, options: dict) -> None:
+    scene = generate_scene(kind, 30_000, seed=4)
+    vs = 0.1 if kind == "room" else 0.2
+    oracle = _oracle_for(scene, vs)
+    result = segment_with_network(
+        "region-transformer", scene.xyz, scene.rgb, voxel_size=vs, policy=oracle, **options
+    )
+    assert result.labels.shape == (len(scene.xyz),)
+    assert result.labels.min() == 0
+    ari = evaluate(result.labels, scene.instances)["ari"]
+    # The sparse generated plant has occlusion gaps wider than a voxel that split instances.
+    assert ari > (0.8 if kind == "room" else 0.65), ari
+    assert result.stats["network_calls"] == oracle.calls > 0
+    if not options.get("reference"):
+        assert max(oracle.batch_sizes) > 1  # several regions per call
+
+
+def test_batched_needs_fewer_calls_than_reference(room) -> None:
+    ref = segment_with_network(
+        "region-transformer",
+        room.xyz,
+        room.rgb,
+        voxel_size=0.1,
+        policy=_oracle_for(room, 0.1),
+        reference=True,
+    )
+    fast = segment_with_network(
+        "region-transformer",
+        room.xyz,
+        room.rgb,
+        voxel_size=0.1,
+        policy=_oracle_for(room, 0.1),
+        batch_regions=16,
+    )
+    assert fast.stats["network_calls"] * 4 < ref.stats["network_calls"]
+    agreement = evaluate(fast.labels, ref.labels.astype(np.int64) + 1)["ari"]
+    assert agreement > 0.8
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"reference": True}, {"batch_regions": 8}, {"batch_regions": 8, "sampling": "bernoulli"}],
+)
+def test_growth_is_deterministic(room, options: dict) -> None:
+    runs = [
+        segment_with_network(
+            "region-transformer",
+            room.xyz,
+            room.rgb,
+            voxel_size=0.1,
+            policy=_NoisyPolicy(_oracle_for(room, 0.1)),
+            seed=7,
+            **options,
+        ).labels
+        for _ in range(2)
+    ]
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+class _NoisyPolicy:
+    """Oracle probabilities blurred towards 0.5, so Bernoulli sampling has work to do."""
+
+    def __init__(self, oracle: Oracle) -> None:
+        self.oracle = oracle
+
+    def __call__(self, *args):
+        remove, add = self.oracle(*args)
+        return 0.15 + 0.7 * remove, 0.15 + 0.7 * add
+
+
+def _line(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Working set of n voxels in a row along x, with flat features (curvature rises with x)."""
+    keys = np.stack([np.arange(n), np.zeros(n, int), np.zeros(n, int)], axis=1)
+    feats = np.zeros((n, 13), dtype=np.float32)
+    feats[:, 0] = np.arange(n) * 0.1 + 0.05
+    feats[:, 12] = np.arange(n) / n
+    return feats, keys
+
+
+def _reference(**kw) -> GrowthConfig:
+    return GrowthConfig(inlier_points=16, neighbour_points=16, rule=REFERENCE_RULE, **kw)
+
+
+def test_rule_no_neighbours_left_stops_without_a_call() -> None:
+    feats, keys = _line(3)
+
+    def add_everything(inl, nb, ii, ni):
+        return np.zeros(inl.shape[:2]), np.ones(nb.shape[:2])
+
+    # Seed 0 adds 1, then 2; then the box holds no free point: finished without a 3rd call.
+    result = grow(feats, keys, add_everything, _reference(), reference=True)
+    assert result.network_calls == 2
+    assert result.regions == 1 and np.all(result.labels == 0)
+
+
+def test_rule_empty_add_set_stops_the_region() -> None:
+    feats, keys = _line(5)
+
+    def add_nothing(inl, nb, ii, ni):
+        return np.zeros(inl.shape[:2]), np.zeros(nb.shape[:2])
+
+    result = grow(feats, keys, add_nothing, _reference(), reference=True)
+    # One call per 1-point region; the last point has no free neighbour left (rule 1).
+    assert result.regions == 5 and result.network_calls == 4
+    np.testing.assert_array_equal(np.sort(result.labels), np.arange(5))
+
+
+def _swap_one(inl, nb, ii, ni):
+    """Add the first neighbour and remove the first inlier (a step never removes all)."""
+    remove = np.zeros(inl.shape[:2])
+    add = np.zeros(nb.shape[:2])
+    remove[:, 0] = 1.0
+    add[:, 0] = 1.0
+    return remove, add
+
+
+def test_rule_no_expansion_for_two_steps_stops_the_region() -> None:
+    feats, keys = _line(30)
+    # {0} -> {0,1} (grows) -> {1,2} (no growth) -> {0,2} (no growth twice): finished.
+    result = grow(feats, keys, _swap_one, _reference(patience=2), reference=True)
+    assert result.labels[0] == result.labels[2] != result.labels[1]
+    # Every 3 points: one 3-call region of 2 points and one 1-point region with no call.
+    assert result.regions == 20 and result.network_calls == 30
+    longer = grow(feats, keys, _swap_one, _reference(patience=3), reference=True)
+    assert longer.network_calls > result.network_calls
+    with pytest.raises(GrowthError):
+        GrowthConfig(patience=0)
+
+
+def test_small_regions_merge_into_their_nearest_region() -> None:
+    rng = np.random.default_rng(0)
+    block = rng.uniform(0, 1, size=(4000, 3))
+    stray = np.array([[1.35, 0.5, 0.5], [0.5, 1.45, 0.5], [-0.4, 0.5, 0.5]])
+    xyz = np.vstack([block, stray])
+    gt = np.r_[np.ones(4000, np.int64), [2, 3, 4]]
+    vox = voxelize(xyz, 0.1)
+    oracle = Oracle(gt[vox.representative])
+    result = segment_with_network(
+        "region-transformer", xyz, None, voxel_size=0.1, policy=oracle, reference=True
+    )
+    assert result.stats["regions"] == 4  # the block and three single-point regions
+    assert result.stats["instances"] == 1
+    assert np.all(result.labels == 0)
+
+
+def test_progress_reports_and_cancels(room) -> None:
+    seen: list[float] = []
+
+    def record(fraction: float, info: dict) -> None:
+        seen.append(fraction)
+
+    segment_with_network(
+        "region-transformer",
+        room.xyz,
+        room.rgb,
+        voxel_size=0.1,
+        policy=_oracle_for(room, 0.1),
+        progress=record,
+    )
+    assert seen[0] == 0.0 and seen[-1] == 1.0
+    assert all(b >= a for a, b in itertools.pairwise(seen))
+
+    def cancel_after_two_regions(fraction: float, info: dict) -> bool:
+        return info["regions"] >= 2
+
+    oracle = _oracle_for(room, 0.1)
+    for options in ({"reference": True}, {"batch_regions": 4}):
+        with pytest.raises(SegmentationCancelled):
+            segment_with_network(
+                "region-transformer",
+                room.xyz,
+                room.rgb,
+                voxel_size=0.1,
+                policy=oracle,
+                progress=cancel_after_two_regions,
+                **options,
+            )
+
+
+def test_local_search_keeps_the_largest_restart() -> None:
+    feats, keys = _line(40)
+
+    def coin(inl, nb, ii, ni):
+        return np.zeros(inl.shape[:2]), np.full(nb.shape[:2], 0.5)
+
+    cfg = _reference(sampling="bernoulli")
+    plain = grow(feats, keys, coin, cfg, reference=True, seed=3)
+    searched = grow(feats, keys, coin, GrowthConfig(**{**cfg.__dict__, "local_search": 5}), seed=3)
+    # Both start from seed 0 with the same random stream: the first attempt is the same
+    # growth, and local search keeps the largest of six.
+    first_plain = np.count_nonzero(plain.labels == plain.labels[0])
+    first_searched = np.count_nonzero(searched.labels == searched.labels[0])
+    assert first_searched >= first_plain
+    assert np.bincount(searched.labels).mean() > np.bincount(plain.labels).mean()
+    assert searched.network_calls > plain.network_calls
+
+
+@pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
+def test_registered_method_runs_a_saved_network(arch: str, tmp_path: Path) -> None:
+    import torch
+
+    from model.network import build_network, save_weights
+
+    torch.manual_seed(0)
+    net = build_network(arch, "tiny")
+    path = tmp_path / f"{arch}.pt"
+    save_weights(
+        path,
+        net,
+        {"config": "tiny", "inlier_points": 32, "neighbour_points": 32, "voxel_size": 0.25},
+    )
+    scene = generate_scene("room", 8_000, seed=5)
+    method = get_method(arch)
+    a = method(scene.xyz, scene.rgb, weights=str(path), device="cpu", batch_regions=4)
+    b = method(scene.xyz, scene.rgb, weights=str(path), device="cpu", batch_regions=4)
+    assert a.labels.shape == (len(scene.xyz),) and a.labels.dtype == np.int32
+    assert a.labels.min() == 0
+    np.testing.assert_array_equal(a.labels, b.labels)
+    for key in ("working_points", "regions", "network_calls", "steps", "seconds"):
+        assert key in a.stats
+    assert a.stats["voxel_size"] == 0.25  # taken from the weights' metadata
+    with pytest.raises(ValueError, match="not found"):
+        method(scene.xyz, scene.rgb, weights=str(tmp_path / "missing.pt"), device="cpu")
+    with pytest.raises(GrowthError, match="unknown option"):
+        method(scene.xyz, scene.rgb, weights=str(path), device="cpu", batch_size=3)
+
+
+def test_batched_agrees_with_reference_on_a_real_scan(scannet_dir: Path) -> None:
+    vert = np.load(scannet_dir / "scene0005_00_vert.npy")
+    gt = np.load(scannet_dir / "scene0005_00_ins_label.npy").astype(np.int64)
+    xyz, rgb = vert[:, :3].astype(np.float64), vert[:, 3:6].astype(np.uint8)
+    _, vox = compute_features(xyz, rgb, 0.1)
+    oracle = Oracle(gt[vox.representative])
+    ref = segment_with_network(
+        "region-transformer", xyz, rgb, voxel_size=0.1, policy=oracle, reference=True
+    )
+    fast = segment_with_network(
+        "region-transformer", xyz, rgb, voxel_size=0.1, policy=oracle, batch_regions=16
+    )
+    ari_ref = evaluate(ref.labels, gt)["ari"]
+    ari_fast = evaluate(fast.labels, gt)["ari"]
+    assert ari_ref > 0.8 and ari_fast > ari_ref - 0.1, (ari_ref, ari_fast)
+    assert fast.stats["network_calls"] * 4 < ref.stats["network_calls"]
