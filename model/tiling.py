@@ -1,0 +1,432 @@
+"""Large scenes: cut a working set into overlapping xy tiles, segment them, merge the labels.
+
+Tiles are square cells of an xy grid over the cloud (cores, which partition the points),
+each grown by `overlap` metres on every side (the expanded tile the method sees). After the
+tiles are segmented independently, instances of neighbouring tiles that agree in the
+points both tiles saw are joined (union-find, as connected components of a sparse graph),
+and every point takes its label from the one tile whose core holds it, so an instance seen
+by two tiles is never counted twice.
+
+Pure numpy/scipy: the service's tile tasks, its merge callback and the CLI's in-process
+path (`segment_tiled`) all use these functions.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from typing import Any
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from model.methods import (
+    MethodFn,
+    ProgressFn,
+    SegmentationCancelled,
+    SegmentResult,
+    get_method,
+    method_defaults,
+)
+
+# Defaults (metres / points); see bench/large.py for how they were chosen.
+DEFAULT_TILE_SIZE = 20.0
+DEFAULT_OVERLAP = 1.0
+DEFAULT_MIN_OVERLAP_IOU = 0.5
+DEFAULT_MIN_SHARED = 50
+
+
+class TilingError(ValueError):
+    """Raised for unusable tiling parameters or inputs; str(e) is a message for a user."""
+
+
+@dataclass
+class Tile:
+    """One tile of a plan.
+
+    `points` are the (ascending) indices of the working-set points inside the expanded
+    tile; `in_core[i]` says whether `points[i]` lies in this tile's core (each point is in
+    exactly one core). Bounds are (xmin, ymin, xmax, ymax).
+    """
+
+    index: int
+    bounds: tuple[float, float, float, float]
+    core: tuple[float, float, float, float]
+    points: np.ndarray
+    in_core: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _check_params(tile_size: float, overlap: float) -> None:
+    if not (isinstance(tile_size, int | float) and math.isfinite(tile_size) and tile_size > 0):
+        raise TilingError(f"tile size must be a positive number of metres, got {tile_size!r}")
+    if not (isinstance(overlap, int | float) and math.isfinite(overlap) and overlap >= 0):
+        raise TilingError(f"tile overlap must be zero or more metres, got {overlap!r}")
+
+
+def _axis_cells(coord: np.ndarray, lo: float, width: float, n: int, overlap: float):
+    """Per point: its core cell, and the first/last cell whose expanded interval holds it."""
+    u = coord - lo
+    core = np.clip(np.floor(u / width).astype(np.int64), 0, n - 1)
+    first = np.clip(np.ceil((u - overlap) / width - 1.0).astype(np.int64), 0, n - 1)
+    last = np.clip(np.floor((u + overlap) / width).astype(np.int64), 0, n - 1)
+    # floating point at the exact borders: the core cell always counts as containing it
+    return core, np.minimum(first, core), np.maximum(last, core)
+
+
+def plan_tiles(xyz: np.ndarray, tile_size: float, overlap: float) -> list[Tile]:
+    """Return the tiles covering `xyz` (N,3): square xy cores of at most `tile_size` metres.
+
+    The grid spans the xy bounding box with ceil(extent / tile_size) equal cells per axis;
+    each tile's expanded bounds are its core grown by `overlap` on every side (clipped to
+    nothing: points outside the cloud do not exist). Tiles whose core holds no point are
+    left out; `index` numbers the remaining tiles 0..T-1 in row-major (y, then x) order.
+    """
+    _check_params(tile_size, overlap)
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] < 2:
+        raise TilingError(f"points must be an (N, 3) array, got shape {xyz.shape}")
+    if len(xyz) == 0:
+        return []
+    if not np.isfinite(xyz[:, :2]).all():
+        raise TilingError("points with non-finite coordinates cannot be tiled; drop them first")
+    lo = xyz[:, :2].min(axis=0)
+    hi = xyz[:, :2].max(axis=0)
+    extent = hi - lo
+    n_cells = np.maximum(1, np.ceil(extent / tile_size).astype(np.int64))
+    width = np.where(extent > 0, extent / n_cells, 1.0)
+    nx, ny = int(n_cells[0]), int(n_cells[1])
+
+    cx, fx, lx = _axis_cells(xyz[:, 0], lo[0], width[0], nx, overlap)
+    cy, fy, ly = _axis_cells(xyz[:, 1], lo[1], width[1], ny, overlap)
+    core_tile = cy * nx + cx
+
+    # every (point, tile) membership: offsets over the few cells an overlap can reach
+    span_x = int((lx - fx).max()) + 1
+    span_y = int((ly - fy).max()) + 1
+    point_parts, tile_parts = [], []
+    n = len(xyz)
+    all_points = np.arange(n, dtype=np.int64)
+    for dy in range(span_y):
+        iy = fy + dy
+        ok_y = iy <= ly
+        for dx in range(span_x):
+            ix = fx + dx
+            ok = ok_y & (ix <= lx)
+            point_parts.append(all_points[ok])
+            tile_parts.append(iy[ok] * nx + ix[ok])
+    member_point = np.concatenate(point_parts)
+    member_tile = np.concatenate(tile_parts)
+    order = np.lexsort((member_point, member_tile))  # by tile, points ascending inside
+    member_point, member_tile = member_point[order], member_tile[order]
+
+    tiles_with_core = np.unique(core_tile)
+    starts = np.searchsorted(member_tile, tiles_with_core, side="left")
+    ends = np.searchsorted(member_tile, tiles_with_core, side="right")
+    tiles: list[Tile] = []
+    for index, (grid_id, start, end) in enumerate(
+        zip(tiles_with_core.tolist(), starts.tolist(), ends.tolist(), strict=True)
+    ):
+        gy, gx = divmod(grid_id, nx)
+        x0, y0 = lo[0] + gx * width[0], lo[1] + gy * width[1]
+        core = (float(x0), float(y0), float(x0 + width[0]), float(y0 + width[1]))
+        bounds = (core[0] - overlap, core[1] - overlap, core[2] + overlap, core[3] + overlap)
+        points = member_point[start:end]
+        tiles.append(Tile(index, bounds, core, points, core_tile[points] == grid_id))
+    return tiles
+
+
+def _tile_instance_ids(
+    tiles: list[Tile], tile_labels: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Global ids of every (point, tile) label: returns point, tile, global id (-1 none), count."""
+    if len(tile_labels) != len(tiles):
+        raise TilingError(f"{len(tile_labels)} label arrays for {len(tiles)} tiles")
+    points, tile_of, gids = [], [], []
+    offset = 0
+    for tile, labels in zip(tiles, tile_labels, strict=True):
+        labels = np.asarray(labels)
+        if labels.shape != (len(tile),):
+            raise TilingError(
+                f"tile {tile.index}: {labels.shape[0] if labels.ndim else 0} labels for "
+                f"{len(tile)} points"
+            )
+        labels = labels.astype(np.int64)
+        k = int(labels.max()) + 1 if len(labels) else 0
+        points.append(tile.points)
+        tile_of.append(np.full(len(tile), tile.index, dtype=np.int64))
+        gids.append(np.where(labels >= 0, labels + offset, -1))
+        offset += max(k, 0)
+    return np.concatenate(points), np.concatenate(tile_of), np.concatenate(gids), offset
+
+
+def _overlap_pairs(
+    point: np.ndarray, tile_of: np.ndarray, gid: np.ndarray, n_ids: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Instance pairs of different tiles that label the same points.
+
+    Returns (a, b, shared, iou): global ids a < b, the number of points both tiles saw that
+    a and b share, and their IoU over the points both tiles saw.
+    """
+    order = np.argsort(point, kind="stable")
+    point, tile_of, gid = point[order], tile_of[order], gid[order]
+    # entries j and j+k of one point are the same point seen by two tiles
+    firsts, seconds = [], []
+    k = 1
+    while k < len(point):
+        same = point[k:] == point[:-k]
+        if not same.any():
+            break
+        j = np.flatnonzero(same)
+        firsts.append(j)
+        seconds.append(j + k)
+        k += 1
+    empty = np.empty(0, dtype=np.int64)
+    if not firsts:
+        return empty, empty, empty, np.empty(0)
+    i, j = np.concatenate(firsts), np.concatenate(seconds)
+    ga, gb = gid[i], gid[j]
+    ta, tb = tile_of[i], tile_of[j]
+    n_tiles = int(tile_of.max()) + 1
+    # how many points of instance g the other tile t also saw: keyed (g, t), both directions
+    seen_keys = np.concatenate(
+        [np.where(ga >= 0, ga * n_tiles + tb, -1), np.where(gb >= 0, gb * n_tiles + ta, -1)]
+    )
+    seen_keys = seen_keys[seen_keys >= 0]
+    seen_unique, seen_count = np.unique(seen_keys, return_counts=True)
+
+    labelled = (ga >= 0) & (gb >= 0)
+    ga, gb, ta, tb = ga[labelled], gb[labelled], ta[labelled], tb[labelled]
+    lo_id, hi_id = np.minimum(ga, gb), np.maximum(ga, gb)
+    pair_keys, shared = np.unique(lo_id * n_ids + hi_id, return_counts=True)
+    a, b = pair_keys // n_ids, pair_keys % n_ids
+    # the tile of an id is fixed, so look it up from any occurrence
+    tile_of_id = np.full(n_ids, -1, dtype=np.int64)
+    tile_of_id[ga] = ta
+    tile_of_id[gb] = tb
+
+    def seen(g: np.ndarray, t: np.ndarray) -> np.ndarray:
+        pos = np.searchsorted(seen_unique, g * n_tiles + t)
+        return seen_count[pos]
+
+    size_a = seen(a, tile_of_id[b])
+    size_b = seen(b, tile_of_id[a])
+    iou = shared / np.maximum(size_a + size_b - shared, 1)
+    return a, b, shared, iou
+
+
+def merge_tile_labels(
+    n_points: int,
+    tiles: list[Tile],
+    tile_labels: list[np.ndarray],
+    min_overlap_iou: float = DEFAULT_MIN_OVERLAP_IOU,
+    min_shared: int | None = DEFAULT_MIN_SHARED,
+) -> np.ndarray:
+    """Return int32 labels (n_points,), instances 0..K-1, -1 where no core tile labelled a point.
+
+    `tile_labels[t]` holds tile t's labels for `tiles[t].points` (0..K_t-1, -1 = none).
+    Two instances of different tiles are joined when, over the points both tiles saw, their
+    IoU is at least `min_overlap_iou` or they share at least `min_shared` points (None: the
+    IoU alone decides); joins are transitive (connected components). Each point then takes
+    the joined label of its core tile. Final ids are numbered by their lowest point index,
+    so the result does not depend on how each tile numbered its instances.
+    """
+    point, tile_of, gid, n_ids = _tile_instance_ids(tiles, tile_labels)
+    if len(point) and (point.min() < 0 or point.max() >= n_points):
+        raise TilingError(f"tile point indices fall outside the {n_points} points")
+    labels = np.full(n_points, -1, dtype=np.int32)
+    if n_ids == 0:
+        return labels
+    a, b, shared, iou = _overlap_pairs(point, tile_of, gid, n_ids)
+    join = iou >= min_overlap_iou
+    if min_shared is not None:
+        join |= shared >= min_shared
+    graph = coo_matrix(
+        (np.ones(int(join.sum()), dtype=np.int8), (a[join], b[join])), shape=(n_ids, n_ids)
+    )
+    _, component = connected_components(graph, directed=False)
+
+    core_entries = np.concatenate([t.in_core for t in tiles])
+    core_point, core_gid = point[core_entries], gid[core_entries]
+    has_label = core_gid >= 0
+    merged = np.full(n_points, -1, dtype=np.int64)
+    merged[core_point[has_label]] = component[core_gid[has_label]]
+    valid = merged >= 0
+    if not valid.any():
+        return labels
+    # number components by the first point carrying them: deterministic, order-free
+    comp_ids, first_index = np.unique(merged[valid], return_index=True)
+    rank = np.empty(len(comp_ids), dtype=np.int64)
+    rank[np.argsort(first_index, kind="stable")] = np.arange(len(comp_ids))
+    labels[valid] = rank[np.searchsorted(comp_ids, merged[valid])].astype(np.int32)
+    return labels
+
+
+# ----------------------------------------------------------------------------- running
+
+
+def _limit_threads(threads: int) -> None:
+    """Pool initializer: keep each tile process to its share of the cores."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
+
+
+def _run_tile(
+    method: str | MethodFn, xyz: np.ndarray, rgb: np.ndarray | None, options: dict[str, Any]
+) -> SegmentResult:
+    """Segment one tile's points with `method`; returns the method's result."""
+    fn = get_method(method) if isinstance(method, str) else method
+    return fn(xyz, rgb, **options)
+
+
+def segment_tiled(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    method: str | MethodFn,
+    tile_size: float = DEFAULT_TILE_SIZE,
+    overlap: float = DEFAULT_OVERLAP,
+    workers: int = 1,
+    progress: ProgressFn | None = None,
+    min_overlap_iou: float = DEFAULT_MIN_OVERLAP_IOU,
+    min_shared: int | None = DEFAULT_MIN_SHARED,
+    **options: Any,
+) -> SegmentResult:
+    """Segment finite points `xyz` (N,3) tile by tile; returns int32 labels 0..K-1 for all N.
+
+    `method` is a registered name (or a method function); `options` go to it unchanged.
+    workers=1 runs the tiles one after another in this process; more runs them in that
+    many processes (spawned, each limited to its share of the CPU threads). `progress`
+    receives the fraction of all tile points done (the sum over tiles); returning True
+    cancels (SegmentationCancelled). stats: tiles, tile_points, joined_instances, seconds,
+    and `per_tile` (each tile's own stats).
+    """
+    started = time.perf_counter()
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if rgb is not None and len(rgb) != len(xyz):
+        raise TilingError(f"{len(rgb)} colours for {len(xyz)} points")
+    if not isinstance(workers, int) or workers < 1:
+        raise TilingError(f"workers must be a positive integer, got {workers!r}")
+    if isinstance(method, str):
+        get_method(method)  # unknown names fail here, before any work
+        options = _fixed_voxel_size(method, xyz, options)
+    tiles = plan_tiles(xyz, tile_size, overlap)
+    sizes = np.array([len(t) for t in tiles], dtype=np.float64)
+    total = float(sizes.sum()) or 1.0
+
+    def tile_args(t: Tile) -> tuple:
+        return (xyz[t.points], None if rgb is None else rgb[t.points])
+
+    results: list[SegmentResult | None] = [None] * len(tiles)
+    if workers == 1 or len(tiles) <= 1:
+        done = 0.0
+        for t in tiles:
+            tile_options = dict(options)
+            if progress is not None:
+                tile_options["progress"] = _tile_progress(progress, done, len(t), total, t.index)
+            results[t.index] = _run_tile(method, *tile_args(t), tile_options)
+            done += len(t)
+            if progress is not None and progress(done / total, {"tiles_done": t.index + 1}):
+                raise SegmentationCancelled("cancelled between tiles")
+    else:
+        results = _run_parallel(method, tiles, tile_args, options, workers, progress, sizes, total)
+
+    labels = merge_tile_labels(
+        len(xyz),
+        tiles,
+        [r.labels for r in results],  # type: ignore[union-attr]
+        min_overlap_iou=min_overlap_iou,
+        min_shared=min_shared,
+    )
+    instances_before = sum(int(r.labels.max()) + 1 for r in results if len(r.labels))  # type: ignore[union-attr]
+    instances = int(labels.max()) + 1 if len(labels) else 0
+    stats: dict[str, Any] = {
+        "tiles": len(tiles),
+        "tile_size": float(tile_size),
+        "overlap": float(overlap),
+        "tile_points": [len(t) for t in tiles],
+        "tile_instances": instances_before,
+        "joined_instances": instances_before - instances,
+        "per_tile": [r.stats for r in results],  # type: ignore[union-attr]
+        "seconds": time.perf_counter() - started,
+    }
+    return SegmentResult(labels=labels, stats=stats)
+
+
+def _fixed_voxel_size(method: str, xyz: np.ndarray, options: dict[str, Any]) -> dict[str, Any]:
+    """Return options with an "auto" voxel size resolved once, on the whole cloud.
+
+    Left to each tile, "auto" would pick a size from the tile's extent, so neighbouring
+    tiles would work at different resolutions and disagree in their overlap.
+    """
+    voxel_size = options.get("voxel_size", method_defaults(method).get("voxel_size"))
+    if voxel_size != "auto":
+        return options
+    from model.features import auto_voxel_size
+
+    return {**options, "voxel_size": auto_voxel_size(xyz)}
+
+
+def _tile_progress(
+    progress: ProgressFn, done: float, size: int, total: float, index: int
+) -> ProgressFn:
+    """Return a tile's progress callback that reports the fraction of all tile points."""
+
+    def report(fraction: float, info: dict) -> bool | None:
+        return progress((done + fraction * size) / total, {**info, "tile": index})
+
+    return report
+
+
+def _run_parallel(
+    method: str | MethodFn,
+    tiles: list[Tile],
+    tile_args: Callable[[Tile], tuple],
+    options: dict[str, Any],
+    workers: int,
+    progress: ProgressFn | None,
+    sizes: np.ndarray,
+    total: float,
+) -> list[SegmentResult]:
+    """Run the tiles in a process pool, biggest first; returns results in tile order."""
+    workers = min(workers, len(tiles))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    results: list[SegmentResult | None] = [None] * len(tiles)
+    order = np.argsort(-sizes, kind="stable")
+    done = 0.0
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=get_context("spawn"),  # fork after torch/OpenMP threads can deadlock
+        initializer=_limit_threads,
+        initargs=(threads,),
+    ) as pool:
+        pending: dict[Future, int] = {}
+        for i in order.tolist():
+            future = pool.submit(_run_tile, method, *tile_args(tiles[i]), dict(options))
+            pending[future] = i
+        try:
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    i = pending.pop(future)
+                    results[i] = future.result()
+                    done += sizes[i]
+                    if progress is not None and progress(
+                        done / total, {"tiles_done": len(tiles) - len(pending)}
+                    ):
+                        raise SegmentationCancelled("cancelled between tiles")
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
+    return results  # type: ignore[return-value]
