@@ -1,0 +1,236 @@
+"""Request and response models of the HTTP API, and the public view of a job record."""
+
+from __future__ import annotations
+
+import re
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from service.jobs import FINAL_STATUSES, parse_time, utcnow
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
+JobStage = Literal["queued", "reading", "features", "segmenting", "writing", "done"]
+LabelFormat = Literal["npy", "json", "csv"]
+ResultFormat = Literal["ply", "las", "laz"]
+RESULT_FORMATS: tuple[str, ...] = ("ply", "las", "laz")
+# Options that are separate params (or belong to the worker) and may not hide in `options`.
+RESERVED_OPTIONS = frozenset({"voxel_size", "min_region_points", "device", "progress", "seed"})
+_OPTION_NAME = re.compile(r"^[a-z_][a-z0-9_]{0,63}$")
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+
+OptionValue = bool | int | float | str | None | list[bool | int | float | str]
+
+
+class JobParams(BaseModel):
+    """Segmentation parameters of a job (`params` in a submission)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    method: str | None = Field(
+        default=None, description="segmentation method; default REGIONTX_DEFAULT_METHOD"
+    )
+    voxel_size: float | None = Field(
+        default=None, gt=0, le=100, description="working voxel size in metres; default per method"
+    )
+    min_region_points: int = Field(default=8, ge=1, le=1_000_000)
+    device: str | None = Field(
+        default=None, description="auto | cpu | cuda | cuda:N; default REGIONTX_DEVICE"
+    )
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    options: dict[str, OptionValue] = Field(
+        default_factory=dict, description="method-specific options (names as the method takes)"
+    )
+    webhook_url: str | None = Field(
+        default=None, description="http(s) URL POSTed the job body when it finishes"
+    )
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, value: str | None) -> str | None:
+        if value is not None and not _DEVICE.match(value):
+            raise ValueError("device must be auto, cpu, cuda or cuda:N")
+        return value
+
+    @field_validator("options")
+    @classmethod
+    def _option_names(cls, value: dict[str, OptionValue]) -> dict[str, OptionValue]:
+        for name in value:
+            if not _OPTION_NAME.match(name):
+                raise ValueError(f"option name {name!r} is not a lower_case identifier")
+            if name in RESERVED_OPTIONS:
+                raise ValueError(f"{name!r} is a top-level parameter, not a method option")
+        return value
+
+
+class JobFromUpload(BaseModel):
+    """JSON body of `POST /v1/jobs` for a file sent before through `POST /v1/uploads`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    upload_id: str = Field(description="id returned by POST /v1/uploads")
+    format: str | None = Field(default=None, description="override the format from the name")
+    ground_truth_upload_id: str | None = Field(
+        default=None, description="an upload holding per-point instance ids (.npy)"
+    )
+    ground_truth_field: str | None = Field(
+        default=None, description="a per-point field of the input file with instance ids"
+    )
+    params: JobParams = Field(default_factory=JobParams)
+
+
+class ErrorInfo(BaseModel):
+    """Why a job failed."""
+
+    type: str
+    title: str
+    detail: str
+
+
+class InputSummary(BaseModel):
+    """What was uploaded, as seen by the header-level inspection at submit time."""
+
+    filename: str
+    format: str
+    points: int
+    bytes: int
+    has_rgb: bool = False
+    fields: list[str] = Field(default_factory=list)
+    ground_truth: str | None = Field(
+        default=None, description="'file' or 'field:<name>' when ground truth was given"
+    )
+
+
+class Job(BaseModel):
+    """A segmentation job as the API shows it."""
+
+    id: str
+    status: JobStatus
+    progress: float = Field(ge=0, le=1)
+    stage: JobStage
+    params: dict[str, Any]
+    input: InputSummary
+    points: int | None
+    instances: int | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    expires_at: datetime | None
+    eta_seconds: float | None = Field(description="estimated seconds left while running")
+    attempts: int
+    cancel_requested: bool
+    error: ErrorInfo | None
+    links: dict[str, str]
+
+
+class JobList(BaseModel):
+    """One page of the caller's jobs, newest first."""
+
+    items: list[Job]
+    next_cursor: str | None
+    links: dict[str, str]
+
+
+class Upload(BaseModel):
+    """A file received by `POST /v1/uploads`, ready to be named in `POST /v1/jobs`."""
+
+    id: str
+    filename: str
+    bytes: int
+    created_at: datetime
+    expires_at: datetime
+    links: dict[str, str]
+
+
+class ProblemDetails(BaseModel):
+    """RFC 9457 problem document (media type application/problem+json)."""
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+
+
+def eta_seconds(record: dict[str, Any]) -> float | None:
+    """Return the estimated seconds left of a running job (linear in progress), or None."""
+    if record["status"] != "running":
+        return None
+    started = parse_time(record.get("started_at"))
+    progress = float(record.get("progress") or 0.0)
+    if started is None or progress <= 0.0:
+        return None
+    elapsed = (utcnow() - started).total_seconds()
+    return round(max(0.0, elapsed * (1.0 - progress) / progress), 1)
+
+
+def retry_after(record: dict[str, Any]) -> str | None:
+    """Return the Retry-After seconds to suggest for an unfinished job, None when final."""
+    if record["status"] in FINAL_STATUSES:
+        return None
+    eta = eta_seconds(record)
+    if eta is None:
+        return "2"
+    return str(int(min(30.0, max(1.0, eta / 4.0))))
+
+
+def job_links(record: dict[str, Any], base: str = "/v1/jobs") -> dict[str, str]:
+    """Return the links of a job: itself, cancel, and the downloads that exist."""
+    job = f"{base}/{record['id']}"
+    links = {"self": job, "cancel": f"{job}/cancel"}
+    if record["status"] == "succeeded":
+        results = record.get("results") or {}
+        if "labels_npy" in results:
+            for fmt in ("npy", "json", "csv"):
+                links[f"labels_{fmt}"] = f"{job}/labels?format={fmt}"
+        for fmt in RESULT_FORMATS:
+            if f"result_{fmt}" in results:
+                links[f"result_{fmt}"] = f"{job}/result?format={fmt}"
+        if has_ground_truth(record):
+            links["metrics"] = f"{job}/metrics"
+    return links
+
+
+def has_ground_truth(record: dict[str, Any]) -> bool:
+    """Return whether the job was submitted with ground truth (a file or a field)."""
+    summary = record.get("input") or {}
+    return bool(summary.get("ground_truth_key") or summary.get("ground_truth_field"))
+
+
+def job_view(record: dict[str, Any]) -> dict[str, Any]:
+    """Return the public JSON of a job record (no owner key material, no storage keys)."""
+    summary = record.get("input") or {}
+    if summary.get("ground_truth_key"):
+        ground_truth = "file"
+    elif summary.get("ground_truth_field"):
+        ground_truth = f"field:{summary['ground_truth_field']}"
+    else:
+        ground_truth = None
+    return {
+        "id": record["id"],
+        "status": record["status"],
+        "progress": float(record.get("progress") or 0.0),
+        "stage": record.get("stage") or "queued",
+        "params": record.get("params") or {},
+        "input": {
+            "filename": summary.get("filename", ""),
+            "format": summary.get("format", ""),
+            "points": int(summary.get("points") or 0),
+            "bytes": int(summary.get("bytes") or 0),
+            "has_rgb": bool(summary.get("has_rgb", False)),
+            "fields": list(summary.get("fields") or []),
+            "ground_truth": ground_truth,
+        },
+        "points": record.get("points"),
+        "instances": record.get("instances"),
+        "created_at": record["created_at"],
+        "started_at": record.get("started_at"),
+        "finished_at": record.get("finished_at"),
+        "expires_at": record.get("expires_at"),
+        "eta_seconds": eta_seconds(record),
+        "attempts": int(record.get("attempts") or 0),
+        "cancel_requested": bool(record.get("cancel_requested")),
+        "error": record.get("error"),
+        "links": job_links(record),
+    }

@@ -1,0 +1,214 @@
+"""Submit-time checks: everything a client can get wrong is refused here with a 4xx problem.
+
+The input is inspected at header level with `model.io.inspect_point_cloud` (never decoded in
+the API process), ground truth is checked against the inspected point count, and parameters
+against the method registry. Nothing here imports torch.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from service.problems import Problem
+from service.schemas import JobParams
+from service.settings import Settings
+
+
+def _io() -> Any:
+    import model.io
+
+    return model.io
+
+
+def point_cloud_problem(exc: Exception, filename: str) -> Problem:
+    """Return the problem for a model.io error raised while looking at `filename`."""
+    io = _io()
+    if isinstance(exc, io.UnsupportedFormatError):
+        return Problem(
+            415,
+            "unsupported-format",
+            "Unsupported point cloud format",
+            f"{filename}: {exc}",
+            supported=list(io.READ_FORMATS),
+        )
+    if isinstance(exc, io.EmptyCloudError):
+        return Problem(422, "empty-cloud", "The point cloud has no points", f"{filename}: {exc}")
+    if isinstance(exc, io.LabelLengthError):
+        return Problem(
+            422, "label-length-mismatch", "Ground truth does not match", f"{filename}: {exc}"
+        )
+    if isinstance(exc, io.PointCloudError):
+        return Problem(422, "unreadable-file", "The file cannot be read", f"{filename}: {exc}")
+    # A reader tripping over garbage (struct/unicode errors...) is still the file's fault.
+    return Problem(
+        422,
+        "unreadable-file",
+        "The file cannot be read",
+        f"{filename}: not a valid point cloud file ({type(exc).__name__}: {exc})",
+    )
+
+
+def inspect_input(path: Path, filename: str, format: str | None) -> dict[str, Any]:
+    """Return the input summary of the cloud at `path` (format, points, fields, ...).
+
+    Raises a 415 problem for an unknown format and a 422 problem for a file that is
+    unreadable, lies in its header, or holds no points.
+    """
+    io = _io()
+    if format is not None:
+        format = format.strip().lower().lstrip(".")
+        if format not in io.READ_FORMATS:
+            raise Problem(
+                415,
+                "unsupported-format",
+                "Unsupported point cloud format",
+                f"format {format!r} is not supported; choose one of: " + ", ".join(io.READ_FORMATS),
+                supported=list(io.READ_FORMATS),
+            )
+    try:
+        detected = io.detect_format(path, format)
+        info = io.inspect_point_cloud(path, detected)
+    except Exception as exc:
+        raise point_cloud_problem(exc, filename) from exc
+    if info.points <= 0:
+        raise Problem(
+            422, "empty-cloud", "The point cloud has no points", f"{filename} holds no points"
+        )
+    return {
+        "filename": filename,
+        "format": info.format or detected,
+        "points": int(info.points),
+        "bytes": path.stat().st_size,
+        "has_rgb": bool(info.has_rgb),
+        "fields": [str(name) for name in info.fields],
+    }
+
+
+def check_ground_truth_file(path: Path, filename: str, n_points: int) -> None:
+    """Check a ground-truth file holds one integer id per point; raises a 422 problem.
+
+    `.npy` files are checked from their header only (memory-mapped); text files through
+    `model.io.read_labels`.
+    """
+    title = "Ground truth does not match"
+    if path.suffix.lower() == ".npy":
+        try:
+            ids = np.load(path, mmap_mode="r", allow_pickle=False)
+        except Exception as exc:
+            raise Problem(
+                422,
+                "unreadable-ground-truth",
+                "The ground truth file cannot be read",
+                f"{filename}: not a valid .npy array ({exc})",
+            ) from exc
+        if ids.ndim != 1 and not (ids.ndim == 2 and 1 in ids.shape):
+            raise Problem(
+                422,
+                "invalid-ground-truth",
+                "Invalid ground truth",
+                f"{filename}: expected a 1-D array of instance ids, got shape {ids.shape}",
+            )
+        if not (np.issubdtype(ids.dtype, np.integer) or ids.dtype == np.bool_):
+            raise Problem(
+                422,
+                "invalid-ground-truth",
+                "Invalid ground truth",
+                f"{filename}: instance ids must be integers, got dtype {ids.dtype}",
+            )
+        if ids.size != n_points:
+            raise Problem(
+                422,
+                "label-length-mismatch",
+                title,
+                f"{filename} has {ids.size} ids but the point cloud has {n_points} points",
+            )
+        return
+    try:
+        _io().read_labels(path, n_points)
+    except Exception as exc:
+        problem = point_cloud_problem(exc, filename)
+        if problem.slug == "unreadable-file":
+            problem.slug, problem.title = "unreadable-ground-truth", "Invalid ground truth"
+        raise problem from exc
+
+
+def check_ground_truth_field(summary: dict[str, Any], field: str) -> None:
+    """Check `field` is a per-point field of the inspected input; raises a 422 problem."""
+    if field not in summary["fields"]:
+        available = ", ".join(summary["fields"]) or "none"
+        raise Problem(
+            422,
+            "unknown-ground-truth-field",
+            "Ground truth field not in the file",
+            f"{summary['filename']} has no per-point field {field!r} (fields: {available})",
+        )
+
+
+def parse_params(text: str | None) -> JobParams:
+    """Return the JobParams of a `params` form field (JSON text); raises a 422 problem."""
+    if text is None or not text.strip():
+        return JobParams()
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise Problem(
+            422, "invalid-params", "Invalid parameters", f"params is not valid JSON: {exc}"
+        ) from exc
+    if not isinstance(data, dict):
+        raise Problem(422, "invalid-params", "Invalid parameters", "params must be a JSON object")
+    try:
+        return JobParams.model_validate(data)
+    except ValidationError as exc:
+        raise params_problem(exc) from exc
+
+
+def params_problem(exc: ValidationError) -> Problem:
+    """Return the 422 problem listing what is wrong in the parameters."""
+    errors = [
+        {"loc": [str(p) for p in err["loc"]], "msg": err["msg"]}
+        for err in exc.errors(include_url=False)
+    ]
+    detail = "; ".join(f"{'.'.join(e['loc']) or 'params'}: {e['msg']}" for e in errors)
+    return Problem(422, "invalid-params", "Invalid parameters", detail, errors=errors)
+
+
+def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
+    """Return the job's stored params with defaults filled; raises a 422 unknown-method.
+
+    Method names are checked against `model.methods.method_names()` (which imports no
+    provider module, so no torch). Option names are checked by the worker, which fails the
+    job with a readable error for an option the method does not take.
+    """
+    from model.methods import method_names
+
+    method = params.method or settings.default_method
+    known = method_names()
+    if method not in known:
+        raise Problem(
+            422,
+            "unknown-method",
+            "Unknown segmentation method",
+            f"unknown method {method!r}; choose one of: {', '.join(known)}",
+            methods=known,
+        )
+    if params.webhook_url is not None:
+        from worker.webhooks import WebhookUrlError, validate_webhook_url
+
+        try:
+            validate_webhook_url(params.webhook_url)
+        except WebhookUrlError as exc:
+            raise Problem(422, "invalid-params", "Invalid parameters", str(exc)) from exc
+    return {
+        "method": method,
+        "voxel_size": params.voxel_size,
+        "min_region_points": params.min_region_points,
+        "device": params.device or settings.device,
+        "seed": params.seed,
+        "options": dict(params.options),
+        "webhook_url": params.webhook_url,
+    }
