@@ -81,6 +81,10 @@ def celery_argv(args: argparse.Namespace, concurrency: int, data_dir: Path) -> l
         name,
         "-l",
         args.loglevel,
+        # Mingle and gossip sync revoked ids and clocks between workers; jobs are canceled
+        # through their records instead, so skip the start-up round trip and the chatter.
+        "--without-mingle",
+        "--without-gossip",
     ]
     if args.beat:
         argv += ["-B", "-s", str(data_dir / "celerybeat-schedule")]
