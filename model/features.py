@@ -318,3 +318,20 @@ def voxel_neighbour_pairs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         firsts.append(order[hit])
         seconds.append(order[pos[hit]])
     return np.concatenate(firsts), np.concatenate(seconds)
+
+
+AUTO_VOXEL_FRACTION = 0.01  # auto voxel = 1% of the largest extent of the cloud...
+AUTO_VOXEL_RANGE = (0.005, 0.1)  # ...clamped to 5 mm .. 10 cm (LRGNet's room resolution)
+
+
+def auto_voxel_size(xyz: np.ndarray) -> float:
+    """Return a working voxel size for `xyz`: 1% of its largest extent, within 5 mm..10 cm.
+
+    The extent is taken between the 1st and 99th percentile of each axis, so a few stray
+    points do not change it. Measured on the validation scans (docs/accuracy.md): rooms of
+    4-5 m get ~5 cm, tabletop scenes of ~1 m get ~1 cm.
+    """
+    xyz = _check_xyz(xyz)
+    lo, hi = np.percentile(xyz, [1.0, 99.0], axis=0)
+    size = AUTO_VOXEL_FRACTION * float(np.max(hi - lo))
+    return round(float(np.clip(size, *AUTO_VOXEL_RANGE)), 4)

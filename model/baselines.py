@@ -1,0 +1,388 @@
+"""Classic segmentation baselines: normal region growing, smoothness constraint, FPFH, DBSCAN.
+
+All four run on the voxel-equalized working set of model.features (normals and curvature
+from the PCA of each voxel's 3x3x3 block), build a neighbourhood graph, and grow regions
+in one vectorized pass (see `grow_regions`). Segments under `min_region_points` working
+points take the label of their nearest kept neighbour; labels are then propagated to
+every input point through the voxel map.
+
+Defaults of every method are in its `*_DEFAULTS` dict (registered with the method, so the
+service and the CLI show them); they were tuned on the ScanNet and mOSD validation scans
+(docs/accuracy.md).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from model.features import (
+    LocalShape,
+    Voxelization,
+    auto_voxel_size,
+    local_shape,
+    raw_curvature,
+    voxel_neighbour_pairs,
+    voxelize,
+)
+from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, register
+from model.postprocess import merge_small_segments
+
+DEFAULT_VOXEL_SIZE = "auto"  # 1% of the cloud's largest extent, 5 mm..10 cm (features)
+
+REGION_GROWING_DEFAULTS: dict[str, Any] = {
+    "voxel_size": DEFAULT_VOXEL_SIZE,
+    "graph": "voxel",  # "voxel": 26-neighbourhood of voxels (LRGNet); "knn": k nearest
+    "k": 16,  # neighbours per point when graph="knn"
+    "normal_threshold": 0.99,  # join neighbours with |n_i . n_j| above this (LRGNet)
+    "curvature_threshold": None,  # PCL-style: only points below this curvature keep growing
+}
+SMOOTHNESS_DEFAULTS: dict[str, Any] = {
+    "voxel_size": DEFAULT_VOXEL_SIZE,
+    "k": 16,  # k-NN neighbourhood (Rabbani et al.)
+    "angle_threshold": 10.0,  # degrees between the current point's and a neighbour's normal
+    "residual_percentile": 90.0,  # seed eligibility: plane-fit residual below this percentile
+}
+FPFH_DEFAULTS: dict[str, Any] = {
+    "voxel_size": DEFAULT_VOXEL_SIZE,
+    "radius": 5.0,  # FPFH support radius, in voxel sizes
+    "max_nn": 100,  # at most this many neighbours per FPFH support
+    "distance_threshold": 0.25,  # join neighbours whose normalized FPFH L1 distance is below
+}
+DBSCAN_DEFAULTS: dict[str, Any] = {
+    "voxel_size": DEFAULT_VOXEL_SIZE,
+    "eps": 1.8,  # neighbourhood radius, in voxel sizes
+    "min_points": 4,  # working points within eps (itself included) to be a core point
+}
+
+_GRAPHS = ("voxel", "knn")
+
+
+class BaselineOptionError(ValueError):
+    """Raised for an unknown or invalid method option; str(e) is a user message."""
+
+
+def _resolve_options(
+    method: str,
+    defaults: Mapping[str, Any],
+    voxel_size: float | str | None,
+    options: Mapping[str, Any],
+    xyz: np.ndarray,
+) -> dict[str, Any]:
+    """Return the defaults updated with `options`, coerced to the defaults' types.
+
+    voxel_size None means the method default; "auto" means `auto_voxel_size(xyz)`.
+    """
+    unknown = sorted(set(options) - set(defaults) - {"voxel_size"})
+    if unknown:
+        known = ", ".join(k for k in defaults if k != "voxel_size")
+        raise BaselineOptionError(
+            f"unknown option(s) for method {method!r}: {', '.join(unknown)} (known: {known})"
+        )
+    resolved = dict(defaults)
+    if voxel_size is not None:
+        resolved["voxel_size"] = voxel_size
+    for key, value in options.items():
+        default = defaults[key]
+        try:
+            if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+                resolved[key] = None
+            elif isinstance(default, bool):
+                resolved[key] = str(value).lower() in ("1", "true", "yes")
+            elif isinstance(default, int):
+                resolved[key] = int(value)
+            elif isinstance(default, float) or default is None:
+                resolved[key] = float(value)
+            else:
+                resolved[key] = str(value)
+        except (TypeError, ValueError):
+            raise BaselineOptionError(
+                f"option {key!r} of method {method!r} must be like {default!r}, got {value!r}"
+            ) from None
+    size = resolved["voxel_size"]
+    if isinstance(size, str) and size.lower() == "auto":
+        size = auto_voxel_size(xyz)
+    try:
+        size = float(size)
+    except (TypeError, ValueError):
+        raise BaselineOptionError(f"voxel size must be a number of metres, got {size!r}") from None
+    if not np.isfinite(size) or size <= 0:
+        raise BaselineOptionError(f"voxel size must be a positive number of metres, got {size}")
+    resolved["voxel_size"] = size
+    return resolved
+
+
+def _positive(method: str, options: Mapping[str, Any], *keys: str) -> None:
+    for key in keys:
+        value = options[key]
+        if value is None or not np.isfinite(value) or value <= 0:
+            raise BaselineOptionError(f"option {key!r} of method {method!r} must be > 0")
+
+
+def _report(progress: ProgressFn | None, fraction: float, info: dict[str, Any]) -> None:
+    if progress is not None and progress(fraction, info):
+        raise SegmentationCancelled("segmentation cancelled")
+
+
+def grow_regions(
+    n: int, i: np.ndarray, j: np.ndarray, eligible: np.ndarray, priority: np.ndarray
+) -> np.ndarray:
+    """Return region ids (n,) int64 of sequential seed-order region growing, in one pass.
+
+    Edges (i, j) are the neighbour pairs that pass the method's similarity test. Points in
+    `eligible` keep growing a region; the others can join a region but do not extend it.
+    This equals the classic loop (seed = lowest `priority` unassigned point, breadth-first
+    growth): eligible points form the connected components of the eligible subgraph, a
+    non-eligible point joins the adjacent component whose seed comes first (lowest minimum
+    priority), and points reached by no component become singletons, which the small
+    segment merge then gives to their nearest region.
+    """
+    i = np.asarray(i, dtype=np.int64)
+    j = np.asarray(j, dtype=np.int64)
+    both = eligible[i] & eligible[j]
+    graph = coo_matrix((np.ones(int(both.sum()), dtype=np.int8), (i[both], j[both])), (n, n))
+    n_components, component = connected_components(graph, directed=False)
+    labels = np.where(eligible, component, -1).astype(np.int64)
+
+    seed_priority = np.full(n_components, np.inf)
+    np.minimum.at(seed_priority, component[eligible], priority[eligible])
+    source = np.concatenate([i, j])
+    target = np.concatenate([j, i])
+    joins = ~eligible[source] & eligible[target]
+    joiner, region = source[joins], component[target[joins]]
+    if len(joiner):
+        order = np.lexsort((seed_priority[region], joiner))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = joiner[order[1:]] != joiner[order[:-1]]
+        labels[joiner[order[first]]] = region[order[first]]
+    left = np.flatnonzero(labels < 0)
+    labels[left] = n_components + np.arange(len(left))
+    return labels
+
+
+def _knn_pairs(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (i, j) pairs from every point to its k nearest other points."""
+    k = min(int(k), len(points) - 1)
+    if k < 1:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    _, neighbours = cKDTree(points).query(points, k=k + 1, workers=-1)
+    i = np.repeat(np.arange(len(points)), k)
+    return i, neighbours[:, 1:].reshape(-1).astype(np.int64)
+
+
+class _WorkingSet:
+    """Voxel working set of one cloud with its block PCA."""
+
+    def __init__(self, xyz: np.ndarray, voxel_size: float) -> None:
+        self.vox: Voxelization = voxelize(xyz, voxel_size)
+        self.points = xyz[self.vox.representative]
+        self.shape: LocalShape = local_shape(xyz, self.vox)
+        self.curvature = raw_curvature(self.shape)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def pairs(self, graph: str, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return neighbour pairs of the working set for graph "voxel" or "knn"."""
+        if graph == "voxel":
+            return voxel_neighbour_pairs(self.vox.keys)
+        return _knn_pairs(self.points, k)
+
+    def finish(
+        self,
+        labels: np.ndarray,
+        min_region_points: int,
+        started: float,
+        voxel_size: float,
+        progress: ProgressFn | None,
+    ) -> SegmentResult:
+        """Merge small segments, propagate to every input point, return the SegmentResult."""
+        merged = merge_small_segments(self.points, labels, min_region_points)
+        regions = int(merged.max()) + 1 if len(merged) else 0
+        _report(progress, 1.0, {"regions": regions})
+        return SegmentResult(
+            labels=merged[self.vox.inverse].astype(np.int32),
+            stats={
+                "working_points": len(self),
+                "regions": regions,
+                "voxel_size": voxel_size,
+                "seconds": time.perf_counter() - started,
+            },
+        )
+
+
+def _unsigned_cosine(normal: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    return np.abs(np.einsum("ij,ij->i", normal[i], normal[j]))
+
+
+@register("region-growing", defaults=REGION_GROWING_DEFAULTS)
+def region_growing(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    voxel_size: float | str | None = None,
+    min_region_points: int = 8,
+    device: str = "auto",
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    **options: Any,
+) -> SegmentResult:
+    """Return normal-angle region growing labels for every point of `xyz`.
+
+    LRGNet's baseline by default: neighbouring voxels (26-neighbourhood) join when
+    |n_i . n_j| > normal_threshold. With graph="knn" the graph is the k nearest working
+    points; with curvature_threshold set, only points of lower curvature keep growing
+    (PCL's RegionGrowing).
+    """
+    started = time.perf_counter()
+    opts = _resolve_options("region-growing", REGION_GROWING_DEFAULTS, voxel_size, options, xyz)
+    if opts["graph"] not in _GRAPHS:
+        raise BaselineOptionError(f"option 'graph' must be one of {_GRAPHS}, got {opts['graph']!r}")
+    _positive("region-growing", opts, "k", "normal_threshold")
+    work = _WorkingSet(xyz, opts["voxel_size"])
+    _report(progress, 0.3, {"working_points": len(work)})
+    i, j = work.pairs(opts["graph"], opts["k"])
+    similar = _unsigned_cosine(work.shape.normal, i, j) > opts["normal_threshold"]
+    if opts["curvature_threshold"] is None:
+        eligible = np.ones(len(work), dtype=bool)
+    else:
+        eligible = work.curvature < opts["curvature_threshold"]
+    labels = grow_regions(len(work), i[similar], j[similar], eligible, work.curvature)
+    return work.finish(labels, min_region_points, started, opts["voxel_size"], progress)
+
+
+@register("smoothness", defaults=SMOOTHNESS_DEFAULTS)
+def smoothness(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    voxel_size: float | str | None = None,
+    min_region_points: int = 8,
+    device: str = "auto",
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    **options: Any,
+) -> SegmentResult:
+    """Return Rabbani et al. smoothness-constraint segmentation labels for every point.
+
+    Seeds in order of increasing residual; a k-NN neighbour joins the region when the angle
+    between its normal and the current point's is below angle_threshold; only points whose
+    plane-fit residual is below the residual_percentile-th percentile become new seeds.
+    """
+    started = time.perf_counter()
+    opts = _resolve_options("smoothness", SMOOTHNESS_DEFAULTS, voxel_size, options, xyz)
+    _positive("smoothness", opts, "k", "angle_threshold", "residual_percentile")
+    work = _WorkingSet(xyz, opts["voxel_size"])
+    _report(progress, 0.3, {"working_points": len(work)})
+    i, j = work.pairs("knn", opts["k"])
+    similar = _unsigned_cosine(work.shape.normal, i, j) > np.cos(
+        np.radians(opts["angle_threshold"])
+    )
+    # Residual: RMS distance of the block's points to their fitted plane, in metres.
+    residual = np.sqrt(work.shape.eigenvalues[:, 0])
+    residual[work.shape.degenerate] = np.inf
+    finite = residual[np.isfinite(residual)]
+    limit = np.percentile(finite, min(opts["residual_percentile"], 100.0)) if len(finite) else 0
+    eligible = residual <= limit
+    labels = grow_regions(len(work), i[similar], j[similar], eligible, residual)
+    return work.finish(labels, min_region_points, started, opts["voxel_size"], progress)
+
+
+def _oriented_normals(work: _WorkingSet) -> np.ndarray:
+    """Return the block normals flipped to face the centre of the working set's box."""
+    centre = 0.5 * (work.points.min(axis=0) + work.points.max(axis=0))
+    normal = work.shape.normal.copy()
+    away = np.einsum("ij,ij->i", normal, centre - work.points) < 0
+    normal[away] *= -1
+    return normal
+
+
+@register("fpfh", defaults=FPFH_DEFAULTS)
+def fpfh(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    voxel_size: float | str | None = None,
+    min_region_points: int = 8,
+    device: str = "auto",
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    **options: Any,
+) -> SegmentResult:
+    """Return labels from grouping neighbouring voxels with similar FPFH descriptors.
+
+    open3d computes the 33-bin FPFH of every working point (support radius = radius voxel
+    sizes); touching voxels (26-neighbourhood) join when the L1 distance of their
+    normalized histograms is below distance_threshold.
+    """
+    import open3d as o3d  # heavy; only this method needs it
+
+    started = time.perf_counter()
+    opts = _resolve_options("fpfh", FPFH_DEFAULTS, voxel_size, options, xyz)
+    _positive("fpfh", opts, "radius", "max_nn", "distance_threshold")
+    work = _WorkingSet(xyz, opts["voxel_size"])
+    _report(progress, 0.2, {"working_points": len(work)})
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(work.points))
+    cloud.normals = o3d.utility.Vector3dVector(_oriented_normals(work))
+    search = o3d.geometry.KDTreeSearchParamHybrid(
+        radius=opts["radius"] * opts["voxel_size"], max_nn=opts["max_nn"]
+    )
+    descriptor = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(cloud, search).data).T
+    total = descriptor.sum(axis=1, keepdims=True)
+    descriptor = descriptor / np.where(total > 0, total, 1.0)
+    _report(progress, 0.7, {"working_points": len(work)})
+    i, j = work.pairs("voxel", 0)
+    distance = np.abs(descriptor[i] - descriptor[j]).sum(axis=1)
+    similar = distance < opts["distance_threshold"]
+    eligible = np.ones(len(work), dtype=bool)
+    labels = grow_regions(len(work), i[similar], j[similar], eligible, work.curvature)
+    return work.finish(labels, min_region_points, started, opts["voxel_size"], progress)
+
+
+@register("dbscan", defaults=DBSCAN_DEFAULTS)
+def dbscan(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    voxel_size: float | str | None = None,
+    min_region_points: int = 8,
+    device: str = "auto",
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    **options: Any,
+) -> SegmentResult:
+    """Return DBSCAN (Euclidean clustering) labels for every point of `xyz`.
+
+    On the working set: core points have at least min_points working points within eps
+    voxel sizes; clusters are the connected core points plus the border points within eps
+    of them. Noise points take the label of their nearest cluster.
+    """
+    started = time.perf_counter()
+    opts = _resolve_options("dbscan", DBSCAN_DEFAULTS, voxel_size, options, xyz)
+    _positive("dbscan", opts, "eps", "min_points")
+    vox = voxelize(xyz, opts["voxel_size"])
+    points = xyz[vox.representative]
+    _report(progress, 0.3, {"working_points": len(points)})
+    pairs = cKDTree(points).query_pairs(opts["eps"] * opts["voxel_size"], output_type="ndarray")
+    i, j = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+    degree = np.bincount(np.concatenate([i, j]), minlength=len(points)) + 1
+    core = degree >= opts["min_points"]
+    labels = grow_regions(len(points), i, j, core, -degree.astype(np.float64))
+    merged = merge_small_segments(points, labels, min_region_points)
+    regions = int(merged.max()) + 1
+    _report(progress, 1.0, {"regions": regions})
+    return SegmentResult(
+        labels=merged[vox.inverse].astype(np.int32),
+        stats={
+            "working_points": len(points),
+            "regions": regions,
+            "voxel_size": opts["voxel_size"],
+            "seconds": time.perf_counter() - started,
+        },
+    )

@@ -1,0 +1,146 @@
+"""`regiontx segment`: segment one point cloud file and write its instance labels.
+
+The output format follows OUTPUT's extension (or --output-format): ply, las, laz and npz
+write the cloud with its instance field; npy, csv, txt and json write the labels alone
+(int32, -1 for points with non-finite coordinates). One JSON line on stdout summarizes the
+run: points, instances, seconds, and the metrics when ground truth is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.cli_common import (
+    CommandError,
+    add_method_arguments,
+    fail,
+    method_kwargs,
+    progress_bar,
+)
+from model.io import (
+    PointCloud,
+    read_labels,
+    read_point_cloud,
+    write_labels,
+    write_point_cloud,
+)
+from model.methods import SegmentationCancelled, get_method, segment_cloud
+
+DEFAULT_METHOD = "region-growing"
+LABEL_ONLY_FORMATS = ("npy", "csv", "txt", "json")
+CLOUD_FORMATS = ("ply", "las", "laz", "npz")
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    """Add the arguments of `regiontx segment` to `parser`."""
+    parser.add_argument("input", help="point cloud file (ply, las, laz, pcd, xyz, npy, npz, e57)")
+    parser.add_argument("-o", "--output", required=True, help="output file (format by extension)")
+    parser.add_argument("--format", default=None, help="input format when the extension lies")
+    parser.add_argument(
+        "--output-format",
+        default=None,
+        choices=(*CLOUD_FORMATS, *LABEL_ONLY_FORMATS),
+        help="output format (default: OUTPUT's extension)",
+    )
+    truth = parser.add_mutually_exclusive_group()
+    truth.add_argument("--ground-truth", default=None, help="instance labels file (0 = none)")
+    truth.add_argument(
+        "--ground-truth-field", default=None, help="per-point field of INPUT holding the truth"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    add_method_arguments(parser, DEFAULT_METHOD)
+
+
+def output_format(path: str, explicit: str | None) -> str:
+    """Return the output format for `path`: `explicit`, else the extension's."""
+    if explicit:
+        return explicit
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix in (*CLOUD_FORMATS, *LABEL_ONLY_FORMATS):
+        return suffix
+    known = ", ".join(f".{f}" for f in (*CLOUD_FORMATS, *LABEL_ONLY_FORMATS))
+    raise CommandError(f"cannot tell the output format of {path!r}; use one of {known}")
+
+
+def ground_truth(args: argparse.Namespace, cloud: PointCloud) -> np.ndarray | None:
+    """Return int64 ground-truth instance ids (0 = unannotated) or None when none was given.
+
+    Negative ids and points with non-finite coordinates count as unannotated.
+    """
+    if args.ground_truth is not None:
+        gt = read_labels(args.ground_truth, n_points=len(cloud))
+    elif args.ground_truth_field is not None:
+        if args.ground_truth_field not in cloud.fields:
+            have = ", ".join(sorted(cloud.fields)) or "none"
+            raise CommandError(
+                f"{args.input} has no field {args.ground_truth_field!r} (fields: {have})"
+            )
+        values = np.asarray(cloud.fields[args.ground_truth_field])
+        if not np.all(np.isfinite(values)) or np.any(values != np.round(values)):
+            raise CommandError(f"field {args.ground_truth_field!r} does not hold integer ids")
+        gt = values.astype(np.int64)
+    else:
+        return None
+    gt = np.where(gt > 0, gt, 0)
+    gt[~cloud.finite_mask()] = 0
+    return gt
+
+
+def write_output(path: str, fmt: str, cloud: PointCloud, labels: np.ndarray) -> None:
+    """Write `labels` (and the cloud for cloud formats) to `path` in format `fmt`."""
+    if fmt in LABEL_ONLY_FORMATS:
+        write_labels(path, labels, format="csv" if fmt == "txt" else fmt)
+    else:
+        write_point_cloud(path, cloud, labels, format=fmt)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Segment args.input, write args.output; return the summary dict that main prints."""
+    from model.metrics import evaluate
+
+    fmt = output_format(args.output, args.output_format)
+    get_method(args.method)  # unknown method: fail before reading a large file
+    kwargs = method_kwargs(args)
+    cloud = read_point_cloud(args.input, format=args.format)
+    gt = ground_truth(args, cloud)
+    progress, bar = progress_bar(args.method, not args.quiet and sys.stderr.isatty())
+    try:
+        result = segment_cloud(cloud, args.method, progress=progress, **kwargs)
+    finally:
+        if bar is not None:
+            bar.close()
+    write_output(args.output, fmt, cloud, result.labels)
+    stats = result.stats
+    summary: dict[str, Any] = {
+        "input": args.input,
+        "output": args.output,
+        "method": args.method,
+        "points": int(stats["points"]),
+        "invalid_points": int(stats["invalid_points"]),
+        "working_points": stats.get("working_points"),
+        "voxel_size": stats.get("voxel_size"),
+        "instances": int(stats["instances"]),
+        "seconds": round(float(stats["seconds"]), 3),
+    }
+    if gt is not None:
+        metrics = evaluate(result.labels, gt)
+        summary.update({k: round(v, 4) for k, v in metrics.items() if k not in summary})
+    return summary
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run `regiontx segment`; returns the exit code (2 on bad input)."""
+    try:
+        summary = run(args)
+    except SegmentationCancelled:
+        return fail("cancelled")
+    except (ValueError, OSError) as err:  # PointCloudError, unknown method/option, I/O
+        return fail(str(err))
+    print(json.dumps(summary))
+    return 0
