@@ -146,6 +146,39 @@ def open_shards(directory: str | Path) -> ShardSet:
     return ShardSet(directory, files, counts, sizes[0], sizes[1], meta)
 
 
+def open_shard_dirs(directories: list[str | Path]) -> ShardSet:
+    """Return one ShardSet over several shard directories of the same set sizes."""
+    if not directories:
+        raise ShardError("no shard directory given")
+    sets = [open_shards(d) for d in directories]
+    first = sets[0]
+    if len(sets) == 1:
+        return first
+    for other in sets[1:]:
+        if (other.inlier_points, other.neighbour_points) != (
+            first.inlier_points,
+            first.neighbour_points,
+        ):
+            raise ShardError(
+                f"{other.directory} holds {other.inlier_points}+{other.neighbour_points}-point "
+                f"sets, {first.directory} {first.inlier_points}+{first.neighbour_points}"
+            )
+    meta = {
+        **first.meta,
+        "sources": [src for s in sets for src in s.meta.get("sources", [])],
+        "directories": [str(s.directory) for s in sets],
+        "samples": sum(s.samples for s in sets),
+    }
+    return ShardSet(
+        first.directory,
+        [f for s in sets for f in s.files],
+        [c for s in sets for c in s.counts],
+        first.inlier_points,
+        first.neighbour_points,
+        meta,
+    )
+
+
 def _concat(batches: list[Batch]) -> Batch:
     return Batch(*(np.concatenate([getattr(b, n) for b in batches]) for n in ARRAYS))
 

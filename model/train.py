@@ -39,7 +39,7 @@ from model.network import (
     resolve_device,
     save_weights,
 )
-from model.shard_reader import Batch, SampleSource, ShardError, ShardSet, open_shards
+from model.shard_reader import Batch, SampleSource, ShardError, ShardSet, open_shard_dirs
 
 CHECKPOINT_VERSION = 1
 HISTORY_FIELDS = (
@@ -423,9 +423,9 @@ def run_training(args: argparse.Namespace) -> RunState:
     config_for(args.arch, args.config)  # a clear error for an unknown name before any I/O
     if args.batch_size < 2:
         raise TrainError("--batch-size must be at least 2 (BatchNorm)")
-    shards = open_shards(args.data)
+    shards = open_shard_dirs(args.data)
     if args.val:
-        train_set, val_set = shards, open_shards(args.val)
+        train_set, val_set = shards, open_shard_dirs(args.val)
     else:
         log("no --val given: holding out the last 10% of shard files (not scene-disjoint)")
         train_set, val_set = holdout_split(shards, 0.1)
@@ -435,7 +435,7 @@ def run_training(args: argparse.Namespace) -> RunState:
 
     torch.manual_seed(args.seed)
     net = build_network(args.arch, args.config)
-    extra: dict[str, Any] = {"device": str(device), "data": str(args.data), "val": str(args.val)}
+    extra: dict[str, Any] = {"device": str(device), "data": args.data, "val": args.val}
     if args.init:
         try:
             init_net, init_meta = load_weights(args.init, arch=args.arch)
@@ -525,9 +525,11 @@ def run_training(args: argparse.Namespace) -> RunState:
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Add the `regiontx train` options to parser."""
-    parser.add_argument("--data", required=True, help="training shard directory")
+    parser.add_argument("--data", required=True, nargs="+", help="training shard directories")
     parser.add_argument(
-        "--val", help="validation shard directory (default: hold out 10%% of --data's shards)"
+        "--val",
+        nargs="+",
+        help="validation shard directories (default: hold out 10%% of --data's shards)",
     )
     parser.add_argument("--arch", choices=ARCHS, default="region-transformer")
     parser.add_argument("--config", help="network config name (default: small / lrgnet paper)")

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from model.network import load_weights
-from model.shard_reader import SampleSource, ShardError, open_shards
+from model.shard_reader import SampleSource, ShardError, open_shard_dirs, open_shards
 from model.train import (
     DecisionCounts,
     augment,
@@ -240,3 +240,14 @@ def test_unshuffled_limited_batches_spread_over_every_shard(shard_dirs: tuple[Pa
     assert len(picked) == 12
     last_shard = shards.load(2).inliers[:, 0, 0]
     assert np.isin(picked, last_shard).any()
+
+
+def test_several_shard_dirs_train_as_one(tmp_path: Path) -> None:
+    a = write_shards(tmp_path / "a", shards=1, per_shard=20, seed=3)
+    b = write_shards(tmp_path / "b", shards=2, per_shard=10, seed=4)
+    merged = open_shard_dirs([a, b])
+    assert merged.samples == 40 and len(merged.files) == 3
+    assert merged.meta["sources"] == ["test-3", "test-4"]
+    c = write_shards(tmp_path / "c", shards=1, per_shard=4, points=16)
+    with pytest.raises(ShardError, match="16\\+16-point"):
+        open_shard_dirs([a, c])
