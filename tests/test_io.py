@@ -134,6 +134,26 @@ def test_las_reader_decodes_in_chunks(tmp_path: Path) -> None:
     np.testing.assert_array_equal(np.concatenate([c.xyz for c in chunks]), whole.xyz)
 
 
+def test_laz_read_peak_memory_stays_under_twice_the_output(tmp_path: Path) -> None:
+    import tracemalloc
+
+    from model.io import las
+
+    n = 400_000
+    rng = np.random.default_rng(9)
+    cloud = mio.PointCloud(rng.random((n, 3)) * 50, rng.integers(0, 256, (n, 3)).astype(np.uint8))
+    mio.write_point_cloud(tmp_path / "m.laz", cloud, rng.integers(0, 500, n))
+    tracemalloc.start()
+    try:
+        read = las.read(tmp_path / "m.laz", chunk_points=50_000)
+        current, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    output = read.xyz.nbytes + read.rgb.nbytes + sum(v.nbytes for v in read.fields.values())
+    assert current >= output
+    assert peak < 2 * output, (peak, output)
+
+
 def test_las_8bit_colours_stored_unscaled_are_kept(tmp_path: Path) -> None:
     import laspy
 
@@ -182,7 +202,7 @@ def test_npy_npz_csv_round_trips(tmp_path: Path) -> None:
         assert_xyz_equal(read, cloud)
         np.testing.assert_array_equal(read.rgb, cloud.rgb)
         np.testing.assert_array_equal(read.fields[label_key], expected)
-    assert (tmp_path / "o.csv").read_text().splitlines()[0] == "x,y,z,r,g,b,label"
+    assert (tmp_path / "o.csv").read_text().splitlines()[0] == "x,y,z,r,g,b,label,intensity"
 
 
 def test_plain_npy_arrays(tmp_path: Path) -> None:

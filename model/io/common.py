@@ -18,6 +18,9 @@ COLOR_NAMES: tuple[tuple[str, str, str], ...] = (
 )
 
 
+_COLOR_BLOCK = 1 << 16
+
+
 def checked_file(path: PathLike) -> int:
     """Return the size in bytes of `path`; raise PointCloudError if it is missing or empty."""
     p = Path(path)
@@ -47,10 +50,15 @@ def to_uint8_colors(values: np.ndarray) -> np.ndarray:
         if finite.max() <= 1.0 and finite.min() >= 0.0:
             finite = finite * 255.0
         return np.clip(np.round(finite), 0, 255).astype(np.uint8)
-    as_int = values.astype(np.int64)
-    if as_int.max() > 255:
-        as_int = (as_int + 128) // 257
-    return np.clip(as_int, 0, 255).astype(np.uint8)
+    scaled = values.max() > 255
+    out = np.empty(values.shape, dtype=np.uint8)
+    # Converted in blocks so a 50M-point cloud needs no full-size int64 temporary.
+    for start in range(0, len(values), _COLOR_BLOCK):
+        block = values[start : start + _COLOR_BLOCK].astype(np.int64)
+        if scaled:
+            block = (block + 128) // 257
+        out[start : start + _COLOR_BLOCK] = np.clip(block, 0, 255)
+    return out
 
 
 def find_color_names(names: list[str]) -> tuple[str, str, str] | None:

@@ -26,7 +26,7 @@ from model.io.cloud import CloudInfo, PathLike, PointCloud
 from model.io.common import checked_file, field_name, to_uint8_colors
 from model.io.errors import CorruptFileError, EmptyCloudError
 
-CHUNK_POINTS = 1_000_000
+CHUNK_POINTS = 500_000
 UNPROCESSED = np.uint32(0xFFFFFFFF)
 _LASZIP_USER_ID = b"laszip encoded"
 _LASZIP_RECORD_ID = 22204
