@@ -92,8 +92,9 @@ def test_ascii_ply_and_mesh_ply_are_read(tmp_path: Path) -> None:
     faces = np.empty(3, dtype=[("vertex_indices", "i4", (3,))])
     faces["vertex_indices"] = [[0, 1, 2], [2, 3, 4], [5, 6, 7]]
     elements = [PlyElement.describe(vertex, "vertex"), PlyElement.describe(faces, "face")]
-    for text, name in ((True, "ascii.ply"), (False, "mesh.ply")):
-        PlyData(elements, text=text).write(str(tmp_path / name))
+    for text, order, name in ((True, "=", "ascii.ply"), (False, "<", "mesh.ply"),
+                              (False, ">", "big_endian.ply")):  # fmt: skip
+        PlyData(elements, text=text, byte_order=order).write(str(tmp_path / name))
         read = mio.read_point_cloud(tmp_path / name)
         np.testing.assert_allclose(read.xyz, cloud.xyz, rtol=1e-15)
         np.testing.assert_array_equal(read.rgb, cloud.rgb)
@@ -348,6 +349,15 @@ def test_lying_ply_header(tmp_path: Path) -> None:
     (tmp_path / "lie_ascii.ply").write_text(ascii_lie)
     with pytest.raises(CorruptFileError, match="lying"):
         mio.inspect_point_cloud(tmp_path / "lie_ascii.ply")
+
+
+def test_ascii_ply_with_fewer_lines_than_declared(tmp_path: Path) -> None:
+    body = "1.000000000001 2.000000000001 3.000000000001\n" * 5
+    head = "ply\nformat ascii 1.0\nelement vertex 10\nproperty double x\nproperty double y\n"
+    (tmp_path / "short.ply").write_text(head + "property double z\nend_header\n" + body)
+    assert mio.inspect_point_cloud(tmp_path / "short.ply").points == 10  # size looks plausible
+    with pytest.raises(CorruptFileError, match="expected 10 vertex lines, found 5"):
+        mio.read_point_cloud(tmp_path / "short.ply")
 
 
 def test_malformed_ply_headers(tmp_path: Path) -> None:

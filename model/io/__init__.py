@@ -9,7 +9,9 @@ handle per-point label files.
 from model.io.cloud import CloudInfo, PointCloud
 from model.io.colors import instance_colors
 from model.io.dispatch import (
+    READ_EXTENSIONS,
     READ_FORMATS,
+    WRITE_EXTENSIONS,
     WRITE_FORMATS,
     detect_format,
     detect_write_format,
@@ -28,7 +30,9 @@ from model.io.errors import (
 from model.io.labels import read_labels, write_labels
 
 __all__ = [
+    "READ_EXTENSIONS",
     "READ_FORMATS",
+    "WRITE_EXTENSIONS",
     "WRITE_FORMATS",
     "CloudInfo",
     "CorruptFileError",

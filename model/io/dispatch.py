@@ -15,12 +15,13 @@ from model.io.errors import EmptyCloudError, UnsupportedFormatError
 READ_FORMATS: tuple[str, ...] = ("ply", "las", "laz", "pcd", "xyz", "npy", "npz", "e57")
 WRITE_FORMATS: tuple[str, ...] = ("ply", "las", "laz", "npy", "npz", "csv")
 
-_READ_EXTENSIONS = {
+# File extension (lowercase) -> format name, for reading and for writing.
+READ_EXTENSIONS: dict[str, str] = {
     ".ply": "ply", ".las": "las", ".laz": "laz", ".pcd": "pcd",
     ".xyz": "xyz", ".txt": "xyz", ".csv": "xyz", ".pts": "xyz",
     ".npy": "npy", ".npz": "npz", ".e57": "e57",
 }  # fmt: skip
-_WRITE_EXTENSIONS = {
+WRITE_EXTENSIONS: dict[str, str] = {
     ".ply": "ply", ".las": "las", ".laz": "laz", ".npy": "npy", ".npz": "npz",
     ".csv": "csv", ".txt": "csv", ".xyz": "csv",
 }  # fmt: skip
@@ -43,13 +44,13 @@ def detect_format(path: PathLike, format: str | None = None) -> str:
     if format:
         return _canonical(format, READ_FORMATS, _ALIASES, path)
     suffix = Path(path).suffix.lower()
-    if suffix not in _READ_EXTENSIONS:
-        known = ", ".join(sorted(_READ_EXTENSIONS))
+    if suffix not in READ_EXTENSIONS:
+        known = ", ".join(sorted(READ_EXTENSIONS))
         raise UnsupportedFormatError(
             f"{path}: unknown point cloud extension {suffix or '(none)'!r}; "
             f"supported extensions: {known} (or pass an explicit format)"
         )
-    return _READ_EXTENSIONS[suffix]
+    return READ_EXTENSIONS[suffix]
 
 
 def detect_write_format(path: PathLike, format: str | None = None) -> str:
@@ -57,12 +58,12 @@ def detect_write_format(path: PathLike, format: str | None = None) -> str:
     if format:
         return _canonical(format, WRITE_FORMATS, {"txt": "csv", "xyz": "csv"}, path)
     suffix = Path(path).suffix.lower()
-    if suffix not in _WRITE_EXTENSIONS:
-        known = ", ".join(sorted(_WRITE_EXTENSIONS))
+    if suffix not in WRITE_EXTENSIONS:
+        known = ", ".join(sorted(WRITE_EXTENSIONS))
         raise UnsupportedFormatError(
             f"{path}: cannot write extension {suffix or '(none)'!r}; supported: {known}"
         )
-    return _WRITE_EXTENSIONS[suffix]
+    return WRITE_EXTENSIONS[suffix]
 
 
 _INSPECT = {
