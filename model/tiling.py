@@ -124,10 +124,12 @@ def plan_tiles(xyz: np.ndarray, tile_size: float, overlap: float) -> list[Tile]:
             ok = ok_y & (ix <= lx)
             point_parts.append(all_points[ok])
             tile_parts.append(iy[ok] * nx + ix[ok])
-    member_point = np.concatenate(point_parts)
-    member_tile = np.concatenate(tile_parts)
-    order = np.lexsort((member_point, member_tile))  # by tile, points ascending inside
-    member_point, member_tile = member_point[order], member_tile[order]
+    # one int64 sort of tile * n + point: grouped by tile, points ascending inside
+    keys = np.concatenate([t * n + p for t, p in zip(tile_parts, point_parts, strict=True)])
+    del point_parts, tile_parts
+    keys.sort()
+    member_tile, member_point = np.divmod(keys, n)
+    del keys
 
     tiles_with_core = np.unique(core_tile)
     starts = np.searchsorted(member_tile, tiles_with_core, side="left")
@@ -177,6 +179,9 @@ def _overlap_pairs(
     Returns (a, b, shared, iou): global ids a < b, the number of points both tiles saw that
     a and b share, and their IoU over the points both tiles saw.
     """
+    # only points that several tiles saw can pair; the rest (most of them) drop out first
+    multi = np.bincount(point)[point] > 1
+    point, tile_of, gid = point[multi], tile_of[multi], gid[multi]
     order = np.argsort(point, kind="stable")
     point, tile_of, gid = point[order], tile_of[order], gid[order]
     # entries j and j+k of one point are the same point seen by two tiles
@@ -260,14 +265,17 @@ def merge_tile_labels(
     has_label = core_gid >= 0
     merged = np.full(n_points, -1, dtype=np.int64)
     merged[core_point[has_label]] = component[core_gid[has_label]]
-    valid = merged >= 0
-    if not valid.any():
+    index = np.flatnonzero(merged >= 0)
+    if not len(index):
         return labels
+    comp = merged[index]
     # number components by the first point carrying them: deterministic, order-free
-    comp_ids, first_index = np.unique(merged[valid], return_index=True)
-    rank = np.empty(len(comp_ids), dtype=np.int64)
-    rank[np.argsort(first_index, kind="stable")] = np.arange(len(comp_ids))
-    labels[valid] = rank[np.searchsorted(comp_ids, merged[valid])].astype(np.int32)
+    first = np.full(int(component.max()) + 1, n_points, dtype=np.int64)
+    np.minimum.at(first, comp, index)
+    used = np.flatnonzero(first < n_points)
+    rank = np.full(len(first), -1, dtype=np.int64)
+    rank[used[np.argsort(first[used], kind="stable")]] = np.arange(len(used))
+    labels[index] = rank[comp].astype(np.int32)
     return labels
 
 
