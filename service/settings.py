@@ -53,10 +53,15 @@ class Settings(BaseSettings):
         default=12 * 3600, gt=0, description="seconds; must exceed the hard time limit"
     )
     default_method: str = "region-transformer"
+    extra_methods: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="comma-separated method names that workers register through plugins "
+        "(REGIONTX_WORKER_PLUGINS); the API accepts them besides the built-in ones",
+    )
     worker_concurrency: int = Field(default=1, ge=1)
     device: str = Field(default="auto", description="auto | cpu | cuda | cuda:N")
 
-    @field_validator("api_keys", mode="before")
+    @field_validator("api_keys", "extra_methods", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
         if isinstance(value, str):

@@ -181,13 +181,14 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
     """Return the job's stored params with defaults filled; raises a 422 unknown-method.
 
     Method names are checked against `model.methods.method_names()` (which imports no
-    provider module, so no torch). Option names are checked by the worker, which fails the
-    job with a readable error for an option the method does not take.
+    provider module, so no torch) plus REGIONTX_EXTRA_METHODS (plugin methods). Option names
+    are checked by the worker, which fails the job with a readable error for an option the
+    method does not take.
     """
     from model.methods import method_names
 
     method = params.method or settings.default_method
-    known = method_names()
+    known = method_names() + [m for m in settings.extra_methods if m not in method_names()]
     if method not in known:
         raise Problem(
             422,
