@@ -286,6 +286,10 @@ def test_instance_colors_deterministic_and_distinct() -> None:
     np.testing.assert_array_equal(colors[0], [128, 128, 128])
     np.testing.assert_array_equal(colors[1], colors[5])
     assert len({tuple(c) for c in mio.instance_colors(np.arange(50))}) == 50
+    sparse = np.array([5, 10**12, -1, 5])  # far-apart labels take the np.unique path
+    dense = mio.instance_colors(np.array([5, -1, 5]))
+    np.testing.assert_array_equal(mio.instance_colors(sparse)[[0, 2, 3]], dense)
+    assert mio.instance_colors(np.zeros(0, dtype=int)).shape == (0, 3)
 
 
 def test_format_argument_overrides_extension(tmp_path: Path) -> None:

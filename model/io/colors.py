@@ -13,8 +13,20 @@ def instance_colors(labels: np.ndarray) -> np.ndarray:
 
     Hues step by the golden ratio so consecutive labels get clearly different colours;
     saturation and value vary a little with the label to separate labels of similar hue.
+    Colours are computed once per distinct label and gathered, so N can be large.
     """
     labels = np.asarray(labels).astype(np.int64, copy=False)
+    if labels.size == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    low, high = int(labels.min()), int(labels.max())
+    if high - low <= 2 * labels.size + 1024:
+        return _colors_of(np.arange(low, high + 1))[labels - low]
+    distinct, inverse = np.unique(labels, return_inverse=True)
+    return _colors_of(distinct)[inverse.reshape(-1)]
+
+
+def _colors_of(labels: np.ndarray) -> np.ndarray:
+    """Return the colour of each label in `labels` (int64), computed directly."""
     hue = np.mod(labels * _GOLDEN, 1.0)
     sat = 0.55 + 0.35 * np.mod(labels * 0.37, 1.0)
     val = 0.75 + 0.25 * np.mod(labels * 0.71, 1.0)
