@@ -73,7 +73,12 @@ def worker_stack(tmp_path_factory: pytest.TempPathFactory):
 
 @pytest.fixture(scope="session")
 def service_stack(worker_stack):
-    """The worker stack plus the API under uvicorn on a loopback port (`.api_url`)."""
+    """The worker stack plus the API under uvicorn on a loopback port (`.api_url`).
+
+    The API requires a key: `stack.API_KEYS` holds two (alice, bob).
+    """
+    from stack import API_KEYS
+
     if worker_stack.api_url is None:
-        worker_stack.start_api()
+        worker_stack.start_api(extra_env={"REGIONTX_API_KEYS": ",".join(API_KEYS.values())})
     return worker_stack

@@ -36,6 +36,9 @@ from service.storage import Storage, get_storage
 REPO = Path(__file__).resolve().parents[1]
 TESTS = REPO / "tests"
 WEBHOOK_SECRET = "test-webhook-secret"
+# The API of the session stack requires one of these (two owners, for isolation tests).
+API_KEYS = {"alice": "alice-e2e-key-0123456789", "bob": "bob-e2e-key-0123456789"}
+TEST_METHODS = "test-slow,test-crash,test-hang,test-error"
 MAX_ATTEMPTS = 2
 T = TypeVar("T")
 
@@ -159,12 +162,12 @@ class Stack:
         wait_until(answered, 60, f"worker {name} to answer a ping", interval_s=0.2)
         return process
 
-    def start_api(self, name: str = "api") -> str:
+    def start_api(self, name: str = "api", extra_env: dict | None = None) -> str:
         """Start the API under uvicorn on a free loopback port; returns its base URL."""
         port = free_port()
         argv = [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1"]
         argv += ["--port", str(port), "--log-level", "warning"]
-        process = self._spawn(name, argv, self.env)
+        process = self._spawn(name, argv, {**self.env, **(extra_env or {})})
         url = f"http://127.0.0.1:{port}"
 
         def healthy() -> bool:
@@ -214,6 +217,7 @@ def stack_env(root: Path, redis_url: str, **extra: str) -> dict[str, str]:
             "REGIONTX_WEBHOOK_SECRET": WEBHOOK_SECRET,
             "REGIONTX_MAX_ATTEMPTS": str(MAX_ATTEMPTS),
             "REGIONTX_WORKER_PLUGINS": "worker_plugins",
+            "REGIONTX_EXTRA_METHODS": TEST_METHODS,
             "REGIONTX_DEFAULT_METHOD": "region-growing",
             "PYTHONPATH": os.pathsep.join([str(REPO), str(TESTS)]),
             "OMP_NUM_THREADS": "1",
@@ -226,7 +230,10 @@ def stack_env(root: Path, redis_url: str, **extra: str) -> dict[str, str]:
 
 
 def start_stack(root: Path, *, workers: int = 1, api: bool = True, **extra_env: str) -> Stack:
-    """Start Redis, `workers` worker processes and (if `api`) uvicorn; returns the Stack."""
+    """Start Redis, `workers` worker processes and (if `api`) uvicorn; returns the Stack.
+
+    The API requires the keys in API_KEYS.
+    """
     root.mkdir(parents=True, exist_ok=True)
     server = EmbeddedRedis(root / "redis").start()
     stack = Stack(root=root, redis_server=server, env=stack_env(root, server.url, **extra_env))
@@ -234,7 +241,7 @@ def start_stack(root: Path, *, workers: int = 1, api: bool = True, **extra_env: 
         for index in range(workers):
             stack.start_worker(f"worker{index}")
         if api:
-            stack.start_api()
+            stack.start_api(extra_env={"REGIONTX_API_KEYS": ",".join(API_KEYS.values())})
     except BaseException:
         stack.stop()
         raise

@@ -1,0 +1,451 @@
+"""The whole service through HTTP: real uvicorn, real Redis, real Celery worker processes.
+
+Every input format through a multipart submit, a streamed upload, every label and result
+format, metrics with ground truth from a file and from a field, cancel of queued and running
+jobs, idempotency, auth isolation between two keys, a signed webhook, S3 storage against a
+moto server, `regiontx serve` and `regiontx demo` as the user runs them.
+"""
+
+from __future__ import annotations
+
+import http.server
+import io
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, ClassVar
+
+import httpx
+import numpy as np
+import pytest
+from stack import API_KEYS, REPO, WEBHOOK_SECRET, Stack, start_stack, wait_until
+
+import model.io as mio
+from model.metrics import evaluate
+from model.synthetic import generate_scene
+from service.client import ClientError, RegionTxClient
+from worker import webhooks
+
+N_POINTS = 2500
+FORMATS = ("ply", "las", "laz", "pcd", "xyz", "npy", "npz", "e57")
+
+
+@pytest.fixture(scope="module")
+def scene() -> Any:
+    """A small synthetic room (with per-point instance ids)."""
+    return generate_scene("room", N_POINTS, seed=5)
+
+
+@pytest.fixture(scope="module")
+def files(scene: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """One input file per readable format, a ground-truth .npy and a PLY with an id field."""
+    from model.io import pcd
+
+    out = tmp_path_factory.mktemp("inputs")
+    cloud = mio.PointCloud(xyz=scene.xyz, rgb=scene.rgb)
+    paths: dict[str, Path] = {}
+    for fmt in ("ply", "las", "laz", "npy", "npz"):
+        paths[fmt] = out / f"scene.{fmt}"
+        mio.write_point_cloud(paths[fmt], cloud, None)
+    paths["xyz"] = out / "scene.xyz"
+    np.savetxt(paths["xyz"], np.hstack([scene.xyz, scene.rgb]), fmt="%.5f")
+    paths["pcd"] = out / "scene.pcd"
+    pcd.write(paths["pcd"], cloud, data="binary")
+    import pye57
+
+    paths["e57"] = out / "scene.e57"
+    e57 = pye57.E57(str(paths["e57"]), mode="w")
+    e57.write_scan_raw(
+        {
+            "cartesianX": scene.xyz[:, 0],
+            "cartesianY": scene.xyz[:, 1],
+            "cartesianZ": scene.xyz[:, 2],
+            "colorRed": scene.rgb[:, 0],
+            "colorGreen": scene.rgb[:, 1],
+            "colorBlue": scene.rgb[:, 2],
+        }
+    )
+    e57.close()
+    paths["gt"] = out / "gt.npy"
+    np.save(paths["gt"], scene.instances.astype(np.int64))
+    paths["labelled_ply"] = out / "labelled.ply"
+    mio.write_point_cloud(paths["labelled_ply"], cloud, scene.instances.astype(np.int32))
+    return paths
+
+
+@pytest.fixture
+def alice(service_stack: Stack) -> Iterator[RegionTxClient]:
+    """A client of the session stack's API with alice's key."""
+    with RegionTxClient(service_stack.api_url or "", api_key=API_KEYS["alice"]) as client:
+        yield client
+
+
+@pytest.fixture
+def bob(service_stack: Stack) -> Iterator[RegionTxClient]:
+    """A client of the session stack's API with bob's key."""
+    with RegionTxClient(service_stack.api_url or "", api_key=API_KEYS["bob"]) as client:
+        yield client
+
+
+def _labels(client: RegionTxClient, job_id: str, tmp_path: Path, fmt: str = "npy") -> np.ndarray:
+    path = client.download_labels(job_id, tmp_path / f"{job_id}.{fmt}")
+    if fmt == "npy":
+        return np.load(path)
+    if fmt == "json":
+        data = json.loads(path.read_text())
+        return np.asarray(data["labels"] if isinstance(data, dict) else data, dtype=np.int64)
+    rows = path.read_text().splitlines()
+    if rows and not rows[0].split(",")[-1].strip().lstrip("-").isdigit():
+        rows = rows[1:]  # a header line
+    return np.asarray([int(row.split(",")[-1]) for row in rows], dtype=np.int64)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_lifecycle_of_every_input_format(
+    alice: RegionTxClient, files: dict[str, Path], tmp_path: Path, fmt: str
+) -> None:
+    job = alice.submit(files[fmt], method="region-growing")
+    assert job["status"] in ("queued", "running", "succeeded")
+    assert job["input"]["format"] == fmt and job["input"]["points"] == N_POINTS
+    job = alice.wait(job["id"], timeout_s=120)
+    assert job["status"] == "succeeded", job["error"]
+    assert job["progress"] == 1.0 and job["stage"] == "done"
+    assert job["points"] == N_POINTS and job["instances"] > 1
+    assert job["started_at"] <= job["finished_at"]
+    labels = _labels(alice, job["id"], tmp_path)
+    assert labels.dtype == np.int32 and labels.shape == (N_POINTS,)
+    assert labels.min() == 0 and len(np.unique(labels)) == job["instances"]
+
+
+def test_streamed_upload_with_every_download_and_metrics(
+    service_stack: Stack, alice: RegionTxClient, files: dict[str, Path], scene: Any, tmp_path: Path
+) -> None:
+    job = alice.submit(files["laz"], method="region-growing", ground_truth=files["gt"], stream=True)
+    # While unfinished, the API says when to ask again.
+    raw = httpx.get(
+        f"{service_stack.api_url}/v1/jobs/{job['id']}",
+        headers={"Authorization": f"Bearer {API_KEYS['alice']}"},
+    )
+    if raw.json()["status"] not in ("succeeded", "failed", "canceled"):
+        assert int(raw.headers["Retry-After"]) >= 1
+    job = alice.wait(job["id"], timeout_s=120)
+    assert job["status"] == "succeeded", job["error"]
+    labels = _labels(alice, job["id"], tmp_path, "npy")
+    for fmt in ("json", "csv"):
+        np.testing.assert_array_equal(_labels(alice, job["id"], tmp_path, fmt), labels)
+    for fmt in ("ply", "las", "laz"):
+        path = alice.download_result(job["id"], tmp_path / f"result.{fmt}")
+        result = mio.read_point_cloud(path)
+        np.testing.assert_array_equal(result.fields["instance"], labels)
+        np.testing.assert_allclose(result.xyz, scene.xyz, atol=1e-3)
+        assert result.rgb is not None
+    metrics = alice.metrics(job["id"])
+    expected = evaluate(labels, scene.instances)
+    for name in ("ari", "ami", "nmi", "precision", "recall", "miou"):
+        assert metrics[name] == pytest.approx(expected[name]), name
+    assert metrics["instances"] == job["instances"]
+    assert metrics["instance_size"]["min"] >= 1
+
+
+def test_metrics_from_a_ground_truth_field(alice: RegionTxClient, files: dict[str, Path]) -> None:
+    job = alice.submit(files["labelled_ply"], method="dbscan", ground_truth_field="instance")
+    job = alice.wait(job["id"], timeout_s=120)
+    assert job["status"] == "succeeded", job["error"]
+    metrics = alice.metrics(job["id"])
+    assert 0.0 < metrics["ari"] <= 1.0 and metrics["instances_true"] > 1
+
+
+def test_cancel_of_a_running_and_a_queued_job(
+    alice: RegionTxClient, files: dict[str, Path]
+) -> None:
+    slow = {"options": {"seconds": 60.0, "steps": 600}}
+    running = alice.submit(files["ply"], method="test-slow", params=slow)
+    queued = alice.submit(files["ply"], method="region-growing")
+    wait_until(lambda: alice.job(running["id"])["status"] == "running", 60, "the slow job to start")
+    assert alice.job(queued["id"])["status"] == "queued"  # one worker, busy
+    assert alice.cancel(queued["id"])["status"] == "canceled"
+    asked = time.monotonic()
+    answer = alice.cancel(running["id"])
+    assert answer["status"] in ("running", "canceled") and answer["cancel_requested"]
+    done = alice.wait(running["id"], timeout_s=20)
+    assert done["status"] == "canceled" and time.monotonic() - asked < 10
+    # The worker then takes the canceled job's message and drops it without running it.
+    after = alice.wait(alice.submit(files["ply"], method="region-growing")["id"], timeout_s=60)
+    assert after["status"] == "succeeded"
+    never = alice.job(queued["id"])
+    assert never["status"] == "canceled" and never["started_at"] is None
+    assert never["attempts"] == 0
+    with pytest.raises(ClientError) as err:
+        alice.download_labels(queued["id"], Path(os.devnull))
+    assert 400 <= err.value.status < 500
+
+
+def test_failed_job_reports_a_readable_error(
+    alice: RegionTxClient, files: dict[str, Path], tmp_path: Path
+) -> None:
+    job = alice.wait(alice.submit(files["ply"], method="test-error")["id"], timeout_s=60)
+    assert job["status"] == "failed"
+    assert job["error"]["type"] == "urn:regiontx:problem:segmentation-failed"
+    assert "blew up on purpose" in job["error"]["detail"] and job["error"]["title"]
+    with pytest.raises(ClientError) as err:
+        alice.download_result(job["id"], tmp_path / "none.ply")
+    assert 400 <= err.value.status < 500
+
+
+def test_idempotent_submit_runs_once(
+    service_stack: Stack, alice: RegionTxClient, files: dict[str, Path]
+) -> None:
+    key = uuid.uuid4().hex
+    first = alice.submit(files["ply"], method="region-growing", idempotency_key=key)
+    second = alice.submit(files["ply"], method="region-growing", idempotency_key=key)
+    assert second["id"] == first["id"]
+    done = alice.wait(first["id"], timeout_s=60)
+    assert done["status"] == "succeeded" and done["attempts"] == 1
+    ids = [job["id"] for job in alice.jobs()]
+    assert ids.count(first["id"]) == 1
+
+
+def test_jobs_are_invisible_to_another_key(
+    alice: RegionTxClient, bob: RegionTxClient, files: dict[str, Path], tmp_path: Path
+) -> None:
+    job = alice.wait(alice.submit(files["ply"], method="region-growing")["id"], timeout_s=60)
+    assert job["status"] == "succeeded"
+    for call in (
+        lambda: bob.job(job["id"]),
+        lambda: bob.metrics(job["id"]),
+        lambda: bob.cancel(job["id"]),
+        lambda: bob.download_labels(job["id"], tmp_path / "x.npy"),
+        lambda: bob.delete(job["id"]),
+    ):
+        with pytest.raises(ClientError) as err:
+            call()
+        assert err.value.status == 404
+    assert job["id"] not in [j["id"] for j in bob.jobs()]
+    assert alice.job(job["id"])["status"] == "succeeded"  # untouched by bob's attempts
+
+
+class _Receiver(http.server.BaseHTTPRequestHandler):
+    deliveries: ClassVar[list[tuple[dict[str, str], bytes]]] = []
+
+    def do_POST(self) -> None:
+        body = self.rfile.read(int(self.headers["Content-Length"]))
+        self.deliveries.append((dict(self.headers.items()), body))
+        self.send_response(204)
+        self.end_headers()
+
+    def log_message(self, *args: Any) -> None:
+        return
+
+
+def test_webhook_on_completion_is_signed(alice: RegionTxClient, files: dict[str, Path]) -> None:
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Receiver)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}/done"
+    try:
+        job = alice.submit(files["ply"], method="region-growing", params={"webhook_url": url})
+        job = alice.wait(job["id"], timeout_s=60)
+        wait_until(lambda: _Receiver.deliveries, 30, "the webhook")
+    finally:
+        server.shutdown()
+    headers, body = _Receiver.deliveries[0]
+    assert webhooks.verify_signature(
+        WEBHOOK_SECRET,
+        headers[webhooks.TIMESTAMP_HEADER],
+        body,
+        headers[webhooks.SIGNATURE_HEADER],
+    )
+    payload = json.loads(body)
+    assert payload["id"] == job["id"] and payload["status"] == "succeeded"
+    assert payload["links"]["labels_npy"].endswith("format=npy")
+
+
+# -- S3 storage ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def s3_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """A second stack (Redis, one worker, API) whose storage is a bucket on a moto server."""
+    import boto3
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    endpoint = f"http://{host}:{port}"
+    aws = {
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+    }
+    boto3.client("s3", endpoint_url=endpoint, **_boto_args(aws)).create_bucket(Bucket="scans")
+    stack = start_stack(
+        tmp_path_factory.mktemp("s3stack"),
+        workers=1,
+        REGIONTX_STORAGE_URL="s3://scans/regiontx",
+        REGIONTX_S3_ENDPOINT_URL=endpoint,
+        **aws,
+    )
+    stack.s3_endpoint = endpoint  # type: ignore[attr-defined]
+    yield stack
+    stack.stop()
+    server.stop()
+
+
+def _boto_args(aws: dict[str, str]) -> dict[str, str]:
+    return {
+        "aws_access_key_id": aws["AWS_ACCESS_KEY_ID"],
+        "aws_secret_access_key": aws["AWS_SECRET_ACCESS_KEY"],
+        "region_name": aws["AWS_DEFAULT_REGION"],
+    }
+
+
+def test_lifecycle_on_s3_storage(
+    s3_stack: Stack, files: dict[str, Path], scene: Any, tmp_path: Path
+) -> None:
+    import boto3
+
+    with RegionTxClient(s3_stack.api_url or "", api_key=API_KEYS["alice"]) as client:
+        job = client.submit(files["las"], method="region-growing", ground_truth=files["gt"])
+        job = client.wait(job["id"], timeout_s=120)
+        assert job["status"] == "succeeded", job["error"]
+        labels = np.load(client.download_labels(job["id"], tmp_path / "labels.npy"))
+        result = mio.read_point_cloud(client.download_result(job["id"], tmp_path / "r.ply"))
+        assert "ari" in client.metrics(job["id"])
+    np.testing.assert_array_equal(result.fields["instance"], labels)
+    s3 = boto3.client(
+        "s3",
+        endpoint_url=s3_stack.s3_endpoint,  # type: ignore[attr-defined]
+        aws_access_key_id="testing",
+        aws_secret_access_key="testing",
+        region_name="us-east-1",
+    )
+    names = {o["Key"] for o in s3.list_objects_v2(Bucket="scans")["Contents"]}
+    prefix = f"regiontx/jobs/{job['id']}/"
+    assert {prefix + n for n in ("labels.npy", "result.ply", "result.las", "result.laz")} <= names
+    body = s3.get_object(Bucket="scans", Key=prefix + "labels.npy")["Body"].read()
+    stored = np.load(io.BytesIO(body))
+    np.testing.assert_array_equal(stored, labels)
+    assert not (Path(s3_stack.env["REGIONTX_DATA_DIR"]) / "storage").exists()
+
+
+# -- the commands ----------------------------------------------------------------------------
+
+
+def _clean_env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("REGIONTX_")}
+    env.pop("REDIS_URL", None)
+    env.update({"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", **extra})
+    return env
+
+
+def test_demo_runs_the_stack_end_to_end_and_stops_it(tmp_path: Path) -> None:
+    data = tmp_path / "demo"
+    argv = [sys.executable, "-m", "service.cli", "demo", "--points", "5000"]
+    argv += ["--method", "region-growing", "--data-dir", str(data), "--no-progress"]
+    out = subprocess.run(
+        argv,
+        cwd=REPO,
+        env=_clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "succeeded with region-growing" in out.stdout and "ari" in out.stdout
+    result = data / "outputs" / "room-5000-seed0.ply"
+    labels = np.load(data / "outputs" / "room-5000-seed0.npy")
+    assert labels.shape == (5000,)
+    np.testing.assert_array_equal(mio.read_point_cloud(result).fields["instance"], labels)
+    log = (data / "serve.log").read_text()
+    assert "auth:    on (1 API key" in log and "regiontx: stopped" in log
+    assert not (data / "service" / "redis" / "redis.sock").exists()  # Redis shut down
+    assert (data / "service" / "redis" / "appendonly.aof").exists()  # with persistence
+
+
+def test_serve_stops_every_child_on_sigterm(tmp_path: Path) -> None:
+    port = _free_port()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "1"],
+        cwd=REPO,
+        env=_clean_env(REGIONTX_DATA_DIR=str(tmp_path / "data")),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        wait_until(lambda: _ready(port), 90, "regiontx serve to be ready", interval_s=0.3)
+        children = _children(process.pid)
+        assert len(children) >= 3  # redis-server, a worker, uvicorn (+ pool processes)
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, output
+    assert "auth:    OFF" in output and "regiontx: stopped" in output
+    alive = [pid for pid in children if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
+    assert alive == [], f"children still running: {alive}"
+
+
+def test_serve_refuses_a_busy_port(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        out = subprocess.run(
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
+            cwd=REPO,
+            env=_clean_env(REGIONTX_DATA_DIR=str(tmp_path / "data")),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert out.returncode == 2
+    assert f"port {port}" in out.stderr and "Traceback" not in out.stderr
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _ready(port: int) -> bool:
+    try:
+        return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def _children(pid: int) -> list[int]:
+    """Return every descendant pid of `pid` (from /proc)."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(fields[1])
+    found, frontier = [], [pid]
+    while frontier:
+        current = frontier.pop()
+        kids = [child for child, parent in parents.items() if parent == current]
+        found += kids
+        frontier += kids
+    return found
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        return (Path(f"/proc/{pid}") / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
