@@ -40,25 +40,25 @@ REGION_GROWING_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
     "graph": "voxel",  # "voxel": 26-neighbourhood of voxels (LRGNet); "knn": k nearest
     "k": 16,  # neighbours per point when graph="knn"
-    "normal_threshold": 0.99,  # join neighbours with |n_i . n_j| above this (LRGNet)
+    "normal_threshold": 0.98,  # join neighbours with |n_i . n_j| above this (LRGNet: 0.99)
     "curvature_threshold": None,  # PCL-style: only points below this curvature keep growing
 }
 SMOOTHNESS_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
     "k": 16,  # k-NN neighbourhood (Rabbani et al.)
-    "angle_threshold": 10.0,  # degrees between the current point's and a neighbour's normal
-    "residual_percentile": 90.0,  # seed eligibility: plane-fit residual below this percentile
+    "angle_threshold": 12.0,  # degrees between the current point's and a neighbour's normal
+    "residual_percentile": 65.0,  # seed eligibility: plane-fit residual below this percentile
 }
 FPFH_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
-    "radius": 5.0,  # FPFH support radius, in voxel sizes
+    "radius": 3.0,  # FPFH support radius, in voxel sizes
     "max_nn": 100,  # at most this many neighbours per FPFH support
-    "distance_threshold": 0.25,  # join neighbours whose normalized FPFH L1 distance is below
+    "distance_threshold": 0.2,  # join neighbours whose normalized FPFH L1 distance is below
 }
 DBSCAN_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
-    "eps": 1.8,  # neighbourhood radius, in voxel sizes
-    "min_points": 4,  # working points within eps (itself included) to be a core point
+    "eps": 1.5,  # neighbourhood radius, in voxel sizes
+    "min_points": 8,  # working points within eps (itself included) to be a core point
 }
 
 _GRAPHS = ("voxel", "knn")
