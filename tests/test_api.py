@@ -777,3 +777,71 @@ print(json.dumps(heavy))
     )
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout.strip().splitlines()[-1]) == []
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint() -> Iterator[str]:
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    yield f"http://{host}:{port}"
+    server.stop()
+
+
+def test_s3_storage_backend(
+    redis_server: EmbeddedRedis,
+    s3_endpoint: str,
+    files: dict[str, Path],
+    scene: Any,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Uploads, validation, results and deletion with S3 storage (a moto server on loopback)."""
+    from fastapi.testclient import TestClient
+
+    for name, value in (
+        ("AWS_ACCESS_KEY_ID", "testing"),
+        ("AWS_SECRET_ACCESS_KEY", "testing"),
+        ("AWS_DEFAULT_REGION", "us-east-1"),
+    ):
+        monkeypatch.setenv(name, value)
+    settings = Settings(
+        redis_url=redis_server.url,
+        data_dir=tmp_path,
+        storage_url="s3://regiontx-results/deploy-a",
+        s3_endpoint_url=s3_endpoint,
+        api_keys=[KEYS["alice"]],
+    )
+    app = create_app(settings)
+    s3 = app.state.ctx.storage
+    s3.client.create_bucket(Bucket="regiontx-results")
+    headers = {"Authorization": f"Bearer {KEYS['alice']}"}
+    with TestClient(app, headers=headers) as client:
+        up = client.post(
+            "/v1/uploads", params={"filename": "scan.laz"}, content=files["laz"].read_bytes()
+        )
+        assert up.status_code == 201, up.text
+        job = client.post("/v1/jobs", json={"upload_id": up.json()["id"]})
+        assert job.status_code == 202, job.text
+        job_id = job.json()["id"]
+        assert job.json()["input"]["points"] == N_POINTS
+        names = [o["Key"] for o in s3.client.list_objects_v2(Bucket="regiontx-results")["Contents"]]
+        assert names == [f"deploy-a/jobs/{job_id}/input.laz"]
+
+        labels = (scene.instances % 5).astype(np.int32)
+        _finish_like_a_worker(Api(settings, app, ""), job_id, labels, None)
+        result = client.get(f"/v1/jobs/{job_id}/result", params={"format": "laz"})
+        assert result.status_code == 200
+        (tmp_path / "r.laz").write_bytes(result.content)
+        cloud = mio.read_point_cloud(tmp_path / "r.laz")
+        np.testing.assert_array_equal(np.asarray(cloud.fields["instance"]).astype(np.int32), labels)
+        csv = client.get(f"/v1/jobs/{job_id}/labels", params={"format": "csv"})
+        (tmp_path / "l.csv").write_bytes(csv.content)
+        np.testing.assert_array_equal(mio.read_labels(tmp_path / "l.csv", N_POINTS), labels)
+
+        assert client.delete(f"/v1/jobs/{job_id}").status_code == 204
+        assert "Contents" not in s3.client.list_objects_v2(Bucket="regiontx-results")
+    # S3 downloads for inspection and text labels went through temp copies, all removed
+    assert not [p for p in settings.tmp_dir.rglob("*") if p.is_file()]

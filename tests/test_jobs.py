@@ -241,3 +241,31 @@ def test_settings_reject_bad_values(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_celery_url() -> None:
     assert celery_url("unix:///tmp/redis.sock") == "redis+socket:///tmp/redis.sock"
     assert celery_url("redis://localhost:6379/0") == "redis://localhost:6379/0"
+
+
+def test_upload_store_claims_once_and_expires(redis_server: EmbeddedRedis) -> None:
+    from service.jobs import UploadStore
+
+    client = redis.Redis.from_url(redis_server.url)
+    client.flushdb()
+    uploads = UploadStore(client, ttl=60)
+    record = uploads.create("alice", "uploads/u1/scan.laz", "scan.laz", 1234)
+    assert uploads.get(record["id"]) == record and record["bytes"] == 1234
+    named = uploads.create("bob", "uploads/u2/x.ply", "x.ply", 1, upload_id="u2")
+    assert named["id"] == "u2"
+    assert uploads.expired(utcnow()) == []
+    assert set(uploads.expired(utcnow() + timedelta(seconds=61))) == {record["id"], "u2"}
+    # two jobs racing for one upload: exactly one gets it
+    results: list[object] = []
+    threads = [
+        threading.Thread(target=lambda: results.append(uploads.claim(record["id"])))
+        for _ in range(4)
+    ]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sum(r is not None for r in results) == 1
+    assert uploads.get(record["id"]) is None
+    assert record["id"] not in uploads.expired(utcnow() + timedelta(days=1))
+    assert uploads.delete("u2") is True and uploads.delete("u2") is False
