@@ -200,9 +200,12 @@ def test_npy_npz_csv_round_trips(tmp_path: Path) -> None:
                             ("o.txt", "label")):  # fmt: skip
         mio.write_point_cloud(tmp_path / name, cloud, labels)
         read = mio.read_point_cloud(tmp_path / name)
-        assert_xyz_equal(read, cloud)
+        text = name.endswith((".csv", ".txt"))
+        assert_xyz_equal(read, cloud, atol=5e-7 + 1e-12 if text else 0.0)
         np.testing.assert_array_equal(read.rgb, cloud.rgb)
         np.testing.assert_array_equal(read.fields[label_key], expected)
+        if not name.endswith(".npy"):  # npy holds x y z r g b label only
+            np.testing.assert_array_equal(read.fields["intensity"], cloud.fields["intensity"])
     assert (tmp_path / "o.csv").read_text().splitlines()[0] == "x,y,z,r,g,b,label,intensity"
 
 
@@ -234,12 +237,27 @@ def test_text_layouts(tmp_path: Path) -> None:
     np.testing.assert_array_equal(mio.read_point_cloud(tmp_path / "unit.csv").rgb[0], [128, 255, 0])
 
 
+def test_csv_number_formatting(tmp_path: Path) -> None:
+    xyz = np.array([[0.0, -0.0, 1.5], [-0.25, 1234567.1234564, -1e-9], [np.nan, np.inf, -np.inf]])
+    cloud = mio.PointCloud(xyz, fields={"big": np.array([0, -(2**62), 2**62], dtype=np.int64)})
+    mio.write_point_cloud(tmp_path / "n.csv", cloud, np.array([4294967295, -1, 7]))
+    lines = (tmp_path / "n.csv").read_text().splitlines()
+    assert lines == [
+        "x,y,z,label,big",
+        "0,0,1.5,4294967295,0",
+        f"-0.25,1234567.123456,0,-1,{-(2**62)}",
+        f"nan,inf,-inf,-1,{2**62}",
+    ]
+
+
 def test_text_chunks_equal_whole_read(tmp_path: Path) -> None:
     cloud = make_cloud(1000, nan_rows=())
     mio.write_point_cloud(tmp_path / "c.csv", cloud, make_labels(1000))
     chunks = list(mio.iter_point_chunks(tmp_path / "c.csv", chunk_points=300))
     assert [len(c) for c in chunks] == [300, 300, 300, 100]
-    np.testing.assert_array_equal(np.concatenate([c.xyz for c in chunks]), cloud.xyz)
+    whole = mio.read_point_cloud(tmp_path / "c.csv")
+    np.testing.assert_array_equal(np.concatenate([c.xyz for c in chunks]), whole.xyz)
+    np.testing.assert_allclose(whole.xyz, cloud.xyz, rtol=0, atol=5e-7 + 1e-12)
     mio.write_point_cloud(tmp_path / "c.ply", cloud, None)
     chunks = list(mio.iter_point_chunks(tmp_path / "c.ply", chunk_points=400))
     np.testing.assert_array_equal(np.concatenate([c.rgb for c in chunks]), cloud.rgb)

@@ -140,7 +140,8 @@ def write_point_cloud(
     ply: binary, double x y z, per-instance colours, `property int scalar_instance`.
     las/laz: see model.io.las (uint32 extra dimension `instance`, -1 = 4294967295).
     npy: float64 (N, 3|4|6|7) x y z [r g b] [label]. npz: xyz, rgb, labels (int32), fields.
-    csv: header line `x,y,z[,r,g,b][,label]` (space separated for .txt/.xyz).
+    csv: header line `x,y,z[,r,g,b][,label][,fields]` (space separated for .txt/.xyz),
+    coordinates with 6 decimals.
     Raises LabelLengthError when the label count differs from the point count.
     """
     fmt = detect_write_format(path, format)

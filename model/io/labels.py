@@ -15,6 +15,7 @@ from model.io.errors import (
     PointCloudError,
     UnsupportedFormatError,
 )
+from model.io.textfmt import format_rows
 
 LABEL_FORMATS = ("npy", "csv", "txt", "json", "label")
 
@@ -89,7 +90,9 @@ def write_labels(path: PathLike, labels: np.ndarray, format: str | None = None) 
         with open(path, "wb") as f:
             np.save(f, values.astype(np.int32))
     elif fmt in ("csv", "txt"):
-        np.savetxt(path, values, fmt="%d")
+        with open(path, "wb") as f:
+            for block in format_rows([values], [None]):
+                f.write(block)
     elif fmt == "json":
         Path(path).write_text(json.dumps({"labels": values.tolist()}))
     else:

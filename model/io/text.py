@@ -23,7 +23,9 @@ import numpy as np
 from model.io.cloud import CloudInfo, PathLike, PointCloud
 from model.io.common import checked_file, field_name, find_color_names, to_uint8_colors
 from model.io.errors import CorruptFileError, EmptyCloudError
+from model.io.textfmt import format_rows
 
+CSV_DECIMALS = 6
 _SNIFF_BYTES = 1 << 16
 _COUNT_CHUNK = 1 << 24
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$", re.I)
@@ -237,28 +239,31 @@ def iter_chunks(path: PathLike, chunk_points: int) -> Iterator[PointCloud]:
 
 
 def write_csv(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> None:
-    """Write `x,y,z[,r,g,b][,label][,fields...]` with a header line (17 digits for xyz).
+    """Write `x,y,z[,r,g,b][,label][,fields...]` with a header line.
 
-    Comma separated for .csv, space separated otherwise; numeric fields follow the label.
+    Comma separated for .csv, space separated otherwise. Coordinates and float fields are
+    written in fixed point with `CSV_DECIMALS` decimals (1 micrometre for metres), trailing
+    zeros trimmed; non-finite values as nan/inf. Numeric fields follow the label.
     """
-    columns = [cloud.xyz]
+    columns: list[np.ndarray] = [cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]]
     names = ["x", "y", "z"]
-    formats = ["%.17g"] * 3
+    decimals: list[int | None] = [CSV_DECIMALS] * 3
     if cloud.rgb is not None:
-        columns.append(cloud.rgb.astype(np.float64))
+        columns += [cloud.rgb[:, 0], cloud.rgb[:, 1], cloud.rgb[:, 2]]
         names += ["r", "g", "b"]
-        formats += ["%d"] * 3
+        decimals += [None] * 3
     if labels is not None:
-        columns.append(np.asarray(labels, dtype=np.float64)[:, None])
+        columns.append(np.asarray(labels))
         names.append("label")
-        formats.append("%d")
+        decimals.append(None)
     for name, values in cloud.fields.items():
         if name in names or values.dtype.kind not in "biuf" or not name.isidentifier():
             continue
-        columns.append(values.astype(np.float64)[:, None])
+        columns.append(values)
         names.append(name)
-        formats.append("%d" if values.dtype.kind in "biu" else "%.9g")
-    table = np.concatenate(columns, axis=1)
+        decimals.append(CSV_DECIMALS if values.dtype.kind == "f" else None)
     delimiter = "," if Path(path).suffix.lower() == ".csv" else " "
-    np.savetxt(path, table, fmt=formats, delimiter=delimiter, header=delimiter.join(names),
-               comments="")  # fmt: skip
+    with open(path, "wb") as f:
+        f.write((delimiter.join(names) + "\n").encode("ascii"))
+        for block in format_rows(columns, decimals, delimiter):
+            f.write(block)
