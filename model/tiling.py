@@ -371,6 +371,58 @@ def segment_tiled(
     return SegmentResult(labels=labels, stats=stats)
 
 
+def segment_large(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    method: str | MethodFn,
+    voxel_size: float | str | None = None,
+    tile_size: float = DEFAULT_TILE_SIZE,
+    overlap: float = DEFAULT_OVERLAP,
+    workers: int = 1,
+    progress: ProgressFn | None = None,
+    **options: Any,
+) -> SegmentResult:
+    """Segment a large cloud through its working set; returns int32 labels for every point.
+
+    The cloud is voxel-equalized once (`voxel_size` metres; None or "auto": the method's
+    numeric default if it has one, else `model.features.auto_voxel_size`), the working set
+    of voxel representatives is segmented tile by tile (`segment_tiled`, the method given
+    the same voxel size, so it keeps one point per voxel), and every input point takes
+    the label of its voxel's representative. Tiles then carry the working set, not the
+    raw points. stats: those of segment_tiled plus points, working_points, voxel_size.
+    """
+    from model.features import auto_voxel_size, voxelize
+
+    started = time.perf_counter()
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if voxel_size is None and isinstance(method, str):
+        voxel_size = method_defaults(method).get("voxel_size")
+    if voxel_size is None or voxel_size == "auto":
+        voxel_size = auto_voxel_size(xyz)
+    vox = voxelize(xyz, float(voxel_size))
+    rep = vox.representative
+    result = segment_tiled(
+        xyz[rep],
+        None if rgb is None else rgb[rep],
+        method,
+        tile_size=tile_size,
+        overlap=overlap,
+        workers=workers,
+        progress=progress,
+        voxel_size=float(voxel_size),
+        **options,
+    )
+    labels = result.labels[vox.inverse]
+    stats = {
+        **result.stats,
+        "points": len(xyz),
+        "working_points": len(rep),
+        "voxel_size": float(voxel_size),
+        "seconds": time.perf_counter() - started,
+    }
+    return SegmentResult(labels=labels, stats=stats)
+
+
 def _fixed_voxel_size(method: str, xyz: np.ndarray, options: dict[str, Any]) -> dict[str, Any]:
     """Return options with an "auto" voxel size resolved once, on the whole cloud.
 
