@@ -163,3 +163,35 @@ def test_cli_rejects_bad_arguments(tmp_path: Path) -> None:
     assert "point count" in proc.stderr and "Traceback" not in proc.stderr
     proc = _run_cli("--kind", "castle", "-o", str(tmp_path / "x.ply"))
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
+
+
+def test_pipe_elbows_join_the_straight_runs_as_one_tube() -> None:
+    from scipy.spatial import cKDTree
+
+    from model.synthetic import _add_pipe, _sample_surfaces, _stack, _Surfaces
+
+    surfaces = _Surfaces()
+    corners = np.array([[0, 0, 0], [0, 0, 4], [5, 0, 4], [5, 3, 4], [5, 3, 1]], dtype=float)
+    radius = 0.15
+    _add_pipe(surfaces, np.random.default_rng(0), corners, radius)
+    arrays = _stack(surfaces)
+    counts = np.random.default_rng(1).multinomial(40_000, arrays.areas / arrays.areas.sum())
+    xyz, inst = _sample_surfaces(arrays, counts, np.random.default_rng(2))
+    assert (inst == 1).all() and len(surfaces.torus) == 3
+    # the centreline: straight axes shortened by the bend radius, quarter arcs between
+    bend = 2.5 * radius
+    t = np.linspace(0, 1, 400)[:, None]
+    line = []
+    for i in range(len(corners) - 1):
+        u = (corners[i + 1] - corners[i]) / np.linalg.norm(corners[i + 1] - corners[i])
+        start = corners[i] + (bend * u if i > 0 else 0)
+        end = corners[i + 1] - (bend * u if i < len(corners) - 2 else 0)
+        line.append(start + t * (end - start))
+    for center, b1, b2, major, _, sweep, _ in surfaces.torus:
+        phi = np.linspace(0, sweep, 200)[:, None]
+        line.append(center + major * (np.cos(phi) * b1 + np.sin(phi) * b2))
+    dist, _ = cKDTree(np.concatenate(line)).query(xyz.astype(np.float64))
+    np.testing.assert_allclose(dist, radius, atol=0.01)
+    # elbow points exist near every inner corner (the tube is closed there)
+    for corner in corners[1:-1]:
+        assert (np.linalg.norm(xyz - corner, axis=1) < bend + radius).sum() > 50

@@ -16,6 +16,7 @@ from model.tiling import (
     TilingError,
     merge_tile_labels,
     plan_tiles,
+    segment_large,
     segment_tiled,
 )
 
@@ -287,3 +288,19 @@ def test_unknown_method_and_bad_workers_fail_early() -> None:
         segment_tiled(xyz, None, "no-such-method", tile_size=10.0, overlap=1.0)
     with pytest.raises(TilingError, match="workers"):
         segment_tiled(xyz, None, connected_components_method, 10.0, 1.0, workers=0)
+
+
+def test_segment_large_tiles_the_working_set_and_labels_every_input_point() -> None:
+    from model.features import voxelize
+
+    xyz, gt = _scene()
+    result = segment_large(
+        xyz, None, connected_components_method, voxel_size=0.05, tile_size=10.0, overlap=1.5
+    )
+    vox = voxelize(xyz, 0.05)
+    assert result.stats["working_points"] == len(vox.representative) < len(xyz)
+    assert result.labels.shape == (len(xyz),) and result.labels.dtype == np.int32
+    # every point carries its voxel representative's label
+    rep_labels = result.labels[vox.representative]
+    assert np.array_equal(result.labels, rep_labels[vox.inverse])
+    assert _same_partition(result.labels, gt)
