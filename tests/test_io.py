@@ -182,6 +182,20 @@ def test_pcd_round_trip_keeps_label_field(tmp_path: Path, data: str) -> None:
     np.testing.assert_array_equal(read.fields["label"], labels)
 
 
+@pytest.mark.parametrize("data", ["binary", "binary_compressed"])
+def test_pcd_rgba_field_like_mosd(tmp_path: Path, data: str) -> None:
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 256, (500, 3)).astype(np.uint32)
+    rgba = (np.uint32(255) << 24) | (rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]
+    label = rng.integers(0, 60, 500).astype(np.uint32)
+    cloud = mio.PointCloud(rng.random((500, 3)), fields={"label": label, "rgba": rgba})
+    pcd.write(tmp_path / "m.pcd", cloud, data=data)
+    read = mio.read_point_cloud(tmp_path / "m.pcd")
+    np.testing.assert_array_equal(read.rgb, rgb)
+    np.testing.assert_array_equal(read.fields["label"], label)
+    assert "rgba" not in read.fields
+
+
 def test_pcd_float_packed_rgb_is_decoded(tmp_path: Path) -> None:
     rgb = np.array([[255, 0, 0], [0, 128, 0], [1, 2, 3]], dtype=np.uint32)
     packed = ((rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]).view(np.float32)
@@ -535,6 +549,15 @@ def test_e57_garbage_is_a_clear_error(tmp_path: Path) -> None:
     (tmp_path / "bad.e57").write_bytes(b"ASTM-E57" + bytes(2000))
     with pytest.raises(CorruptFileError, match="E57"):
         mio.inspect_point_cloud(tmp_path / "bad.e57")
+
+
+def test_e57_without_pye57_says_what_to_install(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "pye57", None)  # makes `import pye57` fail
+    (tmp_path / "scan.e57").write_bytes(b"ASTM-E57" + bytes(100))
+    with pytest.raises(PointCloudError, match="pip install pye57"):
+        mio.read_point_cloud(tmp_path / "scan.e57")
 
 
 def test_io_imports_neither_torch_nor_open3d() -> None:
