@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import io
 import re
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from itertools import islice
 from pathlib import Path
@@ -170,21 +170,17 @@ def inspect(path: PathLike) -> CloudInfo:
     return CloudInfo("xyz", points, rgb is not None, fields)
 
 
-def _parse(path: PathLike, layout: TextLayout, start: int, count: int | None) -> np.ndarray:
-    with open(path, "rb") as raw:
-        text = io.TextIOWrapper(raw, encoding="latin-1")
-        stop = None if count is None else layout.skip_lines + start + count
-        lines = islice(text, layout.skip_lines + start, stop)
-        try:
-            values = np.loadtxt(
-                lines, dtype=np.float64, delimiter=layout.delimiter, comments=("#", "//"),
-                ndmin=2,
-            )  # fmt: skip
-        except ValueError as err:
-            raise CorruptFileError(f"{path}: malformed point line: {err}") from err
+def _parse(lines: Iterable[str], layout: TextLayout, where: str) -> np.ndarray:
+    """Return the (rows, columns) float64 values of point lines; CorruptFileError if garbled."""
+    try:
+        values = np.loadtxt(
+            lines, dtype=np.float64, delimiter=layout.delimiter, comments=("#", "//"), ndmin=2
+        )
+    except ValueError as err:
+        raise CorruptFileError(f"{where}: malformed point line: {err}") from err
     if values.size and values.shape[1] != len(layout.names):
         raise CorruptFileError(
-            f"{path}: lines have {values.shape[1]} values, expected {len(layout.names)}"
+            f"{where}: lines have {values.shape[1]} values, expected {len(layout.names)}"
         )
     return values
 
@@ -207,33 +203,25 @@ def _cloud(values: np.ndarray, layout: TextLayout, where: str) -> PointCloud:
 
 def read(path: PathLike) -> PointCloud:
     """Return the points of a text point file as a PointCloud (layout in the module docstring)."""
-    info = inspect(path)
+    inspect(path)
     layout = sniff(path)
-    values = _parse(path, layout, 0, None)
+    with open(path, "rb") as raw:
+        text = io.TextIOWrapper(raw, encoding="latin-1")
+        values = _parse(islice(text, layout.skip_lines, None), layout, str(path))
     if len(values) == 0:
         raise EmptyCloudError(f"{path}: no point lines found")
-    if info.points > len(values) and layout.declared_points is not None:
-        raise CorruptFileError(f"{path}: parsed {len(values):,} of {info.points:,} points")
     return _cloud(values, layout, str(path))
 
 
 def iter_chunks(path: PathLike, chunk_points: int) -> Iterator[PointCloud]:
     """Yield the points of a text file in PointClouds of at most chunk_points lines each."""
+    inspect(path)
     layout = sniff(path)
     with open(path, "rb") as raw:
         text = io.TextIOWrapper(raw, encoding="latin-1")
         lines = islice(text, layout.skip_lines, None)
-        while True:
-            block = list(islice(lines, chunk_points))
-            if not block:
-                return
-            try:
-                values = np.loadtxt(
-                    block, dtype=np.float64, delimiter=layout.delimiter, comments=("#", "//"),
-                    ndmin=2,
-                )  # fmt: skip
-            except ValueError as err:
-                raise CorruptFileError(f"{path}: malformed point line: {err}") from err
+        while block := list(islice(lines, chunk_points)):
+            values = _parse(block, layout, str(path))
             if len(values):
                 yield _cloud(values, layout, str(path))
 
