@@ -586,6 +586,9 @@ def test_mosd_pcd_keeps_label_and_nan_points(mosd_dir: Path) -> None:
 def test_scannet_mesh_ply_vertices(scannet_raw_dir: Path) -> None:
     path = scannet_raw_dir / "scene0000_00_vh_clean_2.ply"
     info = mio.inspect_point_cloud(path)
-    assert info.points == 81369 and info.has_rgb
+    assert info.points == 81369 and info.has_rgb and info.fields == []
     cloud = mio.read_point_cloud(path)
-    assert len(cloud) == 81369 and cloud.invalid_count() == 0
+    assert len(cloud) == 81369 and cloud.invalid_count() == 0 and cloud.fields == {}
+    labelled = mio.read_point_cloud(scannet_raw_dir / "scene0000_00_vh_clean_2.labels.ply")
+    np.testing.assert_array_equal(labelled.xyz, cloud.xyz)
+    assert labelled.fields["label"].dtype == np.uint16

@@ -148,10 +148,24 @@ def inspect(path: PathLike) -> CloudInfo:
                     f"({needed - offset:,} bytes) but the file has only {size - offset:,} bytes "
                     "of vertex data (truncated or lying header)"
                 )
+    scalars = [name for name, kind in vertex.properties if kind is not None]
+    fields = list(_field_names(scalars).values())
+    return CloudInfo("ply", vertex.count, find_color_names(names) is not None, fields)
+
+
+def _field_names(names: list[str]) -> dict[str, str]:
+    """Map the vertex properties that become PointCloud fields to their field names.
+
+    Coordinates, colour channels and alpha are not fields.
+    """
     colors = find_color_names(names)
     skip = {"x", "y", "z", *(colors or ())}
-    fields = [field_name(n) for n, kind in vertex.properties if n not in skip and kind]
-    return CloudInfo("ply", vertex.count, colors is not None, fields)
+    lowered = {n.lower() for n in names}
+    return {
+        name: field_name(name, lowered)
+        for name in names
+        if name not in skip and name.lower() not in ("alpha", "a")
+    }
 
 
 def _cloud_from_rows(rows: np.ndarray) -> PointCloud:
@@ -164,14 +178,10 @@ def _cloud_from_rows(rows: np.ndarray) -> PointCloud:
     rgb = None
     if colors is not None:
         rgb = to_uint8_colors(np.stack([np.asarray(rows[c]) for c in colors], axis=1))
-    skip = {"x", "y", "z", *(colors or ())}
-    lowered = {n.lower() for n in names}
     fields: dict[str, np.ndarray] = {}
-    for name in names:
-        if name in skip or name.lower() in ("alpha", "a"):
-            continue
+    for name, key in _field_names(names).items():
         values = np.asarray(rows[name])
-        fields[field_name(name, lowered)] = values.astype(values.dtype.newbyteorder("="))
+        fields[key] = values.astype(values.dtype.newbyteorder("="))
     return PointCloud(xyz=xyz, rgb=rgb, fields=fields)
 
 
