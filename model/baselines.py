@@ -38,10 +38,12 @@ DEFAULT_VOXEL_SIZE = "auto"  # 1% of the cloud's largest extent, 5 mm..10 cm (fe
 
 REGION_GROWING_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
-    "graph": "voxel",  # "voxel": 26-neighbourhood of voxels (LRGNet); "knn": k nearest
+    "graph": "knn",  # "knn": k nearest working points (PCL); "voxel": 26-neighbourhood (LRGNet)
     "k": 16,  # neighbours per point when graph="knn"
     "normal_threshold": 0.98,  # join neighbours with |n_i . n_j| above this (LRGNet: 0.99)
-    "curvature_threshold": None,  # PCL-style: only points below this curvature keep growing
+    # Only points with raw curvature l_min/(l0+l1+l2) below this keep growing (PCL); None:
+    # every point grows (LRGNet's baseline: graph="voxel", normal_threshold=0.99, None).
+    "curvature_threshold": 0.07,
 }
 SMOOTHNESS_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
@@ -235,10 +237,11 @@ def region_growing(
 ) -> SegmentResult:
     """Return normal-angle region growing labels for every point of `xyz`.
 
-    LRGNet's baseline by default: neighbouring voxels (26-neighbourhood) join when
-    |n_i . n_j| > normal_threshold. With graph="knn" the graph is the k nearest working
-    points; with curvature_threshold set, only points of lower curvature keep growing
-    (PCL's RegionGrowing).
+    Neighbours join a region when |n_i . n_j| > normal_threshold; the neighbours are the k
+    nearest working points (graph="knn") or the 26 touching voxels (graph="voxel"). With
+    curvature_threshold set only points of lower curvature keep growing (PCL's
+    RegionGrowing, the tuned default); LRGNet's baseline is graph="voxel",
+    normal_threshold=0.99, curvature_threshold=None.
     """
     started = time.perf_counter()
     opts = _resolve_options("region-growing", REGION_GROWING_DEFAULTS, voxel_size, options, xyz)

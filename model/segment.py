@@ -102,8 +102,6 @@ def write_output(path: str, fmt: str, cloud: PointCloud, labels: np.ndarray) -> 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Segment args.input, write args.output; return the summary dict that main prints."""
-    from model.metrics import evaluate
-
     fmt = output_format(args.output, args.output_format)
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
@@ -129,6 +127,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "seconds": round(float(stats["seconds"]), 3),
     }
     if gt is not None:
+        from model.metrics import evaluate  # scikit-learn: only when there is ground truth
+
         metrics = evaluate(result.labels, gt)
         summary.update({k: round(v, 4) for k, v in metrics.items() if k not in summary})
     return summary

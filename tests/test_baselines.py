@@ -70,8 +70,12 @@ def separated_objects() -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize(
     "options",
-    [{}, {"graph": "knn"}, {"graph": "knn", "curvature_threshold": 0.05}],
-    ids=["lrgnet-voxel26", "knn", "pcl-curvature"],
+    [
+        {"graph": "voxel", "normal_threshold": 0.99, "curvature_threshold": None},
+        {"graph": "knn", "curvature_threshold": "none"},
+        {},
+    ],
+    ids=["lrgnet-voxel26", "knn", "default-pcl-curvature"],
 )
 def test_region_growing_separates_planes(planes, options) -> None:
     xyz, gt = planes
