@@ -36,6 +36,15 @@ def assert_clean_failure(proc: subprocess.CompletedProcess, message: str) -> Non
     assert "Traceback" not in proc.stderr
 
 
+def in_process(capsys, *args: str) -> subprocess.CompletedProcess:
+    """Run `regiontx ARGS` through service.cli.main in this process (fast bad-input checks)."""
+    from service.cli import main
+
+    code = main(list(args))
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(list(args), code, out.out, out.err)
+
+
 @pytest.fixture(scope="module")
 def room(tmp_path_factory) -> tuple[Path, Path, np.ndarray]:
     """A generated room as PLY with a ground-truth file, a few points made NaN."""
@@ -109,33 +118,38 @@ def test_segment_options_change_the_result(room, tmp_path) -> None:
         (["--ground-truth-field", "instance_id"], "no field"),
     ],
 )
-def test_segment_bad_arguments(room, tmp_path, extra: list[str], message: str) -> None:
+def test_segment_bad_arguments(room, tmp_path, capsys, extra: list[str], message: str) -> None:
     cloud_path, _, _ = room
-    proc = regiontx("segment", str(cloud_path), "-o", str(tmp_path / "o.npy"), *extra)
+    proc = in_process(capsys, "segment", str(cloud_path), "-o", str(tmp_path / "o.npy"), *extra)
     assert_clean_failure(proc, message)
 
 
-def test_segment_bad_files(room, tmp_path) -> None:
+def test_segment_bad_files(room, tmp_path, capsys) -> None:
     cloud_path, _, _ = room
+    # One real process: the exit code and stderr as a user sees them.
     assert_clean_failure(
         regiontx("segment", str(tmp_path / "missing.ply"), "-o", str(tmp_path / "o.npy")),
         "not found",
     )
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return in_process(capsys, *args)
+
     assert_clean_failure(
-        regiontx("segment", str(cloud_path), "-o", str(tmp_path / "o.unknown")),
+        run("segment", str(cloud_path), "-o", str(tmp_path / "o.unknown")),
         "output format",
     )
     short = tmp_path / "short.npy"
     np.save(short, np.ones(10, dtype=np.int64))
     assert_clean_failure(
-        regiontx(
+        run(
             "segment", str(cloud_path), "-o", str(tmp_path / "o.npy"), "--ground-truth", str(short)
         ),
         "10 labels",
     )
     garbage = tmp_path / "garbage.ply"
     garbage.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99999\nend_header\n")
-    assert_clean_failure(regiontx("segment", str(garbage), "-o", str(tmp_path / "o.npy")), "")
+    assert_clean_failure(run("segment", str(garbage), "-o", str(tmp_path / "o.npy")), "garbage.ply")
 
 
 def test_eval_scannet_validation_json(scannet_dir, tmp_path) -> None:
@@ -168,22 +182,24 @@ def test_eval_selected_mosd_scene(mosd_dir) -> None:
     assert "test52" in proc.stdout and proc.stderr == ""
 
 
-def test_eval_bad_input(tmp_path, scannet_dir) -> None:
+def test_eval_bad_input(tmp_path, scannet_dir, capsys) -> None:
     assert_clean_failure(regiontx("eval", "--dataset", "nope"), "unknown dataset")
-    assert_clean_failure(
-        regiontx("eval", "--dataset", "scannet", "--method", "nope"), "unknown method"
-    )
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return in_process(capsys, *args)
+
+    assert_clean_failure(run("eval", "--dataset", "scannet", "--method", "nope"), "unknown method")
     empty = tmp_path / "empty"
     empty.mkdir()
     assert_clean_failure(
-        regiontx("eval", "--dataset", "mosd", "--data-dir", str(empty)), "no mosd scenes"
+        run("eval", "--dataset", "mosd", "--data-dir", str(empty)), "no mosd scenes"
     )
     assert_clean_failure(
-        regiontx("eval", "--dataset", "scannet", "--data-dir", str(tmp_path / "absent")),
+        run("eval", "--dataset", "scannet", "--data-dir", str(tmp_path / "absent")),
         "does not exist",
     )
     assert_clean_failure(
-        regiontx(
+        run(
             "eval",
             "--dataset",
             "scannet",
@@ -199,5 +215,5 @@ def test_eval_bad_input(tmp_path, scannet_dir) -> None:
     only_points.mkdir()
     (only_points / "scene0005_00_vert.npy").symlink_to(scannet_dir / "scene0005_00_vert.npy")
     assert_clean_failure(
-        regiontx("eval", "--dataset", "scannet", "--data-dir", str(only_points)), "no scannet"
+        run("eval", "--dataset", "scannet", "--data-dir", str(only_points)), "no scannet"
     )
