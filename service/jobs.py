@@ -17,6 +17,8 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import random
+import time
 import uuid
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -29,7 +31,7 @@ FINAL_STATUSES = frozenset({"succeeded", "failed", "canceled"})
 STAGES = ("queued", "reading", "features", "segmenting", "writing", "done")
 # Upper bounds (seconds) of the job-duration histogram buckets; +Inf is implied.
 DURATION_BUCKETS = (1.0, 5.0, 15.0, 60.0, 300.0, 900.0, 3600.0, 4 * 3600.0, 12 * 3600.0)
-_RETRIES = 50
+_RETRIES = 200
 
 
 class JobNotFoundError(KeyError):
@@ -334,7 +336,7 @@ class JobStore:
 
     def _transact(self, job_id: str, change: Any) -> dict[str, Any]:
         key = _job_key(job_id)
-        for _ in range(_RETRIES):
+        for attempt in range(_RETRIES):
             with self.redis.pipeline(transaction=True) as pipe:
                 try:
                     pipe.watch(key)
@@ -351,6 +353,9 @@ class JobStore:
                     pipe.execute()
                     return updated
                 except redis.WatchError:
+                    # Someone else wrote the record between WATCH and EXEC: back off a
+                    # little (jittered, growing) so contending writers spread out.
+                    time.sleep(random.uniform(0, 0.0005 * min(attempt + 1, 20)))
                     continue
         raise RuntimeError(f"job {job_id} is being updated too often to apply a change")
 

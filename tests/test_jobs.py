@@ -82,15 +82,21 @@ def test_concurrent_updates_are_atomic(store: JobStore) -> None:
     # Each thread bumps a different field; a lost update would drop one of them.
     fields = [f"f{i}" for i in range(8)]
 
+    errors: list[BaseException] = []
+
     def bump(name: str) -> None:
-        for value in range(20):
-            store.update(job["id"], **{name: value})
+        try:
+            for value in range(20):
+                store.update(job["id"], **{name: value})
+        except BaseException as exc:  # surfaced below; a thread's traceback is easy to miss
+            errors.append(exc)
 
     threads = [threading.Thread(target=bump, args=(name,)) for name in fields]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
+    assert errors == []
     record = store.get(job["id"])
     assert all(record[name] == 19 for name in fields)
 
