@@ -147,6 +147,47 @@ def plan_tiles(xyz: np.ndarray, tile_size: float, overlap: float) -> list[Tile]:
     return tiles
 
 
+def save_plan(path: str | os.PathLike, tiles: list[Tile], n_points: int) -> None:
+    """Write a tile plan (and the size of the point set it indexes) to an .npz file.
+
+    This is how a plan travels between the task that cuts a job into tiles, the tile
+    tasks (each reads its own `points`) and the merge callback.
+    """
+    sizes = np.array([len(t) for t in tiles], dtype=np.int64)
+    np.savez(
+        path,
+        n_points=np.int64(n_points),
+        index=np.array([t.index for t in tiles], dtype=np.int64),
+        bounds=np.array([t.bounds for t in tiles], dtype=np.float64).reshape(-1, 4),
+        core=np.array([t.core for t in tiles], dtype=np.float64).reshape(-1, 4),
+        offsets=np.concatenate([[0], np.cumsum(sizes)]),
+        points=np.concatenate([t.points for t in tiles]) if tiles else np.empty(0, np.int64),
+        in_core=np.concatenate([t.in_core for t in tiles]) if tiles else np.empty(0, bool),
+    )
+
+
+def load_plan(path: str | os.PathLike) -> tuple[list[Tile], int]:
+    """Return (tiles, n_points) from a file written by `save_plan`; TilingError if unreadable."""
+    try:
+        with np.load(path) as data:
+            offsets, points, in_core = data["offsets"], data["points"], data["in_core"]
+            bounds, core, index = data["bounds"], data["core"], data["index"]
+            n_points = int(data["n_points"])
+    except (OSError, KeyError, ValueError) as exc:
+        raise TilingError(f"cannot read tile plan {path}: {exc}") from exc
+    tiles = [
+        Tile(
+            int(index[i]),
+            tuple(float(v) for v in bounds[i]),  # type: ignore[arg-type]
+            tuple(float(v) for v in core[i]),  # type: ignore[arg-type]
+            points[offsets[i] : offsets[i + 1]],
+            in_core[offsets[i] : offsets[i + 1]],
+        )
+        for i in range(len(index))
+    ]
+    return tiles, n_points
+
+
 def _tile_instance_ids(
     tiles: list[Tile], tile_labels: list[np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:

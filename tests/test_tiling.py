@@ -304,3 +304,19 @@ def test_segment_large_tiles_the_working_set_and_labels_every_input_point() -> N
     rep_labels = result.labels[vox.representative]
     assert np.array_equal(result.labels, rep_labels[vox.inverse])
     assert _same_partition(result.labels, gt)
+
+
+def test_a_plan_survives_a_round_trip_through_a_file(tmp_path) -> None:
+    from model.tiling import load_plan, save_plan
+
+    xyz, _ = _scene()
+    tiles = plan_tiles(xyz, 10.0, 1.5)
+    save_plan(tmp_path / "plan.npz", tiles, len(xyz))
+    loaded, n_points = load_plan(tmp_path / "plan.npz")
+    assert n_points == len(xyz) and len(loaded) == len(tiles)
+    for a, b in zip(tiles, loaded, strict=True):
+        assert (a.index, a.bounds, a.core) == (b.index, b.bounds, b.core)
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.in_core, b.in_core)
+    (tmp_path / "broken.npz").write_bytes(b"not a plan")
+    with pytest.raises(TilingError, match="tile plan"):
+        load_plan(tmp_path / "broken.npz")
