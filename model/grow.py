@@ -71,6 +71,9 @@ class GrowthConfig:
     step_cap: int = 500
     batch_regions: int = 1
     local_search: int = 0  # LRGNet's random restarts per seed (reference loop only)
+    # Batched loop: a fresh seed whose neighbour set holds fewer than this many points, the
+    # seed included, is a crumb that cannot reach a kept region size: finished, no call.
+    fragment_points: int = 0
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLING_MODES:
@@ -374,7 +377,8 @@ def grow_batched(g: _Growth) -> None:
         neighbours: list[np.ndarray] = []
         for slot in slots:
             nb = neighbour_set(g.grid, g.owner, slot.region, cfg.rule, self_code=slot.code)
-            if len(nb) == 0 or slot.steps >= cfg.step_cap:  # rule 1 (or the step cap)
+            crumb = slot.steps == 0 and len(nb) + 1 < cfg.fragment_points
+            if len(nb) == 0 or slot.steps >= cfg.step_cap or crumb:  # rule 1 (or cap, crumb)
                 g.finish(slot.region)
             else:
                 live.append(slot)
@@ -502,7 +506,9 @@ def merge_small_regions(xyz: np.ndarray, labels: np.ndarray, min_points: int) ->
 # ---- the registered methods -------------------------------------------------------------
 
 
-def _config_from_options(meta: dict, net_cfg: Any, options: dict, on_gpu: bool) -> GrowthConfig:
+def _config_from_options(
+    meta: dict, net_cfg: Any, options: dict, on_gpu: bool, min_region_points: int
+) -> GrowthConfig:
     reference = bool(options.get("reference", False))
     default_rule = REFERENCE_RULE if reference else FAST_RULE
     rule = StepRule(
@@ -525,6 +531,7 @@ def _config_from_options(meta: dict, net_cfg: Any, options: dict, on_gpu: bool) 
         step_cap=int(options.get("step_cap", 500)),
         batch_regions=int(batch),
         local_search=int(options.get("local_search", 0)),
+        fragment_points=(min_region_points if options.get("skip_fragments", not reference) else 0),
     )
 
 
@@ -541,6 +548,7 @@ _KNOWN_OPTIONS = {
     "patience",
     "step_cap",
     "threads",
+    "skip_fragments",
 }
 
 
@@ -562,7 +570,7 @@ def segment_with_network(
     Features on the voxel working set, growth (batched unless `reference=True`), merging of
     regions under `min_region_points`, propagation to every input point.
     """
-    from model.network import DEFAULT_WEIGHTS, load_weights, resolve_device
+    from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
     unknown = set(options) - _KNOWN_OPTIONS
     if unknown:
@@ -579,11 +587,11 @@ def segment_with_network(
     if policy is None:
         path = Path(options.get("weights") or DEFAULT_WEIGHTS[arch])
         dev = resolve_device(device)
-        net, meta = load_weights(path, device=dev, arch=arch)
+        net, meta = load_weights_cached(path, device=dev, arch=arch)  # once per process
         net_cfg = getattr(net, "cfg", None)
         policy = NetworkPolicy(net, dev)
         on_gpu = dev.type == "cuda"
-    config = _config_from_options(meta, net_cfg, options, on_gpu)
+    config = _config_from_options(meta, net_cfg, options, on_gpu, min_region_points)
     vs = float(voxel_size or meta.get("voxel_size") or 0.1)
     t0 = time.perf_counter()
     features, vox = compute_features(xyz, rgb, vs)
@@ -632,6 +640,7 @@ _DEFAULTS = {
     "max_margin": FAST_RULE.max_margin,
     "patience": 2,
     "step_cap": 500,
+    "skip_fragments": True,  # batched loop only
 }
 
 

@@ -313,6 +313,33 @@ def load_weights(
     return net.to(resolve_device(device)).eval(), meta
 
 
+# (resolved path, size, mtime_ns, device, arch) -> loaded network and meta, per process.
+_LOADED: dict[tuple[str, int, int, str, str | None], tuple[nn.Module, dict[str, Any]]] = {}
+
+
+def load_weights_cached(
+    path: str | Path, device: str | torch.device = "cpu", arch: str | None = None
+) -> tuple[nn.Module, dict[str, Any]]:
+    """Return `load_weights(path, device, arch)`, reading each file once per process.
+
+    A worker process runs many jobs with the same weights; this keeps the network in memory
+    between them. The key includes the file's size and modification time, so a retrained
+    file is loaded afresh. The network is shared: callers must only run inference with it.
+    """
+    resolved = Path(path).resolve()
+    try:
+        stat = resolved.stat()
+    except OSError:
+        return load_weights(path, device, arch)  # load_weights words the error
+    key = (str(resolved), stat.st_size, stat.st_mtime_ns, str(resolve_device(device)), arch)
+    if key not in _LOADED:
+        for old in [k for k in _LOADED if k[0] == key[0]]:
+            del _LOADED[old]  # an older version of the same file
+        _LOADED[key] = load_weights(resolved, device, arch)
+    net, meta = _LOADED[key]
+    return net, dict(meta)
+
+
 def resolve_device(name: str | torch.device) -> torch.device:
     """Return the torch device for "auto" (CUDA when available), "cpu" or "cuda[:i]"."""
     if isinstance(name, torch.device):

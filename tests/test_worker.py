@@ -375,3 +375,19 @@ def test_region_transformer_job(worker_stack: Stack, scene_files: dict[str, Any]
     record = worker_stack.wait_for_job(job_id, timeout_s=300)
     assert record["status"] == "succeeded", record["error"]
     assert record["instances"] > 1 and record["metrics"]["ari"] > 0.0
+
+
+def test_weights_are_loaded_once_per_process_and_reloaded_when_retrained(
+    tmp_path: Path,
+) -> None:
+    from model.network import build_network, load_weights_cached, save_weights
+
+    path = tmp_path / "rt.pt"
+    net = build_network("region-transformer", "small")
+    save_weights(path, net, {})
+    first, meta = load_weights_cached(path, "cpu", "region-transformer")
+    again, _ = load_weights_cached(path, "cpu", "region-transformer")
+    assert again is first and meta["arch"] == "region-transformer"
+    os.utime(path, ns=(time.time_ns(), time.time_ns() + 1_000_000_000))  # "retrained"
+    reloaded, _ = load_weights_cached(path, "cpu", "region-transformer")
+    assert reloaded is not first
