@@ -323,14 +323,18 @@ def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _
             inst = s.new_instance(_pick(rng, _ROOM_COLORS["bin"]))
             s.add_cylinder((p[0], p[1], 0.0), (0, 0, 1), radius, height, inst)
             s.add_disc((p[0], p[1], height), (0, 0, 1), radius, inst)
-    # small boxes resting on table tops
+    # small boxes resting on table tops, apart from each other (footprints in table axes)
     for cx, cy, yaw, hx, hy, height in table_tops:
+        on_top = _Footprints()
         for _ in range(int(rng.integers(0, 3))):
             half = rng.uniform(0.05, 0.15, 3)
             ox, oy = (
                 rng.uniform(-hx + half[0], hx - half[0]),
                 rng.uniform(-hy + half[1], hy - half[1]),
             )
+            if not on_top.free(ox - half[0], oy - half[1], ox + half[0], oy + half[1], 0.03):
+                continue
+            on_top.add(ox - half[0], oy - half[1], ox + half[0], oy + half[1])
             c, si = np.cos(yaw), np.sin(yaw)
             inst = s.new_instance(_pick(rng, _ROOM_COLORS["box"]))
             s.add_box(

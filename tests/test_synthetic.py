@@ -195,3 +195,17 @@ def test_pipe_elbows_join_the_straight_runs_as_one_tube() -> None:
     # elbow points exist near every inner corner (the tube is closed there)
     for corner in corners[1:-1]:
         assert (np.linalg.norm(xyz - corner, axis=1) < bend + radius).sum() > 50
+
+
+def test_room_objects_rest_on_the_floor_or_on_a_table() -> None:
+    resting, total = 0, 0
+    for seed in range(4):
+        scene = generate_scene("room", 60_000, seed=seed, ceiling=False)
+        for inst in range(6, int(scene.instances.max()) + 1):  # after floor and four walls
+            z = scene.xyz[scene.instances == inst, 2]
+            if len(z) < 30:
+                continue
+            total += 1
+            bottom = np.percentile(z, 0.5)
+            resting += bool(bottom < 0.03 or 0.70 < bottom < 0.80)
+    assert total >= 30 and resting >= 0.9 * total
