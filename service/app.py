@@ -50,12 +50,14 @@ from service.schemas import (
     Upload,
     has_ground_truth,
     job_view,
+    json_safe,
     retry_after,
 )
 from service.settings import Settings, get_settings
 from service.storage import (
     CHUNK_BYTES,
     LocalStorage,
+    ObjectNotFoundError,
     Storage,
     UploadTooLargeError,
     get_storage,
@@ -378,12 +380,15 @@ def _submit_upload(
         raise Problem(
             422, "invalid-request", "Invalid request", "the ground truth is the input itself"
         )
-    with ctx.storage.local_path(upload["key"]) as path:
-        summary = inspect_input(path, upload["filename"], body.format)
-    summary["bytes"] = upload["bytes"]
-    if gt_upload is not None:
-        with ctx.storage.local_path(gt_upload["key"]) as path:
-            check_ground_truth_file(path, gt_upload["filename"], summary["points"])
+    try:
+        with ctx.storage.local_path(upload["key"]) as path:
+            summary = inspect_input(path, upload["filename"], body.format)
+        summary["bytes"] = upload["bytes"]
+        if gt_upload is not None:
+            with ctx.storage.local_path(gt_upload["key"]) as path:
+                check_ground_truth_file(path, gt_upload["filename"], summary["points"])
+    except ObjectNotFoundError as exc:  # swept or deleted meanwhile
+        raise not_found("Upload", body.upload_id) from exc
     if body.ground_truth_field:
         check_ground_truth_field(summary, body.ground_truth_field)
     params = resolve_params(body.params, ctx.settings)
@@ -430,7 +435,7 @@ async def _read_json(request: Request) -> Any:
         chunks.append(chunk)
     try:
         return json.loads(b"".join(chunks) or b"null")
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (ValueError, RecursionError) as exc:  # bad JSON, bad UTF-8, absurd nesting
         raise Problem(
             400, "invalid-json", "Malformed JSON", f"the body is not JSON: {exc}"
         ) from exc
@@ -750,7 +755,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         metrics = record.get("metrics")
         if not metrics:
             raise Problem(404, "result-missing", "Result not available", "no metrics recorded")
-        return {"job_id": job_id, "instances": record.get("instances"), **metrics}
+        return json_safe({"job_id": job_id, "instances": record.get("instances"), **metrics})
 
     @app.post("/v1/jobs/{job_id}/cancel", response_model=Job, tags=["jobs"])
     def cancel_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:

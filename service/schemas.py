@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from datetime import datetime
 from typing import Any, Literal
@@ -26,7 +27,7 @@ OptionValue = bool | int | float | str | None | list[bool | int | float | str]
 class JobParams(BaseModel):
     """Segmentation parameters of a job (`params` in a submission)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     method: str | None = Field(
         default=None, description="segmentation method; default REGIONTX_DEFAULT_METHOD"
@@ -67,7 +68,7 @@ class JobParams(BaseModel):
 class JobFromUpload(BaseModel):
     """JSON body of `POST /v1/jobs` for a file sent before through `POST /v1/uploads`."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     upload_id: str = Field(description="id returned by POST /v1/uploads")
     format: str | None = Field(default=None, description="override the format from the name")
@@ -153,6 +154,17 @@ class ProblemDetails(BaseModel):
     instance: str | None = None
 
 
+def json_safe(value: Any) -> Any:
+    """Return `value` with NaN and infinite floats (not valid JSON) replaced by None."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def eta_seconds(record: dict[str, Any]) -> float | None:
     """Return the estimated seconds left of a running job (linear in progress), or None."""
     if record["status"] != "running":
@@ -207,7 +219,7 @@ def job_view(record: dict[str, Any]) -> dict[str, Any]:
         ground_truth = f"field:{summary['ground_truth_field']}"
     else:
         ground_truth = None
-    return {
+    view = {
         "id": record["id"],
         "status": record["status"],
         "progress": float(record.get("progress") or 0.0),
@@ -234,3 +246,4 @@ def job_view(record: dict[str, Any]) -> dict[str, Any]:
         "error": record.get("error"),
         "links": job_links(record),
     }
+    return json_safe(view)

@@ -155,7 +155,7 @@ def parse_params(text: str | None) -> JobParams:
         return JobParams()
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (ValueError, RecursionError) as exc:
         raise Problem(
             422, "invalid-params", "Invalid parameters", f"params is not valid JSON: {exc}"
         ) from exc

@@ -284,6 +284,9 @@ BAD_SUBMISSIONS: dict[str, tuple[int, str]] = {
     "params-bad-device": (422, "invalid-params"),
     "params-reserved-option": (422, "invalid-params"),
     "params-bad-webhook": (422, "invalid-params"),
+    "params-nan": (422, "invalid-params"),
+    "params-nan-option": (422, "invalid-params"),
+    "params-deep-nesting": (422, "invalid-params"),
     "unknown-method": (422, "unknown-method"),
     "missing-file": (422, "missing-file"),
     "file-as-text": (422, "missing-file"),
@@ -349,6 +352,12 @@ def test_bad_submissions_are_4xx_before_queueing(
         response = _submit(client, ply, params={"options": {"voxel_size": 0.1}})
     elif case == "params-bad-webhook":
         response = _submit(client, ply, params={"webhook_url": "ftp://example.org/hook"})
+    elif case == "params-nan":
+        response = _submit(client, ply, data={"params": '{"voxel_size": NaN}'})
+    elif case == "params-nan-option":
+        response = _submit(client, ply, data={"params": '{"options": {"eps": Infinity}}'})
+    elif case == "params-deep-nesting":
+        response = _submit(client, ply, data={"params": "[" * 30000 + "]" * 30000})
     elif case == "unknown-method":
         response = _submit(client, ply, params={"method": "magic"})
     elif case == "missing-file":
@@ -385,6 +394,12 @@ def test_wrong_media_type_and_broken_forms(api: Api) -> None:
     )
     _assert_problem(
         client.post("/v1/jobs", content=b"{nope", headers={"Content-Type": "application/json"}),
+        400,
+        "invalid-json",
+    )
+    deep = b'{"upload_id": ' + b"[" * 100000 + b"]" * 100000 + b"}"
+    _assert_problem(
+        client.post("/v1/jobs", content=deep, headers={"Content-Type": "application/json"}),
         400,
         "invalid-json",
     )
@@ -504,6 +519,36 @@ def test_streamed_upload_then_json_job(api: Api, files: dict[str, Path]) -> None
     assert api.ctx.storage.list_keys(f"uploads/{upload['id']}") == []
     _assert_problem(alice.get(f"/v1/uploads/{upload['id']}"), 404, "not-found")
     _assert_problem(alice.post("/v1/jobs", json={"upload_id": upload["id"]}), 404, "not-found")
+
+
+def test_format_field_overrides_the_name(api: Api, files: dict[str, Path], tmp_path: Path) -> None:
+    odd = tmp_path / "scene.dat"
+    odd.write_bytes(files["ply"].read_bytes())
+    client = api.client()
+    _assert_problem(_submit(client, odd), 415, "unsupported-format")
+    response = _submit(client, odd, data={"format": "PLY"})
+    assert response.status_code == 202, response.text
+    assert response.json()["input"]["format"] == "ply"
+    record = api.ctx.jobs.get(response.json()["id"])
+    assert record["input"]["key"].endswith("/input.ply")
+
+
+def test_vanished_upload_is_404(api: Api, files: dict[str, Path]) -> None:
+    alice = api.client()
+    up = alice.post("/v1/uploads", params={"filename": "s.ply"}, content=files["ply"].read_bytes())
+    api.ctx.storage.delete_prefix(f"uploads/{up.json()['id']}")  # e.g. removed by the sweep
+    _assert_problem(alice.post("/v1/jobs", json={"upload_id": up.json()["id"]}), 404, "not-found")
+
+
+def test_non_finite_metrics_render_as_null(api: Api, files: dict[str, Path]) -> None:
+    alice = api.client()
+    job_id = _submit(alice, files["ply"], ground_truth=files["gt"]).json()["id"]
+    _finish_like_a_worker(api, job_id, np.zeros(N_POINTS, dtype=np.int32), None)
+    api.ctx.jobs.update(job_id, metrics={"ari": float("nan"), "miou": float("inf"), "nmi": 0.5})
+    response = alice.get(f"/v1/jobs/{job_id}/metrics")
+    assert response.status_code == 200
+    assert response.json()["ari"] is None and response.json()["miou"] is None
+    assert response.json()["nmi"] == 0.5
 
 
 def test_upload_validation_happens_at_job_time(api: Api, tmp_path: Path) -> None:
