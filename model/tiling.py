@@ -41,6 +41,7 @@ DEFAULT_TILE_SIZE = 20.0
 DEFAULT_OVERLAP = 1.0
 DEFAULT_MIN_OVERLAP_IOU = 0.5
 DEFAULT_MIN_SHARED = 50
+MAX_TILES = 100_000
 
 
 class TilingError(ValueError):
@@ -71,6 +72,10 @@ def _check_params(tile_size: float, overlap: float) -> None:
         raise TilingError(f"tile size must be a positive number of metres, got {tile_size!r}")
     if not (isinstance(overlap, int | float) and math.isfinite(overlap) and overlap >= 0):
         raise TilingError(f"tile overlap must be zero or more metres, got {overlap!r}")
+    if overlap >= tile_size:
+        raise TilingError(
+            f"tile overlap ({overlap:g} m) must be smaller than the tile size ({tile_size:g} m)"
+        )
 
 
 def _axis_cells(coord: np.ndarray, lo: float, width: float, n: int, overlap: float):
@@ -87,9 +92,9 @@ def plan_tiles(xyz: np.ndarray, tile_size: float, overlap: float) -> list[Tile]:
     """Return the tiles covering `xyz` (N,3): square xy cores of at most `tile_size` metres.
 
     The grid spans the xy bounding box with ceil(extent / tile_size) equal cells per axis;
-    each tile's expanded bounds are its core grown by `overlap` on every side (clipped to
-    nothing: points outside the cloud do not exist). Tiles whose core holds no point are
-    left out; `index` numbers the remaining tiles 0..T-1 in row-major (y, then x) order.
+    each tile's expanded bounds are its core grown by `overlap` (< tile_size) on every side.
+    Tiles whose core holds no point are left out; `index` numbers the remaining tiles
+    0..T-1 in row-major (y, then x) order.
     """
     _check_params(tile_size, overlap)
     xyz = np.asarray(xyz)
@@ -103,6 +108,11 @@ def plan_tiles(xyz: np.ndarray, tile_size: float, overlap: float) -> list[Tile]:
     hi = xyz[:, :2].max(axis=0)
     extent = hi - lo
     n_cells = np.maximum(1, np.ceil(extent / tile_size).astype(np.int64))
+    if int(n_cells[0]) * int(n_cells[1]) > MAX_TILES:
+        raise TilingError(
+            f"{tile_size:g} m tiles would cut this {extent[0]:.0f} x {extent[1]:.0f} m cloud "
+            f"into more than {MAX_TILES:,} tiles; use larger tiles"
+        )
     width = np.where(extent > 0, extent / n_cells, 1.0)
     nx, ny = int(n_cells[0]), int(n_cells[1])
 

@@ -126,11 +126,12 @@ def test_empty_cells_are_left_out() -> None:
 
 
 @pytest.mark.parametrize(
-    ("tile_size", "overlap"), [(0.0, 1.0), (-5.0, 1.0), (float("nan"), 1.0), (10.0, -1.0)]
+    ("tile_size", "overlap"),
+    [(0.0, 1.0), (-5.0, 1.0), (float("nan"), 1.0), (10.0, -1.0), (2.0, 2.0), (1e-6, 0.0)],
 )
 def test_bad_tiling_parameters_are_refused(tile_size: float, overlap: float) -> None:
     with pytest.raises(TilingError, match="tile"):
-        plan_tiles(np.zeros((10, 3)), tile_size, overlap)
+        plan_tiles(np.array([[0.0, 0.0, 0.0], [50.0, 50.0, 1.0]]), tile_size, overlap)
 
 
 def test_bad_points_are_refused() -> None:
