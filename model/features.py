@@ -166,14 +166,59 @@ def _block_moments(xyz: np.ndarray, vox: Voxelization) -> np.ndarray:
     block = np.zeros((m, n_cols))
     # z has stride 1 and a free margin, so the voxels (x+dx, y+dy, z-1..z+1) are the codes
     # t-1..t+1: at most three consecutive sorted entries, summed by one window lookup.
+    # Codes padded with a sentinel above every t + 1, so first + 2 is always a valid index.
+    padded_codes = np.append(sorted_codes, np.full(3, np.iinfo(np.int64).max))
     for dx, dy in product((-1, 0, 1), repeat=2):
-        t = sorted_codes + dx * codes.stride[0] + dy * codes.stride[1]
-        first = np.searchsorted(sorted_codes, t - 1, side="left")
-        count = np.searchsorted(sorted_codes, t + 1, side="right") - first
+        t = sorted_codes + (dx * codes.stride[0] + dy * codes.stride[1] - 1)  # t - 1
+        first = np.searchsorted(sorted_codes, t, side="left")
+        t += 2  # t + 1: the last code of the run
+        count = (padded_codes[first] <= t).astype(np.int64)
+        count += padded_codes[first + 1] <= t
+        count += padded_codes[first + 2] <= t
         block += np.take(flat, count * (m + 1) + first, axis=0)
     result = np.empty_like(block)
     result[order] = block
     return result
+
+
+def symmetric_eig3(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return ascending eigenvalues (M,3) and the smallest one's unit eigenvector (M,3).
+
+    Closed form for batches of symmetric 3x3 matrices (trigonometric solution of the
+    characteristic cubic), ~3x faster than a batched LAPACK `eigh`. The eigenvector
+    is the largest cross product of two rows of (A - l_min I), which is well conditioned
+    whenever the smallest eigenvalue is separated from the middle one (a surface normal).
+    """
+    a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
+    a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    off = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off) / 6.0)
+    safe_p = np.where(p > 0, p, 1.0)
+    det = (
+        b00 * (b11 * b22 - a12 * a12)
+        - a01 * (a01 * b22 - a12 * a02)
+        + a02 * (a01 * a12 - b11 * a02)
+    )
+    r = np.clip(det / (2.0 * safe_p**3), -1.0, 1.0)
+    phi = np.arccos(r) / 3.0
+    largest = q + 2.0 * p * np.cos(phi)
+    smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    middle = 3.0 * q - largest - smallest
+    eigenvalues = np.stack([smallest, middle, largest], axis=1)
+
+    shifted = cov - smallest[:, None, None] * np.eye(3)[None]
+    r0, r1, r2 = shifted[:, 0], shifted[:, 1], shifted[:, 2]
+    candidates = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], axis=1)
+    norms = np.einsum("mkj,mkj->mk", candidates, candidates)
+    best = np.argmax(norms, axis=1)
+    vector = candidates[np.arange(len(cov)), best]
+    length = np.sqrt(norms[np.arange(len(cov)), best])
+    ok = length > 0
+    vector[ok] /= length[ok, None]
+    vector[~ok] = (0.0, 0.0, 1.0)
+    return eigenvalues, vector
 
 
 @dataclass
@@ -205,9 +250,8 @@ def local_shape(xyz: np.ndarray, vox: Voxelization) -> LocalShape:
     for column, (a, b) in enumerate(_UPPER_PAIRS, start=4):
         cov[:, a, b] = moments[:, column] / n - mean[:, a] * mean[:, b]
         cov[:, b, a] = cov[:, a, b]
-    eigval, eigvec = np.linalg.eigh(cov)
+    eigval, normal = symmetric_eig3(cov)
     eigval = np.clip(eigval, 0.0, None)
-    normal = np.ascontiguousarray(eigvec[:, :, 0])
     degenerate = (n < _MIN_PCA_POINTS) | (eigval.sum(axis=1) <= 1e-12 * vox.voxel_size**2)
     normal[degenerate] = (0.0, 0.0, 1.0)
     return LocalShape(eigenvalues=eigval, normal=normal, points=n, degenerate=degenerate)
