@@ -191,9 +191,10 @@ def _too_large(limit: int) -> Problem:
     )
 
 
-def _check_content_length(request: Request, limit: int) -> None:
+def _check_content_length(request: Request, limit: int, allowed: int | None = None) -> None:
+    """Refuse a body whose declared length passes `allowed` (default `limit`) before reading."""
     declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
+    if declared is not None and declared.isdigit() and int(declared) > (allowed or limit):
         raise _too_large(limit)
 
 
@@ -651,7 +652,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         limit = ctx.settings.max_upload_bytes
         if media == "multipart/form-data":
             # the file and its ground truth may each reach the limit, plus the form framing
-            _check_content_length(request, 2 * limit + MAX_JSON_BYTES)
+            _check_content_length(request, limit, 2 * limit + MAX_JSON_BYTES)
             try:
                 form = await parse_multipart(
                     content_type, request.stream(), ctx.settings.tmp_dir, limit
