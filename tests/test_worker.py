@@ -391,3 +391,59 @@ def test_weights_are_loaded_once_per_process_and_reloaded_when_retrained(
     os.utime(path, ns=(time.time_ns(), time.time_ns() + 1_000_000_000))  # "retrained"
     reloaded, _ = load_weights_cached(path, "cpu", "region-transformer")
     assert reloaded is not first
+
+
+class _OkReceiver(http.server.BaseHTTPRequestHandler):
+    """Webhook receiver that accepts everything and records it."""
+
+    deliveries: ClassVar[list[tuple[dict[str, str], bytes]]] = []
+
+    def do_POST(self) -> None:
+        body = self.rfile.read(int(self.headers["Content-Length"]))
+        self.deliveries.append((dict(self.headers.items()), body))
+        self.send_response(200)
+        self.send_header("Content-Length", "0")
+        self.end_headers()
+
+    def log_message(self, *args: Any) -> None:
+        return
+
+
+def test_job_canceled_while_queued_still_gets_its_webhook_once(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _OkReceiver)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}/hook"
+    try:
+        job_id = submit_direct(worker_stack, scene_files["ply"], "ply", webhook_url=url, send=False)
+        worker_stack.store().request_cancel(job_id)
+        enqueue(worker_stack, job_id)
+        enqueue(worker_stack, job_id)  # a duplicate delivery must not announce it twice
+        after = submit_direct(worker_stack, scene_files["ply"], "ply")
+        assert worker_stack.wait_for_job(after)["status"] == "succeeded"
+        wait_until(lambda: _OkReceiver.deliveries, 30, "the canceled job's webhook")
+        time.sleep(1.0)
+    finally:
+        server.shutdown()
+    assert len(_OkReceiver.deliveries) == 1
+    headers, body = _OkReceiver.deliveries[0]
+    assert headers[webhooks.EVENT_HEADER] == "job.canceled"
+    assert json.loads(body)["id"] == job_id
+
+
+def test_job_deleted_while_running_stops_and_leaves_no_files(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    store, storage = worker_stack.store(), worker_stack.storage()
+    options = {"seconds": 30.0, "steps": 300}
+    job_id = submit_direct(
+        worker_stack, scene_files["ply"], "ply", method="test-slow", options=options
+    )
+    worker_stack.wait_for_job(job_id, statuses=frozenset({"running"}))
+    store.delete(job_id)  # what DELETE /v1/jobs/{id} does
+    storage.delete_prefix(f"jobs/{job_id}")
+    after = submit_direct(worker_stack, scene_files["ply"], "ply")
+    # The slow job would hold the only worker for 30 s; it stops at its next step instead.
+    assert worker_stack.wait_for_job(after, timeout_s=15)["status"] == "succeeded"
+    assert store.get(job_id) is None and storage.list_keys(f"jobs/{job_id}") == []

@@ -166,11 +166,22 @@ def _finish(
         record = ctx.store.get(job_id)  # canceled (or failed) meanwhile: keep that
     except JobNotFoundError:
         return None
-    if record is not None and on_final is not None:
-        try:
-            on_final(record)
-        except Exception:  # a webhook problem must not change the job's outcome
-            logger.exception("final hook failed for job %s", job_id)
+    if record is not None:
+        record = _announce(ctx, record, on_final)
+    return record
+
+
+def _announce(ctx: WorkerContext, record: JobRecord, on_final: FinalHook | None) -> JobRecord:
+    """Run the final hook (the webhook) once for a final record; returns the record."""
+    if on_final is None or record.get("final_hook_sent"):
+        return record
+    try:
+        record = ctx.store.update(record["id"], final_hook_sent=True)
+        on_final(record)
+    except JobNotFoundError:
+        pass
+    except Exception:  # a webhook problem must not change the job's outcome
+        logger.exception("final hook failed for job %s", record["id"])
     return record
 
 
@@ -255,6 +266,9 @@ def _start(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> JobRe
         return None
     if record["status"] in FINAL_STATUSES:
         logger.info("job %s is already %s; not running it again", job_id, record["status"])
+        if record["status"] == "canceled" and not record.get("final_hook_sent"):
+            # Canceled by the API while queued: nobody has announced it yet.
+            _announce(ctx, record, on_final)
         return None
     if record.get("cancel_requested"):
         _finish(ctx, job_id, on_final, status="canceled", stage="done")
@@ -276,12 +290,24 @@ def _start(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> JobRe
 
 def run_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
     """Run job `job_id` to a final state; returns its final status ("skipped" if not run)."""
-    from model.methods import SegmentationCancelled, segment_cloud
-
     record = _start(ctx, job_id, on_final)
     if record is None:
         current = ctx.store.get(job_id)
         return "skipped" if current is None else str(current["status"])
+    status = _run_started(ctx, job_id, record, on_final)
+    if ctx.store.get(job_id) is None:
+        # Deleted while it ran: drop whatever this run wrote after the API cleaned up.
+        ctx.storage.delete_prefix(f"jobs/{job_id}")
+        return "skipped"
+    return status
+
+
+def _run_started(
+    ctx: WorkerContext, job_id: str, record: JobRecord, on_final: FinalHook | None
+) -> str:
+    """Run a job already marked running; returns its final status."""
+    from model.methods import SegmentationCancelled, segment_cloud
+
     reporter = ProgressReporter(ctx.store, job_id)
     try:
         from model.io import read_point_cloud
