@@ -364,7 +364,12 @@ class _ProgressBar:
     def __init__(self) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=100, unit="%", file=sys.stderr, dynamic_ncols=True, leave=True)
+        self.bar = tqdm(
+            total=100,
+            file=sys.stderr,
+            dynamic_ncols=True,
+            bar_format="{desc:<22} {percentage:3.0f}%|{bar}| {elapsed}",
+        )
 
     def __call__(self, job: dict[str, Any]) -> None:
         self.bar.set_description(f"{job['status']}: {job['stage']}")
