@@ -447,3 +447,59 @@ def test_job_deleted_while_running_stops_and_leaves_no_files(
     # The slow job would hold the only worker for 30 s; it stops at its next step instead.
     assert worker_stack.wait_for_job(after, timeout_s=15)["status"] == "succeeded"
     assert store.get(job_id) is None and storage.list_keys(f"jobs/{job_id}") == []
+
+
+def test_device_pinning_and_worker_command_line(tmp_path: Path) -> None:
+    import argparse
+
+    from worker.main import celery_argv, configure_parser, device_environment
+
+    assert device_environment("cuda:3") == {"CUDA_VISIBLE_DEVICES": "3", "REGIONTX_DEVICE": "cuda"}
+    assert device_environment("cpu") == {"REGIONTX_DEVICE": "cpu"}
+    parser = argparse.ArgumentParser()
+    configure_parser(parser)
+    args = parser.parse_args(["--beat", "--name", "gpu0@%h"])
+    argv = celery_argv(args, 1, tmp_path)
+    assert argv[:2] == ["worker", "-Q"] and argv[2] == "segment,maintenance"
+    assert argv[argv.index("--pool") + 1] == "prefork" and argv[argv.index("-c") + 1] == "1"
+    assert argv[argv.index("-s") + 1] == str(tmp_path / "celerybeat-schedule") and "-B" in argv
+
+
+def test_webhook_backoff_and_instance_statistics() -> None:
+    from worker.pipeline import instance_statistics
+
+    delays = [webhooks.backoff_delay(attempt, 1.0, 10.0) for attempt in range(6)]
+    assert delays == [1.0, 2.0, 4.0, 8.0, 10.0, 10.0]
+    stats = instance_statistics(np.array([0, 0, 0, 2, 2, -1], dtype=np.int32))
+    assert stats["instances"] == 2 and stats["unlabelled_points"] == 1
+    assert stats["instance_size"] == {"min": 2, "median": 2.5, "mean": 2.5, "max": 3}
+    with pytest.raises(webhooks.WebhookUrlError):
+        webhooks.validate_webhook_url("ftp://example.org/hook")
+
+
+def test_celery_app_is_configured_not_to_lose_jobs() -> None:
+    from service.settings import Settings
+    from worker.celery_app import make_celery
+
+    settings = Settings(
+        REDIS_URL="unix:///tmp/r.sock",
+        task_time_limit=100,
+        task_soft_time_limit=90,
+        visibility_timeout=200,
+    )
+    conf = make_celery(settings).conf
+    assert conf.broker_url == "redis+socket:///tmp/r.sock"
+    assert conf.task_acks_late and conf.task_reject_on_worker_lost
+    assert conf.worker_prefetch_multiplier == 1
+    assert conf.broker_transport_options["visibility_timeout"] == 200
+    assert conf.result_backend_transport_options["visibility_timeout"] == 200
+    assert (conf.task_soft_time_limit, conf.task_time_limit) == (90, 100)
+    assert conf.task_routes["regiontx.segment"]["queue"] == "segment"
+    assert conf.beat_schedule["sweep-expired-results"]["task"] == "regiontx.sweep_expired"
+
+
+def test_worker_error_types_match_the_api_problem_types() -> None:
+    from service.problems import problem_type
+    from worker.pipeline import error_info
+
+    assert error_info("time-limit", "t", "d")["type"] == problem_type("time-limit")

@@ -24,7 +24,6 @@ import numpy as np
 import redis
 
 from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError, JobStore
-from service.problems import problem_type
 from service.settings import Settings
 from service.storage import Storage, get_storage
 
@@ -34,6 +33,10 @@ READ_END = 0.05
 SEGMENT_END = 0.90
 PROGRESS_INTERVAL_S = 0.5
 RESULT_FORMATS = ("ply", "las", "laz")
+
+# The `type` URIs of service.problems (kept here so workers do not import the web framework;
+# tests/test_worker.py checks that both agree).
+PROBLEM_TYPE_PREFIX = "urn:regiontx:problem:"
 
 JobRecord = dict[str, Any]
 # Called with the final record of a job (to send its webhook).
@@ -59,7 +62,7 @@ class WorkerContext:
 
 def error_info(slug: str, title: str, detail: str) -> dict[str, str]:
     """Return the `error` member of a job record (RFC 9457 type, title, detail)."""
-    return {"type": problem_type(slug), "title": title, "detail": detail}
+    return {"type": PROBLEM_TYPE_PREFIX + slug, "title": title, "detail": detail}
 
 
 def error_for_exception(exc: BaseException) -> dict[str, str]:
