@@ -142,7 +142,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                disable=args.quiet or not interactive, leave=False)  # fmt: skip
     for index, name in enumerate(bar, start=1):
         bar.set_postfix_str(name)
-        row = evaluate_scene(args.dataset, data_dir, name, args.method, kwargs)
+        scene_kwargs = dict(kwargs)
+        if not bar.disable:  # learned methods take minutes per scene: show their progress
+
+            def within(fraction: float, info: dict, name: str = name) -> bool:
+                bar.set_postfix_str(f"{name} {fraction:.0%}")
+                return False
+
+            scene_kwargs["progress"] = within
+        row = evaluate_scene(args.dataset, data_dir, name, args.method, scene_kwargs)
         rows.append(row)
         if not args.quiet and not interactive:  # logs get one line per scene instead
             print(
