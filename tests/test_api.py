@@ -473,6 +473,32 @@ def test_idempotency_key_gives_the_same_job(api: Api, files: dict[str, Path]) ->
     assert other.status_code == 202 and other.json()["id"] != first.json()["id"]
 
 
+def test_concurrent_submits_with_one_key_make_one_job(api: Api, files: dict[str, Path]) -> None:
+    key = {"Idempotency-Key": f"race-{time.time_ns()}"}
+    answers: list[httpx.Response] = []
+
+    def submit() -> None:
+        with api.client("alice") as client:
+            answers.append(_submit(client, files["npy"], headers=key))
+
+    threads = [threading.Thread(target=submit) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert [a.status_code for a in answers] == [202] * 4
+    ids = {a.json()["id"] for a in answers}
+    assert len(ids) == 1
+    (job_id,) = ids
+    assert api.queued_task_ids().count(job_id) == 1
+    # the losers' jobs were removed again, files included
+    owner = api.ctx.jobs.get(job_id)["owner"]
+    mine = [j["id"] for j in api.ctx.jobs.list(owner, limit=100)[0]]
+    assert job_id in mine
+    stored = {k.split("/")[1] for k in api.ctx.storage.list_keys("jobs")}
+    assert all(api.ctx.jobs.get(i) is not None for i in stored)
+
+
 # -- streamed uploads ------------------------------------------------------------------------
 
 
