@@ -36,7 +36,11 @@ from model.methods import (
     method_defaults,
 )
 
-# Defaults (metres / points); see bench/large.py for how they were chosen.
+# Defaults (metres / working points), from bench/large.py on a generated 1M-point
+# industrial hall (38 x 30 m) with region-growing at 0.1 m voxels: the agreement (ARI)
+# with the untiled labels was 0.9997 / 0.9999 for 10 m / 20 m tiles with a 1 m overlap,
+# but 0.984 for 20 m tiles with 0.5 m; 2 m gained nothing. 20 m tiles with 1 m overlap
+# read 1.21x the points (10 m: 1.44x), so 20 m is the default.
 DEFAULT_TILE_SIZE = 20.0
 DEFAULT_OVERLAP = 1.0
 DEFAULT_MIN_OVERLAP_IOU = 0.5
