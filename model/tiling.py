@@ -45,6 +45,7 @@ DEFAULT_TILE_SIZE = 20.0
 DEFAULT_OVERLAP = 1.0
 DEFAULT_MIN_OVERLAP_IOU = 0.5
 DEFAULT_MIN_SHARED = 50
+DEFAULT_MIN_CONTAINED = 0.5
 MAX_TILES = 100_000
 
 
@@ -228,11 +229,12 @@ def _tile_instance_ids(
 
 def _overlap_pairs(
     point: np.ndarray, tile_of: np.ndarray, gid: np.ndarray, n_ids: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Instance pairs of different tiles that label the same points.
 
-    Returns (a, b, shared, iou): global ids a < b, the number of points both tiles saw that
-    a and b share, and their IoU over the points both tiles saw.
+    Returns (a, b, shared, iou, contained): global ids a < b, the number of points both
+    tiles saw that a and b share, their IoU over the points both tiles saw, and the shared
+    fraction of the smaller of the two (over those points).
     """
     # only points that several tiles saw can pair; the rest (most of them) drop out first
     multi = np.bincount(point)[point] > 1
@@ -252,7 +254,7 @@ def _overlap_pairs(
         k += 1
     empty = np.empty(0, dtype=np.int64)
     if not firsts:
-        return empty, empty, empty, np.empty(0)
+        return empty, empty, empty, np.empty(0), np.empty(0)
     i, j = np.concatenate(firsts), np.concatenate(seconds)
     ga, gb = gid[i], gid[j]
     ta, tb = tile_of[i], tile_of[j]
@@ -281,7 +283,8 @@ def _overlap_pairs(
     size_a = seen(a, tile_of_id[b])
     size_b = seen(b, tile_of_id[a])
     iou = shared / np.maximum(size_a + size_b - shared, 1)
-    return a, b, shared, iou
+    contained = shared / np.maximum(np.minimum(size_a, size_b), 1)
+    return a, b, shared, iou, contained
 
 
 def merge_tile_labels(
@@ -290,15 +293,19 @@ def merge_tile_labels(
     tile_labels: list[np.ndarray],
     min_overlap_iou: float = DEFAULT_MIN_OVERLAP_IOU,
     min_shared: int | None = DEFAULT_MIN_SHARED,
+    min_contained: float = DEFAULT_MIN_CONTAINED,
 ) -> np.ndarray:
     """Return int32 labels (n_points,), instances 0..K-1, -1 where no core tile labelled a point.
 
     `tile_labels[t]` holds tile t's labels for `tiles[t].points` (0..K_t-1, -1 = none).
     Two instances of different tiles are joined when, over the points both tiles saw, their
-    IoU is at least `min_overlap_iou` or they share at least `min_shared` points (None: the
-    IoU alone decides); joins are transitive (connected components). Each point then takes
-    the joined label of its core tile. Final ids are numbered by their lowest point index,
-    so the result does not depend on how each tile numbered its instances.
+    IoU is at least `min_overlap_iou`, or they share at least `min_shared` points that are
+    at least `min_contained` of the smaller one (an object one tile sees in pieces; the
+    fraction keeps a border shift between two neighbouring segments from joining them;
+    min_shared=None: the IoU alone decides). Joins are transitive (connected components).
+    Each point then takes the joined label of its core tile. Final ids are numbered by
+    their lowest point index, so the result does not depend on how each tile numbered its
+    instances.
     """
     point, tile_of, gid, n_ids = _tile_instance_ids(tiles, tile_labels)
     if len(point) and (point.min() < 0 or point.max() >= n_points):
@@ -306,10 +313,10 @@ def merge_tile_labels(
     labels = np.full(n_points, -1, dtype=np.int32)
     if n_ids == 0:
         return labels
-    a, b, shared, iou = _overlap_pairs(point, tile_of, gid, n_ids)
+    a, b, shared, iou, contained = _overlap_pairs(point, tile_of, gid, n_ids)
     join = iou >= min_overlap_iou
     if min_shared is not None:
-        join |= shared >= min_shared
+        join |= (shared >= min_shared) & (contained >= min_contained)
     graph = coo_matrix(
         (np.ones(int(join.sum()), dtype=np.int8), (a[join], b[join])), shape=(n_ids, n_ids)
     )
@@ -363,6 +370,7 @@ def segment_tiled(
     progress: ProgressFn | None = None,
     min_overlap_iou: float = DEFAULT_MIN_OVERLAP_IOU,
     min_shared: int | None = DEFAULT_MIN_SHARED,
+    min_contained: float = DEFAULT_MIN_CONTAINED,
     **options: Any,
 ) -> SegmentResult:
     """Segment finite points `xyz` (N,3) tile by tile; returns int32 labels 0..K-1 for all N.
@@ -410,6 +418,7 @@ def segment_tiled(
         [r.labels for r in results],  # type: ignore[union-attr]
         min_overlap_iou=min_overlap_iou,
         min_shared=min_shared,
+        min_contained=min_contained,
     )
     instances_before = sum(int(r.labels.max()) + 1 for r in results if len(r.labels))  # type: ignore[union-attr]
     instances = int(labels.max()) + 1 if len(labels) else 0

@@ -321,3 +321,21 @@ def test_a_plan_survives_a_round_trip_through_a_file(tmp_path) -> None:
     (tmp_path / "broken.npz").write_bytes(b"not a plan")
     with pytest.raises(TilingError, match="tile plan"):
         load_plan(tmp_path / "broken.npz")
+
+
+def test_a_border_shift_between_two_segments_does_not_join_them() -> None:
+    # a dense 2 x 20 m strip, two tiles across x = 10; both tiles see two segments split at
+    # y ~ 1 but tile 1 puts the split 4 cm higher: hundreds of shared points, no join
+    rng = np.random.default_rng(7)
+    xyz = np.column_stack([rng.uniform(0, 20, 40_000), rng.uniform(0, 2, 40_000), np.zeros(40_000)])
+    tiles = plan_tiles(xyz, 10.0, 2.0)
+    y = [xyz[t.points, 1] for t in tiles]
+    tile_labels = [(y[0] > 1.0).astype(int), (y[1] > 1.04).astype(int)]
+    labels = merge_tile_labels(len(xyz), tiles, tile_labels, min_shared=50)
+    assert len(np.unique(labels)) == 2
+    low, high = xyz[:, 1] < 0.99, xyz[:, 1] > 1.05
+    assert _instances_of(labels, low) == 1 and _instances_of(labels, high) == 1
+    assert not np.isin(labels[low], labels[high]).any()
+    # without the containment condition the shared strip would chain everything together
+    chained = merge_tile_labels(len(xyz), tiles, tile_labels, min_shared=50, min_contained=0.0)
+    assert len(np.unique(chained)) == 1
