@@ -147,6 +147,11 @@ class Supervisor:
             running = _terminate(running, signal.SIGTERM, timeout)
             running = _terminate(running, signal.SIGQUIT, 15.0)
             _terminate(running, signal.SIGKILL, 5.0)
+        for child in self.workers:
+            # Each child leads its own process group: take down pool processes or beat that
+            # outlived a worker killed from outside.
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(child.process.pid, signal.SIGKILL)
         if self.redis is not None:
             self.redis.stop()
 

@@ -360,6 +360,7 @@ def test_demo_runs_the_stack_end_to_end_and_stops_it(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "succeeded with region-growing" in out.stdout and "ari" in out.stdout
+    assert "the stack exited with code" not in out.stdout + out.stderr  # clean Ctrl-C stop
     result = data / "outputs" / "room-5000-seed0.ply"
     labels = np.load(data / "outputs" / "room-5000-seed0.npy")
     assert labels.shape == (5000,)
@@ -393,6 +394,38 @@ def test_serve_stops_every_child_on_sigterm(tmp_path: Path) -> None:
     assert "auth:    OFF" in output and "regiontx: stopped" in output
     alive = [pid for pid in children if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
     assert alive == [], f"children still running: {alive}"
+
+
+def test_serve_stops_the_stack_when_a_worker_dies(tmp_path: Path) -> None:
+    port = _free_port()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "1"],
+        cwd=REPO,
+        env=_clean_env(REGIONTX_DATA_DIR=str(tmp_path / "data")),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        wait_until(lambda: _ready(port), 90, "regiontx serve to be ready", interval_s=0.3)
+        children = _children(process.pid)
+        worker = next(pid for pid in children if b"service.cli\x00worker" in _cmdline(pid))
+        os.kill(worker, signal.SIGKILL)  # like the OOM killer
+        output, _ = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 1, output
+    assert "worker 0 exited with code -9; stopping the stack" in output
+    alive = [pid for pid in children if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
+    assert alive == [], f"children still running: {alive}"
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def test_serve_refuses_a_busy_port(tmp_path: Path) -> None:
