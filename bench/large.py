@@ -34,7 +34,15 @@ def _agreement(a: np.ndarray, b: np.ndarray, rng: np.random.Generator) -> float:
     return float(adjusted_rand_score(a[pick], b[pick]))
 
 
-def _row(name: str, labels: np.ndarray, gt: np.ndarray, seconds: float, ref, rng) -> dict:
+def _row(
+    name: str,
+    labels: np.ndarray,
+    gt: np.ndarray,
+    seconds: float,
+    ref: np.ndarray | None,
+    rng: np.random.Generator,
+) -> dict:
+    """Return one table row: time, instance count, agreement with `ref`, metrics vs gt."""
     metrics = evaluate(labels, gt)
     return {
         "run": name,

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from model.scene import Scene
 
@@ -59,13 +60,13 @@ class _Surfaces:
         self.colors.append(np.clip(np.asarray(color, dtype=np.float64), 0, 255))
         return len(self.colors)
 
-    def add_rect(self, origin, e1, e2, inst: int) -> None:
+    def add_rect(self, origin: ArrayLike, e1: ArrayLike, e2: ArrayLike, inst: int) -> None:
         self.rect.append((_v(origin), _v(e1), _v(e2), inst))
 
     def add_box(
         self,
-        center,
-        half,
+        center: ArrayLike,
+        half: ArrayLike,
         yaw: float,
         inst: int,
         bottom: bool = False,
@@ -84,19 +85,30 @@ class _Surfaces:
                 origin = center + sign * half[a] * axes[a] - half[b] * axes[b] - half[d] * axes[d]
                 self.add_rect(origin, 2 * half[b] * axes[b], 2 * half[d] * axes[d], inst)
 
-    def add_cylinder(self, base, axis, radius: float, height: float, inst: int) -> None:
+    def add_cylinder(
+        self, base: ArrayLike, axis: ArrayLike, radius: float, height: float, inst: int
+    ) -> None:
         axis = _v(axis)
         self.cyl.append((_v(base), axis / np.linalg.norm(axis), float(radius), float(height), inst))
 
-    def add_disc(self, center, normal, radius: float, inst: int) -> None:
+    def add_disc(self, center: ArrayLike, normal: ArrayLike, radius: float, inst: int) -> None:
         normal = _v(normal)
         self.disc.append((_v(center), normal / np.linalg.norm(normal), float(radius), inst))
 
-    def add_torus(self, center, b1, b2, major: float, minor: float, sweep: float, inst: int):
+    def add_torus(
+        self,
+        center: ArrayLike,
+        b1: ArrayLike,
+        b2: ArrayLike,
+        major: float,
+        minor: float,
+        sweep: float,
+        inst: int,
+    ) -> None:
         self.torus.append((_v(center), _v(b1), _v(b2), float(major), float(minor), sweep, inst))
 
 
-def _v(x) -> np.ndarray:
+def _v(x: ArrayLike) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
 
@@ -144,13 +156,15 @@ class _Footprints:
         self.boxes.append((xmin, ymin, xmax, ymax))
 
 
-def _yaw_aabb(cx: float, cy: float, hx: float, hy: float, yaw: float):
+def _yaw_aabb(
+    cx: float, cy: float, hx: float, hy: float, yaw: float
+) -> tuple[float, float, float, float]:
     ex = abs(hx * np.cos(yaw)) + abs(hy * np.sin(yaw))
     ey = abs(hx * np.sin(yaw)) + abs(hy * np.cos(yaw))
     return cx - ex, cy - ey, cx + ex, cy + ey
 
 
-def _jitter_color(rng: np.random.Generator, base, spread: float = 18.0) -> np.ndarray:
+def _jitter_color(rng: np.random.Generator, base: ArrayLike, spread: float = 18.0) -> np.ndarray:
     return np.clip(np.asarray(base, dtype=np.float64) + rng.normal(0, spread, 3), 0, 255)
 
 
@@ -169,7 +183,17 @@ def _pick(rng: np.random.Generator, palette: list) -> np.ndarray:
     return _jitter_color(rng, palette[int(rng.integers(len(palette)))])
 
 
-def _add_table(s: _Surfaces, rng, cx, cy, yaw, hx, hy, height) -> None:
+def _add_table(
+    s: _Surfaces,
+    rng: np.random.Generator,
+    cx: float,
+    cy: float,
+    yaw: float,
+    hx: float,
+    hy: float,
+    height: float,
+) -> None:
+    """Add a table (top and four legs) as one instance."""
     inst = s.new_instance(_pick(rng, _ROOM_COLORS["wood"]))
     top_t = 0.02
     s.add_box((cx, cy, height - top_t), (hx, hy, top_t), yaw, inst, bottom=True)
@@ -187,7 +211,8 @@ def _add_table(s: _Surfaces, rng, cx, cy, yaw, hx, hy, height) -> None:
         )
 
 
-def _add_chair(s: _Surfaces, rng, cx, cy, yaw) -> None:
+def _add_chair(s: _Surfaces, rng: np.random.Generator, cx: float, cy: float, yaw: float) -> None:
+    """Add a chair (seat, four legs, backrest on its local -x side) as one instance."""
     inst = s.new_instance(_pick(rng, _ROOM_COLORS["chair"]))
     seat_z = float(rng.uniform(0.42, 0.48))
     half = float(rng.uniform(0.2, 0.25))
@@ -214,7 +239,17 @@ def _add_chair(s: _Surfaces, rng, cx, cy, yaw) -> None:
     )
 
 
-def _add_shelf(s: _Surfaces, rng, cx, cy, yaw, width, depth, height) -> None:
+def _add_shelf(
+    s: _Surfaces,
+    rng: np.random.Generator,
+    cx: float,
+    cy: float,
+    yaw: float,
+    width: float,
+    depth: float,
+    height: float,
+) -> None:
+    """Add a shelf (sides, back on its local -x side, boards) as one instance."""
     inst = s.new_instance(_pick(rng, _ROOM_COLORS["wood"]))
     c, si = np.cos(yaw), np.sin(yaw)
     t = 0.015
@@ -394,7 +429,7 @@ _IND_COLORS = {
 }
 
 
-def _add_pipe(s: _Surfaces, rng, points: np.ndarray, radius: float) -> None:
+def _add_pipe(s: _Surfaces, rng: np.random.Generator, points: np.ndarray, radius: float) -> None:
     """Add one pipe run through the corner `points` (right-angle turns) with torus elbows."""
     inst = s.new_instance(_pick(rng, _IND_COLORS["pipe"]))
     bend = 2.5 * radius

@@ -83,7 +83,9 @@ def _check_params(tile_size: float, overlap: float) -> None:
         )
 
 
-def _axis_cells(coord: np.ndarray, lo: float, width: float, n: int, overlap: float):
+def _axis_cells(
+    coord: np.ndarray, lo: float, width: float, n: int, overlap: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per point: its core cell, and the first/last cell whose expanded interval holds it."""
     u = coord - lo
     core = np.clip(np.floor(u / width).astype(np.int64), 0, n - 1)
