@@ -176,6 +176,26 @@ def _terminate(children: list[Child], sig: int, timeout_s: float) -> list[Child]
     return [child for child in children if child.process.poll() is None]
 
 
+def requeue_interrupted_tasks(redis_url: str) -> int:
+    """Put tasks that were running when the stack last died back on their queues; returns how many.
+
+    Celery's Redis transport keeps a delivered, unacknowledged task in its `unacked` hash
+    until the visibility timeout (hours) passes. Right after `regiontx serve` started its own
+    Redis no worker can hold one, so each is from a run that was killed: requeue them now.
+    """
+    from kombu import Connection
+
+    from service.settings import celery_url
+
+    with Connection(celery_url(redis_url)) as connection:
+        channel = connection.default_channel
+        client = channel.client
+        tags = client.zrange(channel.unacked_index_key, 0, -1)
+        for tag in tags:
+            channel.qos.restore_by_tag(tag, client)
+    return len(tags)
+
+
 def child_env(settings: Settings, redis_url: str) -> dict[str, str]:
     """Return the environment of every child: ours plus the resolved shared settings."""
     env = dict(os.environ)
@@ -266,6 +286,10 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
     code = 0
     try:
         redis_url = supervisor.start_redis()
+        if supervisor.redis is not None:
+            requeued = requeue_interrupted_tasks(redis_url)
+            if requeued:
+                print(f"regiontx: requeued {requeued} job(s) interrupted by the last stop")
         env = child_env(settings, redis_url)
         beat = not args.no_beat and workers > 0
         for index in range(workers):

@@ -8,6 +8,7 @@ moto server, `regiontx serve` and `regiontx demo` as the user runs them.
 
 from __future__ import annotations
 
+import contextlib
 import http.server
 import io
 import json
@@ -419,6 +420,63 @@ def test_serve_stops_the_stack_when_a_worker_dies(tmp_path: Path) -> None:
     assert "worker 0 exited with code -9; stopping the stack" in output
     alive = [pid for pid in children if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
     assert alive == [], f"children still running: {alive}"
+
+
+def test_serve_reruns_a_job_interrupted_by_killing_the_whole_stack(tmp_path: Path) -> None:
+    env = _clean_env(
+        REGIONTX_DATA_DIR=str(tmp_path / "data"),
+        REGIONTX_WORKER_PLUGINS="worker_plugins",
+        REGIONTX_EXTRA_METHODS="test-slow",
+        PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]),
+    )
+
+    def serve() -> tuple[subprocess.Popen[str], int]:
+        port = _free_port()
+        process = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "1"],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        wait_until(lambda: _ready(port), 90, "regiontx serve to be ready", interval_s=0.3)
+        return process, port
+
+    first, port = serve()
+    try:
+        with RegionTxClient(f"http://127.0.0.1:{port}") as client:
+            job = client.submit(
+                files_ply(tmp_path), method="test-slow", params={"options": {"seconds": 4.0}}
+            )
+            wait_until(lambda: client.job(job["id"])["status"] == "running", 60, "a start")
+        time.sleep(1.0)  # let Redis write the append-only file
+        for pid in [first.pid, *_children(first.pid)]:  # power cut: nobody cleans up
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        first.communicate(timeout=30)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    second, port = serve()
+    try:
+        with RegionTxClient(f"http://127.0.0.1:{port}") as client:
+            done = client.wait(job["id"], timeout_s=60)
+        second.send_signal(signal.SIGTERM)
+        output, _ = second.communicate(timeout=60)
+    finally:
+        if second.poll() is None:
+            second.kill()
+    assert done["status"] == "succeeded" and done["attempts"] == 2, done
+    assert "requeued 1 job(s) interrupted by the last stop" in output
+
+
+def files_ply(tmp_path: Path) -> Path:
+    """Write a small PLY scene under tmp_path; returns its path."""
+    scene = generate_scene("room", 2000, seed=2)
+    path = tmp_path / "small.ply"
+    mio.write_point_cloud(path, mio.PointCloud(scene.xyz, scene.rgb), None)
+    return path
 
 
 def _cmdline(pid: int) -> bytes:
