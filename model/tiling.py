@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from multiprocessing import get_context
+from multiprocessing import current_process, get_context
 from typing import Any
 
 import numpy as np
@@ -401,6 +401,8 @@ def segment_tiled(
         return (xyz[t.points], None if rgb is None else rgb[t.points])
 
     results: list[SegmentResult | None] = [None] * len(tiles)
+    if current_process().daemon:
+        workers = 1  # a Celery prefork child may not start processes: tiles run in turn
     if workers == 1 or len(tiles) <= 1:
         done = 0.0
         for t in tiles:
@@ -426,6 +428,7 @@ def segment_tiled(
     instances = int(labels.max()) + 1 if len(labels) else 0
     stats: dict[str, Any] = {
         "tiles": len(tiles),
+        "workers": min(workers, max(len(tiles), 1)),
         "tile_size": float(tile_size),
         "overlap": float(overlap),
         "tile_points": [len(t) for t in tiles],

@@ -339,3 +339,21 @@ def test_a_border_shift_between_two_segments_does_not_join_them() -> None:
     # without the containment condition the shared strip would chain everything together
     chained = merge_tile_labels(len(xyz), tiles, tile_labels, min_shared=50, min_contained=0.0)
     assert len(np.unique(chained)) == 1
+
+
+def _segment_in_daemon(queue) -> None:  # runs in a daemonic child process
+    xyz, gt = _scene(with_u=False)
+    result = segment_tiled(xyz, None, connected_components_method, 10.0, 1.5, workers=2)
+    queue.put((result.stats["workers"], _same_partition(result.labels, gt)))
+
+
+def test_a_daemonic_process_runs_its_tiles_in_turn() -> None:
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_segment_in_daemon, args=(queue,), daemon=True)
+    child.start()
+    workers, same = queue.get(timeout=60)
+    child.join(timeout=30)
+    assert workers == 1 and same
