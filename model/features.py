@@ -110,7 +110,7 @@ def voxelize(xyz: np.ndarray, voxel_size: float) -> Voxelization:
     voxel_size = _check_voxel_size(voxel_size)
     point_keys = np.floor(xyz / voxel_size).astype(np.int64)
     point_codes = _VoxelCodes(point_keys).encode(point_keys)
-    order = np.argsort(point_codes, kind="stable")  # stable: input order inside a voxel
+    order = np.argsort(point_codes)  # ties inside a voxel are broken below, by index
     sorted_codes = point_codes[order]
     is_start = np.empty(len(order), dtype=bool)
     is_start[0] = True
@@ -120,17 +120,22 @@ def voxelize(xyz: np.ndarray, voxel_size: float) -> Voxelization:
     inverse = np.empty(len(order), dtype=np.int64)
     inverse[order] = group
     keys = point_keys[order[starts]]
+    m = len(starts)
     counts = np.diff(np.append(starts, len(order))).astype(np.float64)
     # Centroid in voxel-local coordinates keeps precision for large absolute coordinates.
-    local = xyz[order] - keys[group] * voxel_size
-    centroid = np.add.reduceat(local, starts, axis=0) / counts[:, None]
-    offset = local - centroid[group]
-    dist = np.einsum("ij,ij->i", offset, offset)
-    nearest = dist == np.minimum.reduceat(dist, starts)[group]
-    candidates = np.flatnonzero(nearest)
-    first_candidate = np.ones(len(candidates), dtype=bool)
-    np.not_equal(group[candidates[1:]], group[candidates[:-1]], out=first_candidate[1:])
-    representative = order[candidates[first_candidate]].astype(np.int64)
+    # Per-point work indexes the small per-voxel tables by `inverse` instead of gathering
+    # all points into sorted order, which is what dominates on multi-million-point clouds.
+    local = xyz - keys[inverse] * voxel_size
+    centroid = np.stack(
+        [np.bincount(inverse, weights=local[:, a], minlength=m) for a in range(3)], axis=1
+    )
+    centroid /= counts[:, None]
+    local -= centroid[inverse]
+    dist = np.einsum("ij,ij->i", local, local)
+    nearest = dist == np.minimum.reduceat(dist[order], starts)[inverse]
+    # Among the points nearest to the centroid, the earliest in input order.
+    candidates = np.where(nearest, np.arange(len(order)), len(order))
+    representative = np.minimum.reduceat(candidates[order], starts).astype(np.int64)
     return Voxelization(
         voxel_size=voxel_size, keys=keys, representative=representative, inverse=inverse
     )

@@ -56,6 +56,14 @@ def test_voxelize_is_deterministic_and_propagates_labels() -> None:
     assert np.all(propagated[a.representative] == working_labels)
 
 
+def test_representative_ties_go_to_the_earliest_point() -> None:
+    # Two copies of the same two points: both copies tie, the first in input order wins.
+    xyz = np.array([[0.02, 0.02, 0.02], [0.08, 0.08, 0.08], [0.05, 0.05, 0.05]] * 2)
+    xyz = np.vstack([xyz[[3, 4]], xyz[[0, 1, 2, 5]]])  # order: a b a' b' c c'
+    vox = voxelize(xyz, 0.1)
+    assert len(vox.keys) == 1 and vox.representative[0] == 4  # c: at the centroid, first
+
+
 def test_normals_and_curvature_match_brute_force_pca() -> None:
     rng = np.random.default_rng(3)
     xyz = rng.normal(size=(3_000, 3))
