@@ -130,7 +130,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         from model.metrics import evaluate  # scikit-learn: only when there is ground truth
 
         metrics = evaluate(result.labels, gt)
-        summary.update({k: round(v, 4) for k, v in metrics.items() if k not in summary})
+        for key, value in metrics.items():
+            summary[key] = int(value) if key.startswith("instances_") else round(value, 4)
     return summary
 
 
