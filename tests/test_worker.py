@@ -503,3 +503,41 @@ def test_worker_error_types_match_the_api_problem_types() -> None:
     from worker.pipeline import error_info
 
     assert error_info("time-limit", "t", "d")["type"] == problem_type("time-limit")
+
+
+def _child_pids(pid: int) -> list[int]:
+    children = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(stat[1]) == pid:
+                children.append(int(entry.name))
+    return children
+
+
+def _maps_torch(pid: int) -> bool:
+    return "libtorch" in Path(f"/proc/{pid}/maps").read_text()
+
+
+def test_torch_loads_in_the_pool_process_never_in_the_worker_parent(
+    worker_stack: Stack, scene_files: dict[str, Any], tmp_path: Path
+) -> None:
+    missing = tmp_path / "missing.pt"
+    job_id = submit_direct(
+        worker_stack,
+        scene_files["ply"],
+        "ply",
+        method="region-transformer",
+        options={"weights": str(missing)},
+    )
+    record = worker_stack.wait_for_job(job_id, timeout_s=120)
+    assert record["status"] == "failed"
+    assert "weights file not found" in record["error"]["detail"]  # torch code ran, then failed
+    parent = worker_stack.processes["worker0"].pid
+    pool = _child_pids(parent)
+    assert pool, "the prefork worker has no pool process"
+    assert any(_maps_torch(pid) for pid in pool)
+    assert not _maps_torch(parent)  # CUDA cannot have been initialised before fork
