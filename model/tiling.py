@@ -309,6 +309,10 @@ def merge_tile_labels(
     their lowest point index, so the result does not depend on how each tile numbered its
     instances.
     """
+    if not tiles:
+        if tile_labels:
+            raise TilingError(f"{len(tile_labels)} label arrays for 0 tiles")
+        return np.full(n_points, -1, dtype=np.int32)
     point, tile_of, gid, n_ids = _tile_instance_ids(tiles, tile_labels)
     if len(point) and (point.min() < 0 or point.max() >= n_points):
         raise TilingError(f"tile point indices fall outside the {n_points} points")
@@ -392,8 +396,11 @@ def segment_tiled(
         raise TilingError(f"workers must be a positive integer, got {workers!r}")
     if isinstance(method, str):
         get_method(method)  # unknown names fail here, before any work
+    tiles = plan_tiles(xyz, tile_size, overlap)  # checks the parameters and the points
+    if not tiles:
+        return SegmentResult(np.empty(0, dtype=np.int32), {"tiles": 0, "seconds": 0.0})
+    if isinstance(method, str):
         options = _fixed_voxel_size(method, xyz, options)
-    tiles = plan_tiles(xyz, tile_size, overlap)
     sizes = np.array([len(t) for t in tiles], dtype=np.float64)
     total = float(sizes.sum()) or 1.0
 

@@ -197,6 +197,7 @@ def test_unlabelled_points_stay_minus_one_and_bad_label_arrays_are_refused() -> 
         merge_tile_labels(len(xyz), tiles, [np.zeros(3, int), tile_labels[1]])
     with pytest.raises(TilingError, match="tiles"):
         merge_tile_labels(len(xyz), tiles, tile_labels[:1])
+    assert (merge_tile_labels(4, [], []) == -1).all()
 
 
 # ----------------------------------------------------------------------------- segment_tiled
@@ -289,6 +290,9 @@ def test_unknown_method_and_bad_workers_fail_early() -> None:
         segment_tiled(xyz, None, "no-such-method", tile_size=10.0, overlap=1.0)
     with pytest.raises(TilingError, match="workers"):
         segment_tiled(xyz, None, connected_components_method, 10.0, 1.0, workers=0)
+    with pytest.raises(TilingError, match="tile size"):
+        segment_tiled(xyz, None, "dbscan", tile_size=-1.0, overlap=1.0)
+    assert len(segment_tiled(np.empty((0, 3)), None, "dbscan").labels) == 0
 
 
 def test_segment_large_tiles_the_working_set_and_labels_every_input_point() -> None:
