@@ -110,7 +110,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         settings = get_settings()
     except ValidationError as exc:
-        return _fail(f"invalid configuration: {exc}")
+        return _fail("invalid configuration: " + "; ".join(str(e["msg"]) for e in exc.errors()))
     if not settings.redis_url:
         return _fail(
             "REDIS_URL is not set; a standalone worker joins an existing deployment "
