@@ -335,7 +335,10 @@ def main(args: argparse.Namespace) -> int:
         settings = get_settings()
         return serve(args, settings)
     except ValidationError as exc:
-        reasons = "; ".join(str(error["msg"]) for error in exc.errors())
+        reasons = "; ".join(
+            f"{'.'.join(map(str, error['loc'])) or 'settings'}: {error['msg']}"
+            for error in exc.errors()
+        )
         print(f"regiontx serve: invalid configuration: {reasons}", file=sys.stderr)
     except (ServeError, ValueError, OSError) as exc:
         print(f"regiontx serve: {exc}", file=sys.stderr)

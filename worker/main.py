@@ -110,7 +110,11 @@ def main(args: argparse.Namespace) -> int:
     try:
         settings = get_settings()
     except ValidationError as exc:
-        return _fail("invalid configuration: " + "; ".join(str(e["msg"]) for e in exc.errors()))
+        reasons = "; ".join(
+            f"{'.'.join(map(str, error['loc'])) or 'settings'}: {error['msg']}"
+            for error in exc.errors()
+        )
+        return _fail(f"invalid configuration: {reasons}")
     if not settings.redis_url:
         return _fail(
             "REDIS_URL is not set; a standalone worker joins an existing deployment "
