@@ -372,6 +372,19 @@ def test_demo_runs_the_stack_end_to_end_and_stops_it(tmp_path: Path) -> None:
     assert (data / "service" / "redis" / "appendonly.aof").exists()  # with persistence
 
 
+def test_demo_failure_is_one_clear_message_and_a_stopped_stack(tmp_path: Path) -> None:
+    data = tmp_path / "demo"
+    argv = [sys.executable, "-m", "service.cli", "demo", "--points", "500"]
+    argv += ["--method", "no-such-method", "--data-dir", str(data), "--no-progress"]
+    out = subprocess.run(
+        argv, cwd=REPO, env=_clean_env(), capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 1
+    assert "regiontx demo failed: Unknown segmentation method (HTTP 422)" in out.stderr
+    assert "Traceback" not in out.stderr + out.stdout
+    assert "regiontx: stopped" in (data / "serve.log").read_text()
+
+
 def test_serve_stops_every_child_on_sigterm(tmp_path: Path) -> None:
     port = _free_port()
     process = subprocess.Popen(
