@@ -217,3 +217,19 @@ def test_eval_bad_input(tmp_path, scannet_dir, capsys) -> None:
     assert_clean_failure(
         run("eval", "--dataset", "scannet", "--data-dir", str(only_points)), "no scannet"
     )
+
+
+def test_segment_a_real_pcd_scan_to_laz(mosd_dir, tmp_path) -> None:
+    """A Kinect PCD with NaN points in, a LAZ with an instance dimension out."""
+    out = tmp_path / "test51.laz"
+    proc = regiontx("segment", str(mosd_dir / "test51.pcd"), "-o", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["points"] == 640 * 480 and summary["invalid_points"] > 0
+    assert 0.005 <= summary["voxel_size"] <= 0.02
+    written = read_point_cloud(out)
+    labels = written.fields["instance"]
+    # LAS keeps every point (invalid ones withheld at the offset corner) with instance -1.
+    assert len(labels) == 640 * 480
+    assert int((labels < 0).sum()) == summary["invalid_points"]
+    assert len(np.unique(labels[labels >= 0])) == summary["instances"]
