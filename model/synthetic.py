@@ -679,8 +679,7 @@ def _stack(s: _Surfaces) -> _SurfaceArrays:
     kinds = list(params)
     for group in params.values():  # float32 for sampling speed; mm accuracy is plenty
         for key, value in group.items():
-            if key != "inst":
-                group[key] = value.astype(np.float32)
+            group[key] = value.astype(np.int32 if key == "inst" else np.float32)
     for kind, a in zip(kinds, areas, strict=True):
         group_start[kind] = offset
         offset += len(a)
