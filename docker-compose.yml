@@ -53,13 +53,16 @@ services:
     environment:
       <<: *regiontx-env
       REGIONTX_DEVICE: cuda
+      # `docker stop` sends SIGTERM: make it Celery's cold shutdown, which puts the running
+      # job back on the queue at once (it reruns, counting an attempt). A warm shutdown
+      # would wait for a long job, get SIGKILLed, and leave it until the visibility timeout.
+      REMAP_SIGTERM: SIGQUIT
     volumes:
       - regiontx-data:/data
     depends_on:
       redis:
         condition: service_healthy
-    # Warm shutdown: a running job gets this long to finish before it is requeued.
-    stop_grace_period: 2m
+    stop_grace_period: 1m
     deploy:
       resources:
         reservations:

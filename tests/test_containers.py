@@ -128,6 +128,8 @@ def test_compose_worker_reserves_a_gpu_and_shares_data(compose: dict[str, Any]) 
     worker = compose["services"]["worker"]
     devices = worker["deploy"]["resources"]["reservations"]["devices"]
     assert any(d["driver"] == "nvidia" and "gpu" in d["capabilities"] for d in devices)
+    # docker stop must requeue a running job, not wait for it and get SIGKILLed.
+    assert worker["environment"]["REMAP_SIGTERM"] == "SIGQUIT"
     api = compose["services"]["api"]
     assert set(worker["volumes"]) & set(api["volumes"]), "api and worker share no data volume"
     for name in ("api", "worker"):
