@@ -160,14 +160,14 @@ def _block_moments(xyz: np.ndarray, vox: Voxelization) -> np.ndarray:
     order = np.argsort(voxel_codes, kind="stable")
     sorted_codes = voxel_codes[order]
     n_cols = own.shape[1]
-    padded = np.vstack([own[order], np.zeros((3, n_cols))])
-    # windows[c, i] = sum of the c sorted entries starting at i (c = 0..3).
-    windows = np.empty((4, m + 1, n_cols))
-    windows[0] = 0.0
-    windows[1] = padded[: m + 1]
-    np.add(windows[1], padded[1 : m + 2], out=windows[2])
-    np.add(windows[2], padded[2 : m + 3], out=windows[3])
+    # windows[c - 1, i] = sum of the c sorted entries starting at i (c = 1..3); the last
+    # row of `flat` is the empty sum (c = 0). Rows past the end read as zeros.
+    windows = np.zeros((3, m + 3, n_cols))
+    windows[0, :m] = own[order]
+    np.add(windows[0, : m + 1], windows[0, 1 : m + 2], out=windows[1, : m + 1])
+    np.add(windows[1, : m + 1], windows[0, 2 : m + 3], out=windows[2, : m + 1])
     flat = windows.reshape(-1, n_cols)
+    empty = len(flat) - 1  # windows[2, m + 2]: always zero
     block = np.zeros((m, n_cols))
     # z has stride 1 and a free margin, so the voxels (x+dx, y+dy, z-1..z+1) are the codes
     # t-1..t+1: at most three consecutive sorted entries, summed by one window lookup.
@@ -180,7 +180,8 @@ def _block_moments(xyz: np.ndarray, vox: Voxelization) -> np.ndarray:
         count = (padded_codes[first] <= t).astype(np.int64)
         count += padded_codes[first + 1] <= t
         count += padded_codes[first + 2] <= t
-        block += np.take(flat, count * (m + 1) + first, axis=0)
+        index = np.where(count > 0, (count - 1) * (m + 3) + first, empty)
+        block += np.take(flat, index, axis=0)
     result = np.empty_like(block)
     result[order] = block
     return result
