@@ -10,6 +10,7 @@ from __future__ import annotations
 import http.server
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -20,7 +21,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
-from stack import MAX_ATTEMPTS, REPO, WEBHOOK_SECRET, Stack, wait_until
+from stack import MAX_ATTEMPTS, REPO, WEBHOOK_SECRET, Stack, stop_process, wait_until
 
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.metrics import evaluate
@@ -541,3 +542,31 @@ def test_torch_loads_in_the_pool_process_never_in_the_worker_parent(
     assert pool, "the prefork worker has no pool process"
     assert any(_maps_torch(pid) for pid in pool)
     assert not _maps_torch(parent)  # CUDA cannot have been initialised before fork
+
+
+def test_cold_shutdown_puts_the_running_job_back_on_its_queue(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    # A worker of its own on a queue of its own, so the session worker stays out of it.
+    worker_stack.start_worker("cold-a", queues="cold")
+    job_id = submit_direct(
+        worker_stack,
+        scene_files["ply"],
+        "ply",
+        method="test-slow",
+        options={"seconds": 30.0, "steps": 300},
+        send=False,
+    )
+    worker_stack.celery.send_task(SEGMENT_TASK, args=[job_id], queue="cold", task_id=job_id)
+    worker_stack.wait_for_job(job_id, statuses=frozenset({"running"}))
+    cold = worker_stack.processes.pop("cold-a")
+    cold.send_signal(signal.SIGQUIT)  # what `docker stop` sends with REMAP_SIGTERM=SIGQUIT
+    assert cold.wait(timeout=30) == 0
+    redis_client = worker_stack.redis()
+    assert redis_client.llen("cold") == 1 and redis_client.hlen("unacked") == 0
+    store = worker_stack.store()  # make the rerun quick
+    store.update(job_id, params={**store.get(job_id)["params"], "options": {"seconds": 0.5}})
+    worker_stack.start_worker("cold-b", queues="cold")
+    record = worker_stack.wait_for_job(job_id, timeout_s=60)
+    assert record["status"] == "succeeded" and record["attempts"] == 2
+    stop_process(worker_stack.processes.pop("cold-b"))
