@@ -206,6 +206,19 @@ def child_env(settings: Settings, redis_url: str) -> dict[str, str]:
     return env
 
 
+def cpu_thread_env(settings: Settings, workers: int, env: dict[str, str]) -> dict[str, str]:
+    """Return thread limits that share this machine's cores between CPU workers.
+
+    Each torch/OpenMP process would otherwise start one thread per core, so N CPU workers
+    would run N x cores threads. Nothing is set for GPU workers, a single worker, or when
+    the user already chose OMP_NUM_THREADS.
+    """
+    if workers <= 1 or settings.device.startswith("cuda") or "OMP_NUM_THREADS" in env:
+        return {}
+    threads = str(max(1, (os.cpu_count() or 1) // workers))
+    return {"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+
+
 def worker_argv(
     index: int, settings: Settings, beat: bool, workers: int, log_level: str
 ) -> list[str]:
@@ -292,9 +305,10 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
                 print(f"regiontx: requeued {requeued} job(s) interrupted by the last stop")
         env = child_env(settings, redis_url)
         beat = not args.no_beat and workers > 0
+        worker_env = {**env, **cpu_thread_env(settings, workers, env)}
         for index in range(workers):
             argv = worker_argv(index, settings, beat and index == 0, workers, args.log_level)
-            supervisor.workers.append(supervisor.spawn(f"worker {index}", argv, env))
+            supervisor.workers.append(supervisor.spawn(f"worker {index}", argv, worker_env))
         supervisor.api = supervisor.spawn(
             "api", api_argv(args.host, args.port, args.log_level), env
         )

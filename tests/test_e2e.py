@@ -553,3 +553,17 @@ def _zombie(pid: int) -> bool:
         return (Path(f"/proc/{pid}") / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
     except OSError:
         return True
+
+
+def test_serve_shares_cores_between_cpu_workers() -> None:
+    from service.server import cpu_thread_env
+    from service.settings import Settings
+
+    cores = os.cpu_count() or 1
+    assert cpu_thread_env(Settings(), 2, {}) == {
+        "OMP_NUM_THREADS": str(max(1, cores // 2)),
+        "MKL_NUM_THREADS": str(max(1, cores // 2)),
+    }
+    assert cpu_thread_env(Settings(device="cuda"), 2, {}) == {}  # one GPU each
+    assert cpu_thread_env(Settings(), 1, {}) == {}
+    assert cpu_thread_env(Settings(), 4, {"OMP_NUM_THREADS": "3"}) == {}  # the user's choice
