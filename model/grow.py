@@ -74,6 +74,9 @@ class GrowthConfig:
     # Batched loop: a fresh seed whose neighbour set holds fewer than this many points, the
     # seed included, is a crumb that cannot reach a kept region size: finished, no call.
     fragment_points: int = 0
+    # Batched loop: stop seeding once at most this fraction of the working points is free;
+    # those points stay -1 and join their nearest region in small-segment merging.
+    tail_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLING_MODES:
@@ -85,6 +88,8 @@ class GrowthConfig:
         for name in ("inlier_points", "neighbour_points", "patience", "step_cap", "batch_regions"):
             if getattr(self, name) < 1:
                 raise GrowthError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not 0.0 <= self.tail_fraction < 1.0:
+            raise GrowthError(f"tail_fraction must be in [0, 1), got {self.tail_fraction}")
         if self.local_search < 0:
             raise GrowthError(f"local_search must be >= 0, got {self.local_search}")
 
@@ -146,6 +151,7 @@ class _Growth:
     evaluations: int = 0
     labelled: int = 0
     last_report: float = -1.0
+    region_steps: list[tuple[int, int]] = field(default_factory=list)  # (size, steps)
 
     def __post_init__(self) -> None:
         m = len(self.features)
@@ -154,18 +160,28 @@ class _Growth:
         self.order = np.lexsort((np.arange(m), self.features[:, 12]))
 
     def free_candidates(self, limit: int) -> np.ndarray:
-        """Return up to `limit` free points in seed order, advancing past assigned ones."""
+        """Return up to `limit` free points in seed order.
+
+        The scan starts after the leading points that belong to finished regions (those
+        never become free again; points of growing regions can).
+        """
         m = len(self.order)
         found: list[np.ndarray] = []
         count = 0
         pos = self.ptr
         chunk = max(limit, 1024)
+        leading = True
         while pos < m and count < limit:
             part = self.order[pos : pos + chunk]
-            is_free = self.owner[part] == FREE
-            if count == 0:
-                # Everything before the first free point is assigned for good.
-                self.ptr = pos + (int(np.argmax(is_free)) if is_free.any() else len(part))
+            own = self.owner[part]
+            if leading:
+                done = own >= 0
+                if done.all():
+                    self.ptr = pos + len(part)
+                else:
+                    self.ptr = pos + int(np.argmin(done))
+                    leading = False
+            is_free = own == FREE
             found.append(part[is_free])
             count += int(is_free.sum())
             pos += len(part)
@@ -196,8 +212,9 @@ class _Growth:
         self.evaluations += len(regions)
         return in_pos, nb_pos, list(p_remove), list(p_add)
 
-    def finish(self, region: np.ndarray) -> None:
+    def finish(self, region: np.ndarray, steps: int = 0) -> None:
         """Give `region` the next instance label and report progress (may cancel)."""
+        self.region_steps.append((len(region), steps))
         self.owner[region] = self.regions
         self.regions += 1
         self.labelled += len(region)
@@ -256,15 +273,15 @@ def grow_reference(g: _Growth) -> None:
         if len(cand) == 0:
             return
         seed = int(cand[0])
-        best, _ = _grow_one(g, seed)
+        best, best_steps = _grow_one(g, seed)
         for _ in range(restarts):
             g.owner[best] = FREE
-            region, _ = _grow_one(g, seed)
+            region, steps = _grow_one(g, seed)
             if len(region) > len(best):
-                best = region
+                best, best_steps = region, steps
             g.owner[region] = FREE
             g.owner[best] = _ACTIVE
-        g.finish(best)
+        g.finish(best, best_steps)
 
 
 @dataclass
@@ -291,6 +308,9 @@ def _refill(g: _Growth, slots: list[_Slot], next_code: int) -> int:
     Returns the next unused owner code."""
     want = g.config.batch_regions - len(slots)
     if want <= 0:
+        return next_code
+    tail = g.config.tail_fraction * len(g.owner)
+    if tail > 0 and np.count_nonzero(g.owner == FREE) <= tail:
         return next_code
     cand = g.free_candidates(_SEED_CANDIDATES)
     if len(cand) == 0:
@@ -379,7 +399,7 @@ def grow_batched(g: _Growth) -> None:
             nb = neighbour_set(g.grid, g.owner, slot.region, cfg.rule, self_code=slot.code)
             crumb = slot.steps == 0 and len(nb) + 1 < cfg.fragment_points
             if len(nb) == 0 or slot.steps >= cfg.step_cap or crumb:  # rule 1 (or cap, crumb)
-                g.finish(slot.region)
+                g.finish(slot.region, slot.steps)
             else:
                 live.append(slot)
                 neighbours.append(nb)
@@ -387,7 +407,7 @@ def grow_batched(g: _Growth) -> None:
         keep = [i for i, nb in enumerate(neighbours) if (g.owner[nb] < 0).any()]
         neighbours = [nb[g.owner[nb] < 0] for nb in (neighbours[i] for i in keep)]
         for i in sorted(set(range(len(live))) - set(keep)):
-            g.finish(live[i].region)
+            g.finish(live[i].region, live[i].steps)
         live = [live[i] for i in keep]
         if not live:
             slots = []
@@ -420,11 +440,12 @@ def grow_batched(g: _Growth) -> None:
                 else np.sort(np.concatenate([grown[j] for j in members]))
             )
             slot.stalled = slot.stalled + 1 if len(new_region) <= len(slot.region) else 0
-            slot.steps += 1
+            # A merged region carries the evaluations spent on all of its parts.
+            slot.steps = sum(live[j].steps for j in members) + len(members)
             slot.region = new_region
             g.owner[new_region] = slot.code
             if len(members) == 1 and (not adds[i].any() or slot.stalled >= cfg.patience):
-                g.finish(slot.region)  # rules 2 and 3
+                g.finish(slot.region, slot.steps)  # rules 2 and 3
             else:
                 slots.append(slot)
 
@@ -468,7 +489,8 @@ def grow(
 
     `keys` are the working points' voxel keys. `reference=True` (or local search) runs the
     faithful one-region loop; otherwise `config.batch_regions` regions grow per call.
-    Every working point ends with a region label 0..R-1 (small regions not yet merged).
+    Every working point ends with a region label 0..R-1 (small regions not yet merged),
+    except points left free by `tail_fraction`, which are -1.
     """
     if len(features) == 0:
         raise GrowthError("the working set is empty")
@@ -492,6 +514,7 @@ def grow(
         network_calls=g.calls,
         steps=g.steps,
         evaluations=g.evaluations,
+        extra={"region_steps": np.array(g.region_steps, dtype=np.int64).reshape(-1, 2)},
     )
 
 
@@ -532,6 +555,7 @@ def _config_from_options(
         batch_regions=int(batch),
         local_search=int(options.get("local_search", 0)),
         fragment_points=(min_region_points if options.get("skip_fragments", not reference) else 0),
+        tail_fraction=0.0 if reference else float(options.get("tail_fraction", 0.0)),
     )
 
 
@@ -549,6 +573,7 @@ _KNOWN_OPTIONS = {
     "step_cap",
     "threads",
     "skip_fragments",
+    "tail_fraction",
 }
 
 
@@ -641,6 +666,7 @@ _DEFAULTS = {
     "patience": 2,
     "step_cap": 500,
     "skip_fragments": True,  # batched loop only
+    "tail_fraction": 0.0,  # batched loop only
 }
 
 

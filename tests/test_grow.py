@@ -290,3 +290,17 @@ def test_batched_agrees_with_reference_on_a_real_scan(scannet_dir: Path) -> None
     ari_fast = evaluate(fast.labels, gt)["ari"]
     assert ari_ref > 0.8 and ari_fast > ari_ref - 0.1, (ari_ref, ari_fast)
     assert fast.stats["network_calls"] * 4 < ref.stats["network_calls"]
+
+
+@pytest.mark.parametrize("reference", [True, False])
+def test_every_working_point_ends_in_a_region(room, reference: bool) -> None:
+    # Noisy Bernoulli decisions remove points that were once in a region, so points behind
+    # the seed pointer become free again; every one must still end up in some region.
+    feats, vox = compute_features(room.xyz, room.rgb, 0.1)
+    policy = _NoisyPolicy(Oracle(room.instances[vox.representative]))
+    cfg = GrowthConfig(sampling="bernoulli", batch_regions=8, fragment_points=8)
+    result = grow(feats, vox.keys, policy, cfg, reference=reference, seed=2)
+    assert (result.labels >= 0).all()
+    assert result.labels.max() + 1 == result.regions
+    sizes, steps = result.extra["region_steps"].T
+    assert sizes.sum() == len(feats) and steps.sum() == result.evaluations
