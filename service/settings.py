@@ -59,6 +59,9 @@ class Settings(BaseSettings):
         "(REGIONTX_WORKER_PLUGINS); the API accepts them besides the built-in ones",
     )
     worker_concurrency: int = Field(default=1, ge=1)
+    sweep_interval: int = Field(
+        default=900, gt=0, description="seconds between expiry sweeps (Celery beat)"
+    )
     device: str = Field(default="auto", description="auto | cpu | cuda | cuda:N")
 
     @field_validator("api_keys", "extra_methods", mode="before")

@@ -145,11 +145,18 @@ class Stack:
         return process
 
     def start_worker(
-        self, name: str, *, queues: str = "segment,maintenance", extra_env: dict | None = None
+        self,
+        name: str,
+        *,
+        queues: str = "segment,maintenance",
+        beat: bool = False,
+        extra_env: dict | None = None,
     ) -> subprocess.Popen[bytes]:
         """Start one `regiontx worker` (prefork, 1 pool process) and wait until it answers."""
         argv = [sys.executable, "-m", "service.cli", "worker", "--concurrency", "1"]
         argv += ["--queues", queues, "--name", f"{name}@%h", "--loglevel", "INFO"]
+        if beat:
+            argv.append("--beat")
         process = self._spawn(name, argv, {**self.env, **(extra_env or {})})
         app = self.celery
 

@@ -21,7 +21,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
-from stack import MAX_ATTEMPTS, REPO, WEBHOOK_SECRET, Stack, stop_process, wait_until
+from stack import (
+    MAX_ATTEMPTS,
+    REPO,
+    WEBHOOK_SECRET,
+    Stack,
+    start_stack,
+    stop_process,
+    wait_until,
+)
 
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.metrics import evaluate
@@ -570,3 +578,21 @@ def test_cold_shutdown_puts_the_running_job_back_on_its_queue(
     record = worker_stack.wait_for_job(job_id, timeout_s=60)
     assert record["status"] == "succeeded" and record["attempts"] == 2
     stop_process(worker_stack.processes.pop("cold-b"))
+
+
+def test_beat_runs_the_expiry_sweep_on_its_schedule(
+    tmp_path_factory: pytest.TempPathFactory, scene_files: dict[str, Any]
+) -> None:
+    # A stack of its own: a one-second sweep would race the other tests' expiry checks.
+    stack = start_stack(tmp_path_factory.mktemp("beat"), workers=0, api=False)
+    try:
+        expired = submit_direct(stack, scene_files["ply"], "ply", send=False)
+        past = isoformat(utcnow() - timedelta(seconds=5))
+        stack.store().update(expired, status="canceled", expires_at=past)
+        stack.start_worker(
+            "beat", queues="maintenance", beat=True, extra_env={"REGIONTX_SWEEP_INTERVAL": "1"}
+        )
+        wait_until(lambda: stack.store().get(expired) is None, 30, "beat's sweep")
+        assert stack.storage().list_keys(f"jobs/{expired}") == []
+    finally:
+        stack.stop()

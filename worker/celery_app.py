@@ -23,7 +23,6 @@ from celery import Celery
 from service.settings import Settings, celery_url, get_settings
 from worker.queues import MAINTENANCE_QUEUE, SEGMENT_QUEUE, SEGMENT_TASK, SWEEP_TASK, WEBHOOK_TASK
 
-SWEEP_INTERVAL_S = 15 * 60
 # Without REDIS_URL (e.g. the API started by hand) this is where a local Redis usually is.
 FALLBACK_REDIS_URL = "redis://127.0.0.1:6379/0"
 # Comma-separated modules a worker imports at start, e.g. to register extra methods.
@@ -68,7 +67,10 @@ def make_celery(settings: Settings | None = None) -> Celery:
         worker_send_task_events=True,
         result_expires=settings.result_ttl,
         beat_schedule={
-            "sweep-expired-results": {"task": SWEEP_TASK, "schedule": float(SWEEP_INTERVAL_S)},
+            "sweep-expired-results": {
+                "task": SWEEP_TASK,
+                "schedule": float(settings.sweep_interval),
+            },
         },
     )
     return celery
