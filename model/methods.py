@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     from model.io import PointCloud
 
 
-class SegmentationCancelled(Exception):
+class SegmentationCancelled(Exception):  # noqa: N818 (contract name)
     """Raised by a method when its progress callback asked it to stop."""
 
 
@@ -40,6 +40,23 @@ class SegmentResult:
 
 
 MethodFn = Callable[..., SegmentResult]
+
+
+@dataclass(frozen=True)
+class Tiling:
+    """When and how `segment_cloud` cuts a large cloud into overlapping xy tiles.
+
+    Clouds with more than `above_points` finite points (None: never) are voxel-equalized
+    once and their working set is segmented tile by tile (`model.tiling.segment_large`),
+    `workers` tiles at a time; per-tile instances are joined by agreement in the overlaps.
+    Tile size and overlap defaults come from bench/large.py (docs/benchmarks.md).
+    """
+
+    above_points: int | None = 5_000_000
+    tile_size: float = 20.0
+    overlap: float = 1.0
+    workers: int = 1
+
 
 # Modules whose import registers methods. Order is the order `method_names` lists them.
 _PROVIDERS: dict[str, str] = {
@@ -90,13 +107,17 @@ def method_defaults(name: str) -> dict[str, Any]:
     return dict(_DEFAULTS.get(name, {}))
 
 
-def segment_cloud(cloud: PointCloud, method: str, **options: Any) -> SegmentResult:
+def segment_cloud(
+    cloud: PointCloud, method: str, *, tiling: Tiling | None = None, **options: Any
+) -> SegmentResult:
     """Run `method` on the finite points of `cloud`; returns labels for every input point.
 
     Points with non-finite coordinates are left out of processing, counted in
     `stats["invalid_points"]`, and get label -1, so the labels stay aligned with the input.
+    Clouds larger than `tiling.above_points` (default `Tiling()`) are segmented in tiles.
     """
     fn = get_method(method)
+    tiling = Tiling() if tiling is None else tiling
     started = time.perf_counter()
     valid = cloud.finite_mask()
     n_valid = int(valid.sum())
@@ -105,7 +126,21 @@ def segment_cloud(cloud: PointCloud, method: str, **options: Any) -> SegmentResu
     if n_valid:
         xyz = np.ascontiguousarray(cloud.xyz[valid], dtype=np.float64)
         rgb = None if cloud.rgb is None else np.ascontiguousarray(cloud.rgb[valid])
-        result = fn(xyz, rgb, **options)
+        if tiling.above_points is not None and n_valid > tiling.above_points:
+            from model.tiling import segment_large
+
+            result = segment_large(
+                xyz,
+                rgb,
+                method,
+                tile_size=tiling.tile_size,
+                overlap=tiling.overlap,
+                workers=tiling.workers,
+                **options,
+            )
+            result.stats.pop("per_tile", None)
+        else:
+            result = fn(xyz, rgb, **options)
         labels[valid] = result.labels.astype(np.int32, copy=False)
         stats.update(result.stats)
     stats["instances"] = int(np.unique(labels[labels >= 0]).size)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ from model.io import (
     write_labels,
     write_point_cloud,
 )
-from model.methods import SegmentationCancelled, get_method, segment_cloud
+from model.methods import SegmentationCancelled, Tiling, get_method, segment_cloud
 
 DEFAULT_METHOD = "region-growing"
 LABEL_ONLY_FORMATS = ("npy", "csv", "txt", "json")
@@ -55,6 +56,38 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     add_method_arguments(parser, DEFAULT_METHOD)
+    tiles = parser.add_argument_group("large scenes")
+    default = Tiling()
+    tiles.add_argument(
+        "--tile-above",
+        type=int,
+        default=default.above_points,
+        metavar="N",
+        help=f"cut clouds of more than N points into tiles (default {default.above_points:,};"
+        " 0 = never)",
+    )
+    tiles.add_argument("--tile-size", type=float, default=default.tile_size, metavar="M")
+    tiles.add_argument("--tile-overlap", type=float, default=default.overlap, metavar="M")
+    tiles.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="tiles segmented in parallel (default: the number of cores)",
+    )
+
+
+def tiling_policy(args: argparse.Namespace) -> Tiling:
+    """Return the Tiling given by the --tile-* and --workers arguments."""
+    if args.workers < 1:
+        raise CommandError(f"--workers must be at least 1, got {args.workers}")
+    if args.tile_above < 0:
+        raise CommandError(f"--tile-above must be 0 (never) or positive, got {args.tile_above}")
+    return Tiling(
+        above_points=args.tile_above or None,
+        tile_size=args.tile_size,
+        overlap=args.tile_overlap,
+        workers=args.workers,
+    )
 
 
 def output_format(path: str, explicit: str | None) -> str:
@@ -105,11 +138,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     fmt = output_format(args.output, args.output_format)
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
+    tiling = tiling_policy(args)
     cloud = read_point_cloud(args.input, format=args.format)
     gt = ground_truth(args, cloud)
     progress, bar = progress_bar(args.method, not args.quiet and sys.stderr.isatty())
     try:
-        result = segment_cloud(cloud, args.method, progress=progress, **kwargs)
+        result = segment_cloud(cloud, args.method, tiling=tiling, progress=progress, **kwargs)
     finally:
         if bar is not None:
             bar.close()
@@ -126,6 +160,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "instances": int(stats["instances"]),
         "seconds": round(float(stats["seconds"]), 3),
     }
+    if "tiles" in stats:
+        summary["tiles"] = int(stats["tiles"])
     if gt is not None:
         from model.metrics import evaluate  # scikit-learn: only when there is ground truth
 
