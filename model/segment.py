@@ -26,6 +26,7 @@ from model.cli_common import (
 )
 from model.io import (
     PointCloud,
+    inspect_point_cloud,
     read_labels,
     read_point_cloud,
     write_labels,
@@ -34,6 +35,7 @@ from model.io import (
 from model.methods import SegmentationCancelled, Tiling, get_method, segment_cloud
 
 DEFAULT_METHOD = "region-growing"
+DEFAULT_CHUNK_POINTS = 500_000
 LABEL_ONLY_FORMATS = ("npy", "csv", "txt", "json")
 CLOUD_FORMATS = ("ply", "las", "laz", "npz")
 
@@ -69,6 +71,14 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     tiles.add_argument("--tile-size", type=float, default=default.tile_size, metavar="M")
     tiles.add_argument("--tile-overlap", type=float, default=default.overlap, metavar="M")
     tiles.add_argument(
+        "--chunk-points",
+        type=int,
+        default=DEFAULT_CHUNK_POINTS,
+        metavar="N",
+        help="points read at a time when a cloud above --tile-above is streamed "
+        f"(default {DEFAULT_CHUNK_POINTS:,})",
+    )
+    tiles.add_argument(
         "--workers",
         type=int,
         default=os.cpu_count() or 1,
@@ -80,6 +90,8 @@ def tiling_policy(args: argparse.Namespace) -> Tiling:
     """Return the Tiling given by the --tile-* and --workers arguments."""
     if args.workers < 1:
         raise CommandError(f"--workers must be at least 1, got {args.workers}")
+    if args.chunk_points < 1:
+        raise CommandError(f"--chunk-points must be at least 1, got {args.chunk_points}")
     if args.tile_above < 0:
         raise CommandError(f"--tile-above must be 0 (never) or positive, got {args.tile_above}")
     return Tiling(
@@ -139,6 +151,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
     tiling = tiling_policy(args)
+    if tiling.above_points is not None:
+        points = inspect_point_cloud(args.input, format=args.format).points
+        if points > tiling.above_points:
+            return run_streamed(args, fmt, kwargs, tiling)
     cloud = read_point_cloud(args.input, format=args.format)
     gt = ground_truth(args, cloud)
     progress, bar = progress_bar(args.method, not args.quiet and sys.stderr.isatty())
@@ -168,6 +184,77 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics = evaluate(result.labels, gt)
         for key, value in metrics.items():
             summary[key] = int(value) if key.startswith("instances_") else round(value, 4)
+    return summary
+
+
+def run_streamed(
+    args: argparse.Namespace, fmt: str, kwargs: dict[str, Any], tiling: Tiling
+) -> dict[str, Any]:
+    """Segment a file above the tiling threshold without loading it; returns the summary.
+
+    The working set is streamed from the file, tiled, and the labels streamed back out
+    (model.streaming), so memory is bounded by the working set and one chunk. Ground truth,
+    when given, costs one integer per point more (for the metrics).
+    """
+    import tempfile
+
+    from model.streaming import segment_file
+
+    if fmt == "npz":
+        raise CommandError(
+            f"{args.input} is above the tiling threshold (--tile-above) and is streamed; "
+            "npz output needs the whole cloud in memory: write ply, las, laz or npy instead"
+        )
+    progress, bar = progress_bar(args.method, not args.quiet and sys.stderr.isatty())
+    with tempfile.TemporaryDirectory(prefix="regiontx-segment-") as tmp:
+        want_labels = args.ground_truth is not None or args.ground_truth_field is not None
+        also = {"npy": Path(tmp) / "labels.npy"} if want_labels and fmt != "npy" else None
+        try:
+            stats, written = segment_file(
+                args.input,
+                args.method,
+                args.output,
+                "csv" if fmt == "txt" else fmt,
+                tile_size=tiling.tile_size,
+                overlap=tiling.overlap,
+                workers=tiling.workers,
+                also=also,
+                collect_field=args.ground_truth_field,
+                progress=progress,
+                chunk_points=args.chunk_points,
+                format=args.format,
+                **kwargs,
+            )
+        finally:
+            if bar is not None:
+                bar.close()
+        summary: dict[str, Any] = {
+            "input": args.input,
+            "output": args.output,
+            "method": args.method,
+            "points": int(stats["points"]),
+            "invalid_points": int(stats["invalid_points"]),
+            "working_points": stats.get("working_points"),
+            "voxel_size": stats.get("voxel_size"),
+            "instances": int(stats["instances"]),
+            "seconds": round(float(stats["seconds"]), 3),
+            "tiles": int(stats["tiles"]),
+            "streamed": True,
+        }
+        if want_labels:
+            from model.metrics import evaluate
+
+            labels = np.load(also["npy"] if also else args.output, mmap_mode="r")
+            if args.ground_truth is not None:
+                gt = read_labels(args.ground_truth, n_points=written.points)
+            else:
+                gt = written.field
+            gt = np.where(gt > 0, gt, 0)
+            gt[written.invalid_index] = 0
+            metrics = evaluate(np.asarray(labels), gt)
+            for key, value in metrics.items():
+                summary[key] = int(value) if key.startswith("instances_") else round(value, 4)
+            del labels
     return summary
 
 

@@ -198,23 +198,21 @@ def _scale_and_offset(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     finite = xyz[np.isfinite(xyz).all(axis=1)]
     if len(finite) == 0:
         return np.full(3, 0.001), np.zeros(3)
-    low = np.floor(finite.min(axis=0))
-    extent = float((finite.max(axis=0) - low).max())
+    return scale_and_offset_for(finite.min(axis=0), finite.max(axis=0))
+
+
+def scale_and_offset_for(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (scales, offsets) for finite coordinates within [low, high]: mm unless too wide."""
+    low = np.floor(np.asarray(low, dtype=np.float64))
+    extent = float((np.asarray(high, dtype=np.float64) - low).max())
     scale = 0.001
     while extent / scale > 2**31 - 2:
         scale *= 10.0
     return np.full(3, scale), low
 
 
-def write(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> None:
-    """Write LAS or LAZ (by the path's extension) with mm coordinates, rgb and `instance`."""
-    import laspy
-
-    finite = cloud.finite_mask()
-    header = laspy.LasHeader(point_format=7 if cloud.rgb is not None else 6, version="1.4")
-    scales, offsets = _scale_and_offset(cloud.xyz)
-    header.scales = scales
-    header.offsets = offsets
+def _extras(cloud: PointCloud, labels: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
+    """Return the extra dimensions (name, values) written for `cloud` and `labels`."""
     extras: list[tuple[str, np.ndarray]] = []
     if labels is not None:
         stored = np.asarray(labels, dtype=np.int64).astype(np.uint32)  # -1 wraps to 0xFFFFFFFF
@@ -225,11 +223,32 @@ def write(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> None:
         if labels is not None and name == "instance":
             continue
         extras.append((name[:32], values))
-    for name, values in extras:
+    return extras
+
+
+def make_header(
+    cloud: PointCloud, labels: np.ndarray | None, scales: np.ndarray, offsets: np.ndarray
+):
+    """Return the laspy header `write` uses for `cloud` (or any chunk of it) and `labels`."""
+    import laspy
+
+    header = laspy.LasHeader(point_format=7 if cloud.rgb is not None else 6, version="1.4")
+    header.scales = scales
+    header.offsets = offsets
+    for name, values in _extras(cloud, labels):
         description = "-1 (unprocessed) = 4294967295" if name == "instance" else ""
         header.add_extra_dim(
             laspy.ExtraBytesParams(name=name, type=values.dtype, description=description)
         )
+    return header
+
+
+def point_record(header, cloud: PointCloud, labels: np.ndarray | None):
+    """Return the laspy LasData of `cloud` with `labels` under `header` (from make_header)."""
+    import laspy
+
+    finite = cloud.finite_mask()
+    offsets = np.asarray(header.offsets)
     las = laspy.LasData(header)
     xyz = np.where(finite[:, None], cloud.xyz, offsets[None, :])
     las.x = xyz[:, 0]
@@ -249,6 +268,15 @@ def write(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> None:
     if "classification" in cloud.fields:
         las.classification = np.clip(cloud.fields["classification"], 0, 255).astype(np.uint8)
     las.withheld = (~finite).astype(np.uint8)
-    for name, values in extras:
-        las[name] = values
-    las.write(str(Path(path)))
+    names = set(header.point_format.extra_dimension_names)
+    for name, values in _extras(cloud, labels):
+        if name in names:
+            las[name] = values
+    return las
+
+
+def write(path: PathLike, cloud: PointCloud, labels: np.ndarray | None) -> None:
+    """Write LAS or LAZ (by the path's extension) with mm coordinates, rgb and `instance`."""
+    scales, offsets = _scale_and_offset(cloud.xyz)
+    header = make_header(cloud, labels, scales, offsets)
+    point_record(header, cloud, labels).write(str(Path(path)))

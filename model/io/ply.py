@@ -270,17 +270,10 @@ def _ply_storable(values: np.ndarray) -> np.ndarray:
     return values
 
 
-def write(
-    path: PathLike, cloud: PointCloud, labels: np.ndarray | None, extra_fields: bool = True
-) -> None:
-    """Write a binary little-endian PLY with double x, y, z and uchar red, green, blue.
-
-    With labels, colours are per-instance colours (`instance_colors`) and the labels are
-    stored as `property int scalar_instance` (CloudCompare loads `scalar_*` properties as
-    scalar fields; -1 marks unprocessed points). Without labels, the cloud's own colours are
-    written. Other cloud fields are written as `scalar_<name>` unless they clash.
-    """
-    n = len(cloud)
+def vertex_columns(
+    cloud: PointCloud, labels: np.ndarray | None, extra_fields: bool = True
+) -> list[tuple[str, np.ndarray]]:
+    """Return the (property name, values) columns `write` stores for `cloud` and `labels`."""
     columns: list[tuple[str, np.ndarray]] = [
         ("x", cloud.xyz[:, 0]),
         ("y", cloud.xyz[:, 1]),
@@ -298,15 +291,45 @@ def write(
                 continue
             columns.append((f"scalar_{name}", _ply_storable(values)))
             used.add(name)
-    dtype = np.dtype([(name, values.dtype.newbyteorder("<").str) for name, values in columns])
-    rows = np.empty(n, dtype=dtype)
-    for name, values in columns:
-        rows[name] = values
+    return columns
+
+
+def vertex_dtype(columns: list[tuple[str, np.ndarray]]) -> np.dtype:
+    """Return the little-endian row dtype of `columns` (as returned by `vertex_columns`)."""
+    return np.dtype([(name, values.dtype.newbyteorder("<").str) for name, values in columns])
+
+
+def header_bytes(dtype: np.dtype, n: int) -> bytes:
+    """Return the header of a binary little-endian PLY of `n` vertices with rows `dtype`."""
     lines = ["ply", "format binary_little_endian 1.0", "comment written by regiontx"]
     lines.append(f"element vertex {n}")
-    for name, values in columns:
-        lines.append(f"property {_NUMPY_TO_PLY[values.dtype.str[1:]]} {name}")
+    for name in dtype.names or ():
+        lines.append(f"property {_NUMPY_TO_PLY[dtype[name].str[1:]]} {name}")
     lines.append("end_header")
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def vertex_rows(columns: list[tuple[str, np.ndarray]], dtype: np.dtype) -> np.ndarray:
+    """Return the structured rows of `columns` in `dtype` (values cast where they differ)."""
+    rows = np.empty(len(columns[0][1]), dtype=dtype)
+    for name, values in columns:
+        if name in dtype.names:
+            rows[name] = values
+    return rows
+
+
+def write(
+    path: PathLike, cloud: PointCloud, labels: np.ndarray | None, extra_fields: bool = True
+) -> None:
+    """Write a binary little-endian PLY with double x, y, z and uchar red, green, blue.
+
+    With labels, colours are per-instance colours (`instance_colors`) and the labels are
+    stored as `property int scalar_instance` (CloudCompare loads `scalar_*` properties as
+    scalar fields; -1 marks unprocessed points). Without labels, the cloud's own colours are
+    written. Other cloud fields are written as `scalar_<name>` unless they clash.
+    """
+    columns = vertex_columns(cloud, labels, extra_fields)
+    dtype = vertex_dtype(columns)
     with open(Path(path), "wb") as f:
-        f.write(("\n".join(lines) + "\n").encode("ascii"))
-        rows.tofile(f)
+        f.write(header_bytes(dtype, len(cloud)))
+        vertex_rows(columns, dtype).tofile(f)

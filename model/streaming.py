@@ -1,0 +1,590 @@
+"""Large files without loading them: a streamed working set, and labels streamed back out.
+
+`stream_working_set` reads a point cloud file chunk by chunk (model.io.iter_point_chunks:
+LAS/LAZ decode per chunk, binary PLY slices a memory map, text parses per block) and
+builds the same working set as `model.features.voxelize` would on the whole cloud: one
+representative per occupied voxel, the input point nearest to its voxel's centroid (ties:
+the earliest). It takes two passes (the centroids must be complete before the nearest
+point can be chosen), and holds only the per-voxel tables plus one chunk.
+
+`stream_labels` re-reads the input chunk by chunk, gives every point its voxel's label
+and writes labels and labelled clouds chunk by chunk (PLY with the final count in the
+header, LAS/LAZ through laspy's chunked writer, .npy through a memory map), so the whole
+path from file to result holds the working set and one chunk, never the raw cloud.
+
+Voxel keys are packed into one int64 (21 bits per axis, around the first chunk's
+points), whose order is the lexicographic (x, y, z) order voxelize uses, so the working
+points come out in the same order as `xyz[voxelize(xyz).representative]`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.io import PointCloud, PointCloudError, iter_point_chunks
+from model.io.cloud import PathLike
+
+DEFAULT_CHUNK_POINTS = 1_000_000
+AXIS_BITS = 21
+AXIS_SPAN = 1 << AXIS_BITS
+LABEL_FORMATS = ("npy", "csv", "txt", "json")
+CLOUD_FORMATS = ("ply", "las", "laz")
+AUTO_SAMPLE_POINTS = 2_000_000
+
+# Called after each chunk with (points read so far, total points or None).
+ChunkProgress = Callable[[int, int | None], None]
+
+
+class StreamingError(PointCloudError):
+    """Raised when a file cannot be streamed as asked; str(e) is a message for a user."""
+
+
+@dataclass
+class WorkingSet:
+    """The voxel representatives of a whole file, in voxel-key order.
+
+    `keys` are the sorted packed voxel codes (see `pack`), `xyz`/`rgb` the representative
+    points (rgb None when the file has no colour), `counts` the input points per voxel and
+    `source_index` the representative's index in the file. `points` counts every input
+    point, `invalid_points` those with non-finite coordinates; `low`/`high` bound the
+    finite coordinates.
+    """
+
+    voxel_size: float
+    origin: np.ndarray
+    keys: np.ndarray
+    xyz: np.ndarray
+    rgb: np.ndarray | None
+    counts: np.ndarray
+    source_index: np.ndarray
+    points: int
+    invalid_points: int
+    low: np.ndarray
+    high: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def voxel_of(self, xyz: np.ndarray) -> np.ndarray:
+        """Return each finite point's index into the working set (-1 where none holds it)."""
+        codes = pack(voxel_keys(xyz, self.voxel_size), self.origin)
+        if not len(self.keys):
+            return np.full(len(codes), -1, dtype=np.int64)
+        pos = np.minimum(np.searchsorted(self.keys, codes), len(self.keys) - 1)
+        return np.where((codes >= 0) & (self.keys[pos] == codes), pos, -1)
+
+
+def voxel_keys(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Return the integer (N, 3) voxel keys floor(xyz / voxel_size), as voxelize computes them."""
+    return np.floor(xyz / voxel_size).astype(np.int64)
+
+
+def pack(keys: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Return int64 codes of voxel `keys` relative to `origin`; -1 for keys out of range."""
+    rel = keys - origin
+    ok = ((rel >= 0) & (rel < AXIS_SPAN)).all(axis=1)
+    codes = (rel[:, 0] << (2 * AXIS_BITS)) | (rel[:, 1] << AXIS_BITS) | rel[:, 2]
+    return np.where(ok, codes, -1)
+
+
+def _finite_chunks(
+    path: PathLike, chunk_points: int, format: str | None
+) -> Iterator[tuple[int, PointCloud, np.ndarray]]:
+    """Yield (index of the chunk's first point, chunk, finite mask) over the file."""
+    start = 0
+    for chunk in iter_point_chunks(path, chunk_points, format):
+        yield start, chunk, chunk.finite_mask()
+        start += len(chunk)
+
+
+def _check_voxel_size(voxel_size: float) -> float:
+    if not isinstance(voxel_size, int | float) or not np.isfinite(voxel_size) or voxel_size <= 0:
+        raise StreamingError(f"voxel size must be a positive number of metres, got {voxel_size!r}")
+    return float(voxel_size)
+
+
+def estimate_voxel_size(
+    path: PathLike, chunk_points: int = DEFAULT_CHUNK_POINTS, format: str | None = None
+) -> float:
+    """Return `auto_voxel_size` of an evenly strided sample of the file's finite points.
+
+    One extra pass; the sample keeps at most about AUTO_SAMPLE_POINTS points of each chunk
+    scaled so the whole sample stays bounded whatever the file size.
+    """
+    from model.features import auto_voxel_size
+    from model.io import inspect_point_cloud
+
+    total = inspect_point_cloud(path, format).points
+    stride = max(1, total // AUTO_SAMPLE_POINTS)
+    parts = []
+    for start, chunk, finite in _finite_chunks(path, chunk_points, format):
+        take = finite & ((np.arange(len(chunk)) + start) % stride == 0)
+        parts.append(chunk.xyz[take])
+    sample = np.concatenate(parts) if parts else np.empty((0, 3))
+    if not len(sample):
+        raise StreamingError(f"{path}: no point has finite coordinates")
+    return auto_voxel_size(sample)
+
+
+def _merge_sorted(
+    keys: np.ndarray, tables: list[np.ndarray], new_keys: np.ndarray, new_tables: list[np.ndarray]
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Add per-voxel `new_tables` (at sorted unique `new_keys`) into the running tables."""
+    pos = np.searchsorted(keys, new_keys)
+    found = pos < len(keys)
+    found[found] = keys[pos[found]] == new_keys[found]
+    for table, add in zip(tables, new_tables, strict=True):
+        table[pos[found]] += add[found]
+    fresh = ~found
+    if not fresh.any():
+        return keys, tables
+    at = pos[fresh]
+    keys = np.insert(keys, at, new_keys[fresh])
+    tables = [
+        np.insert(table, at, add[fresh], axis=0)
+        for table, add in zip(tables, new_tables, strict=True)
+    ]
+    return keys, tables
+
+
+def stream_working_set(
+    path: PathLike,
+    voxel_size: float,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+    progress: ChunkProgress | None = None,
+) -> WorkingSet:
+    """Return the working set of the file at `path` (see WorkingSet), read chunk by chunk.
+
+    The representatives equal those of `model.features.voxelize` on the whole file's
+    finite points; memory is the per-voxel tables plus one chunk. `progress` hears after
+    each chunk of both passes (points done out of twice the file's points).
+    Raises StreamingError when no point is finite or the cloud spans more than 2^21
+    voxels along an axis, and the readers' PointCloudError for a bad file.
+    """
+    voxel_size = _check_voxel_size(voxel_size)
+    origin: np.ndarray | None = None
+    keys = np.empty(0, dtype=np.int64)
+    sums = np.empty((0, 3), dtype=np.float64)
+    counts = np.empty(0, dtype=np.int64)
+    low = np.full(3, np.inf)
+    high = np.full(3, -np.inf)
+    total = invalid = 0
+    has_rgb = False
+    for _, chunk, finite in _finite_chunks(path, chunk_points, format):
+        total += len(chunk)
+        invalid += int(len(chunk) - finite.sum())
+        has_rgb = has_rgb or chunk.rgb is not None
+        xyz = chunk.xyz[finite]
+        if len(xyz):
+            low = np.minimum(low, xyz.min(axis=0))
+            high = np.maximum(high, xyz.max(axis=0))
+            point_keys = voxel_keys(xyz, voxel_size)
+            if origin is None:
+                origin = point_keys.min(axis=0) - AXIS_SPAN // 2
+            codes = _checked_codes(path, point_keys, origin, voxel_size)
+            unique, inverse = np.unique(codes, return_inverse=True)
+            local = xyz - point_keys * voxel_size
+            chunk_sums = np.stack(
+                [
+                    np.bincount(inverse, weights=local[:, a], minlength=len(unique))
+                    for a in range(3)
+                ],
+                axis=1,
+            )
+            chunk_counts = np.bincount(inverse, minlength=len(unique))
+            keys, (sums, counts) = _merge_sorted(
+                keys, [sums, counts], unique, [chunk_sums, chunk_counts]
+            )
+        if progress is not None:
+            progress(total, None)
+    if origin is None:
+        raise StreamingError(f"{path}: none of its {total:,} points has finite coordinates")
+    centroid = sums / counts[:, None].astype(np.float64)
+    del sums
+    m = len(keys)
+    best = np.full(m, np.inf)
+    rep_xyz = np.zeros((m, 3))
+    rep_rgb = np.zeros((m, 3), dtype=np.uint8) if has_rgb else None
+    rep_index = np.full(m, -1, dtype=np.int64)
+    corner = _key_corners(keys, origin, voxel_size)
+    done = 0
+    for start, chunk, finite in _finite_chunks(path, chunk_points, format):
+        index = np.flatnonzero(finite)
+        xyz = chunk.xyz[index]
+        voxel = np.searchsorted(keys, pack(voxel_keys(xyz, voxel_size), origin))
+        local = xyz - corner[voxel]
+        local -= centroid[voxel]
+        dist = np.einsum("ij,ij->i", local, local)
+        # per voxel of this chunk: the nearest point, the earliest among equals
+        order = np.lexsort((index, dist, voxel))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = voxel[order[1:]] != voxel[order[:-1]]
+        pick = order[first]
+        v = voxel[pick]
+        better = dist[pick] < best[v]  # strict: an earlier chunk's point wins a tie
+        v, pick = v[better], pick[better]
+        best[v] = dist[pick]
+        rep_xyz[v] = xyz[pick]
+        rep_index[v] = start + index[pick]
+        if rep_rgb is not None and chunk.rgb is not None:
+            rep_rgb[v] = chunk.rgb[index[pick]]
+        done += len(chunk)
+        if progress is not None:
+            progress(total + done, 2 * total)
+    if done != total:
+        raise StreamingError(f"{path}: the second read gave {done:,} points, the first {total:,}")
+    return WorkingSet(
+        voxel_size=voxel_size,
+        origin=origin,
+        keys=keys,
+        xyz=rep_xyz,
+        rgb=rep_rgb,
+        counts=counts,
+        source_index=rep_index,
+        points=total,
+        invalid_points=invalid,
+        low=low,
+        high=high,
+    )
+
+
+def _checked_codes(
+    path: PathLike, point_keys: np.ndarray, origin: np.ndarray, voxel_size: float
+) -> np.ndarray:
+    """Return packed codes; StreamingError when a key falls outside the packable range."""
+    codes = pack(point_keys, origin)
+    if (codes < 0).any():
+        raise StreamingError(
+            f"{path}: the cloud spans more than {AXIS_SPAN // 2:,} voxels of {voxel_size:g} m "
+            "from its first points along an axis; use a larger voxel size"
+        )
+    return codes
+
+
+def _key_corners(keys: np.ndarray, origin: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Return the (M, 3) voxel corners keys * voxel_size, as voxelize computes them."""
+    mask = AXIS_SPAN - 1
+    rel = np.stack([keys >> (2 * AXIS_BITS), (keys >> AXIS_BITS) & mask, keys & mask], axis=1)
+    return (rel + origin) * voxel_size
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+class _LabelWriter:
+    """Writes one output file chunk by chunk (labels alone, or the labelled cloud)."""
+
+    def __init__(self, path: PathLike, fmt: str, n_points: int, working: WorkingSet) -> None:
+        self.path = Path(path)
+        self.fmt = fmt
+        self.n = n_points
+        self.working = working
+        self.written = 0
+        self._file: Any = None
+        self._memmap: np.ndarray | None = None
+        self._dtype: np.dtype | None = None
+        self._las: Any = None
+        self._separate = False  # json: a value was written, the next block needs a comma
+        if fmt == "npy":
+            self._memmap = np.lib.format.open_memmap(
+                self.path, mode="w+", dtype=np.int32, shape=(n_points,)
+            )
+        elif fmt in ("csv", "txt", "ply"):
+            self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        elif fmt == "json":
+            self._file = open(self.path, "wb")  # noqa: SIM115
+            self._file.write(b'{"labels": [')
+        elif fmt not in ("las", "laz"):
+            raise StreamingError(
+                f"{self.path}: format {fmt!r} cannot be written chunk by chunk; use one of "
+                f"{', '.join((*CLOUD_FORMATS, *LABEL_FORMATS))}"
+            )
+
+    def write(self, chunk: PointCloud, labels: np.ndarray) -> None:
+        """Append the labels (int32, -1 = none) of the next `len(chunk)` points."""
+        from model.io import ply
+        from model.io.textfmt import format_rows
+
+        if self.fmt == "npy":
+            self._memmap[self.written : self.written + len(labels)] = labels
+        elif self.fmt in ("csv", "txt"):
+            for block in format_rows([labels.astype(np.int64)], [None]):
+                self._file.write(block)
+        elif self.fmt == "json":
+            for block in format_rows([labels.astype(np.int64)], [None]):
+                if self._separate:
+                    self._file.write(b",")
+                self._file.write(block[:-1].replace(b"\n", b","))
+                self._separate = True
+        elif self.fmt == "ply":
+            columns = ply.vertex_columns(chunk, labels)
+            if self._dtype is None:
+                self._dtype = ply.vertex_dtype(columns)
+                self._file.write(ply.header_bytes(self._dtype, self.n))
+            ply.vertex_rows(columns, self._dtype).tofile(self._file)
+        else:
+            self._write_las(chunk, labels)
+        self.written += len(labels)
+
+    def _write_las(self, chunk: PointCloud, labels: np.ndarray) -> None:
+        import laspy
+
+        from model.io import las
+
+        if self._las is None:
+            scales, offsets = las.scale_and_offset_for(self.working.low, self.working.high)
+            header = las.make_header(chunk, labels, scales, offsets)
+            self._header = header
+            self._las = laspy.open(str(self.path), mode="w", header=header)
+        self._las.write_points(las.point_record(self._header, chunk, labels).points)
+
+    def close(self) -> None:
+        """Finish the file (closing brackets, flushing the memory map, the LAS header)."""
+        if self._memmap is not None:
+            self._memmap.flush()
+            self._memmap = None
+        if self._file is not None:
+            if self.fmt == "json":
+                self._file.write(b"]}")
+            self._file.close()
+            self._file = None
+        if self._las is not None:
+            self._las.close()
+            self._las = None
+
+
+@dataclass
+class StreamedLabels:
+    """What `stream_labels` wrote: point counts, instance sizes and any collected field."""
+
+    points: int
+    invalid_points: int
+    instance_sizes: np.ndarray
+    field: np.ndarray | None = None
+    invalid_index: np.ndarray | None = None
+
+    @property
+    def instances(self) -> int:
+        """Return the number of instances with at least one point."""
+        return int((self.instance_sizes > 0).sum())
+
+
+def stream_labels(
+    path: PathLike,
+    working: WorkingSet,
+    working_labels: np.ndarray,
+    out: PathLike | None,
+    out_format: str | None = None,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+    also: Mapping[str, PathLike] | None = None,
+    collect_field: str | None = None,
+    progress: ChunkProgress | None = None,
+) -> StreamedLabels:
+    """Label every point of the file at `path` by its voxel and write the outputs; returns counts.
+
+    `working_labels` has one int label per working point (-1 = none); points with
+    non-finite coordinates get -1. `out` is written in `out_format` (default: its
+    extension; npy, csv, txt, json: labels only; ply, las, laz: the labelled cloud, as
+    `model.io.write_point_cloud` writes it), and `also` maps more formats to paths written in
+    the same pass. `collect_field` returns that per-point field of the input (e.g. ground
+    truth) as int64, gathered chunk by chunk. The result also lists the indices of the
+    non-finite points. Never holds more than one chunk of points.
+    """
+    working_labels = np.asarray(working_labels)
+    if working_labels.shape != (len(working),):
+        raise StreamingError(
+            f"{len(working_labels)} working labels for a working set of {len(working)} points"
+        )
+    outputs: dict[str, PathLike] = {}
+    if out is not None:
+        fmt = (out_format or Path(out).suffix.lstrip(".")).lower()
+        outputs[fmt] = out
+    outputs.update({k.lower(): v for k, v in (also or {}).items()})
+    labels_table = working_labels.astype(np.int32)
+    n_labels = int(labels_table.max()) + 1 if len(labels_table) else 0
+    sizes = np.zeros(max(n_labels, 0), dtype=np.int64)
+    field = np.empty(working.points, dtype=np.int64) if collect_field else None
+    done = invalid = 0
+    invalid_parts: list[np.ndarray] = []
+    with ExitStack() as stack:
+        writers = []
+        for fmt, target in outputs.items():
+            writer = _LabelWriter(target, fmt, working.points, working)
+            stack.callback(writer.close)
+            writers.append(writer)
+        for start, chunk, finite in _finite_chunks(path, chunk_points, format):
+            if start + len(chunk) > working.points:
+                raise StreamingError(f"{path}: more points than when its working set was read")
+            voxel = np.full(len(chunk), -1, dtype=np.int64)
+            voxel[finite] = working.voxel_of(chunk.xyz[finite])
+            labels = np.where(voxel >= 0, labels_table[np.maximum(voxel, 0)], -1).astype(np.int32)
+            invalid += int(len(chunk) - finite.sum())
+            if invalid_parts or not finite.all():
+                invalid_parts.append(start + np.flatnonzero(~finite))
+            if n_labels:
+                sizes += np.bincount(labels[labels >= 0], minlength=n_labels)
+            if field is not None:
+                if collect_field not in chunk.fields:
+                    have = ", ".join(sorted(chunk.fields)) or "none"
+                    raise StreamingError(
+                        f"{path} has no per-point field {collect_field!r} (it has: {have})"
+                    )
+                field[start : start + len(chunk)] = _integer_field(chunk, collect_field)
+            for writer in writers:
+                writer.write(chunk, labels)
+            done += len(chunk)
+            if progress is not None:
+                progress(done, working.points)
+    if done != working.points:
+        raise StreamingError(
+            f"{path}: read {done:,} points, its working set saw {working.points:,}"
+        )
+    invalid_index = np.concatenate(invalid_parts) if invalid_parts else np.empty(0, np.int64)
+    return StreamedLabels(done, invalid, sizes, field, invalid_index)
+
+
+def _integer_field(chunk: PointCloud, name: str) -> np.ndarray:
+    values = np.asarray(chunk.fields[name])
+    if values.dtype.kind == "f" and (
+        not np.isfinite(values).all() or (values != np.round(values)).any()
+    ):
+        raise StreamingError(f"field {name!r} does not hold integer ids")
+    return values.astype(np.int64)
+
+
+def working_set_summary(working: WorkingSet) -> dict[str, Any]:
+    """Return JSON-ready facts about a working set (for logs and job statistics)."""
+    return json.loads(
+        json.dumps(
+            {
+                "points": working.points,
+                "invalid_points": working.invalid_points,
+                "working_points": len(working),
+                "voxel_size": working.voxel_size,
+            }
+        )
+    )
+
+
+# ----------------------------------------------------------------------------- whole path
+
+READ_SHARE = 0.1
+SEGMENT_SHARE = 0.8
+
+
+def resolve_voxel_size(
+    path: PathLike,
+    method: str,
+    voxel_size: float | str | None,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+) -> float:
+    """Return the voxel size a streamed run of `method` uses (None: the method's default).
+
+    "auto" is `auto_voxel_size` of a strided sample of the file (`estimate_voxel_size`).
+    """
+    from model.methods import method_defaults
+
+    if voxel_size is None:
+        voxel_size = method_defaults(method).get("voxel_size")
+    if voxel_size is None or voxel_size == "auto":
+        return estimate_voxel_size(path, chunk_points, format)
+    return _check_voxel_size(voxel_size)
+
+
+def segment_file(
+    path: PathLike,
+    method: str,
+    out: PathLike | None,
+    out_format: str | None = None,
+    *,
+    tile_size: float,
+    overlap: float,
+    workers: int = 1,
+    also: Mapping[str, PathLike] | None = None,
+    collect_field: str | None = None,
+    progress: Callable[[float, dict], bool | None] | None = None,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+    **options: Any,
+) -> tuple[dict[str, Any], StreamedLabels]:
+    """Segment a file too large to load: stream its working set, tile it, stream labels out.
+
+    Returns (stats, what stream_labels wrote). `progress` receives the fraction of the
+    whole run (reading 0-10 %, tiles 10-90 %, writing 90-100 %); True from it cancels
+    (SegmentationCancelled). `options` go to the method (voxel_size resolved once here).
+    """
+    import time
+
+    from model.methods import SegmentationCancelled
+    from model.tiling import segment_tiled
+
+    started = time.perf_counter()
+
+    def report(fraction: float, info: dict) -> None:
+        if progress is not None and progress(fraction, info):
+            raise SegmentationCancelled("cancelled")
+
+    voxel_size = resolve_voxel_size(
+        path, method, options.pop("voxel_size", None), chunk_points, format
+    )
+    working = stream_working_set(
+        path,
+        voxel_size,
+        chunk_points,
+        format,
+        progress=lambda done, total: report(
+            READ_SHARE * done / (2 * max(total or done, 1)), {"stage": "reading"}
+        ),
+    )
+
+    def tile_progress(fraction: float, info: dict) -> bool | None:
+        if progress is None:
+            return None
+        return progress(READ_SHARE + SEGMENT_SHARE * fraction, info)
+
+    result = segment_tiled(
+        working.xyz,
+        working.rgb,
+        method,
+        tile_size=tile_size,
+        overlap=overlap,
+        workers=workers,
+        progress=tile_progress,
+        voxel_size=voxel_size,
+        **options,
+    )
+    written = stream_labels(
+        path,
+        working,
+        result.labels,
+        out,
+        out_format,
+        chunk_points,
+        format,
+        also=also,
+        collect_field=collect_field,
+        progress=lambda done, total: report(
+            READ_SHARE
+            + SEGMENT_SHARE
+            + (1 - READ_SHARE - SEGMENT_SHARE) * done / max(total or 1, 1),
+            {"stage": "writing"},
+        ),
+    )
+    stats = {
+        **{k: v for k, v in result.stats.items() if k != "per_tile"},
+        **working_set_summary(working),
+        "instances": written.instances,
+        "streamed": True,
+        "seconds": time.perf_counter() - started,
+    }
+    return stats, written

@@ -1,0 +1,180 @@
+"""model.streaming: working sets and labels streamed chunk by chunk, and `regiontx segment`
+on a LAZ file larger than the memory its process may use."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.features import voxelize
+from model.io import PointCloud, read_labels, read_point_cloud, write_point_cloud
+from model.methods import Tiling, segment_cloud
+from model.streaming import StreamingError, stream_labels, stream_working_set
+from model.synthetic import generate_scene
+from model.tiling import segment_large, segment_tiled
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def hall_files(tmp_path_factory: pytest.TempPathFactory) -> tuple[PointCloud, dict[str, Path]]:
+    """A 60k-point generated hall (some points NaN, ground truth as a field) as PLY and LAZ."""
+    scene = generate_scene("industrial", 60_000, seed=4)
+    xyz = scene.xyz.copy()
+    xyz[::501] = np.nan
+    cloud = PointCloud(xyz, scene.rgb, {"gt": scene.instances.astype(np.int32)})
+    folder = tmp_path_factory.mktemp("hall")
+    paths = {fmt: folder / f"hall.{fmt}" for fmt in ("ply", "laz")}
+    for path in paths.values():
+        write_point_cloud(path, cloud, None)
+    return cloud, paths
+
+
+@pytest.mark.parametrize("fmt", ["ply", "laz"])
+def test_working_set_is_the_voxelize_working_set(hall_files, fmt: str) -> None:
+    _, paths = hall_files
+    cloud = read_point_cloud(paths[fmt])  # LAZ stores NaN points as withheld corner points
+    finite = cloud.finite_mask()
+    working = stream_working_set(paths[fmt], 0.1, chunk_points=7_000)
+    vox = voxelize(cloud.xyz[finite], 0.1)
+    assert working.points == len(cloud)
+    assert working.invalid_points == int((~finite).sum())
+    np.testing.assert_array_equal(working.xyz, cloud.xyz[finite][vox.representative])
+    np.testing.assert_array_equal(working.rgb, cloud.rgb[finite][vox.representative])
+    np.testing.assert_array_equal(working.counts, np.bincount(vox.inverse))
+    assert np.all(np.diff(working.keys) > 0)
+
+
+def test_streamed_labels_equal_the_in_memory_tiled_path(hall_files, tmp_path: Path) -> None:
+    cloud, paths = hall_files
+    finite = cloud.finite_mask()
+    working = stream_working_set(paths["ply"], 0.1, chunk_points=9_000)
+    tiled = segment_tiled(
+        working.xyz, working.rgb, "region-growing", tile_size=12, overlap=1, voxel_size=0.1
+    )
+    outputs = {fmt: tmp_path / f"out.{fmt}" for fmt in ("ply", "laz", "csv", "json")}
+    written = stream_labels(
+        paths["ply"],
+        working,
+        tiled.labels,
+        tmp_path / "labels.npy",
+        chunk_points=9_000,
+        also=outputs,
+        collect_field="gt",
+    )
+    expected = np.full(len(cloud), -1, dtype=np.int64)
+    expected[finite] = segment_large(
+        cloud.xyz[finite], cloud.rgb[finite], "region-growing", voxel_size=0.1, tile_size=12
+    ).labels
+    labels = read_labels(tmp_path / "labels.npy")
+    np.testing.assert_array_equal(labels, expected)
+    assert written.instances == len(np.unique(expected[expected >= 0]))
+    np.testing.assert_array_equal(written.field, cloud.fields["gt"])
+    np.testing.assert_array_equal(written.invalid_index, np.flatnonzero(~finite))
+    for fmt in ("ply", "laz"):
+        back = read_point_cloud(outputs[fmt])
+        assert len(back) == len(cloud)
+        np.testing.assert_array_equal(back.fields["instance"], expected)
+    np.testing.assert_array_equal(read_labels(outputs["csv"]), expected)
+    np.testing.assert_array_equal(read_labels(outputs["json"]), expected)
+
+
+def test_streaming_rejects_what_it_cannot_do(hall_files, tmp_path: Path) -> None:
+    _, paths = hall_files
+    with pytest.raises(StreamingError, match="voxel size must be a positive"):
+        stream_working_set(paths["ply"], 0.0)
+    with pytest.raises(StreamingError, match="spans more than"):
+        stream_working_set(paths["ply"], 1e-5)
+    working = stream_working_set(paths["ply"], 0.5)
+    with pytest.raises(StreamingError, match="working labels"):
+        stream_labels(paths["ply"], working, np.zeros(3), tmp_path / "x.npy")
+    with pytest.raises(StreamingError, match="cannot be written chunk by chunk"):
+        stream_labels(paths["ply"], working, np.zeros(len(working)), tmp_path / "x.npz")
+    all_nan = tmp_path / "nan.ply"
+    write_point_cloud(all_nan, PointCloud(np.full((10, 3), np.nan)), None)
+    with pytest.raises(StreamingError, match="finite"):
+        stream_working_set(all_nan, 0.1)
+
+
+def test_cli_streams_above_the_threshold_and_refuses_npz(hall_files, tmp_path: Path, capsys):
+    from service.cli import main
+
+    _, paths = hall_files
+    args = ["segment", str(paths["laz"]), "--quiet", "--voxel", "0.1", "--tile-above", "1000"]
+    code = main([*args, "-o", str(tmp_path / "o.ply"), "--ground-truth-field", "gt"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["streamed"] and summary["tiles"] > 1
+    assert summary["ari"] > 0.5
+    assert len(read_point_cloud(tmp_path / "o.ply")) == 60_000
+    code = main([*args, "-o", str(tmp_path / "o.npz")])
+    assert code == 2
+    assert "npz output needs the whole cloud" in capsys.readouterr().err
+
+
+# The child imports everything first, then caps its address space at what it uses now plus
+# HEADROOM: the streamed CLI must finish under the cap, the in-memory path must not.
+LIMITED_CHILD = """
+import resource, sys
+import model.baselines, model.segment, model.streaming, model.tiling, service.cli
+from model.io import read_point_cloud
+from model.methods import Tiling, segment_cloud
+
+size = next(int(l.split()[1]) * 1024 for l in open("/proc/self/status") if l.startswith("VmSize"))
+cap = size + int(sys.argv[1]) * 2**20
+resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+if sys.argv[2] == "stream":
+    sys.exit(service.cli.main(sys.argv[3:]))
+cloud = read_point_cloud(sys.argv[3])
+segment_cloud(cloud, "region-growing", tiling=Tiling(100_000, 20.0, 1.0), voxel_size=0.25)
+"""
+HEADROOM_MB = 250
+BIG_POINTS = 2_000_000
+
+
+def _limited(*args: str) -> subprocess.CompletedProcess:
+    # one malloc arena: glibc reserves 64 MB of address space per thread arena otherwise
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MALLOC_ARENA_MAX": "1"}
+    return subprocess.run(
+        [sys.executable, "-c", LIMITED_CHILD, str(HEADROOM_MB), *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+
+
+@pytest.mark.timeout(300)
+def test_laz_larger_than_the_memory_limit_still_segments(tmp_path: Path) -> None:
+    scene = generate_scene("industrial", BIG_POINTS, seed=3)
+    src = tmp_path / "big.laz"
+    write_point_cloud(src, PointCloud(scene.xyz, scene.rgb), None)
+    del scene
+
+    in_memory = _limited("memory", str(src))
+    assert in_memory.returncode != 0, "the cap should be too small for the in-memory path"
+    assert "MemoryError" in in_memory.stderr or "allocate" in in_memory.stderr
+
+    out = tmp_path / "labels.npy"
+    streamed = _limited(
+        "stream", "segment", str(src), "-o", str(out), "--quiet", "--voxel", "0.25",
+        "--tile-above", "100000", "--tile-size", "20", "--workers", "1",
+        "--chunk-points", "100000",
+    )  # fmt: skip
+    assert streamed.returncode == 0, streamed.stderr[-2000:]
+    summary = json.loads(streamed.stdout)
+    assert summary["streamed"] and summary["points"] == BIG_POINTS
+
+    reference = segment_cloud(
+        read_point_cloud(src),
+        "region-growing",
+        tiling=Tiling(100_000, 20.0, 1.0),
+        voxel_size=0.25,
+    )
+    np.testing.assert_array_equal(read_labels(out), reference.labels)
