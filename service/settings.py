@@ -63,6 +63,13 @@ class Settings(BaseSettings):
         default=900, gt=0, description="seconds between expiry sweeps (Celery beat)"
     )
     device: str = Field(default="auto", description="auto | cpu | cuda | cuda:N")
+    tile_above_points: int = Field(
+        default=5_000_000,
+        ge=0,
+        description="inputs with more points are split into tiles, one task each; 0 = never",
+    )
+    tile_size: float = Field(default=20.0, gt=0, description="tile core width in metres")
+    tile_overlap: float = Field(default=1.0, ge=0, description="metres added around each core")
 
     @field_validator("api_keys", "extra_methods", mode="before")
     @classmethod
@@ -86,6 +93,11 @@ class Settings(BaseSettings):
             raise ValueError(
                 "REGIONTX_VISIBILITY_TIMEOUT must be longer than REGIONTX_TASK_TIME_LIMIT, "
                 "or Redis redelivers a running job to a second worker"
+            )
+        if self.tile_overlap >= self.tile_size:
+            raise ValueError(
+                "REGIONTX_TILE_OVERLAP must be smaller than REGIONTX_TILE_SIZE "
+                f"(got {self.tile_overlap:g} and {self.tile_size:g} m)"
             )
         if self.storage_url and not self.storage_url.startswith("s3://"):
             raise ValueError(

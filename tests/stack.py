@@ -38,7 +38,7 @@ TESTS = REPO / "tests"
 WEBHOOK_SECRET = "test-webhook-secret"
 # The API of the session stack requires one of these (two owners, for isolation tests).
 API_KEYS = {"alice": "alice-e2e-key-0123456789", "bob": "bob-e2e-key-0123456789"}
-TEST_METHODS = "test-slow,test-crash,test-hang,test-error"
+TEST_METHODS = "test-slow,test-crash,test-hang,test-error,test-fail-west"
 MAX_ATTEMPTS = 2
 T = TypeVar("T")
 

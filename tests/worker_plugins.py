@@ -69,3 +69,13 @@ def hang(
 def error(xyz: np.ndarray, rgb: np.ndarray | None, **_: Any) -> SegmentResult:
     """Raise a RuntimeError from inside the method (a bug in model code)."""
     raise RuntimeError("test-error: the model blew up on purpose")
+
+
+@register("test-fail-west", defaults={"west": 0.0, "cell": 1.0})
+def fail_west(
+    xyz: np.ndarray, rgb: np.ndarray | None, *, west: float = 0.0, cell: float = 1.0, **_: Any
+) -> SegmentResult:
+    """Raise for a tile holding any point with x < `west`; grid labels for the others."""
+    if len(xyz) and float(xyz[:, 0].min()) < west:
+        raise RuntimeError(f"test-fail-west: a point lies west of x = {west:g}")
+    return SegmentResult(labels=grid_labels(xyz, cell))

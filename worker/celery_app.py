@@ -21,7 +21,16 @@ import os
 from celery import Celery
 
 from service.settings import Settings, celery_url, get_settings
-from worker.queues import MAINTENANCE_QUEUE, SEGMENT_QUEUE, SEGMENT_TASK, SWEEP_TASK, WEBHOOK_TASK
+from worker.queues import (
+    MAINTENANCE_QUEUE,
+    MERGE_TASK,
+    SEGMENT_QUEUE,
+    SEGMENT_TASK,
+    SWEEP_TASK,
+    TILE_TASK,
+    TILES_FAILED_TASK,
+    WEBHOOK_TASK,
+)
 
 # Without REDIS_URL (e.g. the API started by hand) this is where a local Redis usually is.
 FALLBACK_REDIS_URL = "redis://127.0.0.1:6379/0"
@@ -59,6 +68,9 @@ def make_celery(settings: Settings | None = None) -> Celery:
         task_default_queue=SEGMENT_QUEUE,
         task_routes={
             SEGMENT_TASK: {"queue": SEGMENT_QUEUE},
+            TILE_TASK: {"queue": SEGMENT_QUEUE},
+            MERGE_TASK: {"queue": SEGMENT_QUEUE},
+            TILES_FAILED_TASK: {"queue": SEGMENT_QUEUE},
             SWEEP_TASK: {"queue": MAINTENANCE_QUEUE},
             WEBHOOK_TASK: {"queue": MAINTENANCE_QUEUE},
         },

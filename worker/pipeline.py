@@ -291,12 +291,34 @@ def _start(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> JobRe
         return None
 
 
-def run_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
-    """Run job `job_id` to a final state; returns its final status ("skipped" if not run)."""
+def run_job(
+    ctx: WorkerContext,
+    job_id: str,
+    on_final: FinalHook | None = None,
+    dispatch_tiles: Callable[[str, int], None] | None = None,
+) -> str:
+    """Run job `job_id` to a final state; returns its final status ("skipped" if not run).
+
+    With `dispatch_tiles`, an input above REGIONTX_TILE_ABOVE_POINTS is split into tiles
+    (worker.tiled) and handed to that callable (which sends the chord); the job is then
+    still "running" when this returns, and the chord's tasks finish it.
+    """
+    from worker import tiled
+
+    current = ctx.store.get(job_id)
+    if (
+        current is not None
+        and current["status"] == "running"
+        and (current.get("tiling") or {}).get("dispatched")
+    ):
+        logger.info("job %s: its tiles were already sent; not splitting it again", job_id)
+        return "running"
     record = _start(ctx, job_id, on_final)
     if record is None:
         current = ctx.store.get(job_id)
         return "skipped" if current is None else str(current["status"])
+    if dispatch_tiles is not None and tiled.is_large(ctx, record):
+        return tiled.split_job(ctx, job_id, record, on_final, dispatch_tiles)
     status = _run_started(ctx, job_id, record, on_final)
     if ctx.store.get(job_id) is None:
         # Deleted while it ran: drop whatever this run wrote after the API cleaned up.

@@ -10,3 +10,6 @@ DEFAULT_QUEUES = (SEGMENT_QUEUE, MAINTENANCE_QUEUE)
 SEGMENT_TASK = "regiontx.segment"
 SWEEP_TASK = "regiontx.sweep_expired"
 WEBHOOK_TASK = "regiontx.deliver_webhook"
+TILE_TASK = "regiontx.segment_tile"
+MERGE_TASK = "regiontx.merge_tiles"
+TILES_FAILED_TASK = "regiontx.tiles_failed"

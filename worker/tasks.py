@@ -10,17 +10,26 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from celery import Task
-from celery.exceptions import TimeLimitExceeded
+from celery import Task, chord, group
+from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 from celery.signals import worker_process_init
 
 from service.jobs import utcnow
 from service.schemas import job_view
 from service.settings import get_settings
-from worker import webhooks
+from worker import tiled, webhooks
 from worker.celery_app import app
 from worker.pipeline import WorkerContext, error_for_exception, fail_job, run_job
-from worker.queues import MAINTENANCE_QUEUE, SEGMENT_QUEUE, SEGMENT_TASK, SWEEP_TASK, WEBHOOK_TASK
+from worker.queues import (
+    MAINTENANCE_QUEUE,
+    MERGE_TASK,
+    SEGMENT_QUEUE,
+    SEGMENT_TASK,
+    SWEEP_TASK,
+    TILE_TASK,
+    TILES_FAILED_TASK,
+    WEBHOOK_TASK,
+)
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -85,12 +94,96 @@ class JobTask(Task):
             logger.exception("could not record the failure of job %s", job_id)
 
 
+def dispatch_tiles(job_id: str, n_tiles: int) -> None:
+    """Send chord(group(one tile task per tile), merge task) for job `job_id` to `segment`.
+
+    The merge task's error callback (`tiles_failed`) runs when a tile fails for good, so
+    the chord never waits forever on a failed tile.
+    """
+    header = group(
+        segment_tile.si(job_id, index).set(queue=SEGMENT_QUEUE) for index in range(n_tiles)
+    )
+    errback = tiles_failed.si(job_id).set(queue=SEGMENT_QUEUE)
+    body = merge_tiles.si(job_id).set(queue=SEGMENT_QUEUE).on_error(errback)
+    chord(header)(body)
+
+
 @app.task(name=SEGMENT_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
 def segment(self: Task, job_id: str) -> str:
-    """Run segmentation job `job_id`; returns its final status."""
-    status = run_job(worker_context(), job_id, on_final=send_final_webhook)
+    """Run segmentation job `job_id` (a large input: split into tile tasks); returns its status."""
+    status = run_job(
+        worker_context(), job_id, on_final=send_final_webhook, dispatch_tiles=dispatch_tiles
+    )
     logger.info("job %s: %s", job_id, status)
     return status
+
+
+class TileFailedError(RuntimeError):
+    """Raised by a tile task whose tile failed for good (fails the chord)."""
+
+
+class TileTask(Task):
+    """Base of the tile task: a tile killed by the hard time limit fails its job, naming it."""
+
+    def on_failure(self, exc: Exception, task_id: str, args: Any, kwargs: Any, einfo: Any) -> None:
+        """Record the tile's failure and fail its job; returns nothing."""
+        job_id = args[0] if args else (kwargs or {}).get("job_id")
+        index = args[1] if len(args) > 1 else (kwargs or {}).get("index")
+        if job_id is None or index is None:
+            return
+        try:
+            ctx = worker_context()
+            if int(index) not in tiled.failed_tiles(ctx, job_id):
+                reason = error_for_exception(exc)["detail"]
+                tiled.record_tile_failure(ctx, job_id, int(index), reason, send_final_webhook)
+        except Exception:
+            logger.exception("could not record the failure of tile %s of job %s", index, job_id)
+
+
+@app.task(name=TILE_TASK, base=TileTask, bind=True, queue=SEGMENT_QUEUE, max_retries=None)
+def segment_tile(self: Task, job_id: str, index: int) -> str:
+    """Segment tile `index` of job `job_id`; returns "done" or "skipped".
+
+    Every start counts in the tile's attempt counter (redeliveries after a lost worker
+    too): an error is retried until REGIONTX_MAX_ATTEMPTS starts, then the tile fails for
+    good and its job ends failed naming it.
+    """
+    ctx = worker_context()
+    attempts = tiled.count_tile_attempt(ctx, job_id, index)
+    limit = ctx.settings.max_attempts
+    if attempts > limit:
+        reason = f"the worker running it was lost on all {attempts - 1} attempts"
+        tiled.record_tile_failure(ctx, job_id, index, reason, send_final_webhook)
+        raise TileFailedError(f"tile {index} of job {job_id}: {reason}")
+    try:
+        return tiled.run_tile(ctx, job_id, index, on_final=send_final_webhook)
+    except (SoftTimeLimitExceeded, TimeLimitExceeded) as exc:
+        reason = error_for_exception(exc)["detail"]
+        tiled.record_tile_failure(ctx, job_id, index, reason, send_final_webhook)
+        raise TileFailedError(f"tile {index} of job {job_id}: {reason}") from exc
+    except Exception as exc:
+        reason = error_for_exception(exc)["detail"]
+        if attempts >= limit:
+            logger.error("tile %d of job %s failed for good: %s", index, job_id, reason)
+            tiled.record_tile_failure(ctx, job_id, index, reason, send_final_webhook)
+            raise TileFailedError(f"tile {index} of job {job_id}: {reason}") from exc
+        logger.warning("tile %d of job %s failed (attempt %d): %s", index, job_id, attempts, reason)
+        raise self.retry(exc=exc, countdown=1.0) from exc
+
+
+@app.task(name=MERGE_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
+def merge_tiles(self: Task, job_id: str) -> str:
+    """Chord callback: merge the tiles of job `job_id` and finish it; returns its status."""
+    status = tiled.merge_job(worker_context(), job_id, on_final=send_final_webhook)
+    logger.info("job %s: %s", job_id, status)
+    return status
+
+
+@app.task(name=TILES_FAILED_TASK, ignore_result=True, queue=SEGMENT_QUEUE)
+def tiles_failed(job_id: str) -> str:
+    """Chord error callback: fail job `job_id` naming its failed tiles; returns its status."""
+    record = tiled.fail_for_tiles(worker_context(), job_id, send_final_webhook, wait_s=5.0)
+    return "skipped" if record is None else str(record["status"])
 
 
 @app.task(name=WEBHOOK_TASK, bind=True, max_retries=WEBHOOK_MAX_RETRIES, acks_late=True)

@@ -1,0 +1,191 @@
+"""Large jobs through the service: split, a chord of tile tasks over two real workers, merge.
+
+A stack of its own (embedded Redis, two `regiontx worker` processes) with a small tiling
+threshold, so a 50k-point generated hall is cut into 10 m tiles (4+ tiles).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import worker_plugins  # noqa: F401 (registers the test methods in this process too)
+from stack import Stack, start_stack
+
+from model.io import PointCloud, read_point_cloud, write_point_cloud
+from model.methods import Tiling, segment_cloud
+from model.streaming import resolve_voxel_size, stream_working_set
+from model.synthetic import generate_scene
+from model.tiling import plan_tiles
+from service.jobs import new_record
+from worker.queues import SEGMENT_QUEUE, SEGMENT_TASK
+
+N_POINTS = 50_000
+TILE_ABOVE = 20_000
+TILE_SIZE = 10.0
+OVERLAP = 1.0
+
+
+@pytest.fixture(scope="module")
+def tile_stack(tmp_path_factory: pytest.TempPathFactory):
+    """Redis + two worker processes that tile inputs above 20,000 points into 10 m tiles."""
+    stack = start_stack(
+        tmp_path_factory.mktemp("tiles"),
+        workers=2,
+        api=False,
+        REGIONTX_TILE_ABOVE_POINTS=str(TILE_ABOVE),
+        REGIONTX_TILE_SIZE=str(TILE_SIZE),
+        REGIONTX_TILE_OVERLAP=str(OVERLAP),
+    )
+    yield stack
+    stack.stop()
+
+
+@pytest.fixture(scope="module")
+def hall(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """A generated 50k-point hall as binary PLY with its ground truth as the `gt` field."""
+    scene = generate_scene("industrial", N_POINTS, seed=5)
+    path = tmp_path_factory.mktemp("hall") / "hall.ply"
+    write_point_cloud(path, PointCloud(scene.xyz, scene.rgb, {"gt": scene.instances}), None)
+    return {"path": path, "cloud": read_point_cloud(path), "instances": scene.instances}
+
+
+def submit(stack: Stack, path: Path, method: str, options: dict | None = None, **params) -> str:
+    """Create a queued job for `path` the way the API does and send its task; returns its id."""
+    store, storage = stack.store(), stack.storage()
+    record = new_record("tests", store.ttl)
+    job_id = record["id"]
+    key = f"jobs/{job_id}/input.ply"
+    storage.put_file(key, path)
+    record["input"] = {
+        "key": key,
+        "filename": path.name,
+        "format": "ply",
+        "points": N_POINTS,
+        "bytes": path.stat().st_size,
+        "ground_truth_field": "gt",
+    }
+    record["params"] = {
+        "method": method,
+        "voxel_size": None,
+        "min_region_points": params.get("min_region_points"),
+        "device": None,
+        "seed": 0,
+        "options": options or {},
+        "webhook_url": None,
+    }
+    store.create(record)
+    stack.celery.send_task(
+        SEGMENT_TASK, args=[job_id], queue=SEGMENT_QUEUE, task_id=job_id, ignore_result=True
+    )
+    return job_id
+
+
+def labels_of(stack: Stack, record: dict[str, Any]) -> np.ndarray:
+    """Return the job's labels.npy."""
+    with stack.storage().local_path(record["results"]["labels_npy"]) as path:
+        return np.load(path)
+
+
+def tiles_run_by(stack: Stack) -> dict[str, int]:
+    """Return how many tile tasks each worker's log shows it finished."""
+    counts = {}
+    for name in stack.processes:
+        lines = (stack.logs / f"{name}.log").read_text().splitlines()
+        counts[name] = sum(
+            "regiontx.segment_tile[" in line and "succeeded" in line for line in lines
+        )
+    return counts
+
+
+def test_chord_over_two_workers_matches_the_in_process_tiled_run(
+    tile_stack: Stack, hall: dict[str, Any]
+) -> None:
+    job_id = submit(tile_stack, hall["path"], "region-growing", min_region_points=8)
+    record = tile_stack.wait_for_job(job_id, timeout_s=240)
+    assert record["status"] == "succeeded", record["error"]
+    assert record["tiling"]["tiles"] >= 4
+    assert record["progress"] == 1.0 and record["points"] == N_POINTS
+    labels = labels_of(tile_stack, record)
+    expected = segment_cloud(
+        hall["cloud"],
+        "region-growing",
+        tiling=Tiling(TILE_ABOVE, TILE_SIZE, OVERLAP),
+        min_region_points=8,
+        seed=0,
+        device="auto",
+    )
+    assert expected.stats["tiles"] == record["tiling"]["tiles"]
+    np.testing.assert_array_equal(labels, expected.labels)
+    for fmt in ("ply", "las", "laz"):
+        with tile_stack.storage().local_path(record["results"][f"result_{fmt}"]) as path:
+            np.testing.assert_array_equal(read_point_cloud(path).fields["instance"], labels)
+    assert record["metrics"]["ari"] > 0.5  # ground truth from the input's `gt` field
+    assert record["instances"] == len(np.unique(labels[labels >= 0]))
+    # the tile files are gone once the job is done
+    assert not tile_stack.storage().list_keys(f"jobs/{job_id}/tiles")
+
+
+def test_tiles_run_on_both_workers_and_progress_sums_over_tiles(
+    tile_stack: Stack, hall: dict[str, Any]
+) -> None:
+    before = tiles_run_by(tile_stack)
+    job_id = submit(tile_stack, hall["path"], "test-slow", {"seconds": 0.6, "steps": 6})
+    store = tile_stack.store()
+    seen: list[float] = []
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        record = store.get(job_id)
+        if record["status"] in ("succeeded", "failed", "canceled"):
+            break
+        if record["stage"] == "segmenting":
+            seen.append(record["progress"])
+        time.sleep(0.1)
+    assert record["status"] == "succeeded", record["error"]
+    assert any(0.1 < p < 0.85 for p in seen), seen  # part-way through the tiles
+    after = tiles_run_by(tile_stack)
+    ran = {name: after[name] - before.get(name, 0) for name in after}
+    assert sum(ran.values()) == record["tiling"]["tiles"]
+    assert all(count >= 1 for count in ran.values()), ran
+    expected = segment_cloud(
+        hall["cloud"],
+        "test-slow",
+        tiling=Tiling(TILE_ABOVE, TILE_SIZE, OVERLAP),
+        seconds=0.0,
+        steps=1,
+    )
+    np.testing.assert_array_equal(labels_of(tile_stack, record), expected.labels)
+
+
+def test_a_tile_that_fails_for_good_fails_the_job_naming_it(
+    tile_stack: Stack, hall: dict[str, Any]
+) -> None:
+    path = hall["path"]
+    voxel = resolve_voxel_size(path, "test-fail-west", None)
+    working = stream_working_set(path, voxel)
+    tiles = plan_tiles(working.xyz, TILE_SIZE, OVERLAP)
+    west = float(working.xyz[:, 0].min()) + 0.5  # only the westmost column of tiles fails
+    failing = sorted(t.index for t in tiles if working.xyz[t.points, 0].min() < west)
+    assert 0 < len(failing) < len(tiles)
+
+    job_id = submit(tile_stack, path, "test-fail-west", {"west": west})
+    record = tile_stack.wait_for_job(job_id, timeout_s=180)
+    assert record["status"] == "failed"
+    assert not record.get("results")
+    assert record["error"]["title"] == "Tiles failed"
+    detail = record["error"]["detail"]
+    assert "test-fail-west" in detail
+    # every recorded failure is a failing tile; the chord's first failure ends the job
+    named = record["tiling"]["failed_tiles"]
+    assert named and set(named) <= set(failing), (named, failing)
+    for index in named:
+        assert f"tile {index}:" in detail
+    logs = "".join((tile_stack.logs / f"{n}.log").read_text() for n in tile_stack.processes)
+    assert f"of job {job_id} failed (attempt 1)" in logs  # retried before failing for good
+    time.sleep(3)  # tiles still running finish; the job stays failed, never succeeded
+    final = tile_stack.store().get(job_id)
+    assert final["status"] == "failed"
+    assert set(final["tiling"]["failed_tiles"]) <= set(failing)

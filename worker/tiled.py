@@ -1,0 +1,522 @@
+"""Large jobs as a chord: split into tiles, one task per tile, a merge callback.
+
+A job whose input has more points than `REGIONTX_TILE_ABOVE_POINTS` is not segmented by
+its segment task. That task *splits* it instead (`split_job`): it streams the working set
+from the input (model.streaming, memory bounded by the working set + one chunk), plans
+overlapping xy tiles (model.tiling.plan_tiles), stores the working set, the plan and each
+tile's points in storage under `jobs/<id>/tiles/`, and dispatches
+`chord(group(tile tasks), merge task)` on the `segment` queue, so every worker of the
+deployment takes tiles. Each tile task (`run_tile`) segments one tile and stores its
+labels; the merge task (`merge_job`) joins the tiles' instances (merge_tile_labels),
+streams labels to every input point and the result files, computes metrics and finishes
+the job.
+
+Progress in the record: splitting 0-10 %, tiles 10-85 % (the size-weighted sum of the
+per-tile fractions, kept in a Redis hash), merging and writing 85-100 %.
+
+A tile that fails for good (its retries spent, a hard time limit, a worker lost on every
+attempt) records why in a Redis hash and fails the job naming every failed tile; the merge
+task refuses to finish a job with a missing tile, so a job never ends `succeeded` with
+holes.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import tempfile
+import time
+from collections.abc import Callable
+from contextlib import closing, suppress
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError
+from worker.pipeline import (
+    RESULT_FORMATS,
+    FinalHook,
+    JobRecord,
+    WorkerContext,
+    _finish,
+    _json_scalars,
+    _method_kwargs,
+    error_for_exception,
+    error_info,
+    fail_job,
+    instance_statistics,
+)
+
+logger = logging.getLogger("regiontx.worker")
+
+SPLIT_END = 0.10
+TILES_END = 0.85
+PROGRESS_INTERVAL_S = 0.5
+
+# Called with (job id, number of tiles) to send the chord; returns nothing.
+Dispatch = Callable[[str, int], None]
+
+
+def tiles_prefix(job_id: str) -> str:
+    """Return the storage prefix of a job's tile files."""
+    return f"jobs/{job_id}/tiles"
+
+
+def _redis_key(job_id: str, what: str) -> str:
+    return f"regiontx:tiles:{job_id}:{what}"
+
+
+def _put_npz(ctx: WorkerContext, key: str, **arrays: np.ndarray) -> None:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    ctx.storage.put_bytes(key, buffer.getvalue())
+
+
+def _load_npz(ctx: WorkerContext, key: str) -> dict[str, np.ndarray]:
+    with closing(ctx.storage.open_read(key)) as handle, np.load(io.BytesIO(handle.read())) as data:
+        return {name: data[name] for name in data.files}
+
+
+def _tile_key(job_id: str, index: int, what: str) -> str:
+    return f"{tiles_prefix(job_id)}/{what}-{index:05d}.npy"
+
+
+def _put_npy(ctx: WorkerContext, key: str, values: np.ndarray) -> None:
+    buffer = io.BytesIO()
+    np.save(buffer, values)
+    ctx.storage.put_bytes(key, buffer.getvalue())
+
+
+def _load_npy(ctx: WorkerContext, key: str) -> np.ndarray:
+    with closing(ctx.storage.open_read(key)) as handle:
+        return np.load(io.BytesIO(handle.read()))
+
+
+# ----------------------------------------------------------------------------- split
+
+
+def is_large(ctx: WorkerContext, record: JobRecord) -> bool:
+    """Return whether the job's input is above the tiling threshold (by its header count)."""
+    above = ctx.settings.tile_above_points
+    points = int((record.get("input") or {}).get("points") or 0)
+    return above > 0 and points > above
+
+
+def _voxel_size(path: Path, method: str, kwargs: dict[str, Any], fmt: str | None) -> float:
+    from model.streaming import resolve_voxel_size
+
+    return resolve_voxel_size(path, method, kwargs.get("voxel_size"), format=fmt)
+
+
+def split_job(
+    ctx: WorkerContext,
+    job_id: str,
+    record: JobRecord,
+    on_final: FinalHook | None,
+    dispatch: Dispatch,
+) -> str:
+    """Stream the working set, store it with the tile plan and tile inputs, send the chord.
+
+    Returns "running" once the chord is sent (its tasks finish the job), else the final
+    status the job reached here (canceled, failed).
+    """
+    from model.methods import SegmentationCancelled
+    from model.streaming import stream_working_set
+    from model.tiling import plan_tiles, save_plan
+
+    store = ctx.store
+    try:
+        summary = record.get("input") or {}
+        method, kwargs = _method_kwargs(ctx, record.get("params") or {})
+        from model.methods import get_method
+
+        get_method(method)  # an unknown method fails the job before reading the input
+        last = [0.0]
+
+        def progress(done: int, total: int | None) -> None:
+            now = time.monotonic()
+            if now - last[0] < PROGRESS_INTERVAL_S:
+                return
+            last[0] = now
+            fraction = done / max(2 * (total or done), 1)
+            current = store.update(job_id, progress=round(SPLIT_END * fraction, 4))
+            if current.get("cancel_requested") or current["status"] in FINAL_STATUSES:
+                raise SegmentationCancelled("canceled while reading")
+
+        with ctx.storage.local_path(summary["key"]) as path:
+            voxel_size = _voxel_size(path, method, kwargs, summary.get("format"))
+            working = stream_working_set(
+                path, voxel_size, format=summary.get("format"), progress=progress
+            )
+        tiles = plan_tiles(working.xyz, ctx.settings.tile_size, ctx.settings.tile_overlap)
+        _put_npz(
+            ctx,
+            f"{tiles_prefix(job_id)}/working.npz",
+            voxel_size=np.float64(working.voxel_size),
+            origin=working.origin,
+            keys=working.keys,
+            counts=working.counts,
+            points=np.int64(working.points),
+            invalid_points=np.int64(working.invalid_points),
+            low=working.low,
+            high=working.high,
+        )
+        with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
+            plan_path = Path(tmp) / "plan.npz"
+            save_plan(plan_path, tiles, len(working))
+            ctx.storage.put_file(f"{tiles_prefix(job_id)}/plan.npz", plan_path, move=True)
+        for tile in tiles:
+            _put_npy(ctx, _tile_key(job_id, tile.index, "xyz"), working.xyz[tile.points])
+            if working.rgb is not None:
+                _put_npy(ctx, _tile_key(job_id, tile.index, "rgb"), working.rgb[tile.points])
+        sizes = [len(t) for t in tiles]
+        redis = store.redis
+        pipe = redis.pipeline()
+        for what in ("progress", "errors", "attempts"):
+            pipe.delete(_redis_key(job_id, what))
+        pipe.execute()
+        current = store.update(
+            job_id,
+            stage="segmenting",
+            progress=SPLIT_END,
+            tiling={
+                "tiles": len(tiles),
+                "tile_points": sizes,
+                "working_points": len(working),
+                "voxel_size": working.voxel_size,
+                "tile_size": ctx.settings.tile_size,
+                "overlap": ctx.settings.tile_overlap,
+                "dispatched": True,
+            },
+        )
+        if current.get("cancel_requested"):
+            raise SegmentationCancelled("canceled before the tiles were sent")
+        if not tiles:
+            raise ValueError("the input has no finite points to tile")
+        dispatch(job_id, len(tiles))
+    except SegmentationCancelled:
+        final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        _cleanup(ctx, job_id)
+        return "canceled" if final is None else str(final["status"])
+    except Exception as exc:
+        logger.exception("job %s failed while splitting", job_id)
+        final = fail_job(ctx, job_id, error_for_exception(exc), on_final)
+        _cleanup(ctx, job_id)
+        return "failed" if final is None else str(final["status"])
+    logger.info("job %s: %d tiles sent", job_id, len(tiles))
+    return "running"
+
+
+def _tmp(ctx: WorkerContext) -> Path:
+    ctx.settings.tmp_dir.mkdir(parents=True, exist_ok=True)
+    return ctx.settings.tmp_dir
+
+
+def _cleanup(ctx: WorkerContext, job_id: str) -> None:
+    """Remove a job's tile files and tile hashes (after it finished, whichever way)."""
+    try:
+        ctx.storage.delete_prefix(tiles_prefix(job_id))
+        ctx.store.redis.delete(*(_redis_key(job_id, w) for w in ("progress", "attempts")))
+    except Exception:  # cleanup must never change a job's outcome
+        logger.exception("could not clean up the tiles of job %s", job_id)
+
+
+# ----------------------------------------------------------------------------- tiles
+
+
+class TileCanceled(Exception):  # noqa: N818 (it is not an error)
+    """Raised inside a tile when the job was canceled or finished meanwhile."""
+
+
+def _job_progress(ctx: WorkerContext, job_id: str, sizes: list[int]) -> float:
+    """Return the job's progress from the per-tile fractions (size-weighted)."""
+    raw = ctx.store.redis.hgetall(_redis_key(job_id, "progress"))
+    fractions = np.zeros(len(sizes))
+    for key, value in raw.items():
+        index = int(key)
+        if 0 <= index < len(sizes):
+            fractions[index] = float(value)
+    weights = np.asarray(sizes, dtype=np.float64)
+    done = float((weights * fractions).sum() / max(weights.sum(), 1.0))
+    return SPLIT_END + (TILES_END - SPLIT_END) * done
+
+
+def _report_tile(
+    ctx: WorkerContext, job_id: str, index: int, fraction: float, sizes: list[int]
+) -> bool:
+    """Store tile `index`'s fraction, update the job's progress; returns True to stop."""
+    ctx.store.redis.hset(_redis_key(job_id, "progress"), str(index), f"{fraction:.4f}")
+    ctx.store.redis.expire(_redis_key(job_id, "progress"), ctx.settings.result_ttl)
+    try:
+        record = ctx.store.update(job_id, progress=round(_job_progress(ctx, job_id, sizes), 4))
+    except JobNotFoundError:
+        return True
+    return bool(record.get("cancel_requested")) or record["status"] in FINAL_STATUSES
+
+
+def count_tile_attempt(ctx: WorkerContext, job_id: str, index: int) -> int:
+    """Count one more start of tile `index`; returns the number of starts so far."""
+    key = _redis_key(job_id, "attempts")
+    attempts = int(ctx.store.redis.hincrby(key, str(index), 1))
+    ctx.store.redis.expire(key, ctx.settings.result_ttl)
+    return attempts
+
+
+def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | None = None) -> str:
+    """Segment tile `index` of job `job_id` and store its labels; returns "done"/"skipped".
+
+    Raises the method's exception when the tile fails (the task retries it); a canceled
+    job cancels the tile ("skipped").
+    """
+    from model.methods import get_method
+
+    record = ctx.store.get(job_id)
+    if record is None or record["status"] in FINAL_STATUSES:
+        return "skipped"
+    if record.get("cancel_requested"):
+        _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        return "skipped"
+    tiling = record.get("tiling") or {}
+    sizes = list(tiling.get("tile_points") or [])
+    method, kwargs = _method_kwargs(ctx, record.get("params") or {})
+    kwargs["voxel_size"] = float(tiling["voxel_size"])
+    xyz = _load_npy(ctx, _tile_key(job_id, index, "xyz"))
+    rgb_key = _tile_key(job_id, index, "rgb")
+    rgb = _load_npy(ctx, rgb_key) if ctx.storage.exists(rgb_key) else None
+    last = [0.0]
+
+    def progress(fraction: float, info: dict | None = None) -> bool:
+        now = time.monotonic()
+        if now - last[0] < PROGRESS_INTERVAL_S:
+            return False
+        last[0] = now
+        return _report_tile(ctx, job_id, index, min(max(float(fraction), 0.0), 1.0), sizes)
+
+    from model.methods import SegmentationCancelled
+
+    try:
+        result = get_method(method)(xyz, rgb, progress=progress, **kwargs)
+    except SegmentationCancelled:
+        _cancel_if_requested(ctx, job_id, on_final)
+        return "skipped"
+    labels = np.asarray(result.labels, dtype=np.int32)
+    if labels.shape != (len(xyz),):
+        raise ValueError(f"tile {index}: the method returned {len(labels)} labels for {len(xyz)}")
+    _put_npy(ctx, _tile_key(job_id, index, "labels"), labels)
+    if _report_tile(ctx, job_id, index, 1.0, sizes):
+        _cancel_if_requested(ctx, job_id, on_final)
+    return "done"
+
+
+def _cancel_if_requested(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> None:
+    record = ctx.store.get(job_id)
+    if record is not None and record.get("cancel_requested"):
+        _finish(ctx, job_id, on_final, status="canceled", stage="done")
+
+
+def record_tile_failure(
+    ctx: WorkerContext, job_id: str, index: int, reason: str, on_final: FinalHook | None
+) -> JobRecord | None:
+    """Note that tile `index` failed for good and fail the job naming every failed tile."""
+    key = _redis_key(job_id, "errors")
+    ctx.store.redis.hset(key, str(index), reason[:2000])
+    ctx.store.redis.expire(key, ctx.settings.result_ttl)
+    return fail_for_tiles(ctx, job_id, on_final)
+
+
+def failed_tiles(ctx: WorkerContext, job_id: str) -> dict[int, str]:
+    """Return {tile index: why it failed} for the tiles of job `job_id` that failed for good."""
+    raw = ctx.store.redis.hgetall(_redis_key(job_id, "errors"))
+    return {int(k): (v.decode() if isinstance(v, bytes) else str(v)) for k, v in raw.items()}
+
+
+def tiles_error(failures: dict[int, str]) -> dict[str, str]:
+    """Return the job `error` naming the failed tiles (indices and reasons)."""
+    if not failures:
+        return error_info(
+            "segmentation-failed",
+            "Tiles failed",
+            "a tile task failed for good (no reason was recorded)",
+        )
+    indices = sorted(failures)
+    reasons = "; ".join(f"tile {i}: {failures[i]}" for i in indices)
+    return error_info(
+        "segmentation-failed",
+        "Tiles failed",
+        f"{len(indices)} tile(s) failed ({', '.join(map(str, indices))}): {reasons}",
+    )
+
+
+def fail_for_tiles(
+    ctx: WorkerContext, job_id: str, on_final: FinalHook | None, wait_s: float = 0.0
+) -> JobRecord | None:
+    """Fail the job with the recorded tile failures (or update the list if already failed).
+
+    `wait_s`: how long to wait for a failure to be recorded (the chord's error callback may
+    run before the failing tile's own handler).
+    """
+    deadline = time.monotonic() + wait_s
+    failures = failed_tiles(ctx, job_id)
+    while not failures and time.monotonic() < deadline:
+        time.sleep(0.2)
+        failures = failed_tiles(ctx, job_id)
+    error = tiles_error(failures)
+    record = ctx.store.get(job_id)
+    if record is None:
+        return None
+    tiling = {**(record.get("tiling") or {}), "failed_tiles": sorted(failures)}
+    if record["status"] == "failed" and (record.get("tiling") or {}).get("failed_tiles"):
+        return ctx.store.update(job_id, error=error, tiling=tiling)  # another tile failed too
+    if record["status"] in FINAL_STATUSES:
+        return record
+    with suppress(FinalStateError, JobNotFoundError):
+        ctx.store.update(job_id, tiling=tiling)
+    final = fail_job(ctx, job_id, error, on_final)
+    _cleanup(ctx, job_id)
+    return final
+
+
+# ----------------------------------------------------------------------------- merge
+
+
+def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
+    """Merge the tiles of job `job_id`, write its results and finish it; returns its status."""
+    from model.io import read_labels
+    from model.methods import SegmentationCancelled
+    from model.streaming import WorkingSet, stream_labels
+    from model.tiling import load_plan, merge_tile_labels
+
+    record = ctx.store.get(job_id)
+    if record is None:
+        _cleanup(ctx, job_id)
+        return "skipped"
+    if record["status"] in FINAL_STATUSES:
+        _cleanup(ctx, job_id)
+        return str(record["status"])
+    if record.get("cancel_requested"):
+        final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        _cleanup(ctx, job_id)
+        return "canceled" if final is None else str(final["status"])
+    started = time.perf_counter()
+    try:
+        failures = failed_tiles(ctx, job_id)
+        tiling = record.get("tiling") or {}
+        n_tiles = int(tiling.get("tiles") or 0)
+        missing = [
+            i for i in range(n_tiles) if not ctx.storage.exists(_tile_key(job_id, i, "labels"))
+        ]
+        if failures or missing:
+            for i in missing:
+                failures.setdefault(i, "the tile's labels are missing")
+            ctx.store.redis.hset(
+                _redis_key(job_id, "errors"), mapping={str(k): v for k, v in failures.items()}
+            )
+            final = fail_for_tiles(ctx, job_id, on_final)
+            return "failed" if final is None else str(final["status"])
+        ctx.store.update(job_id, stage="writing", progress=TILES_END)
+        with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
+            plan_path = Path(tmp) / "plan.npz"
+            with closing(ctx.storage.open_read(f"{tiles_prefix(job_id)}/plan.npz")) as src:
+                plan_path.write_bytes(src.read())
+            tiles, n_working = load_plan(plan_path)
+            tile_labels = [_load_npy(ctx, _tile_key(job_id, t.index, "labels")) for t in tiles]
+            working_labels = merge_tile_labels(n_working, tiles, tile_labels)
+            del tile_labels
+            stored = _load_npz(ctx, f"{tiles_prefix(job_id)}/working.npz")
+            working = WorkingSet(
+                voxel_size=float(stored["voxel_size"]),
+                origin=stored["origin"],
+                keys=stored["keys"],
+                xyz=np.empty((len(stored["keys"]), 3)),
+                rgb=None,
+                counts=stored["counts"],
+                source_index=np.empty(0, dtype=np.int64),
+                points=int(stored["points"]),
+                invalid_points=int(stored["invalid_points"]),
+                low=stored["low"],
+                high=stored["high"],
+            )
+            summary = record.get("input") or {}
+            outputs = {fmt: Path(tmp) / f"result.{fmt}" for fmt in RESULT_FORMATS}
+            labels_path = Path(tmp) / "labels.npy"
+            last = [0.0]
+
+            def progress(done: int, total: int | None) -> None:
+                now = time.monotonic()
+                if now - last[0] < PROGRESS_INTERVAL_S:
+                    return
+                last[0] = now
+                fraction = TILES_END + (1 - TILES_END) * 0.9 * done / max(total or 1, 1)
+                current = ctx.store.update(job_id, progress=round(fraction, 4))
+                if current.get("cancel_requested"):
+                    raise SegmentationCancelled("canceled while writing")
+
+            with ctx.storage.local_path(summary["key"]) as path:
+                written = stream_labels(
+                    path,
+                    working,
+                    working_labels,
+                    labels_path,
+                    "npy",
+                    format=summary.get("format"),
+                    also=outputs,
+                    collect_field=summary.get("ground_truth_field"),
+                    progress=progress,
+                )
+            labels = np.load(labels_path, mmap_mode="r")
+            metrics = instance_statistics(np.asarray(labels))
+            ground_truth = None
+            if summary.get("ground_truth_key"):
+                with ctx.storage.local_path(summary["ground_truth_key"]) as gt_path:
+                    ground_truth = read_labels(gt_path, n_points=written.points)
+            elif written.field is not None:
+                ground_truth = written.field
+            if ground_truth is not None:
+                from model.metrics import evaluate
+
+                metrics.update(_json_scalars(evaluate(np.asarray(labels), ground_truth)))
+            del labels
+            results = {"labels_npy": f"jobs/{job_id}/labels.npy"}
+            ctx.storage.put_file(results["labels_npy"], labels_path, move=True)
+            for fmt, path in outputs.items():
+                results[f"result_{fmt}"] = f"jobs/{job_id}/result.{fmt}"
+                ctx.storage.put_file(results[f"result_{fmt}"], path, move=True)
+        metrics["method"] = record.get("params", {}).get("method") or ctx.settings.default_method
+        metrics["stats"] = _json_scalars(
+            {
+                "points": written.points,
+                "invalid_points": written.invalid_points,
+                "working_points": n_working,
+                "voxel_size": working.voxel_size,
+                "tiles": len(tiles),
+                "merge_seconds": time.perf_counter() - started,
+            }
+        )
+    except SegmentationCancelled:
+        final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        _cleanup(ctx, job_id)
+        return "canceled" if final is None else str(final["status"])
+    except Exception as exc:
+        logger.exception("job %s failed while merging its tiles", job_id)
+        final = fail_job(ctx, job_id, error_for_exception(exc), on_final)
+        _cleanup(ctx, job_id)
+        return "failed" if final is None else str(final["status"])
+    final = _finish(
+        ctx,
+        job_id,
+        on_final,
+        status="succeeded",
+        stage="done",
+        progress=1.0,
+        points=written.points,
+        instances=metrics["instances"],
+        results=results,
+        metrics=metrics,
+        error=None,
+    )
+    _cleanup(ctx, job_id)
+    if ctx.store.get(job_id) is None:
+        ctx.storage.delete_prefix(f"jobs/{job_id}")
+        return "skipped"
+    return "skipped" if final is None else str(final["status"])
