@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import math
 import platform
 import sys
@@ -231,6 +232,13 @@ class RunState:
     wall_s: float = 0.0
     best_val: float = math.inf
     history: list[dict[str, float]] = field(default_factory=list)
+    val_signature: str = ""  # which validation samples best_val was measured on
+
+
+def validation_signature(val: ShardSet, limit: int) -> str:
+    """Return a short digest of the validation shard files, counts and cap."""
+    text = "|".join(f"{f.resolve()}:{c}" for f, c in zip(val.files, val.counts, strict=True))
+    return hashlib.sha1(f"{text}|{limit}".encode()).hexdigest()[:16]
 
 
 def _epoch_rng(seed: int, epoch: int) -> np.random.Generator:
@@ -462,6 +470,12 @@ def run_training(args: argparse.Namespace) -> RunState:
         for group in optimizer.param_groups:
             group["lr"] = args.lr
         log(f"resumed from {last} after epoch {state.epoch} ({state.samples_seen} samples)")
+    signature = validation_signature(val_set, args.val_samples)
+    if state.val_signature != signature:
+        if state.history:
+            log("the validation set changed: the best validation loss starts afresh")
+        state.best_val = math.inf
+        state.val_signature = signature
     amp = bool(args.amp) and device.type == "cuda"
     log(
         f"training {args.arch}/{args.config} ({parameter_count(net):,} parameters) on {device}: "

@@ -251,3 +251,17 @@ def test_several_shard_dirs_train_as_one(tmp_path: Path) -> None:
     c = write_shards(tmp_path / "c", shards=1, per_shard=4, points=16)
     with pytest.raises(ShardError, match="16\\+16-point"):
         open_shard_dirs([a, c])
+
+
+def test_resume_with_another_validation_set_restarts_the_best_loss(
+    shard_dirs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    train, val = shard_dirs
+    run_training(train_args(train, val, tmp_path, epochs=1, arch="lrgnet"))
+    first = (tmp_path / "w.pt").stat().st_mtime_ns
+    other_val = write_shards(tmp_path / "val2", shards=1, per_shard=32, seed=9)
+    state = run_training(
+        train_args(train, other_val, tmp_path, epochs=2, arch="lrgnet", resume=True)
+    )
+    assert state.best_val == state.history[-1]["val_loss"]  # measured on the new set only
+    assert (tmp_path / "w.pt").stat().st_mtime_ns != first  # so epoch 2 was saved
