@@ -48,7 +48,10 @@ Policy = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.nda
 
 SAMPLING_MODES = ("threshold", "bernoulli")
 DEFAULT_BATCH_CPU = 8
-DEFAULT_BATCH_GPU = 128
+DEFAULT_BATCH_GPU = 128  # not measured: no GPU was available (docs/benchmarks.md)
+# Measured on the shared 2-core machine: 2 intra-op threads made batched growth 3.7-11x
+# slower than 1 (docs/benchmarks.md), so CPU growth uses one thread unless told otherwise.
+DEFAULT_CPU_THREADS = 1
 _ACTIVE = -2
 _SEED_CANDIDATES = 4096
 _REPORT_INTERVAL = 0.05  # seconds between progress callbacks
@@ -604,8 +607,6 @@ def segment_with_network(
             f"known: {', '.join(sorted(_KNOWN_OPTIONS))}"
         )
     started = time.perf_counter()
-    if options.get("threads"):
-        torch.set_num_threads(int(options["threads"]))
     meta: dict = {}
     net_cfg = None
     on_gpu = False
@@ -616,6 +617,11 @@ def segment_with_network(
         net_cfg = getattr(net, "cfg", None)
         policy = NetworkPolicy(net, dev)
         on_gpu = dev.type == "cuda"
+    threads = options.get("threads")
+    if threads is None and not on_gpu:
+        threads = DEFAULT_CPU_THREADS
+    if threads:
+        torch.set_num_threads(int(threads))
     config = _config_from_options(meta, net_cfg, options, on_gpu, min_region_points)
     vs = float(voxel_size or meta.get("voxel_size") or 0.1)
     t0 = time.perf_counter()
@@ -667,6 +673,7 @@ _DEFAULTS = {
     "step_cap": 500,
     "skip_fragments": True,  # batched loop only
     "tail_fraction": 0.0,  # batched loop only
+    "threads": None,  # None: 1 on CPU (measured), torch's default on CUDA
 }
 
 
