@@ -1,11 +1,22 @@
-"""Benchmark tiled segmentation of a large generated scene against the untiled run.
+"""Benchmark large scenes: tiling in-process, and whole jobs through the service API.
 
-For every (tile size, overlap) it reports the wall time, the metrics against ground truth
-and the agreement (ARI) with the untiled labels of the same method, so the tiling defaults
-in model/tiling.py can be chosen from numbers. Run from the repository root:
+In-process (default): for every (tile size, overlap) it reports the wall time, the metrics
+against ground truth and the agreement (ARI) with the untiled labels of the same method,
+so the tiling defaults in model/tiling.py can be chosen from numbers:
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/large.py --points 1000000 --workers 2 \\
         --tile-sizes 10 20 30 --overlaps 0.5 1 2 --json runs/bench-large.json
+
+Through the API (`--api`): generated industrial scenes of each `--sizes` point count
+(ground truth as the `gt` field) written as binary PLY and LAZ, each submitted to a fresh
+`regiontx serve --workers N` for every N of `--serve-workers`; it reports the end-to-end
+wall time (submit to final state, upload included), points per second, the peak resident
+memory (VmHWM) of the API process and of each worker's pool process, and the ARI against
+ground truth; `--ari-points` also runs that size untiled (REGIONTX_TILE_ABOVE_POINTS=0)
+and tiled (threshold below it), and reports the ARI between the two labellings:
+
+    nice -n 10 .venv/bin/python bench/large.py --api --sizes 2000000 8000000 \\
+        --serve-workers 1 2 --ari-points 2000000 --json runs/bench-large-api.json
 """
 
 from __future__ import annotations
@@ -55,6 +66,12 @@ def _row(
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print a markdown table; returns the exit code."""
+    if argv is None:
+        argv = sys.argv[1:]
+    if "--api" in argv:
+        from bench.large_api import main as api_main
+
+        return api_main([a for a in argv if a != "--api"])
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kind", choices=SCENE_KINDS, default="industrial")
     parser.add_argument("--points", type=int, default=1_000_000)

@@ -189,3 +189,24 @@ def test_a_tile_that_fails_for_good_fails_the_job_naming_it(
     final = tile_stack.store().get(job_id)
     assert final["status"] == "failed"
     assert set(final["tiling"]["failed_tiles"]) <= set(failing)
+
+
+def test_cancel_while_tiles_run_stops_the_job(tile_stack: Stack, hall: dict[str, Any]) -> None:
+    job_id = submit(tile_stack, hall["path"], "test-slow", {"seconds": 3.0, "steps": 30})
+    store = tile_stack.store()
+    tile_stack.wait_for_job(job_id, timeout_s=60, statuses=frozenset({"running"}))
+
+    def tiles_started() -> bool:
+        record = store.get(job_id)
+        return record["stage"] == "segmenting" and record["progress"] > 0.1
+
+    from stack import wait_until
+
+    wait_until(tiles_started, 60, "the first tile to report progress")
+    store.request_cancel(job_id)
+    record = tile_stack.wait_for_job(job_id, timeout_s=60)
+    assert record["status"] == "canceled"
+    time.sleep(4)  # tiles already taken stop at their next step; nothing merges
+    final = store.get(job_id)
+    assert final["status"] == "canceled" and not final.get("results")
+    assert not tile_stack.storage().exists(f"jobs/{job_id}/labels.npy")
