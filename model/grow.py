@@ -47,7 +47,7 @@ from model.region import (
 Policy = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 SAMPLING_MODES = ("threshold", "bernoulli")
-DEFAULT_BATCH_CPU = 8
+DEFAULT_BATCH_CPU = 16  # measured best of 1, 8, 16 on CPU (docs/benchmarks.md)
 DEFAULT_BATCH_GPU = 128  # not measured: no GPU was available (docs/benchmarks.md)
 # Measured on the shared 2-core machine: 2 intra-op threads made batched growth 3.7-11x
 # slower than 1 (docs/benchmarks.md), so CPU growth uses one thread unless told otherwise.
