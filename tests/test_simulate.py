@@ -59,7 +59,7 @@ def test_trajectory_labels_are_exact_ground_truth() -> None:
 
 
 def test_simulate_scene_is_deterministic_and_normalized() -> None:
-    scene = generate_scene("industrial", 6_000, seed=2)
+    scene = generate_scene("room", 8_000, seed=2)
     a = list(simulate_scene(scene, 0.1, 2, np.random.default_rng(5)))
     b = list(simulate_scene(scene, 0.1, 2, np.random.default_rng(5)))
     assert len(a) == 2
