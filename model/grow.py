@@ -213,6 +213,7 @@ class _Growth:
         self.calls += 1
         self.steps += 1
         self.evaluations += len(regions)
+        self.report()  # also between region ends, so a long growth stays cancellable
         return in_pos, nb_pos, list(p_remove), list(p_add)
 
     def finish(self, region: np.ndarray, steps: int = 0) -> None:
