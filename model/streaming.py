@@ -19,7 +19,6 @@ points come out in the same order as `xyz[voxelize(xyz).representative]`.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -463,16 +462,12 @@ def _integer_field(chunk: PointCloud, name: str) -> np.ndarray:
 
 def working_set_summary(working: WorkingSet) -> dict[str, Any]:
     """Return JSON-ready facts about a working set (for logs and job statistics)."""
-    return json.loads(
-        json.dumps(
-            {
-                "points": working.points,
-                "invalid_points": working.invalid_points,
-                "working_points": len(working),
-                "voxel_size": working.voxel_size,
-            }
-        )
-    )
+    return {
+        "points": int(working.points),
+        "invalid_points": int(working.invalid_points),
+        "working_points": len(working),
+        "voxel_size": float(working.voxel_size),
+    }
 
 
 # ----------------------------------------------------------------------------- whole path
