@@ -300,8 +300,10 @@ def compute_features(
 ) -> tuple[np.ndarray, Voxelization]:
     """Return the (M,13) float32 features of the working set and its Voxelization.
 
-    Columns are FEATURE_NAMES: the representative's xyz, room coordinates of the working
-    set, rgb/255 - 0.5 (zeros without colour), |normal| and normalized curvature.
+    Columns are FEATURE_NAMES: the representative's xyz (x and y relative to the working
+    set's minimum, so float32 keeps mm precision in georeferenced scans), room coordinates
+    of the working set, rgb/255 - 0.5 (zeros without colour), |normal| and normalized
+    curvature.
     """
     xyz = _check_xyz(xyz)
     if rgb is not None:
@@ -312,7 +314,12 @@ def compute_features(
     normals, curvature = normals_and_curvature(xyz, vox)
     work = xyz[vox.representative]
     features = np.empty((len(vox), N_FEATURES), dtype=np.float32)
-    features[:, 0:3] = work
+    # x and y are taken relative to the scene's minimum before the float32 cast: scans in
+    # georeferenced coordinates (x, y ~ 1e5-1e7 m) would otherwise lose 1-50 cm of precision.
+    # Region normalization subtracts the inlier median from x and y, so the network's inputs
+    # do not depend on this offset; z is kept absolute (it is a feature as it is).
+    features[:, 0:2] = work[:, 0:2] - work[:, 0:2].min(axis=0)
+    features[:, 2] = work[:, 2]
     features[:, 3:6] = room_coordinates(work)
     if rgb is None:
         features[:, 6:9] = 0.0

@@ -107,7 +107,9 @@ def test_compute_features_columns_dtype_and_colour() -> None:
     features, vox = compute_features(xyz, rgb, 0.2)
     assert features.dtype == np.float32 and features.shape == (len(vox.keys), 13)
     assert len(FEATURE_NAMES) == 13
-    np.testing.assert_allclose(features[:, 0:3], xyz[vox.representative], rtol=1e-6)
+    work = xyz[vox.representative]
+    np.testing.assert_allclose(features[:, 0:2], work[:, 0:2] - work[:, 0:2].min(0), atol=1e-6)
+    np.testing.assert_allclose(features[:, 2], work[:, 2], rtol=1e-6)
     room = features[:, 3:6]
     assert room.min() == 0.0 and room.max() == pytest.approx(1.0)
     np.testing.assert_allclose(features[:, 6:9], rgb[vox.representative] / 255.0 - 0.5, atol=1e-6)
@@ -159,3 +161,14 @@ def test_real_scan_features(scannet_dir) -> None:
     # Floors are horizontal: working points near the lowest z have normals close to +z.
     low = features[:, 2] < np.percentile(features[:, 2], 5)
     assert np.median(features[low, 11]) > 0.9
+
+
+def test_features_keep_precision_in_georeferenced_coordinates() -> None:
+    rng = np.random.default_rng(7)
+    offset = np.array([512_345.678, 5_401_234.567, 0.0])  # UTM-like easting/northing
+    xyz = rng.random((20_000, 3)) * [8.0, 6.0, 3.0] + offset
+    features, vox = compute_features(xyz, None, 0.1)
+    work = xyz[vox.representative]
+    # float32 of 5.4e6 m alone is 0.5 m coarse; relative to the scene it keeps micrometres
+    np.testing.assert_allclose(features[:, 0:2], work[:, 0:2] - work[:, 0:2].min(0), atol=1e-5)
+    assert features[:, 0:2].min() == 0.0
