@@ -164,7 +164,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if bar is not None:
             bar.close()
     write_output(args.output, fmt, cloud, result.labels)
-    stats = result.stats
+    summary = run_summary(args, result.stats)
+    if gt is not None:
+        summary.update(rounded_metrics(result.labels, gt))
+    return summary
+
+
+def run_summary(args: argparse.Namespace, stats: dict[str, Any]) -> dict[str, Any]:
+    """Return the summary line's fields (input, output, counts, seconds) from run stats."""
     summary: dict[str, Any] = {
         "input": args.input,
         "output": args.output,
@@ -178,13 +185,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
     if "tiles" in stats:
         summary["tiles"] = int(stats["tiles"])
-    if gt is not None:
-        from model.metrics import evaluate  # scikit-learn: only when there is ground truth
-
-        metrics = evaluate(result.labels, gt)
-        for key, value in metrics.items():
-            summary[key] = int(value) if key.startswith("instances_") else round(value, 4)
     return summary
+
+
+def rounded_metrics(labels: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
+    """Return model.metrics.evaluate(labels, gt) with counts as ints and scores rounded."""
+    from model.metrics import evaluate  # scikit-learn: only when there is ground truth
+
+    metrics = evaluate(labels, gt)
+    return {k: int(v) if k.startswith("instances_") else round(v, 4) for k, v in metrics.items()}
 
 
 def run_streamed(
@@ -228,22 +237,8 @@ def run_streamed(
         finally:
             if bar is not None:
                 bar.close()
-        summary: dict[str, Any] = {
-            "input": args.input,
-            "output": args.output,
-            "method": args.method,
-            "points": int(stats["points"]),
-            "invalid_points": int(stats["invalid_points"]),
-            "working_points": stats.get("working_points"),
-            "voxel_size": stats.get("voxel_size"),
-            "instances": int(stats["instances"]),
-            "seconds": round(float(stats["seconds"]), 3),
-            "tiles": int(stats["tiles"]),
-            "streamed": True,
-        }
+        summary = {**run_summary(args, stats), "streamed": True}
         if want_labels:
-            from model.metrics import evaluate
-
             labels = np.load(also["npy"] if also else args.output, mmap_mode="r")
             if args.ground_truth is not None:
                 gt = read_labels(args.ground_truth, n_points=written.points)
@@ -251,9 +246,7 @@ def run_streamed(
                 gt = written.field
             gt = np.where(gt > 0, gt, 0)
             gt[written.invalid_index] = 0
-            metrics = evaluate(np.asarray(labels), gt)
-            for key, value in metrics.items():
-                summary[key] = int(value) if key.startswith("instances_") else round(value, 4)
+            summary.update(rounded_metrics(np.asarray(labels), gt))
             del labels
     return summary
 
