@@ -480,6 +480,7 @@ def test_serve_reruns_a_job_interrupted_by_killing_the_whole_stack(tmp_path: Pat
     finally:
         if second.poll() is None:
             second.kill()
+        _kill_leftovers(tmp_path)
     assert done["status"] == "succeeded" and done["attempts"] == 2, done
     assert "requeued 1 job(s) interrupted by the last stop" in output
 
@@ -490,6 +491,16 @@ def files_ply(tmp_path: Path) -> Path:
     path = tmp_path / "small.ply"
     mio.write_point_cloud(path, mio.PointCloud(scene.xyz, scene.rgb), None)
     return path
+
+
+def _kill_leftovers(tmp_path: Path) -> None:
+    """SIGKILL any process still running on files under tmp_path (the simulated power cut
+    can orphan the first stack's Redis server, which would outlive the test)."""
+    marker = str(tmp_path).encode()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and marker in _cmdline(int(entry.name)):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(int(entry.name), signal.SIGKILL)
 
 
 def _cmdline(pid: int) -> bytes:
