@@ -253,3 +253,43 @@ def start_stack(root: Path, *, workers: int = 1, api: bool = True, **extra_env: 
         stack.stop()
         raise
     return stack
+
+
+def write_every_format(scene: Any, out: Path) -> dict[str, Path]:
+    """Write `scene` in every readable format under `out`; returns {format: path}.
+
+    Also "gt" (int64 ground-truth .npy) and "labelled_ply" (a PLY with the instance field).
+    """
+    import numpy as np
+    import pye57
+
+    import model.io as mio
+    from model.io import pcd
+
+    cloud = mio.PointCloud(xyz=scene.xyz, rgb=scene.rgb)
+    paths: dict[str, Path] = {}
+    for fmt in ("ply", "las", "laz", "npy", "npz"):
+        paths[fmt] = out / f"scene.{fmt}"
+        mio.write_point_cloud(paths[fmt], cloud, None)
+    paths["xyz"] = out / "scene.xyz"
+    np.savetxt(paths["xyz"], np.hstack([scene.xyz, scene.rgb]), fmt="%.5f")
+    paths["pcd"] = out / "scene.pcd"
+    pcd.write(paths["pcd"], cloud, data="binary")
+    paths["e57"] = out / "scene.e57"
+    e57 = pye57.E57(str(paths["e57"]), mode="w")
+    e57.write_scan_raw(
+        {
+            "cartesianX": scene.xyz[:, 0],
+            "cartesianY": scene.xyz[:, 1],
+            "cartesianZ": scene.xyz[:, 2],
+            "colorRed": scene.rgb[:, 0],
+            "colorGreen": scene.rgb[:, 1],
+            "colorBlue": scene.rgb[:, 2],
+        }
+    )
+    e57.close()
+    paths["gt"] = out / "gt.npy"
+    np.save(paths["gt"], scene.instances.astype(np.int64))
+    paths["labelled_ply"] = out / "labelled.ply"
+    mio.write_point_cloud(paths["labelled_ply"], cloud, scene.instances.astype(np.int32))
+    return paths

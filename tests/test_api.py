@@ -22,6 +22,7 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
+from stack import write_every_format
 
 import model.io as mio
 from model.synthetic import generate_scene
@@ -108,38 +109,7 @@ def scene() -> Any:
 @pytest.fixture(scope="module")
 def files(scene: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """One input file per readable format, a ground-truth .npy and a labelled PLY."""
-    from model.io import pcd
-
-    out = tmp_path_factory.mktemp("inputs")
-    cloud = mio.PointCloud(xyz=scene.xyz, rgb=scene.rgb)
-    paths: dict[str, Path] = {}
-    for fmt in ("ply", "las", "laz", "npy", "npz"):
-        paths[fmt] = out / f"scene.{fmt}"
-        mio.write_point_cloud(paths[fmt], cloud, None)
-    paths["xyz"] = out / "scene.xyz"
-    np.savetxt(paths["xyz"], np.hstack([scene.xyz, scene.rgb]), fmt="%.5f")
-    paths["pcd"] = out / "scene.pcd"
-    pcd.write(paths["pcd"], cloud, data="binary")
-    import pye57
-
-    paths["e57"] = out / "scene.e57"
-    e57 = pye57.E57(str(paths["e57"]), mode="w")
-    e57.write_scan_raw(
-        {
-            "cartesianX": scene.xyz[:, 0],
-            "cartesianY": scene.xyz[:, 1],
-            "cartesianZ": scene.xyz[:, 2],
-            "colorRed": scene.rgb[:, 0],
-            "colorGreen": scene.rgb[:, 1],
-            "colorBlue": scene.rgb[:, 2],
-        }
-    )
-    e57.close()
-    paths["gt"] = out / "gt.npy"
-    np.save(paths["gt"], scene.instances.astype(np.int64))
-    paths["labelled_ply"] = out / "labelled.ply"
-    mio.write_point_cloud(paths["labelled_ply"], cloud, scene.instances.astype(np.int32))
-    return paths
+    return write_every_format(scene, tmp_path_factory.mktemp("inputs"))
 
 
 def _submit(
