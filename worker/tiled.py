@@ -195,15 +195,8 @@ def split_job(
         if not tiles:
             raise ValueError("the input has no finite points to tile")
         dispatch(job_id, len(tiles))
-    except SegmentationCancelled:
-        final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
-        _cleanup(ctx, job_id)
-        return "canceled" if final is None else str(final["status"])
-    except Exception as exc:
-        logger.exception("job %s failed while splitting", job_id)
-        final = fail_job(ctx, job_id, error_for_exception(exc), on_final)
-        _cleanup(ctx, job_id)
-        return "failed" if final is None else str(final["status"])
+    except Exception as exc:  # SegmentationCancelled included
+        return _end_early(ctx, job_id, on_final, exc, "splitting")
     logger.info("job %s: %d tiles sent", job_id, len(tiles))
     return "running"
 
@@ -493,15 +486,8 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 "merge_seconds": time.perf_counter() - started,
             }
         )
-    except SegmentationCancelled:
-        final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
-        _cleanup(ctx, job_id)
-        return "canceled" if final is None else str(final["status"])
-    except Exception as exc:
-        logger.exception("job %s failed while merging its tiles", job_id)
-        final = fail_job(ctx, job_id, error_for_exception(exc), on_final)
-        _cleanup(ctx, job_id)
-        return "failed" if final is None else str(final["status"])
+    except Exception as exc:  # SegmentationCancelled included
+        return _end_early(ctx, job_id, on_final, exc, "merging its tiles")
     final = _finish(
         ctx,
         job_id,
@@ -520,3 +506,19 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
         ctx.storage.delete_prefix(f"jobs/{job_id}")
         return "skipped"
     return "skipped" if final is None else str(final["status"])
+
+
+def _end_early(ctx: Any, job_id: str, on_final: Any, exc: Exception, during: str) -> str:
+    """End a tiled job that stopped `during` a step (canceled, or failed with `exc`), remove
+    its tile files, and return the job's final status."""
+    from model.methods import SegmentationCancelled
+
+    if isinstance(exc, SegmentationCancelled):
+        final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        fallback = "canceled"
+    else:
+        logger.exception("job %s failed while %s", job_id, during)
+        final = fail_job(ctx, job_id, error_for_exception(exc), on_final)
+        fallback = "failed"
+    _cleanup(ctx, job_id)
+    return fallback if final is None else str(final["status"])
