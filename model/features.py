@@ -381,14 +381,35 @@ AUTO_VOXEL_FRACTION = 0.01  # auto voxel = 1% of the largest extent of the cloud
 AUTO_VOXEL_RANGE = (0.005, 0.1)  # ...clamped to 5 mm .. 10 cm (LRGNet's room resolution)
 
 
-def auto_voxel_size(xyz: np.ndarray) -> float:
-    """Return a working voxel size for `xyz`: 1% of its largest extent, within 5 mm..10 cm.
+@dataclass(frozen=True)
+class AutoVoxel:
+    """How a method picks its working voxel from a cloud: `fraction` of the cloud's largest
+    extent, clamped to [low, high] metres."""
+
+    fraction: float = AUTO_VOXEL_FRACTION
+    low: float = AUTO_VOXEL_RANGE[0]
+    high: float = AUTO_VOXEL_RANGE[1]
+
+    def describe(self) -> str:
+        """Return the rule in words, for help texts and error messages."""
+        return (
+            f"{self.fraction:g} x the cloud's largest extent, "
+            f"clamped to {self.low:g}..{self.high:g} m"
+        )
+
+
+BASELINE_AUTO_VOXEL = AutoVoxel()
+
+
+def auto_voxel_size(xyz: np.ndarray, rule: AutoVoxel = BASELINE_AUTO_VOXEL) -> float:
+    """Return a working voxel size for `xyz` by `rule` (default: 1% of its largest extent,
+    within 5 mm..10 cm).
 
     The extent is taken between the 1st and 99th percentile of each axis, so a few stray
-    points do not change it. Measured on the validation scans (docs/accuracy.md): rooms of
-    4-5 m get ~5 cm, tabletop scenes of ~1 m get ~1 cm.
+    points do not change it. Measured on the validation scans (docs/accuracy.md): with the
+    default rule rooms of 4-5 m get ~5 cm, tabletop scenes of ~1 m get ~1 cm.
     """
     xyz = _check_xyz(xyz)
     lo, hi = np.percentile(xyz, [1.0, 99.0], axis=0)
-    size = AUTO_VOXEL_FRACTION * float(np.max(hi - lo))
-    return round(float(np.clip(size, *AUTO_VOXEL_RANGE)), 4)
+    size = rule.fraction * float(np.max(hi - lo))
+    return round(float(np.clip(size, rule.low, rule.high)), 4)

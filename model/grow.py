@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.features import compute_features
+from model.features import AutoVoxel, auto_voxel_size, compute_features
 from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, register
 from model.region import (
     FAST_RULE,
@@ -52,6 +52,10 @@ DEFAULT_BATCH_GPU = 128  # not measured: no GPU was available (docs/benchmarks.m
 # Measured on the shared 2-core machine: 2 intra-op threads made batched growth 3.7-11x
 # slower than 1 (docs/benchmarks.md), so CPU growth uses one thread unless told otherwise.
 DEFAULT_CPU_THREADS = 1
+# "auto" voxel of the learned methods: the shipped weights were trained on rooms of 4.5-9 m
+# at 0.1 m and tabletops of ~1 m at 0.025 m, both about 40 voxels across the largest
+# extent; the rule keeps that ratio inside the trained range (model/weights/README.md).
+LEARNED_AUTO_VOXEL = AutoVoxel(fraction=1 / 40, low=0.025, high=0.1)
 _ACTIVE = -2
 _SEED_CANDIDATES = 4096
 _REPORT_INTERVAL = 0.05  # seconds between progress callbacks
@@ -563,6 +567,22 @@ def _config_from_options(
     )
 
 
+def _working_voxel(xyz: np.ndarray, voxel_size: float | str | None) -> float:
+    """Return the working voxel in metres: `voxel_size`, or LEARNED_AUTO_VOXEL of the cloud
+    when it is None or "auto"; GrowthError for anything else that is not a positive size."""
+    if voxel_size is None or (isinstance(voxel_size, str) and voxel_size.lower() == "auto"):
+        return auto_voxel_size(xyz, LEARNED_AUTO_VOXEL)
+    try:
+        size = float(voxel_size)
+    except (TypeError, ValueError):
+        raise GrowthError(
+            f"voxel size must be a number of metres or 'auto', got {voxel_size!r}"
+        ) from None
+    if not np.isfinite(size) or size <= 0:
+        raise GrowthError(f"voxel size must be a positive number of metres, got {size}")
+    return size
+
+
 _KNOWN_OPTIONS = {
     "weights",
     "batch_regions",
@@ -586,7 +606,7 @@ def segment_with_network(
     xyz: np.ndarray,
     rgb: np.ndarray | None,
     *,
-    voxel_size: float | None = None,
+    voxel_size: float | str | None = None,
     min_region_points: int = 8,
     device: str = "auto",
     progress: ProgressFn | None = None,
@@ -624,7 +644,7 @@ def segment_with_network(
     if threads:
         torch.set_num_threads(int(threads))
     config = _config_from_options(meta, net_cfg, options, on_gpu, min_region_points)
-    vs = float(voxel_size or meta.get("voxel_size") or 0.1)
+    vs = _working_voxel(xyz, voxel_size)
     t0 = time.perf_counter()
     features, vox = compute_features(xyz, rgb, vs)
     t1 = time.perf_counter()
@@ -661,6 +681,7 @@ def segment_with_network(
 
 
 _DEFAULTS = {
+    "voxel_size": "auto",  # LEARNED_AUTO_VOXEL: 1/40 of the largest extent, 0.025..0.1 m
     "weights": None,
     "batch_regions": None,  # None: DEFAULT_BATCH_CPU on CPU, DEFAULT_BATCH_GPU on CUDA
     "threshold": 0.5,
@@ -678,13 +699,13 @@ _DEFAULTS = {
 }
 
 
-@register("region-transformer", defaults=_DEFAULTS)
+@register("region-transformer", defaults=_DEFAULTS, auto_voxel=LEARNED_AUTO_VOXEL)
 def region_transformer(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return Region-Transformer labels for `xyz` (see `segment_with_network`)."""
     return segment_with_network("region-transformer", xyz, rgb, **kwargs)
 
 
-@register("lrgnet", defaults=_DEFAULTS)
+@register("lrgnet", defaults=_DEFAULTS, auto_voxel=LEARNED_AUTO_VOXEL)
 def lrgnet(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return LRGNet labels for `xyz` (see `segment_with_network`)."""
     return segment_with_network("lrgnet", xyz, rgb, **kwargs)

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from model.features import AutoVoxel
     from model.io import PointCloud
 
 
@@ -69,14 +70,20 @@ _PROVIDERS: dict[str, str] = {
 }
 _REGISTRY: dict[str, MethodFn] = {}
 _DEFAULTS: dict[str, dict[str, Any]] = {}
+_AUTO_VOXEL: dict[str, AutoVoxel] = {}
 
 
-def register(name: str, defaults: dict[str, Any] | None = None) -> Callable[[MethodFn], MethodFn]:
-    """Return a decorator that registers a method under `name` with its documented defaults."""
+def register(
+    name: str, defaults: dict[str, Any] | None = None, auto_voxel: AutoVoxel | None = None
+) -> Callable[[MethodFn], MethodFn]:
+    """Return a decorator that registers a method under `name` with its documented defaults
+    and the rule its "auto" voxel size follows (None: `features.BASELINE_AUTO_VOXEL`)."""
 
     def decorator(fn: MethodFn) -> MethodFn:
         _REGISTRY[name] = fn
         _DEFAULTS[name] = dict(defaults or {})
+        if auto_voxel is not None:
+            _AUTO_VOXEL[name] = auto_voxel
         return fn
 
     return decorator
@@ -99,6 +106,14 @@ def get_method(name: str) -> MethodFn:
     if name not in _REGISTRY:
         raise UnknownMethodError(f"method {name!r} is not available in this installation")
     return _REGISTRY[name]
+
+
+def auto_voxel_rule(name: str) -> AutoVoxel:
+    """Return the rule by which method `name` turns voxel size "auto" into metres."""
+    from model.features import BASELINE_AUTO_VOXEL
+
+    get_method(name)
+    return _AUTO_VOXEL.get(name, BASELINE_AUTO_VOXEL)
 
 
 def method_defaults(name: str) -> dict[str, Any]:

@@ -23,12 +23,15 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from model.io import PointCloud, PointCloudError, iter_point_chunks
 from model.io.cloud import PathLike
+
+if TYPE_CHECKING:
+    from model.features import AutoVoxel
 
 DEFAULT_CHUNK_POINTS = 1_000_000
 AXIS_BITS = 21
@@ -110,14 +113,18 @@ def _check_voxel_size(voxel_size: float) -> float:
 
 
 def estimate_voxel_size(
-    path: PathLike, chunk_points: int = DEFAULT_CHUNK_POINTS, format: str | None = None
+    path: PathLike,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+    rule: AutoVoxel | None = None,
 ) -> float:
-    """Return `auto_voxel_size` of an evenly strided sample of the file's finite points.
+    """Return `auto_voxel_size` (by `rule`, None: the baselines' rule) of an evenly strided
+    sample of the file's finite points.
 
     One extra pass; the sample keeps at most about AUTO_SAMPLE_POINTS points of each chunk
     scaled so the whole sample stays bounded whatever the file size.
     """
-    from model.features import auto_voxel_size
+    from model.features import BASELINE_AUTO_VOXEL, auto_voxel_size
     from model.io import inspect_point_cloud
 
     total = inspect_point_cloud(path, format).points
@@ -129,7 +136,7 @@ def estimate_voxel_size(
     sample = np.concatenate(parts) if parts else np.empty((0, 3))
     if not len(sample):
         raise StreamingError(f"{path}: no point has finite coordinates")
-    return auto_voxel_size(sample)
+    return auto_voxel_size(sample, rule or BASELINE_AUTO_VOXEL)
 
 
 def _merge_sorted(
@@ -485,14 +492,15 @@ def resolve_voxel_size(
 ) -> float:
     """Return the voxel size a streamed run of `method` uses (None: the method's default).
 
-    "auto" is `auto_voxel_size` of a strided sample of the file (`estimate_voxel_size`).
+    "auto" is the method's `auto_voxel_rule` applied to a strided sample of the file
+    (`estimate_voxel_size`).
     """
-    from model.methods import method_defaults
+    from model.methods import auto_voxel_rule, method_defaults
 
     if voxel_size is None:
         voxel_size = method_defaults(method).get("voxel_size")
     if voxel_size is None or voxel_size == "auto":
-        return estimate_voxel_size(path, chunk_points, format)
+        return estimate_voxel_size(path, chunk_points, format, auto_voxel_rule(method))
     return _check_voxel_size(voxel_size)
 
 

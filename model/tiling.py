@@ -21,7 +21,7 @@ from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import current_process, get_context
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -32,9 +32,13 @@ from model.methods import (
     ProgressFn,
     SegmentationCancelled,
     SegmentResult,
+    auto_voxel_rule,
     get_method,
     method_defaults,
 )
+
+if TYPE_CHECKING:
+    from model.features import AutoVoxel
 
 # Defaults (metres / working points), from bench/large.py on a generated 1M-point
 # industrial hall (38 x 30 m) with region-growing at 0.1 m voxels: the agreement (ARI)
@@ -461,7 +465,7 @@ def segment_large(
     """Segment a large cloud through its working set; returns int32 labels for every point.
 
     The cloud is voxel-equalized once (`voxel_size` metres; None or "auto": the method's
-    numeric default if it has one, else `model.features.auto_voxel_size`), the working set
+    numeric default if it has one, else its `auto_voxel_rule` on the cloud), the working set
     of voxel representatives is segmented tile by tile (`segment_tiled`, the method given
     the same voxel size, so it keeps one point per voxel), and every input point takes
     the label of its voxel's representative. Tiles then carry the working set, not the
@@ -474,7 +478,7 @@ def segment_large(
     if voxel_size is None and isinstance(method, str):
         voxel_size = method_defaults(method).get("voxel_size")
     if voxel_size is None or voxel_size == "auto":
-        voxel_size = auto_voxel_size(xyz)
+        voxel_size = auto_voxel_size(xyz, _auto_rule(method))
     vox = voxelize(xyz, float(voxel_size))
     rep = vox.representative
     result = segment_tiled(
@@ -510,7 +514,14 @@ def _fixed_voxel_size(method: str, xyz: np.ndarray, options: dict[str, Any]) -> 
         return options
     from model.features import auto_voxel_size
 
-    return {**options, "voxel_size": auto_voxel_size(xyz)}
+    return {**options, "voxel_size": auto_voxel_size(xyz, _auto_rule(method))}
+
+
+def _auto_rule(method: str | MethodFn) -> AutoVoxel:
+    """Return the auto-voxel rule of `method` (a function passed directly: the baselines')."""
+    from model.features import BASELINE_AUTO_VOXEL
+
+    return auto_voxel_rule(method) if isinstance(method, str) else BASELINE_AUTO_VOXEL
 
 
 def _tile_progress(

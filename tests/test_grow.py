@@ -9,8 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.features import compute_features, voxelize
-from model.grow import GrowthConfig, GrowthError, grow, segment_with_network
+from model.features import auto_voxel_size, compute_features, voxelize
+from model.grow import (
+    LEARNED_AUTO_VOXEL,
+    GrowthConfig,
+    GrowthError,
+    grow,
+    segment_with_network,
+)
 from model.methods import SegmentationCancelled, get_method
 from model.metrics import evaluate
 from model.region import REFERENCE_RULE
@@ -267,7 +273,8 @@ def test_registered_method_runs_a_saved_network(arch: str, tmp_path: Path) -> No
     np.testing.assert_array_equal(a.labels, b.labels)
     for key in ("working_points", "regions", "network_calls", "steps", "seconds"):
         assert key in a.stats
-    assert a.stats["voxel_size"] == 0.25  # taken from the weights' metadata
+    # "auto" by LEARNED_AUTO_VOXEL (the weights' own voxel_size is informational only)
+    assert a.stats["voxel_size"] == auto_voxel_size(scene.xyz, LEARNED_AUTO_VOXEL)
     with pytest.raises(ValueError, match="not found"):
         method(scene.xyz, scene.rgb, weights=str(tmp_path / "missing.pt"), device="cpu")
     with pytest.raises(GrowthError, match="unknown option"):
@@ -304,3 +311,41 @@ def test_every_working_point_ends_in_a_region(room, reference: bool) -> None:
     assert result.labels.max() + 1 == result.regions
     sizes, steps = result.extra["region_steps"].T
     assert sizes.sum() == len(feats) and steps.sum() == result.evaluations
+
+
+def test_learned_methods_pick_the_trained_voxel_for_rooms_and_tabletops() -> None:
+    """ "auto" (the default) keeps ~40 voxels across the largest extent within the trained
+    0.025-0.1 m: a 5 m room gets 0.1 m, a 1 m tabletop 0.025 m, a 2 m scene in between."""
+    rng = np.random.default_rng(0)
+    for extent, expected in ((5.0, 0.1), (1.0, 0.025), (2.0, 0.05), (60.0, 0.1), (0.2, 0.025)):
+        xyz = rng.uniform(0, extent, size=(20_000, 3))
+        assert auto_voxel_size(xyz, LEARNED_AUTO_VOXEL) == pytest.approx(expected, rel=0.05)
+    scene = generate_scene("room", 8_000, seed=5)
+    oracle = _oracle_for(scene, 0.1)
+    auto = segment_with_network("lrgnet", scene.xyz, scene.rgb, policy=oracle)
+    assert auto.stats["voxel_size"] == auto_voxel_size(scene.xyz, LEARNED_AUTO_VOXEL)
+    small = scene.xyz * 0.1  # the same room shrunk to a tabletop
+    oracle_small = _oracle_for(type(scene)(**{**scene.__dict__, "xyz": small}), 0.025)
+    shrunk = segment_with_network("lrgnet", small, scene.rgb, policy=oracle_small)
+    assert shrunk.stats["voxel_size"] == 0.025
+    fixed = segment_with_network("lrgnet", scene.xyz, scene.rgb, policy=oracle, voxel_size=0.1)
+    assert fixed.stats["voxel_size"] == 0.1
+    for bad in ("fine", -1.0, float("nan")):
+        with pytest.raises(GrowthError, match="voxel size"):
+            segment_with_network("lrgnet", scene.xyz, scene.rgb, policy=oracle, voxel_size=bad)
+
+
+def test_streamed_and_tiled_runs_use_the_learned_auto_rule(tmp_path: Path) -> None:
+    from model.io import PointCloud, write_point_cloud
+    from model.methods import auto_voxel_rule
+    from model.streaming import resolve_voxel_size
+
+    assert auto_voxel_rule("region-transformer") == LEARNED_AUTO_VOXEL
+    assert auto_voxel_rule("lrgnet") == LEARNED_AUTO_VOXEL
+    assert auto_voxel_rule("region-growing") != LEARNED_AUTO_VOXEL
+    xyz = np.random.default_rng(1).uniform(0, 1.0, size=(30_000, 3))
+    path = tmp_path / "table.ply"
+    write_point_cloud(path, PointCloud(xyz=xyz), None)
+    assert resolve_voxel_size(path, "region-transformer", None) == 0.025
+    assert resolve_voxel_size(path, "region-growing", None) == pytest.approx(0.01, abs=5e-4)
+    assert resolve_voxel_size(path, "lrgnet", 0.05) == 0.05
