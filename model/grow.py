@@ -56,6 +56,11 @@ DEFAULT_CPU_THREADS = 1
 # at 0.1 m and tabletops of ~1 m at 0.025 m, both about 40 voxels across the largest
 # extent; the rule keeps that ratio inside the trained range (model/weights/README.md).
 LEARNED_AUTO_VOXEL = AutoVoxel(fraction=1 / 40, low=0.025, high=0.1)
+# Spreading decisions in (xyz, 2 voxels x |normal|) rather than xyz: with ground-truth
+# decisions (oracle) batched growth went from ARI 0.853 to 0.887 on the ScanNet validation
+# scans, 0.800 to 0.816 on the ScanNet training scans, 0.966 to 0.971 on mOSD training
+# scans; 1 and 4 voxels were worse on ScanNet (docs/benchmarks.md "Growth").
+DEFAULT_SPREAD_NORMAL = 2.0
 _ACTIVE = -2
 _SEED_CANDIDATES = 4096
 _REPORT_INTERVAL = 0.05  # seconds between progress callbacks
@@ -84,6 +89,10 @@ class GrowthConfig:
     # Batched loop: stop seeding once at most this fraction of the working points is free;
     # those points stay -1 and join their nearest region in small-segment merging.
     tail_fraction: float = 0.0
+    # Decisions made on the sampled points spread to the others by nearest sampled point in
+    # (xyz, spread_normal * |normal|): metres per unit of normal difference; 0 = xyz only.
+    # Without it a floor point next to a sampled wall point takes the wall's decision.
+    spread_normal: float = 0.0
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLING_MODES:
@@ -99,6 +108,8 @@ class GrowthConfig:
             raise GrowthError(f"tail_fraction must be in [0, 1), got {self.tail_fraction}")
         if self.local_search < 0:
             raise GrowthError(f"local_search must be >= 0, got {self.local_search}")
+        if not np.isfinite(self.spread_normal) or self.spread_normal < 0:
+            raise GrowthError(f"spread_normal must be >= 0, got {self.spread_normal}")
 
 
 @dataclass
@@ -505,7 +516,7 @@ def grow(
     g = _Growth(
         features=features,
         grid=VoxelGrid(keys),
-        xyz=features[:, :3].astype(np.float64),
+        xyz=_spread_coordinates(features, config.spread_normal),
         policy=policy,
         config=config,
         rng=np.random.default_rng(seed),
@@ -526,6 +537,15 @@ def grow(
     )
 
 
+def _spread_coordinates(features: np.ndarray, normal_weight: float) -> np.ndarray:
+    """Return the (M,3) or (M,6) float64 coordinates decisions are spread in: xyz, then the
+    |normal| columns scaled by `normal_weight` metres when it is positive."""
+    xyz = features[:, :3].astype(np.float64)
+    if normal_weight <= 0:
+        return xyz
+    return np.hstack([xyz, normal_weight * features[:, 9:12].astype(np.float64)])
+
+
 def merge_small_regions(xyz: np.ndarray, labels: np.ndarray, min_points: int) -> np.ndarray:
     """Return labels 0..K-1 where regions under `min_points` points took the label of the
     nearest point of a kept region (all kept if none is large enough)."""
@@ -538,7 +558,12 @@ def merge_small_regions(xyz: np.ndarray, labels: np.ndarray, min_points: int) ->
 
 
 def _config_from_options(
-    meta: dict, net_cfg: Any, options: dict, on_gpu: bool, min_region_points: int
+    meta: dict,
+    net_cfg: Any,
+    options: dict,
+    on_gpu: bool,
+    min_region_points: int,
+    voxel_size: float = 0.1,
 ) -> GrowthConfig:
     reference = bool(options.get("reference", False))
     default_rule = REFERENCE_RULE if reference else FAST_RULE
@@ -564,6 +589,7 @@ def _config_from_options(
         local_search=int(options.get("local_search", 0)),
         fragment_points=(min_region_points if options.get("skip_fragments", not reference) else 0),
         tail_fraction=0.0 if reference else float(options.get("tail_fraction", 0.0)),
+        spread_normal=float(options.get("spread_normal", DEFAULT_SPREAD_NORMAL)) * voxel_size,
     )
 
 
@@ -598,6 +624,7 @@ _KNOWN_OPTIONS = {
     "threads",
     "skip_fragments",
     "tail_fraction",
+    "spread_normal",
 }
 
 
@@ -643,8 +670,8 @@ def segment_with_network(
         threads = DEFAULT_CPU_THREADS
     if threads:
         torch.set_num_threads(int(threads))
-    config = _config_from_options(meta, net_cfg, options, on_gpu, min_region_points)
     vs = _working_voxel(xyz, voxel_size)
+    config = _config_from_options(meta, net_cfg, options, on_gpu, min_region_points, vs)
     t0 = time.perf_counter()
     features, vox = compute_features(xyz, rgb, vs)
     t1 = time.perf_counter()
@@ -695,6 +722,7 @@ _DEFAULTS = {
     "step_cap": 500,
     "skip_fragments": True,  # batched loop only
     "tail_fraction": 0.0,  # batched loop only
+    "spread_normal": DEFAULT_SPREAD_NORMAL,  # voxels per unit |normal| difference (0: xyz)
     "threads": None,  # None: 1 on CPU (measured), torch's default on CUDA
 }
 

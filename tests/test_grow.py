@@ -349,3 +349,42 @@ def test_streamed_and_tiled_runs_use_the_learned_auto_rule(tmp_path: Path) -> No
     assert resolve_voxel_size(path, "region-transformer", None) == 0.025
     assert resolve_voxel_size(path, "region-growing", None) == pytest.approx(0.01, abs=5e-4)
     assert resolve_voxel_size(path, "lrgnet", 0.05) == 0.05
+
+
+def test_decisions_spread_along_surfaces_not_across_them() -> None:
+    """A floor point at a wall's foot takes the decision of the nearest sampled floor point,
+    not of the (closer) sampled wall point, once normals take part in the spreading."""
+    from model.grow import _spread_coordinates
+    from model.region import spread_decisions
+
+    features = np.zeros((3, 13), dtype=np.float32)
+    features[0, :3] = (0.0, 0.0, 0.0)  # sampled floor point, normal z
+    features[1, :3] = (0.3, 0.0, 0.05)  # sampled wall point, normal x
+    features[2, :3] = (0.22, 0.0, 0.0)  # unsampled floor point, closer to the wall sample
+    features[[0, 2], 11] = 1.0
+    features[1, 9] = 1.0
+    sampled, decisions = np.array([0, 1]), np.array([True, False])
+    plain = spread_decisions(_spread_coordinates(features, 0.0), sampled, decisions)
+    along = spread_decisions(_spread_coordinates(features, 0.2), sampled, decisions)
+    assert plain.tolist() == [True, False, False]
+    assert along.tolist() == [True, False, True]
+    assert _spread_coordinates(features, 0.2).shape == (3, 6)
+    with pytest.raises(GrowthError, match="spread_normal"):
+        GrowthConfig(spread_normal=-1.0)
+
+
+def test_spread_normal_option_scales_with_the_voxel(room) -> None:
+    oracle = _oracle_for(room, 0.1)
+    a = segment_with_network("lrgnet", room.xyz, room.rgb, policy=oracle, voxel_size=0.1)
+    b = segment_with_network(
+        "lrgnet",
+        room.xyz,
+        room.rgb,
+        policy=_oracle_for(room, 0.1),
+        voxel_size=0.1,
+        spread_normal=0.0,
+    )
+    ari_a = evaluate(a.labels, room.instances)["ari"]
+    ari_b = evaluate(b.labels, room.instances)["ari"]
+    assert ari_a > 0.8 and ari_b > 0.8, (ari_a, ari_b)
+    assert not np.array_equal(a.labels, b.labels)  # the option reaches the growth loop
