@@ -12,6 +12,8 @@ Scene names: `scannet-val` (scene0005_00, scene0005_01), `scannet:<scene>`,
 `mosd:<scene>`, `synthetic-room-<points>` / `synthetic-industrial-<points>` (seed 0).
 Configurations: `reference`, `batched:<K>`, any registered method name (e.g.
 `region-growing`); `+key=value` appends an option (`batched:8+voxel_size=0.15`).
+`--arch oracle` grows with ground-truth decisions instead of a network (each region's
+target is its inliers' majority instance): the ceiling of the growth loop itself.
 """
 
 from __future__ import annotations
@@ -71,6 +73,31 @@ def parse_config(config: str) -> tuple[str, dict]:
     return method, options
 
 
+def oracle_policy(xyz, instances, voxel_size: float):
+    """Return a growth policy answering from ground truth on the working set of `xyz` at
+    `voxel_size` (every voxel takes its points' majority instance)."""
+    import numpy as np
+
+    from model.features import voxelize
+
+    vox = voxelize(xyz, voxel_size)
+    pairs = np.stack([vox.inverse, instances], axis=1)
+    uniq, counts = np.unique(pairs, axis=0, return_counts=True)
+    uniq = uniq[np.lexsort((-counts, uniq[:, 0]))]
+    first = np.r_[True, uniq[1:, 0] != uniq[:-1, 0]]
+    truth = np.zeros(len(vox), dtype=np.int64)
+    truth[uniq[first, 0]] = uniq[first, 1]
+
+    def policy(inliers, neighbours, inlier_index, neighbour_index):
+        g_in, g_nb = truth[inlier_index], truth[neighbour_index]
+        target = np.array([np.bincount(row).argmax() for row in g_in])
+        remove = (g_in != target[:, None]).astype(np.float32)
+        add = (g_nb == target[:, None]).astype(np.float32)
+        return remove, add
+
+    return policy
+
+
 def run_one(scene_name: str, config: str, common: dict) -> dict:
     """Run one configuration on one scene in this process; returns its measurements."""
     import numpy as np
@@ -88,6 +115,13 @@ def run_one(scene_name: str, config: str, common: dict) -> dict:
         if common.get("weights"):
             options.setdefault("weights", common["weights"])
         method = common.get("arch", method) if method == "region-transformer" else method
+        if method == "oracle":
+            from model.features import auto_voxel_size
+            from model.grow import LEARNED_AUTO_VOXEL
+
+            size = options.get("voxel_size") or auto_voxel_size(scene.xyz, LEARNED_AUTO_VOXEL)
+            options["policy"] = oracle_policy(scene.xyz, scene.instances, float(size))
+            method = "region-transformer"  # the weights are not loaded with a policy
     cloud = PointCloud(xyz=scene.xyz, rgb=scene.rgb)
     started = time.perf_counter()
     result = segment_cloud(cloud, method, **options)
@@ -97,7 +131,7 @@ def run_one(scene_name: str, config: str, common: dict) -> dict:
     return {
         "scene": scene_name,
         "config": config,
-        "method": method,
+        "method": common.get("arch") if common.get("arch") == "oracle" else method,
         "points": len(scene.xyz),
         "seconds": round(wall, 3),
         "feature_seconds": round(stats.get("feature_seconds", float("nan")), 3),
@@ -140,7 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", default="scannet-val")
     parser.add_argument("--configs", default="reference,batched:1,batched:8,batched:32")
     parser.add_argument("--weights", help="weights file (default: model/weights/<arch>.pt)")
-    parser.add_argument("--arch", default="region-transformer")
+    parser.add_argument(
+        "--arch", default="region-transformer", help="region-transformer, lrgnet or oracle"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--timeout", type=int, default=1800, help="seconds per run")

@@ -39,7 +39,8 @@ def gather_neighbours(x: Tensor, idx: Tensor) -> Tensor:
     """Return `(B, N, k, C)`: for every point the rows of `x` (B, N, C) named by `idx` (B, N, k)."""
     b, n, c = x.shape
     offset = torch.arange(b, device=x.device).view(b, 1, 1) * n
-    return x.reshape(b * n, c)[(idx + offset).reshape(-1)].reshape(b, n, idx.shape[-1], c)
+    flat = (idx + offset).reshape(-1)
+    return x.reshape(b * n, c).index_select(0, flat).view(b, n, idx.shape[-1], c)
 
 
 def relative_positions(pos: Tensor, idx: Tensor) -> Tensor:
@@ -86,10 +87,21 @@ class PointTransformerLayer(nn.Module):
         kv_j = gather_neighbours(kv.contiguous(), idx)  # (B, N, k, 2C)
         key_j, val_j = kv_j.split((c, c), dim=-1)
         delta = self.pos_mlp(rel)  # (B, N, k, C)
-        weights = self.weight_mlp(q.unsqueeze(2) - key_j + delta).softmax(dim=2)
+        # Without autograd the (B, N, k, C) temporaries are updated in place: the same values
+        # (bit for bit), 10-17% less time per forward pass on CPU (docs/benchmarks.md).
+        in_place = not torch.is_grad_enabled()
+        if in_place:
+            relation = torch.sub(q.unsqueeze(2), key_j).add_(delta)
+        else:
+            relation = q.unsqueeze(2) - key_j + delta
+        weights = self.weight_mlp(relation).softmax(dim=2)
         # channel g*(C/s)+j of v is scaled by weight j: groups of C/s channels share weights
-        values = (val_j + delta).view(b, n, k, self.share, c // self.share)
-        y = (values * weights.unsqueeze(3)).sum(dim=2).reshape(b, n, c)
+        shape = (b, n, k, self.share, c // self.share)
+        if in_place:
+            values = val_j.add_(delta).view(shape).mul_(weights.unsqueeze(3))
+        else:
+            values = (val_j + delta).view(shape) * weights.unsqueeze(3)
+        y = values.sum(dim=2).reshape(b, n, c)
         return (y, weights) if return_weights else y
 
 

@@ -206,3 +206,19 @@ def test_shipped_weights_load_when_present() -> None:
         remove, _add = net(*_sets(1, meta["inlier_points"], meta["neighbour_points"]))
         assert remove.shape == (1, meta["inlier_points"])
         assert path.stat().st_size < 10 * 2**20
+
+
+def test_inference_path_equals_the_autograd_path() -> None:
+    """The in-place inference arithmetic of the attention layer gives the same outputs as the
+    out-of-place path used for training, and leaves its inputs untouched."""
+    torch.manual_seed(1)
+    net = build_network("region-transformer", "tiny").eval()
+    inl, nb = torch.randn(3, 40, 13), torch.randn(3, 24, 13)
+    inl_copy, nb_copy = inl.clone(), nb.clone()
+    with torch.no_grad():
+        remove_fast, add_fast = net(inl, nb)
+    with torch.enable_grad():
+        remove_ref, add_ref = net(inl, nb)
+    torch.testing.assert_close(remove_fast, remove_ref.detach(), rtol=0, atol=1e-6)
+    torch.testing.assert_close(add_fast, add_ref.detach(), rtol=0, atol=1e-6)
+    assert torch.equal(inl, inl_copy) and torch.equal(nb, nb_copy)
