@@ -248,16 +248,44 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+class DemoStopped(Exception):  # noqa: N818 (it is not an error: the user asked)
+    """Raised in the demo when it receives SIGTERM or SIGHUP, so that it stops its stack."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_stopped(signum: int, _frame: object) -> None:
+    # A second signal must not cut short the stack's shutdown the first one started.
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    raise DemoStopped(signum)
+
+
 def main(args: argparse.Namespace) -> int:
-    """`regiontx demo` entry point; returns 0 on success, 1 with a message otherwise."""
+    """`regiontx demo` entry point; returns 0 on success, 1 with a message otherwise
+    (130 on Ctrl-C, 128 + N on signal N), the background stack stopped in every case."""
     if args.points < 100:
         print("regiontx demo: --points must be at least 100", file=sys.stderr)
         return 2
+    # `timeout`, a CI runner or a closed terminal stops the demo with SIGTERM/SIGHUP; the
+    # default action would end this process at once and orphan the stack it started.
+    previous = {sig: signal.signal(sig, _raise_stopped) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
         outcome = run_demo(args)
     except DemoError as exc:
         print(f"regiontx demo failed: {exc}", file=sys.stderr)
         return 1
+    except DemoStopped as exc:
+        print(f"regiontx demo: stopped by {exc}; the stack was shut down", file=sys.stderr)
+        return 128 + exc.signum
+    except KeyboardInterrupt:
+        print("regiontx demo: interrupted; the stack was shut down", file=sys.stderr)
+        return 130
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     job = outcome["job"]
     seconds = _duration(job)
     print(f"\njob {job['id']} succeeded with {outcome['method']}" + seconds)

@@ -555,3 +555,40 @@ def test_serve_shares_cores_between_cpu_workers() -> None:
     assert cpu_thread_env(Settings(device="cuda"), 2, {}) == {}  # one GPU each
     assert cpu_thread_env(Settings(), 1, {}) == {}
     assert cpu_thread_env(Settings(), 4, {"OMP_NUM_THREADS": "3"}) == {}  # the user's choice
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_demo_stopped_by_a_signal_shuts_its_stack_down(tmp_path: Path, sig: int) -> None:
+    """`timeout make run` or a closed terminal must not leave Redis, the API and the
+    workers running without the demo that started them."""
+    data = tmp_path / "demo"
+    argv = [sys.executable, "-m", "service.cli", "demo", "--points", "200000"]
+    argv += ["--method", "region-growing", "--data-dir", str(data), "--no-progress"]
+    process = subprocess.Popen(
+        argv,
+        cwd=REPO,
+        env=_clean_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        ready = False
+        while time.monotonic() < deadline and process.poll() is None:
+            log = data / "serve.log"
+            if log.exists() and "auth:" in log.read_text():  # the stack printed its banner
+                ready = True
+                break
+            time.sleep(0.2)
+        assert ready, "the demo's stack did not start"
+        process.send_signal(sig)
+        _, err = process.communicate(timeout=90)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 128 + sig, err
+    assert "stopped by" in err and "the stack was shut down" in err
+    assert "Traceback" not in err
+    assert "regiontx: stopped" in (data / "serve.log").read_text()
+    assert not (data / "service" / "redis" / "redis.sock").exists()  # Redis shut down
