@@ -324,10 +324,15 @@ def _clean_env(**extra: str) -> dict[str, str]:
     return env
 
 
+def _demo_argv(data: Path, points: int, method: str) -> list[str]:
+    """Return the `regiontx demo` command line the demo tests run."""
+    argv = [sys.executable, "-m", "service.cli", "demo", "--points", str(points)]
+    return [*argv, "--method", method, "--data-dir", str(data), "--no-progress"]
+
+
 def test_demo_runs_the_stack_end_to_end_and_stops_it(tmp_path: Path) -> None:
     data = tmp_path / "demo"
-    argv = [sys.executable, "-m", "service.cli", "demo", "--points", "5000"]
-    argv += ["--method", "region-growing", "--data-dir", str(data), "--no-progress"]
+    argv = _demo_argv(data, 5000, "region-growing")
     out = subprocess.run(
         argv,
         cwd=REPO,
@@ -351,8 +356,7 @@ def test_demo_runs_the_stack_end_to_end_and_stops_it(tmp_path: Path) -> None:
 
 def test_demo_failure_is_one_clear_message_and_a_stopped_stack(tmp_path: Path) -> None:
     data = tmp_path / "demo"
-    argv = [sys.executable, "-m", "service.cli", "demo", "--points", "500"]
-    argv += ["--method", "no-such-method", "--data-dir", str(data), "--no-progress"]
+    argv = _demo_argv(data, 500, "no-such-method")
     out = subprocess.run(
         argv, cwd=REPO, env=_clean_env(), capture_output=True, text=True, timeout=300
     )
@@ -562,10 +566,8 @@ def test_demo_stopped_by_a_signal_shuts_its_stack_down(tmp_path: Path, sig: int)
     """`timeout make run` or a closed terminal must not leave Redis, the API and the
     workers running without the demo that started them."""
     data = tmp_path / "demo"
-    argv = [sys.executable, "-m", "service.cli", "demo", "--points", "200000"]
-    argv += ["--method", "region-growing", "--data-dir", str(data), "--no-progress"]
     process = subprocess.Popen(
-        argv,
+        _demo_argv(data, 200_000, "region-growing"),
         cwd=REPO,
         env=_clean_env(),
         stdout=subprocess.PIPE,
