@@ -132,17 +132,15 @@ def split_job(
         from model.methods import get_method
 
         get_method(method)  # an unknown method fails the job before reading the input
-        last = [0.0]
-
-        def progress(done: int, total: int | None) -> None:
-            now = time.monotonic()
-            if now - last[0] < PROGRESS_INTERVAL_S:
-                return
-            last[0] = now
-            fraction = done / max(2 * (total or done), 1)
-            current = store.update(job_id, progress=round(SPLIT_END * fraction, 4))
-            if current.get("cancel_requested") or current["status"] in FINAL_STATUSES:
-                raise SegmentationCancelled("canceled while reading")
+        progress = _streaming_progress(
+            ctx,
+            job_id,
+            lambda done, total: SPLIT_END * done / max(2 * (total or done), 1),
+            lambda current: (
+                bool(current.get("cancel_requested")) or current["status"] in FINAL_STATUSES
+            ),
+            "reading",
+        )
 
         with ctx.storage.local_path(summary["key"]) as path:
             voxel_size = _voxel_size(path, method, kwargs, summary.get("format"))
@@ -376,7 +374,6 @@ def fail_for_tiles(
 def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
     """Merge the tiles of job `job_id`, write its results and finish it; returns its status."""
     from model.io import read_labels
-    from model.methods import SegmentationCancelled
     from model.streaming import WorkingSet, stream_labels
     from model.tiling import load_plan, merge_tile_labels
 
@@ -433,17 +430,13 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
             summary = record.get("input") or {}
             outputs = {fmt: Path(tmp) / f"result.{fmt}" for fmt in RESULT_FORMATS}
             labels_path = Path(tmp) / "labels.npy"
-            last = [0.0]
-
-            def progress(done: int, total: int | None) -> None:
-                now = time.monotonic()
-                if now - last[0] < PROGRESS_INTERVAL_S:
-                    return
-                last[0] = now
-                fraction = TILES_END + (1 - TILES_END) * 0.9 * done / max(total or 1, 1)
-                current = ctx.store.update(job_id, progress=round(fraction, 4))
-                if current.get("cancel_requested"):
-                    raise SegmentationCancelled("canceled while writing")
+            progress = _streaming_progress(
+                ctx,
+                job_id,
+                lambda done, total: TILES_END + (1 - TILES_END) * 0.9 * done / max(total or 1, 1),
+                lambda current: bool(current.get("cancel_requested")),
+                "writing",
+            )
 
             with ctx.storage.local_path(summary["key"]) as path:
                 written = stream_labels(
@@ -522,3 +515,29 @@ def _end_early(ctx: Any, job_id: str, on_final: Any, exc: Exception, during: str
         fallback = "failed"
     _cleanup(ctx, job_id)
     return fallback if final is None else str(final["status"])
+
+
+def _streaming_progress(
+    ctx: WorkerContext,
+    job_id: str,
+    fraction_of: Callable[[int, int | None], float],
+    stop: Callable[[dict], bool],
+    doing: str,
+) -> Callable[[int, int | None], None]:
+    """Return a streaming progress callback `(done, total)`: at most every
+    PROGRESS_INTERVAL_S it stores `fraction_of(done, total)` as the job's progress, and
+    raises SegmentationCancelled("canceled while <doing>") when `stop(record)` says so."""
+    from model.methods import SegmentationCancelled
+
+    last = [0.0]
+
+    def progress(done: int, total: int | None) -> None:
+        now = time.monotonic()
+        if now - last[0] < PROGRESS_INTERVAL_S:
+            return
+        last[0] = now
+        current = ctx.store.update(job_id, progress=round(fraction_of(done, total), 4))
+        if stop(current):
+            raise SegmentationCancelled(f"canceled while {doing}")
+
+    return progress
