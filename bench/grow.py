@@ -76,23 +76,17 @@ def parse_config(config: str) -> tuple[str, dict]:
 def oracle_policy(xyz, instances, voxel_size: float):
     """Return a growth policy answering from ground truth on the working set of `xyz` at
     `voxel_size` (every voxel takes its points' majority instance)."""
-    import numpy as np
-
     from model.features import voxelize
+    from model.onpolicy import row_majority, voxel_majority
 
     vox = voxelize(xyz, voxel_size)
-    pairs = np.stack([vox.inverse, instances], axis=1)
-    uniq, counts = np.unique(pairs, axis=0, return_counts=True)
-    uniq = uniq[np.lexsort((-counts, uniq[:, 0]))]
-    first = np.r_[True, uniq[1:, 0] != uniq[:-1, 0]]
-    truth = np.zeros(len(vox), dtype=np.int64)
-    truth[uniq[first, 0]] = uniq[first, 1]
+    truth = voxel_majority(vox.inverse, instances, len(vox))
 
     def policy(inliers, neighbours, inlier_index, neighbour_index):
         g_in, g_nb = truth[inlier_index], truth[neighbour_index]
-        target = np.array([np.bincount(row).argmax() for row in g_in])
-        remove = (g_in != target[:, None]).astype(np.float32)
-        add = (g_nb == target[:, None]).astype(np.float32)
+        target = row_majority(g_in)
+        remove = (g_in != target[:, None]).astype("float32")
+        add = (g_nb == target[:, None]).astype("float32")
         return remove, add
 
     return policy

@@ -557,7 +557,7 @@ def merge_small_regions(xyz: np.ndarray, labels: np.ndarray, min_points: int) ->
 # ---- the registered methods -------------------------------------------------------------
 
 
-def _config_from_options(
+def growth_config(
     meta: dict,
     net_cfg: Any,
     options: dict,
@@ -565,6 +565,8 @@ def _config_from_options(
     min_region_points: int,
     voxel_size: float = 0.1,
 ) -> GrowthConfig:
+    """Return the GrowthConfig the learned methods' `options` ask for, with set sizes from
+    the weights' `meta` (or the network config `net_cfg`) and spread in metres."""
     reference = bool(options.get("reference", False))
     default_rule = REFERENCE_RULE if reference else FAST_RULE
     rule = StepRule(
@@ -671,7 +673,7 @@ def segment_with_network(
     if threads:
         torch.set_num_threads(int(threads))
     vs = _working_voxel(xyz, voxel_size)
-    config = _config_from_options(meta, net_cfg, options, on_gpu, min_region_points, vs)
+    config = growth_config(meta, net_cfg, options, on_gpu, min_region_points, vs)
     t0 = time.perf_counter()
     features, vox = compute_features(xyz, rgb, vs)
     t1 = time.perf_counter()
@@ -745,5 +747,6 @@ __all__ = [
     "NetworkPolicy",
     "Policy",
     "grow",
+    "growth_config",
     "segment_with_network",
 ]

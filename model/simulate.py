@@ -388,6 +388,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--points", type=int, default=DEFAULT_POINTS, help="inlier and neighbour set size"
     )
     parser.add_argument("--step-cap", type=int, default=STEP_CAP)
+    parser.add_argument(
+        "--policy",
+        choices=("ground-truth", "region-transformer", "lrgnet"),
+        default="ground-truth",
+        help="who decides the trajectories: noisy ground truth (spec section 4) or a trained "
+        "network growing with the batched loop, its states labelled from ground truth",
+    )
+    parser.add_argument("--weights", help="network weights for --policy (default: shipped)")
+    parser.add_argument("--device", default="cpu", help="device of the --policy network")
     parser.add_argument("--shard-samples", type=int, default=SHARD_SAMPLES)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -403,13 +412,18 @@ def run(args: argparse.Namespace) -> dict:
     names, load = _scene_sources(args)
     if not names:
         raise SimulationError(f"no scenes selected from {args.dataset!r}")
-    settings = {
-        "mistake_probabilities": list(MISTAKE_PROBABILITIES),
-        "mistake_decay": MISTAKE_DECAY,
-        "step_cap": args.step_cap,
-        "step_rules": [r.describe() for r in SIMULATION_RULES],
-        "decision_spread": "nearest sampled point",
-    }
+    policy_name = getattr(args, "policy", "ground-truth")
+    network = None
+    settings = {"step_cap": args.step_cap, "decision_spread": "nearest sampled point"}
+    if policy_name == "ground-truth":
+        settings |= {
+            "mistake_probabilities": list(MISTAKE_PROBABILITIES),
+            "mistake_decay": MISTAKE_DECAY,
+            "step_rules": [r.describe() for r in SIMULATION_RULES],
+        }
+    else:
+        network = _network_policy(args, policy_name)
+        settings["growth"] = "batched loop, default options of the learned methods"
     writer = ShardWriter(
         Path(args.out),
         args.points,
@@ -428,6 +442,8 @@ def run(args: argparse.Namespace) -> dict:
             "augment": args.augment,
             "rotate": bool(args.rotate),
             "seed": args.seed,
+            "policy": policy_name,
+            **({"weights": network[2]} if network else {}),
         }
     )
     from tqdm import tqdm
@@ -439,16 +455,31 @@ def run(args: argparse.Namespace) -> dict:
     for i, name in enumerate(names):
         scene = load(name)
         rng = np.random.default_rng([args.seed, i, len(writer.meta["sources"])])
-        for inl, nb, remove, add, _regions in simulate_scene(
-            scene,
-            args.voxel_size,
-            args.augment,
-            rng,
-            rotate=args.rotate,
-            inlier_points=args.points,
-            neighbour_points=args.points,
-            step_cap=args.step_cap,
-        ):
+        if network is None:
+            copies = simulate_scene(
+                scene,
+                args.voxel_size,
+                args.augment,
+                rng,
+                rotate=args.rotate,
+                inlier_points=args.points,
+                neighbour_points=args.points,
+                step_cap=args.step_cap,
+            )
+        else:
+            from model.onpolicy import onpolicy_scene
+
+            copies = onpolicy_scene(
+                scene,
+                args.voxel_size,
+                args.augment,
+                rng,
+                network[0],
+                network[1],
+                rotate=args.rotate,
+                options={"step_cap": args.step_cap},
+            )
+        for inl, nb, remove, add, _regions in copies:
             if len(inl):
                 writer.add(inl, nb, remove, add)
             bar.update(1)
@@ -457,6 +488,31 @@ def run(args: argparse.Namespace) -> dict:
     writer.meta["sources"][-1]["seconds"] = round(time.perf_counter() - started, 1)
     writer.close()
     return writer.meta
+
+
+def _network_policy(args: argparse.Namespace, arch: str) -> tuple[object, dict, str]:
+    """Return (policy, weights metadata, weights path) of the `--policy` network; a
+    SimulationError when its set sizes differ from `--points`."""
+    from model.network import DEFAULT_WEIGHTS
+    from model.onpolicy import load_network_policy
+
+    path = str(args.weights or DEFAULT_WEIGHTS[arch])
+    policy, meta = load_network_policy(arch, path, args.device)
+    if not str(args.device).startswith("cuda"):
+        import torch
+
+        from model.grow import DEFAULT_CPU_THREADS
+
+        torch.set_num_threads(DEFAULT_CPU_THREADS)  # as the learned methods run on CPU
+    sizes = {
+        int(meta.get("inlier_points") or getattr(meta["config"], "inlier_points", 0)),
+        int(meta.get("neighbour_points") or getattr(meta["config"], "neighbour_points", 0)),
+    }
+    if sizes != {args.points}:
+        raise SimulationError(
+            f"{path} takes sets of {sorted(sizes)} points; pass --points to match it"
+        )
+    return policy, meta, path
 
 
 def main(args: argparse.Namespace) -> int:

@@ -1,0 +1,149 @@
+"""On-policy training states: grow with a trained network, label what it saw from ground truth.
+
+The simulated trajectories of `model.simulate` follow ground truth with injected noise, so a
+network trained only on them never sees the states its own mistakes lead to: a region that
+has already swallowed part of the floor, a chair cut in two by an early removal. Here the
+network drives the real batched growth loop on an instance-labelled scan, and every state it
+evaluates becomes a training sample with exact labels for the instance the region holds most
+of (the DAgger recipe: aggregate the learner's states, label them with the expert).
+
+`regiontx simulate --dataset scannet --split train --policy region-transformer --out DIR`
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.features import compute_features
+from model.grow import Policy, grow, growth_config
+from model.scene import Scene
+from model.simulate import augment_xyz
+
+NETWORK_POLICIES = ("region-transformer", "lrgnet")
+
+
+def voxel_majority(inverse: np.ndarray, instances: np.ndarray, voxels: int) -> np.ndarray:
+    """Return (voxels,) int64: the most frequent instance id among each voxel's points
+    (ties go to the smaller id)."""
+    pairs = np.stack([inverse.astype(np.int64), instances.astype(np.int64)], axis=1)
+    uniq, counts = np.unique(pairs, axis=0, return_counts=True)
+    uniq = uniq[np.lexsort((uniq[:, 1], -counts, uniq[:, 0]))]
+    first = np.r_[True, uniq[1:, 0] != uniq[:-1, 0]]
+    truth = np.zeros(voxels, dtype=np.int64)
+    truth[uniq[first, 0]] = uniq[first, 1]
+    return truth
+
+
+def row_majority(values: np.ndarray) -> np.ndarray:
+    """Return (B,) the most frequent value of each row of `values` (B,N); ties go to the
+    smaller value."""
+    ordered = np.sort(values, axis=1)
+    equal = ordered[:, :, None] == ordered[:, None, :]
+    counts = equal.sum(axis=2)
+    # Sorted rows: the first position of the largest count is the smallest most-frequent value.
+    return ordered[np.arange(len(values)), counts.argmax(axis=1)]
+
+
+@dataclass
+class RecordingPolicy:
+    """A policy that answers with `policy` and keeps each evaluated state with exact labels.
+
+    `truth` (M,) is the ground-truth instance of every working point (0 = unannotated). A
+    state's target is its sampled inliers' majority instance; states whose majority is
+    unannotated have no right answer and are not kept.
+    """
+
+    policy: Policy
+    truth: np.ndarray
+    inliers: list[np.ndarray] = field(default_factory=list)
+    neighbours: list[np.ndarray] = field(default_factory=list)
+    remove: list[np.ndarray] = field(default_factory=list)
+    add: list[np.ndarray] = field(default_factory=list)
+    skipped: int = 0
+
+    def __call__(
+        self,
+        inliers: np.ndarray,
+        neighbours: np.ndarray,
+        inlier_index: np.ndarray,
+        neighbour_index: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return the wrapped policy's (p_remove, p_add) after recording the labelled state."""
+        g_in, g_nb = self.truth[inlier_index], self.truth[neighbour_index]
+        target = row_majority(g_in)
+        keep = target != 0
+        self.skipped += int(np.count_nonzero(~keep))
+        if keep.any():
+            t = target[keep, None]
+            self.inliers.append(np.asarray(inliers[keep], dtype=np.float32))
+            self.neighbours.append(np.asarray(neighbours[keep], dtype=np.float32))
+            self.remove.append((g_in[keep] != t).astype(np.uint8))
+            self.add.append((g_nb[keep] == t).astype(np.uint8))
+        return self.policy(inliers, neighbours, inlier_index, neighbour_index)
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return the recorded (inliers, neighbours, remove, add) stacked over all calls."""
+        if not self.inliers:
+            raise ValueError("no labelled state was recorded")
+        return (
+            np.concatenate(self.inliers),
+            np.concatenate(self.neighbours),
+            np.concatenate(self.remove),
+            np.concatenate(self.add),
+        )
+
+
+def load_network_policy(arch: str, weights: str | None, device: str = "cpu") -> tuple[Any, dict]:
+    """Return (NetworkPolicy, weights metadata) for `arch` from `weights` (default: shipped)."""
+    from model.grow import NetworkPolicy
+    from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
+
+    if arch not in NETWORK_POLICIES:
+        raise ValueError(f"unknown policy network {arch!r}; choose one of {NETWORK_POLICIES}")
+    dev = resolve_device(device)
+    net, meta = load_weights_cached(Path(weights or DEFAULT_WEIGHTS[arch]), device=dev, arch=arch)
+    return NetworkPolicy(net, dev), {**meta, "config": getattr(net, "cfg", None)}
+
+
+def onpolicy_scene(
+    scene: Scene,
+    voxel_size: float,
+    copies: int,
+    rng: np.random.Generator,
+    policy: Policy,
+    meta: dict,
+    *,
+    rotate: bool = True,
+    options: dict | None = None,
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]]:
+    """Yield, per augmented copy of `scene`, the labelled states `policy` visits while it
+    grows the copy with the batched loop (`options` as for the learned methods).
+
+    Items have the layout of `model.simulate.simulate_scene`: (inliers (S,Ni,13) f32,
+    neighbours (S,Nn,13) f32, remove (S,Ni) u8, add (S,Nn) u8, regions grown).
+    """
+    options = dict(options or {})
+    config = growth_config(meta, meta.get("config"), options, False, 8, voxel_size)
+    for copy in range(copies):
+        angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
+        xyz = augment_xyz(scene.xyz, copy % 8, angle)
+        features, vox = compute_features(xyz, scene.rgb, voxel_size)
+        truth = voxel_majority(vox.inverse, scene.instances, len(features))
+        recorder = RecordingPolicy(policy, truth)
+        result = grow(features, vox.keys, recorder, config, seed=int(rng.integers(2**31)))
+        if not recorder.inliers:
+            ni, nn = config.inlier_points, config.neighbour_points
+            yield (
+                np.empty((0, ni, 13), np.float32),
+                np.empty((0, nn, 13), np.float32),
+                np.empty((0, ni), np.uint8),
+                np.empty((0, nn), np.uint8),
+                result.regions,
+            )
+            continue
+        yield (*recorder.samples(), result.regions)

@@ -1,0 +1,125 @@
+"""On-policy training states (model/onpolicy.py) and `regiontx simulate --policy`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.onpolicy import (
+    RecordingPolicy,
+    load_network_policy,
+    onpolicy_scene,
+    row_majority,
+    voxel_majority,
+)
+from model.synthetic import generate_scene
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", "simulate", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_voxel_majority_takes_the_most_frequent_instance_and_breaks_ties_low() -> None:
+    inverse = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2])
+    instances = np.array([5, 3, 5, 7, 2, 0, 0, 4, 4])
+    assert voxel_majority(inverse, instances, 4).tolist() == [5, 2, 0, 0]
+
+
+def test_row_majority_matches_bincount_argmax() -> None:
+    rng = np.random.default_rng(0)
+    values = rng.integers(0, 6, size=(50, 17))
+    expected = [np.bincount(row).argmax() for row in values]
+    assert row_majority(values).tolist() == expected
+
+
+def test_recording_policy_labels_states_from_ground_truth() -> None:
+    truth = np.array([0, 1, 1, 1, 2, 2, 0, 1])
+    answers = (np.full((2, 4), 0.25, np.float32), np.full((2, 3), 0.75, np.float32))
+    seen: list[np.ndarray] = []
+
+    def inner(inl, nb, ii, ni):
+        seen.append(ii)
+        return answers
+
+    recorder = RecordingPolicy(inner, truth)
+    inl_index = np.array([[1, 2, 4, 1], [0, 6, 0, 5]])  # majorities: instance 1, unannotated
+    nb_index = np.array([[3, 5, 7], [1, 2, 3]])
+    inliers = np.arange(2 * 4 * 13, dtype=np.float32).reshape(2, 4, 13)
+    neighbours = np.ones((2, 3, 13), np.float32)
+    out = recorder(inliers, neighbours, inl_index, nb_index)
+    assert out is answers and len(seen) == 1  # answers come from the wrapped policy
+    inl, nb, remove, add = recorder.samples()
+    np.testing.assert_array_equal(nb[0], neighbours[0])
+    assert recorder.skipped == 1 and len(inl) == 1  # the unannotated state has no answer
+    np.testing.assert_array_equal(inl[0], inliers[0])
+    assert remove[0].tolist() == [0, 0, 1, 0]
+    assert add[0].tolist() == [1, 0, 1]
+    with pytest.raises(ValueError, match="no labelled state"):
+        RecordingPolicy(inner, truth).samples()
+
+
+def test_onpolicy_states_are_the_network_growth_labelled_exactly() -> None:
+    scene = generate_scene("room", 6000, seed=3)
+    policy, meta = load_network_policy("region-transformer", None)
+    items = list(
+        onpolicy_scene(scene, 0.1, 2, np.random.default_rng(0), policy, meta, rotate=False)
+    )
+    assert len(items) == 2
+    (inl, nb, remove, add, regions), second = items
+    assert regions > 3 and len(inl) > 20
+    assert inl.shape[1:] == (128, 13) and nb.shape[1:] == (128, 13)
+    assert inl.dtype == np.float32 and remove.dtype == np.uint8 and add.dtype == np.uint8
+    assert np.isfinite(inl).all() and np.isfinite(nb).all()
+    # Labels keep the instance the inliers hold most of: every state keeps some inliers.
+    assert (remove.min(axis=1) == 0).all() and remove.mean() < 0.5
+    assert 0 < add.mean() < 1
+    # The same input, weights and seed give the same states.
+    again = next(
+        onpolicy_scene(scene, 0.1, 1, np.random.default_rng(0), policy, meta, rotate=False)
+    )
+    np.testing.assert_array_equal(again[0], inl)
+    np.testing.assert_array_equal(again[3], add)
+    # Copy 1 is flipped: a different trajectory over the same instances.
+    assert len(second[0]) > 0 and not np.array_equal(second[0][:1], inl[:1])
+
+
+def test_cli_on_policy_writes_shards_with_the_policy_recorded(tmp_path: Path) -> None:
+    out = tmp_path / "op"
+    done = _cli(
+        "--dataset", "synthetic-room", "--scenes", "1", "--scene-points", "6000",
+        "--augment", "1", "--policy", "lrgnet", "--out", str(out), "--no-progress",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    meta = json.loads((out / "meta.json").read_text())
+    [source] = meta["sources"]
+    assert source["policy"] == "lrgnet" and source["weights"].endswith("lrgnet.pt")
+    assert "mistake_probabilities" not in meta  # no noisy ground truth was used
+    shards = sorted(out.glob("shard-*.npz"))
+    with np.load(shards[0]) as z:
+        assert z["inliers"].shape[1:] == (128, 13) and len(z["add"]) == source["samples"] > 0
+
+
+def test_cli_on_policy_bad_input_is_a_clear_error(tmp_path: Path) -> None:
+    common = ["--dataset", "synthetic-room", "--scenes", "1", "--scene-points", "4000"]
+    done = _cli(*common, "--policy", "lrgnet", "--points", "64", "--out", str(tmp_path / "a"))
+    assert done.returncode == 2 and "--points" in done.stderr and "Traceback" not in done.stderr
+    done = _cli(
+        *common, "--policy", "region-transformer", "--weights", str(tmp_path / "none.pt"),
+        "--out", str(tmp_path / "b"),
+    )  # fmt: skip
+    assert done.returncode == 2 and "not found" in done.stderr and "Traceback" not in done.stderr
+    done = _cli(*common, "--policy", "oracle", "--out", str(tmp_path / "c"))
+    assert done.returncode == 2 and "--policy" in done.stderr
