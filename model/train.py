@@ -394,9 +394,17 @@ def _restore(path: Path, net: nn.Module, optimizer: torch.optim.Optimizer, setup
 
 
 def _weights_meta(
-    args: argparse.Namespace, train: ShardSet, val: ShardSet, state: RunState, extra: dict
+    args: argparse.Namespace,
+    train: ShardSet,
+    val: ShardSet,
+    state: RunState,
+    extra: dict,
+    row: dict | None = None,
 ) -> dict[str, Any]:
-    best = min(state.history, key=lambda row: row["val_loss"]) if state.history else {}
+    """Return the metadata stored with weights after `state.epoch`; `validation` holds the
+    epoch `row`'s numbers (default: the best epoch's)."""
+    best = min(state.history, key=lambda r: r["val_loss"]) if state.history else {}
+    row = best if row is None else row
     return {
         "config": args.config,
         "inlier_points": train.inlier_points,
@@ -415,7 +423,7 @@ def _weights_meta(
             "val_samples": val.samples,
             "train_sources": train.meta.get("sources"),
             "val_sources": val.meta.get("sources"),
-            "validation": {k: float(v) for k, v in best.items() if k.startswith("val_")},
+            "validation": {k: float(v) for k, v in row.items() if k.startswith("val_")},
             "device": extra.get("device"),
             "torch": str(torch.__version__),
             "machine": platform.node(),
@@ -525,6 +533,14 @@ def run_training(args: argparse.Namespace) -> RunState:
         if improved:
             state.best_val = row["val_loss"]
             save_weights(args.out, net, _weights_meta(args, train_set, val_set, state, extra))
+        if args.keep_epochs:
+            # Every epoch's network, so the one to ship can be chosen by segmentation metrics
+            # (the validation loss measures single steps, not whole growths).
+            save_weights(
+                run_dir / f"epoch-{epoch:03d}.pt",
+                net,
+                _weights_meta(args, train_set, val_set, state, extra, row),
+            )
         _checkpoint(last, net, optimizer, state, setup)
         write_history(run_dir, state.history)
         log(
@@ -556,6 +572,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue RUN_DIR/last.pt")
     parser.add_argument("--init", help="start from the weights of this .pt (fresh optimizer)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--keep-epochs", action="store_true", help="also write RUN_DIR/epoch-NNN.pt each epoch"
+    )
     parser.add_argument("--epoch-samples", type=int, default=0, help="samples/epoch (0 = all)")
     parser.add_argument("--val-samples", type=int, default=0, help="cap on val samples (0 = all)")
     parser.add_argument("--max-minutes", type=float, default=0, help="stop after this long")

@@ -77,7 +77,7 @@ def train_args(train: Path, val: Path, tmp: Path, **overrides: object) -> argpar
 def test_training_learns_and_writes_history_plot_and_weights(
     shard_dirs: tuple[Path, Path], tmp_path: Path
 ) -> None:
-    state = run_training(train_args(*shard_dirs, tmp_path, epochs=4))
+    state = run_training(train_args(*shard_dirs, tmp_path, epochs=4, keep_epochs=True))
     assert state.epoch == 4 and state.samples_seen == 4 * 192
     losses = [row["val_loss"] for row in state.history]
     assert losses[-1] < losses[0] * 0.9, losses
@@ -94,6 +94,12 @@ def test_training_learns_and_writes_history_plot_and_weights(
     assert meta["voxel_size"] == 0.1
     assert meta["training"]["train_sources"] == ["test-0"]
     assert meta["training"]["validation"]["val_loss"] == pytest.approx(min(losses))
+    # --keep-epochs: each epoch's network as a loadable weights file of its own.
+    kept = sorted((tmp_path / "run").glob("epoch-*.pt"))
+    assert [p.name for p in kept] == [f"epoch-00{i}.pt" for i in range(1, 5)]
+    _net4, meta4 = load_weights(kept[-1], arch="region-transformer")
+    assert meta4["training"]["epochs"] == 4
+    assert meta4["training"]["validation"]["val_loss"] == pytest.approx(losses[-1])
 
 
 def test_resume_reproduces_an_uninterrupted_run(
