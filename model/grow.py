@@ -41,6 +41,7 @@ from model.region import (
     sample_fixed,
     spread_decisions,
 )
+from model.regionmerge import MergeConfig, merge_touching_regions
 
 # (inliers (B,Ni,13), neighbours (B,Nn,13), inlier_index (B,Ni), neighbour_index (B,Nn))
 #   -> (p_remove (B,Ni), p_add (B,Nn)), probabilities in [0, 1]
@@ -627,6 +628,8 @@ _KNOWN_OPTIONS = {
     "skip_fragments",
     "tail_fraction",
     "spread_normal",
+    "merge",
+    "merge_threshold",
 }
 
 
@@ -687,9 +690,25 @@ def segment_with_network(
         progress=progress,
     )
     t2 = time.perf_counter()
-    working = merge_small_regions(
-        features[:, :3].astype(np.float64), result.labels, min_region_points
-    )
+    grown = result.labels
+    merge_stats: dict = {}
+    if options.get("merge", _DEFAULTS["merge"]):
+        grown, merge_stats = merge_touching_regions(
+            features,
+            vox.keys,
+            grown,
+            policy,
+            MergeConfig(
+                inlier_points=config.inlier_points,
+                neighbour_points=config.neighbour_points,
+                rule=config.rule,
+                threshold=float(options.get("merge_threshold", _DEFAULTS["merge_threshold"])),
+                batch=config.batch_regions,
+            ),
+            np.random.default_rng([seed, 1]),
+        )
+    t3 = time.perf_counter()
+    working = merge_small_regions(features[:, :3].astype(np.float64), grown, min_region_points)
     labels = working[vox.inverse].astype(np.int32)
     if progress is not None:
         progress(1.0, {"regions": int(working.max()) + 1, "network_calls": result.network_calls})
@@ -704,6 +723,8 @@ def segment_with_network(
         "batch_regions": 1 if options.get("reference") else config.batch_regions,
         "feature_seconds": t1 - t0,
         "growth_seconds": t2 - t1,
+        "merge_seconds": t3 - t2,
+        **merge_stats,
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=labels, stats=stats)
@@ -726,6 +747,8 @@ _DEFAULTS = {
     "tail_fraction": 0.0,  # batched loop only
     "spread_normal": DEFAULT_SPREAD_NORMAL,  # voxels per unit |normal| difference (0: xyz)
     "threads": None,  # None: 1 on CPU (measured), torch's default on CUDA
+    "merge": False,  # learned merge pass over touching regions (model/regionmerge.py)
+    "merge_threshold": MergeConfig.threshold,
 }
 
 
