@@ -99,7 +99,8 @@ class RecordingPolicy:
 
 
 def load_network_policy(arch: str, weights: str | None, device: str = "cpu") -> tuple[Any, dict]:
-    """Return (NetworkPolicy, weights metadata) for `arch` from `weights` (default: shipped)."""
+    """Return (NetworkPolicy, weights metadata plus `network_config`, the network's config) for
+    `arch` from `weights` (default: the shipped file)."""
     from model.grow import NetworkPolicy
     from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
@@ -107,7 +108,7 @@ def load_network_policy(arch: str, weights: str | None, device: str = "cpu") -> 
         raise ValueError(f"unknown policy network {arch!r}; choose one of {NETWORK_POLICIES}")
     dev = resolve_device(device)
     net, meta = load_weights_cached(Path(weights or DEFAULT_WEIGHTS[arch]), device=dev, arch=arch)
-    return NetworkPolicy(net, dev), {**meta, "config": getattr(net, "cfg", None)}
+    return NetworkPolicy(net, dev), {**meta, "network_config": getattr(net, "cfg", None)}
 
 
 def onpolicy_scene(
@@ -128,7 +129,7 @@ def onpolicy_scene(
     neighbours (S,Nn,13) f32, remove (S,Ni) u8, add (S,Nn) u8, regions grown).
     """
     options = dict(options or {})
-    config = growth_config(meta, meta.get("config"), options, False, 8, voxel_size)
+    config = growth_config(meta, meta.get("network_config"), options, False, 8, voxel_size)
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
         xyz = augment_xyz(scene.xyz, copy % 8, angle)

@@ -505,8 +505,8 @@ def _network_policy(args: argparse.Namespace, arch: str) -> tuple[object, dict, 
 
         torch.set_num_threads(DEFAULT_CPU_THREADS)  # as the learned methods run on CPU
     sizes = {
-        int(meta.get("inlier_points") or getattr(meta["config"], "inlier_points", 0)),
-        int(meta.get("neighbour_points") or getattr(meta["config"], "neighbour_points", 0)),
+        int(meta.get("inlier_points") or getattr(meta["network_config"], "inlier_points", 0)),
+        int(meta.get("neighbour_points") or getattr(meta["network_config"], "neighbour_points", 0)),
     }
     if sizes != {args.points}:
         raise SimulationError(
