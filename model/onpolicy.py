@@ -22,7 +22,7 @@ import numpy as np
 from model.features import compute_features
 from model.grow import Policy, grow, growth_config
 from model.scene import Scene
-from model.simulate import augment_xyz
+from model.simulate import augment_xyz, empty_samples
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")
 
@@ -138,13 +138,7 @@ def onpolicy_scene(
         recorder = RecordingPolicy(policy, truth)
         result = grow(features, vox.keys, recorder, config, seed=int(rng.integers(2**31)))
         if not recorder.inliers:
-            ni, nn = config.inlier_points, config.neighbour_points
-            yield (
-                np.empty((0, ni, 13), np.float32),
-                np.empty((0, nn, 13), np.float32),
-                np.empty((0, ni), np.uint8),
-                np.empty((0, nn), np.uint8),
-                result.regions,
-            )
+            empty = empty_samples(config.inlier_points, config.neighbour_points)
+            yield (*empty, result.regions)
             continue
         yield (*recorder.samples(), result.regions)

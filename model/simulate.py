@@ -261,6 +261,18 @@ def simulate_trajectories(
     )
 
 
+def empty_samples(
+    inlier_points: int, neighbour_points: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return (inliers, neighbours, remove, add) arrays of zero samples in the shard layout."""
+    return (
+        np.empty((0, inlier_points, 13), np.float32),
+        np.empty((0, neighbour_points, 13), np.float32),
+        np.empty((0, inlier_points), np.uint8),
+        np.empty((0, neighbour_points), np.uint8),
+    )
+
+
 def simulate_scene(
     scene: Scene,
     voxel_size: float,
@@ -295,13 +307,7 @@ def simulate_scene(
             step_cap=step_cap,
         )
         if len(traj.target) == 0:
-            yield (
-                np.empty((0, inlier_points, 13), np.float32),
-                np.empty((0, neighbour_points, 13), np.float32),
-                np.empty((0, inlier_points), np.uint8),
-                np.empty((0, neighbour_points), np.uint8),
-                traj.regions,
-            )
+            yield (*empty_samples(inlier_points, neighbour_points), traj.regions)
             continue
         inl, nb = normalized_batch(features, traj.inlier_index, traj.neighbour_index)
         remove = gt[traj.inlier_index] != traj.target[:, None]

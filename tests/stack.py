@@ -255,6 +255,18 @@ def start_stack(root: Path, *, workers: int = 1, api: bool = True, **extra_env: 
     return stack
 
 
+def run_cli(command: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run `regiontx COMMAND ARGS...` in a fresh interpreter from the repository root;
+    returns the finished process with its text stdout and stderr."""
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", command, *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
 def write_every_format(scene: Any, out: Path) -> dict[str, Path]:
     """Write `scene` in every readable format under `out`; returns {format: path}.
 

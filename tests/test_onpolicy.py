@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from stack import run_cli
 
 from model.onpolicy import (
     RecordingPolicy,
@@ -19,17 +19,9 @@ from model.onpolicy import (
 )
 from model.synthetic import generate_scene
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "service.cli", "simulate", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    return run_cli("simulate", *args)
 
 
 def test_voxel_majority_takes_the_most_frequent_instance_and_breaks_ties_low() -> None:

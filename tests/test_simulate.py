@@ -4,27 +4,19 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
+from stack import run_cli
 
 from model.features import compute_features
 from model.scene import Scene
 from model.simulate import augment_xyz, simulate_scene, simulate_trajectories
 from model.synthetic import generate_scene
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "service.cli", "simulate", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    return run_cli("simulate", *args)
 
 
 def test_augment_gives_eight_distinct_rigid_transforms() -> None:
