@@ -25,6 +25,7 @@ from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")
+MIN_REGION_POINTS = 8  # the learned methods' default: smaller seeds finish without a call
 
 
 def voxel_majority(inverse: np.ndarray, instances: np.ndarray, voxels: int) -> np.ndarray:
@@ -129,7 +130,9 @@ def onpolicy_scene(
     neighbours (S,Nn,13) f32, remove (S,Ni) u8, add (S,Nn) u8, regions grown).
     """
     options = dict(options or {})
-    config = growth_config(meta, meta.get("network_config"), options, False, 8, voxel_size)
+    config = growth_config(
+        meta, meta.get("network_config"), options, False, MIN_REGION_POINTS, voxel_size
+    )
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
         xyz = augment_xyz(scene.xyz, copy % 8, angle)

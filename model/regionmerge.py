@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from model.region import FAST_RULE, StepRule, normalized_batch, sample_fixed
 
@@ -138,20 +140,11 @@ def merge_touching_regions(
     score = votes.reshape(-1, 2).mean(axis=1)
     accepted = pairs[score > config.threshold]
     stats["merge_accepted"] = len(accepted)
-    parent = np.arange(count)
-
-    def root(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for a, b in accepted.tolist():  # loops over region pairs, not points
-        ra, rb = root(a), root(b)
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    roots = np.array([root(i) for i in range(count)])
-    _, renumber = np.unique(roots, return_inverse=True)
+    graph = coo_matrix(
+        (np.ones(len(accepted)), (accepted[:, 0], accepted[:, 1])), shape=(count, count)
+    )
+    # Components are numbered in order of their lowest region, so unmerged labels keep order.
+    _, renumber = connected_components(graph, directed=False)
     out = labels.copy()
     out[labels >= 0] = renumber[labels[labels >= 0]]
     return out, stats

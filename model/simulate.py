@@ -499,21 +499,18 @@ def run(args: argparse.Namespace) -> dict:
 def _network_policy(args: argparse.Namespace, arch: str) -> tuple[object, dict, str]:
     """Return (policy, weights metadata, weights path) of the `--policy` network; a
     SimulationError when its set sizes differ from `--points`."""
+    from model.grow import DEFAULT_CPU_THREADS, growth_config
     from model.network import DEFAULT_WEIGHTS
-    from model.onpolicy import load_network_policy
+    from model.onpolicy import MIN_REGION_POINTS, load_network_policy
 
     path = str(args.weights or DEFAULT_WEIGHTS[arch])
     policy, meta = load_network_policy(arch, path, args.device)
     if not str(args.device).startswith("cuda"):
         import torch
 
-        from model.grow import DEFAULT_CPU_THREADS
-
         torch.set_num_threads(DEFAULT_CPU_THREADS)  # as the learned methods run on CPU
-    sizes = {
-        int(meta.get("inlier_points") or getattr(meta["network_config"], "inlier_points", 0)),
-        int(meta.get("neighbour_points") or getattr(meta["network_config"], "neighbour_points", 0)),
-    }
+    config = growth_config(meta, meta["network_config"], {}, False, MIN_REGION_POINTS)
+    sizes = {config.inlier_points, config.neighbour_points}
     if sizes != {args.points}:
         raise SimulationError(
             f"{path} takes sets of {sorted(sizes)} points; pass --points to match it"
