@@ -80,6 +80,8 @@ class PointTransformerLayer(nn.Module):
     ) -> Tensor | tuple[Tensor, Tensor]:
         """Return `(B, N, out)` features; with return_weights also the `(B, N, k, out/share)`
         attention weights (they sum to 1 over the k neighbours)."""
+        if not self.training and not torch.is_grad_enabled() and not return_weights:
+            return self._folded_forward(x, idx, rel)
         b, n, _ = x.shape
         k = idx.shape[-1]
         c = self.out_channels
@@ -87,22 +89,68 @@ class PointTransformerLayer(nn.Module):
         kv_j = gather_neighbours(kv.contiguous(), idx)  # (B, N, k, 2C)
         key_j, val_j = kv_j.split((c, c), dim=-1)
         delta = self.pos_mlp(rel)  # (B, N, k, C)
-        # Without autograd the (B, N, k, C) temporaries are updated in place: the same values
-        # (bit for bit), 10-17% less time per forward pass on CPU (docs/benchmarks.md).
-        in_place = not torch.is_grad_enabled()
-        if in_place:
-            relation = torch.sub(q.unsqueeze(2), key_j).add_(delta)
-        else:
-            relation = q.unsqueeze(2) - key_j + delta
+        relation = q.unsqueeze(2) - key_j + delta
         weights = self.weight_mlp(relation).softmax(dim=2)
         # channel g*(C/s)+j of v is scaled by weight j: groups of C/s channels share weights
         shape = (b, n, k, self.share, c // self.share)
-        if in_place:
-            values = val_j.add_(delta).view(shape).mul_(weights.unsqueeze(3))
-        else:
-            values = (val_j + delta).view(shape) * weights.unsqueeze(3)
+        values = (val_j + delta).view(shape) * weights.unsqueeze(3)
         y = values.sum(dim=2).reshape(b, n, c)
         return (y, weights) if return_weights else y
+
+    def _folded_forward(self, x: Tensor, idx: Tensor, rel: Tensor) -> Tensor:
+        """Return the eval-mode output of `forward` with fewer passes over `(B, N, k, C)`.
+
+        The same function, rearranged (it agrees to float rounding, tests/test_network.py):
+        - the BatchNorm that opens `weight_mlp` is affine in eval mode, so it is folded into
+          q, k and the last Linear of `pos_mlp`, and delta is written once, straight into the
+          relation tensor by `addmm_`;
+        - the BatchNorm after the first Linear of `weight_mlp` is folded into that Linear;
+        - sum_j w_j * delta_j is W2 (sum_j w_j h_j) + b2, because delta_j = W2 h_j + b2 is
+          linear in the 3-channel hidden h_j and the weights sum to 1 over j, so delta never
+          has to be added to the values.
+        On the 2-core CPU this takes about a third less time per forward pass than the
+        autograd arithmetic (docs/benchmarks.md).
+        """
+        b, n, _ = x.shape
+        k = idx.shape[-1]
+        c = self.out_channels
+        groups = c // self.share
+        norm1, lin1, norm2, lin2 = (self.weight_mlp[i] for i in (0, 2, 3, 5))
+        scale1, shift1 = _affine(norm1)
+        hidden_lin, hidden_norm, _, out_lin = self.pos_mlp
+        q, key, val = self.qkv(x).split((c, c, c), dim=-1)
+        # relation after norm1 = scale1*(q_i - k_j + W2 h_ij + b2) + shift1
+        q_folded = q * scale1 + (shift1 + scale1 * out_lin.bias)
+        kv_j = gather_neighbours(torch.cat((key * scale1, val), dim=-1), idx)
+        key_j, val_j = kv_j.split((c, c), dim=-1)
+        h = torch.relu_(hidden_norm(hidden_lin(rel)))  # (B, N, k, 3)
+        relation = torch.sub(q_folded.unsqueeze(2), key_j)
+        relation.view(-1, c).addmm_(h.reshape(-1, 3), (out_lin.weight * scale1[:, None]).t())
+        scale2, shift2 = _affine(norm2)
+        logits = torch.addmm(
+            shift2 + scale2 * lin1.bias,
+            torch.relu_(relation).view(-1, c),
+            (lin1.weight * scale2[:, None]).t(),
+        )
+        weights = lin2(torch.relu_(logits)).view(b, n, k, groups).softmax(dim=2)
+        shape = (b, n, k, self.share, groups)
+        y = val_j.reshape(shape).mul_(weights.unsqueeze(3)).sum(dim=2).reshape(b, n, c)
+        # channel ch takes weight group ch % groups; W2 (sum_j w_j h_j) + b2 per channel
+        mixed_h = torch.einsum("bnkg,bnkt->bngt", weights, h)  # (B, N, groups, 3)
+        w2 = out_lin.weight.view(self.share, groups, 3)
+        y += torch.einsum("bngt,sgt->bnsg", mixed_h, w2).reshape(b, n, c) + out_lin.bias
+        return y
+
+
+def _affine(norm: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
+    """Return (scale, shift): eval-mode BatchNorm as y = scale * x + shift per channel."""
+    scale = torch.rsqrt(norm.running_var + norm.eps)
+    if norm.weight is not None:
+        scale = scale * norm.weight
+    shift = -norm.running_mean * scale
+    if norm.bias is not None:
+        shift = shift + norm.bias
+    return scale, shift
 
 
 class PointTransformerBlock(nn.Module):

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch import nn
 
 from model.layers import PointTransformerLayer, knn_graph, relative_positions
 from model.network import (
@@ -208,11 +209,21 @@ def test_shipped_weights_load_when_present() -> None:
         assert path.stat().st_size < 10 * 2**20
 
 
-def test_inference_path_equals_the_autograd_path() -> None:
-    """The in-place inference arithmetic of the attention layer gives the same outputs as the
-    out-of-place path used for training, and leaves its inputs untouched."""
+@pytest.mark.parametrize("config", ["tiny", "small"])
+def test_inference_path_equals_the_autograd_path(config: str) -> None:
+    """The folded inference arithmetic of the attention layer (BatchNorms folded into the
+    Linears, delta summed through its 3-channel hidden) gives the same outputs as the autograd
+    path used for training, with BatchNorm statistics far from the identity, and leaves its
+    inputs untouched."""
     torch.manual_seed(1)
-    net = build_network("region-transformer", "tiny").eval()
+    net = build_network("region-transformer", config)
+    for module in net.modules():
+        if isinstance(module, nn.BatchNorm1d):
+            module.running_mean.normal_()
+            module.running_var.uniform_(0.3, 3.0)
+            module.weight.data.normal_()
+            module.bias.data.normal_()
+    net.eval()
     inl, nb = torch.randn(3, 40, 13), torch.randn(3, 24, 13)
     inl_copy, nb_copy = inl.clone(), nb.clone()
     with torch.no_grad():
