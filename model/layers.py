@@ -108,7 +108,7 @@ class PointTransformerLayer(nn.Module):
         - sum_j w_j * delta_j is W2 (sum_j w_j h_j) + b2, because delta_j = W2 h_j + b2 is
           linear in the 3-channel hidden h_j and the weights sum to 1 over j, so delta never
           has to be added to the values.
-        On the 2-core CPU this takes about a third less time per forward pass than the
+        On the 2-core CPU a batch of 16 regions takes 15-20% less time than with the
         autograd arithmetic (docs/benchmarks.md).
         """
         b, n, _ = x.shape
