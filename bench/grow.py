@@ -69,7 +69,10 @@ def parse_config(config: str) -> tuple[str, dict]:
         method = head
     for extra in extras:
         key, value = extra.split("=", 1)
-        options[key] = json.loads(value) if value[:1] in "0123456789-[{tfn" else value
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value  # a plain word such as "none" or "smoothness"
     return method, options
 
 
@@ -129,7 +132,9 @@ def run_one(scene_name: str, config: str, common: dict) -> dict:
         "points": len(scene.xyz),
         "seconds": round(wall, 3),
         "feature_seconds": round(stats.get("feature_seconds", float("nan")), 3),
+        "unit_seconds": round(stats.get("unit_seconds", float("nan")), 3),
         "growth_seconds": round(stats.get("growth_seconds", float("nan")), 3),
+        "units": stats.get("units"),
         "working_points": stats.get("working_points"),
         "network_calls": stats.get("network_calls"),
         "steps": stats.get("steps"),

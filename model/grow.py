@@ -42,6 +42,7 @@ from model.region import (
     spread_decisions,
 )
 from model.regionmerge import MergeConfig, merge_touching_regions
+from model.units import UNIT_METHODS, snap_to_units, surface_units, unit_vote
 
 # (inliers (B,Ni,13), neighbours (B,Nn,13), inlier_index (B,Ni), neighbour_index (B,Nn))
 #   -> (p_remove (B,Ni), p_add (B,Nn)), probabilities in [0, 1]
@@ -161,6 +162,7 @@ class _Growth:
     config: GrowthConfig
     rng: np.random.Generator
     progress: ProgressFn | None
+    units: np.ndarray | None = None
     owner: np.ndarray = field(init=False)
     order: np.ndarray = field(init=False)
     ptr: int = 0
@@ -207,6 +209,13 @@ class _Growth:
         if count == 0:
             return np.empty(0, dtype=np.int64)
         return np.concatenate(found)[:limit]
+
+    def vote(self, members: np.ndarray, probs: np.ndarray) -> np.ndarray:
+        """Return `probs` of the points `members` averaged over each surface unit (as they
+        are without units)."""
+        if self.units is None:
+            return probs
+        return unit_vote(self.units[members], probs)
 
     def decide(self, p: np.ndarray) -> np.ndarray:
         """Return the boolean decisions for probabilities `p` (threshold or Bernoulli)."""
@@ -269,8 +278,12 @@ def _grow_one(g: _Growth, seed: int) -> tuple[np.ndarray, int]:
             break
         [in_pos], [nb_pos], [p_remove], [p_add] = g.evaluate([region], [nb])
         steps += 1
-        add = spread_decisions(g.xyz[nb], nb_pos, g.decide(p_add))
-        remove = spread_decisions(g.xyz[region], in_pos, g.decide(p_remove))
+        if g.units is None:
+            add = spread_decisions(g.xyz[nb], nb_pos, g.decide(p_add))
+            remove = spread_decisions(g.xyz[region], in_pos, g.decide(p_remove))
+        else:
+            add = g.decide(g.vote(nb, spread_decisions(g.xyz[nb], nb_pos, p_add)))
+            remove = g.decide(g.vote(region, spread_decisions(g.xyz[region], in_pos, p_remove)))
         new_region = apply_step(region, nb, remove, add)
         stalled = stalled + 1 if len(new_region) <= len(region) else 0
         g.owner[region] = FREE
@@ -438,9 +451,18 @@ def grow_batched(g: _Growth) -> None:
         removes: list[np.ndarray] = []
         for i, slot in enumerate(live):
             nb = neighbours[i]
-            adds.append(spread_decisions(g.xyz[nb], nb_pos[i], g.decide(p_add[i])))
-            add_probs.append(spread_decisions(g.xyz[nb], nb_pos[i], p_add[i]))
-            removes.append(spread_decisions(g.xyz[slot.region], in_pos[i], g.decide(p_remove[i])))
+            if g.units is None:
+                adds.append(spread_decisions(g.xyz[nb], nb_pos[i], g.decide(p_add[i])))
+                add_probs.append(spread_decisions(g.xyz[nb], nb_pos[i], p_add[i]))
+                removes.append(
+                    spread_decisions(g.xyz[slot.region], in_pos[i], g.decide(p_remove[i]))
+                )
+            else:
+                probs = g.vote(nb, spread_decisions(g.xyz[nb], nb_pos[i], p_add[i]))
+                add_probs.append(probs)
+                adds.append(g.decide(probs))
+                rem = spread_decisions(g.xyz[slot.region], in_pos[i], p_remove[i])
+                removes.append(g.decide(g.vote(slot.region, rem)))
         groups = _merge_groups(live, g.owner, neighbours, adds)
         free_adds = [a & (g.owner[nb] == FREE) for a, nb in zip(adds, neighbours, strict=True)]
         won = _resolve_claims(neighbours, free_adds, add_probs)
@@ -504,6 +526,7 @@ def grow(
     reference: bool = False,
     seed: int = 0,
     progress: ProgressFn | None = None,
+    units: np.ndarray | None = None,
 ) -> GrowthResult:
     """Return the working-set labels of growing regions over `features` (M,13).
 
@@ -522,6 +545,7 @@ def grow(
         config=config,
         rng=np.random.default_rng(seed),
         progress=progress,
+        units=None if units is None else np.asarray(units, dtype=np.int64),
     )
     g.report()
     if reference or config.local_search > 0:
@@ -630,6 +654,9 @@ _KNOWN_OPTIONS = {
     "spread_normal",
     "merge",
     "merge_threshold",
+    "units",
+    "unit_votes",
+    "unit_snap",
 }
 
 
@@ -659,6 +686,7 @@ def segment_with_network(
             f"unknown option(s) for {arch}: {', '.join(sorted(unknown))}; "
             f"known: {', '.join(sorted(_KNOWN_OPTIONS))}"
         )
+    source = _unit_source(options)
     started = time.perf_counter()
     meta: dict = {}
     net_cfg = None
@@ -679,6 +707,10 @@ def segment_with_network(
     config = growth_config(meta, net_cfg, options, on_gpu, min_region_points, vs)
     t0 = time.perf_counter()
     features, vox = compute_features(xyz, rgb, vs)
+    t_units = time.perf_counter()
+    units = None
+    if source is not None:
+        units = surface_units(xyz, rgb, vox, source)
     t1 = time.perf_counter()
     result = grow(
         features,
@@ -688,6 +720,7 @@ def segment_with_network(
         reference=bool(options.get("reference", False)),
         seed=seed,
         progress=progress,
+        units=units.working if units is not None and _flag(options, "unit_votes") else None,
     )
     t2 = time.perf_counter()
     grown = result.labels
@@ -710,24 +743,54 @@ def segment_with_network(
     t3 = time.perf_counter()
     working = merge_small_regions(features[:, :3].astype(np.float64), grown, min_region_points)
     labels = working[vox.inverse].astype(np.int32)
+    if units is not None and _flag(options, "unit_snap"):
+        labels = snap_to_units(units.points, labels).astype(np.int32)
     if progress is not None:
         progress(1.0, {"regions": int(working.max()) + 1, "network_calls": result.network_calls})
     stats = {
         "working_points": len(features),
         "voxel_size": vs,
         "regions": result.regions,
-        "instances": int(working.max()) + 1,
+        "instances": int(labels.max()) + 1,
         "network_calls": result.network_calls,
         "steps": result.steps,
         "evaluations": result.evaluations,
         "batch_regions": 1 if options.get("reference") else config.batch_regions,
-        "feature_seconds": t1 - t0,
+        "feature_seconds": t_units - t0,
+        "unit_seconds": t1 - t_units,
+        "units": 0 if units is None else int(units.points.max()) + 1,
         "growth_seconds": t2 - t1,
         "merge_seconds": t3 - t2,
         **merge_stats,
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=labels, stats=stats)
+
+
+def _flag(options: dict, name: str) -> bool:
+    """Return the boolean option `name` (default from _DEFAULTS); strings like "false" work."""
+    value = options.get(name, _DEFAULTS[name])
+    if isinstance(value, str):
+        if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
+            raise GrowthError(f"option {name} must be true or false, got {value!r}")
+        return value.lower() in ("1", "true", "yes")
+    return bool(value)
+
+
+def _unit_source(options: dict) -> str | None:
+    """Return the classic method whose segments are the surface units, or None for none:
+    "auto" is region-growing for batched growth and none for the faithful reference loop."""
+    source = options.get("units", _DEFAULTS["units"])
+    source = "none" if source is None else str(source)
+    if source == "auto":
+        return None if _flag(options, "reference") else "region-growing"
+    if source == "none":
+        return None
+    if source not in UNIT_METHODS:
+        raise GrowthError(
+            f"units must be auto, none or one of {', '.join(UNIT_METHODS)}, got {source!r}"
+        )
+    return source
 
 
 _DEFAULTS = {
@@ -749,6 +812,11 @@ _DEFAULTS = {
     "threads": None,  # None: 1 on CPU (measured), torch's default on CUDA
     "merge": False,  # learned merge pass over touching regions (model/regionmerge.py)
     "merge_threshold": MergeConfig.threshold,
+    # Surface units (model/units.py): "auto" = region-growing segments, none in the reference
+    # loop; growth averages decisions over units and labels are snapped to them at the end.
+    "units": "auto",
+    "unit_votes": True,
+    "unit_snap": True,
 }
 
 

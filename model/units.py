@@ -1,0 +1,83 @@
+"""Surface units: a classic over-segmentation that the learned growth decides on as wholes.
+
+The growth network decides per sampled point and those decisions are spread to the other
+points of a step's sets, so a region's edge follows the sample rather than the surface: a
+table region takes the lower half of a box standing on it, a wall region the back of a
+chair. Surface units are the segments of a classic method (normal-angle region growing by
+default) computed on the full-resolution cloud; they rarely cross an object boundary.
+Growth then averages the network's add and remove probabilities over each unit of the set
+(`unit_vote`) and, after growth, every unit takes the majority label of its points
+(`snap_to_units`), so instance boundaries fall on unit boundaries. Units never join two
+regions by themselves: only the network's votes do. Measured in docs/accuracy.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.features import Voxelization
+
+# Methods whose segments may serve as units (classic, fast, torch-free).
+UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
+
+
+class UnitError(ValueError):
+    """Raised for a unit source that cannot be used; str(e) is a user message."""
+
+
+@dataclass(frozen=True)
+class SurfaceUnits:
+    """Unit ids of every input point (`points`, (N,)) and of every working point (`working`,
+    (M,): the unit most of the voxel's points belong to), both int64 0..U-1."""
+
+    points: np.ndarray
+    working: np.ndarray
+
+
+def majority_per_group(groups: np.ndarray, values: np.ndarray, n_groups: int) -> np.ndarray:
+    """Return (n_groups,) int64: the most frequent of `values` among each group's members
+    (ties: the smallest value); groups without members get -1. Both inputs are ints >= 0."""
+    groups = np.asarray(groups, dtype=np.int64)
+    values = np.asarray(values, dtype=np.int64)
+    width = int(values.max()) + 1 if len(values) else 1
+    pair, count = np.unique(groups * width + values, return_counts=True)
+    group, value = pair // width, pair % width
+    # Per group: highest count first, then the smallest value (np.unique sorted by value).
+    order = np.lexsort((value, -count, group))
+    first = np.r_[True, group[order][1:] != group[order][:-1]]
+    out = np.full(n_groups, -1, dtype=np.int64)
+    out[group[order][first]] = value[order][first]
+    return out
+
+
+def surface_units(
+    xyz: np.ndarray, rgb: np.ndarray | None, vox: Voxelization, method: str
+) -> SurfaceUnits:
+    """Return the units of `method` (one of UNIT_METHODS, run with its own defaults on the
+    full cloud) for every input point and every working voxel of `vox`."""
+    if method not in UNIT_METHODS:
+        raise UnitError(f"units must be one of {', '.join(UNIT_METHODS)} or none, got {method!r}")
+    from model.methods import get_method
+
+    points = get_method(method)(xyz, rgb).labels.astype(np.int64)
+    working = majority_per_group(vox.inverse, points, len(vox.keys))
+    return SurfaceUnits(points=points, working=working)
+
+
+def unit_vote(units: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """Return `probs` (float64, same shape) replaced by their mean over each unit: `units`
+    holds the unit id of every point of one set, `probs` the point's probability."""
+    _, inverse = np.unique(units, return_inverse=True)
+    total = np.bincount(inverse, weights=probs)
+    return (total / np.bincount(inverse))[inverse]
+
+
+def snap_to_units(units: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Return labels (int64, renumbered 0..K-1 in order of first label) where every unit's
+    points take the unit's majority label; `labels` are ints >= 0, one per point."""
+    n_units = int(units.max()) + 1 if len(units) else 0
+    snapped = majority_per_group(units, labels, n_units)[units]
+    _, renumbered = np.unique(snapped, return_inverse=True)
+    return renumbered.astype(np.int64)
