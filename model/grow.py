@@ -49,7 +49,9 @@ from model.units import UNIT_METHODS, snap_to_units, surface_units, unit_vote
 Policy = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 SAMPLING_MODES = ("threshold", "bernoulli")
-DEFAULT_BATCH_CPU = 16  # measured best of 1, 8, 16 on CPU (docs/benchmarks.md)
+# With surface units K=8 is the fastest CPU setting and at least as accurate as 16 (K sweep
+# of 2026-12-14 13:05 UTC, docs/benchmarks.md "Surface units").
+DEFAULT_BATCH_CPU = 8
 DEFAULT_BATCH_GPU = 128  # not measured: no GPU was available (docs/benchmarks.md)
 # Measured on the shared 2-core machine: 2 intra-op threads made batched growth 3.7-11x
 # slower than 1 (docs/benchmarks.md), so CPU growth uses one thread unless told otherwise.
@@ -686,7 +688,7 @@ def segment_with_network(
             f"unknown option(s) for {arch}: {', '.join(sorted(unknown))}; "
             f"known: {', '.join(sorted(_KNOWN_OPTIONS))}"
         )
-    source = _unit_source(options)
+    source = unit_source(options)
     started = time.perf_counter()
     meta: dict = {}
     net_cfg = None
@@ -777,7 +779,7 @@ def _flag(options: dict, name: str) -> bool:
     return bool(value)
 
 
-def _unit_source(options: dict) -> str | None:
+def unit_source(options: dict) -> str | None:
     """Return the classic method whose segments are the surface units, or None for none:
     "auto" is region-growing for batched growth and none for the faithful reference loop."""
     source = options.get("units", _DEFAULTS["units"])
