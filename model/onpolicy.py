@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 
 from model.features import compute_features
-from model.grow import Policy, grow, growth_config
+from model.grow import Policy, grow, growth_config, unit_source
 from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
+from model.units import surface_units
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")
 MIN_REGION_POINTS = 8  # the learned methods' default: smaller seeds finish without a call
@@ -127,19 +128,24 @@ def onpolicy_scene(
     grows the copy with the batched loop (`options` as for the learned methods).
 
     Items have the layout of `model.simulate.simulate_scene`: (inliers (S,Ni,13) f32,
-    neighbours (S,Nn,13) f32, remove (S,Ni) u8, add (S,Nn) u8, regions grown).
+    neighbours (S,Nn,13) f32, remove (S,Ni) u8, add (S,Nn) u8, regions grown). Growth
+    votes over surface units as inference does (`units` option, default "auto"), so the
+    states are those the shipped inference visits.
     """
     options = dict(options or {})
     config = growth_config(
         meta, meta.get("network_config"), options, False, MIN_REGION_POINTS, voxel_size
     )
+    source = unit_source(options)
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
         xyz = augment_xyz(scene.xyz, copy % 8, angle)
         features, vox = compute_features(xyz, scene.rgb, voxel_size)
         truth = voxel_majority(vox.inverse, scene.instances, len(features))
         recorder = RecordingPolicy(policy, truth)
-        result = grow(features, vox.keys, recorder, config, seed=int(rng.integers(2**31)))
+        units = None if source is None else surface_units(xyz, scene.rgb, vox, source).working
+        seed = int(rng.integers(2**31))
+        result = grow(features, vox.keys, recorder, config, seed=seed, units=units)
         if not recorder.inliers:
             empty = empty_samples(config.inlier_points, config.neighbour_points)
             yield (*empty, result.regions)

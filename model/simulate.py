@@ -403,6 +403,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--weights", help="network weights for --policy (default: shipped)")
     parser.add_argument("--device", default="cpu", help="device of the --policy network")
+    parser.add_argument(
+        "--units",
+        choices=("auto", "none", "region-growing", "smoothness", "fpfh"),
+        default="auto",
+        help="surface units the --policy network's growth votes over, as in inference "
+        "(auto: region-growing segments)",
+    )
     parser.add_argument("--shard-samples", type=int, default=SHARD_SAMPLES)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -449,7 +456,7 @@ def run(args: argparse.Namespace) -> dict:
             "rotate": bool(args.rotate),
             "seed": args.seed,
             "policy": policy_name,
-            **({"weights": network[2]} if network else {}),
+            **({"weights": network[2], "units": args.units} if network else {}),
         }
     )
     from tqdm import tqdm
@@ -483,7 +490,7 @@ def run(args: argparse.Namespace) -> dict:
                 network[0],
                 network[1],
                 rotate=args.rotate,
-                options={"step_cap": args.step_cap},
+                options={"step_cap": args.step_cap, "units": args.units},
             )
         for inl, nb, remove, add, _regions in copies:
             if len(inl):

@@ -88,6 +88,34 @@ def test_onpolicy_states_are_the_network_growth_labelled_exactly() -> None:
     assert len(second[0]) > 0 and not np.array_equal(second[0][:1], inl[:1])
 
 
+@pytest.mark.parametrize("units", ["auto", "none"])
+def test_onpolicy_growth_votes_over_units_as_inference_does(units: str) -> None:
+    # One recorded state per evaluation of the batched loop run with the same units: with
+    # units on (the default) the recorded trajectory is the unit-voting one.
+    from model.features import compute_features
+    from model.grow import grow, growth_config
+    from model.simulate import augment_xyz
+    from model.units import surface_units
+
+    scene = generate_scene("room", 6000, seed=3)
+    policy, meta = load_network_policy("region-transformer", None)
+    [(inl, _nb, _remove, _add, regions)] = list(
+        onpolicy_scene(
+            scene, 0.1, 1, np.random.default_rng(0), policy, meta, rotate=False,
+            options={"units": units},
+        )
+    )  # fmt: skip
+    xyz = augment_xyz(scene.xyz, 0, 0.0)
+    features, vox = compute_features(xyz, scene.rgb, 0.1)
+    unit_ids = None
+    if units == "auto":
+        unit_ids = surface_units(xyz, scene.rgb, vox, "region-growing").working
+    config = growth_config(meta, meta["network_config"], {}, False, 8, 0.1)
+    seed = int(np.random.default_rng(0).integers(2**31))
+    direct = grow(features, vox.keys, policy, config, seed=seed, units=unit_ids)
+    assert len(inl) == direct.evaluations and regions == direct.regions
+
+
 def test_cli_on_policy_writes_shards_with_the_policy_recorded(tmp_path: Path) -> None:
     out = tmp_path / "op"
     done = _cli(
@@ -98,6 +126,7 @@ def test_cli_on_policy_writes_shards_with_the_policy_recorded(tmp_path: Path) ->
     meta = json.loads((out / "meta.json").read_text())
     [source] = meta["sources"]
     assert source["policy"] == "lrgnet" and source["weights"].endswith("lrgnet.pt")
+    assert source["units"] == "auto"
     assert "mistake_probabilities" not in meta  # no noisy ground truth was used
     shards = sorted(out.glob("shard-*.npz"))
     with np.load(shards[0]) as z:
