@@ -50,7 +50,7 @@ Policy = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.nda
 
 SAMPLING_MODES = ("threshold", "bernoulli")
 # With surface units K=8 is the fastest CPU setting and at least as accurate as 16 (K sweep
-# of 2026-12-14 13:05 UTC, docs/benchmarks.md "Surface units").
+# of 2026-12-14 12:45 UTC, docs/benchmarks.md "Surface units, and K=8").
 DEFAULT_BATCH_CPU = 8
 DEFAULT_BATCH_GPU = 128  # not measured: no GPU was available (docs/benchmarks.md)
 # Measured on the shared 2-core machine: 2 intra-op threads made batched growth 3.7-11x

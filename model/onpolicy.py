@@ -23,7 +23,7 @@ from model.features import compute_features
 from model.grow import Policy, grow, growth_config, unit_source
 from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
-from model.units import surface_units
+from model.units import majority_per_group, surface_units
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")
 MIN_REGION_POINTS = 8  # the learned methods' default: smaller seeds finish without a call
@@ -31,14 +31,8 @@ MIN_REGION_POINTS = 8  # the learned methods' default: smaller seeds finish with
 
 def voxel_majority(inverse: np.ndarray, instances: np.ndarray, voxels: int) -> np.ndarray:
     """Return (voxels,) int64: the most frequent instance id among each voxel's points
-    (ties go to the smaller id)."""
-    pairs = np.stack([inverse.astype(np.int64), instances.astype(np.int64)], axis=1)
-    uniq, counts = np.unique(pairs, axis=0, return_counts=True)
-    uniq = uniq[np.lexsort((uniq[:, 1], -counts, uniq[:, 0]))]
-    first = np.r_[True, uniq[1:, 0] != uniq[:-1, 0]]
-    truth = np.zeros(voxels, dtype=np.int64)
-    truth[uniq[first, 0]] = uniq[first, 1]
-    return truth
+    (ties go to the smaller id; a voxel without points gets 0)."""
+    return np.maximum(majority_per_group(inverse, instances, voxels), 0)
 
 
 def row_majority(values: np.ndarray) -> np.ndarray:
