@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from policies import Oracle
 
 from model.features import auto_voxel_size, compute_features, voxelize
 from model.grow import (
@@ -21,24 +22,6 @@ from model.methods import SegmentationCancelled, get_method
 from model.metrics import evaluate
 from model.region import REFERENCE_RULE
 from model.synthetic import generate_scene
-
-
-class Oracle:
-    """Policy answering from ground truth: the region's target is its inliers' majority."""
-
-    def __init__(self, gt: np.ndarray) -> None:
-        self.gt = gt
-        self.calls = 0
-        self.batch_sizes: list[int] = []
-
-    def __call__(self, inl, nb, inlier_index, neighbour_index):
-        self.calls += 1
-        self.batch_sizes.append(len(inl))
-        g_in, g_nb = self.gt[inlier_index], self.gt[neighbour_index]
-        target = np.array([np.bincount(row).argmax() for row in g_in])
-        remove = (g_in != target[:, None]).astype(np.float32)
-        add = (g_nb == target[:, None]).astype(np.float32)
-        return remove, add
 
 
 def _oracle_for(scene, voxel_size: float) -> Oracle:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from policies import Oracle
 
 from model.features import compute_features, voxelize
 from model.grow import GrowthError, segment_with_network
@@ -16,20 +17,6 @@ from model.units import (
     surface_units,
     unit_vote,
 )
-
-
-class Oracle:
-    """Ground-truth growth policy: the region's target is its inliers' majority instance."""
-
-    def __init__(self, gt: np.ndarray) -> None:
-        self.gt = gt
-
-    def __call__(self, inl, nb, inlier_index, neighbour_index):
-        g_in, g_nb = self.gt[inlier_index], self.gt[neighbour_index]
-        target = np.array([np.bincount(row).argmax() for row in g_in])
-        return (g_in != target[:, None]).astype(np.float32), (g_nb == target[:, None]).astype(
-            np.float32
-        )
 
 
 class ConstantAdd:

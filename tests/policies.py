@@ -1,0 +1,26 @@
+"""Growth policies for tests: answers from ground truth instead of a trained network."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Oracle:
+    """Policy answering from ground truth: the region's target is its inliers' majority.
+
+    Counts its calls and the batch size of each, so tests can check how growth batched."""
+
+    def __init__(self, gt: np.ndarray) -> None:
+        self.gt = gt
+        self.calls = 0
+        self.batch_sizes: list[int] = []
+
+    def __call__(self, inl, nb, inlier_index, neighbour_index):
+        """Return (p_remove, p_add): 1 for inliers off the target / neighbours on it."""
+        self.calls += 1
+        self.batch_sizes.append(len(inl))
+        g_in, g_nb = self.gt[inlier_index], self.gt[neighbour_index]
+        target = np.array([np.bincount(row).argmax() for row in g_in])
+        remove = (g_in != target[:, None]).astype(np.float32)
+        add = (g_nb == target[:, None]).astype(np.float32)
+        return remove, add
