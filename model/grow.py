@@ -42,7 +42,13 @@ from model.region import (
     spread_decisions,
 )
 from model.regionmerge import MergeConfig, merge_touching_regions
-from model.units import UNIT_METHODS, snap_to_units, surface_units, unit_vote
+from model.units import (
+    UNIT_METHODS,
+    majority_per_group,
+    snap_to_units,
+    surface_units,
+    unit_vote,
+)
 
 # (inliers (B,Ni,13), neighbours (B,Nn,13), inlier_index (B,Ni), neighbour_index (B,Nn))
 #   -> (p_remove (B,Ni), p_add (B,Nn)), probabilities in [0, 1]
@@ -97,6 +103,13 @@ class GrowthConfig:
     # (xyz, spread_normal * |normal|): metres per unit of normal difference; 0 = xyz only.
     # Without it a floor point next to a sampled wall point takes the wall's decision.
     spread_normal: float = 0.0
+    # With surface units, a unit is settled once one finished region holds more than half of
+    # its working points, or once the network, asked at least once, left a region of the unit
+    # under `small_region` points: the final snap gives each unit one label whatever grows
+    # from its other points, and seeds next to a refused one are refused alike. Free points
+    # of settled units are no seeds; they end with the majority label of their unit.
+    unit_settle: bool = True
+    small_region: int = 8  # regions under this many points are merged after growth
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLING_MODES:
@@ -167,6 +180,8 @@ class _Growth:
     units: np.ndarray | None = None
     owner: np.ndarray = field(init=False)
     order: np.ndarray = field(init=False)
+    unit_size: np.ndarray | None = field(init=False, default=None)
+    settled: np.ndarray | None = field(init=False, default=None)  # per unit
     ptr: int = 0
     regions: int = 0
     calls: int = 0
@@ -181,12 +196,16 @@ class _Growth:
         self.owner = np.full(m, FREE, dtype=np.int64)
         # Seeds by lowest curvature; ties by index, so the order is deterministic.
         self.order = np.lexsort((np.arange(m), self.features[:, 12]))
+        if self.units is not None and self.config.unit_settle:
+            self.unit_size = np.bincount(self.units)
+            self.settled = np.zeros(len(self.unit_size), dtype=bool)
 
     def free_candidates(self, limit: int) -> np.ndarray:
         """Return up to `limit` free points in seed order.
 
         The scan starts after the leading points that belong to finished regions (those
-        never become free again; points of growing regions can).
+        never become free again; points of growing regions can). Points of settled units
+        are not candidates.
         """
         m = len(self.order)
         found: list[np.ndarray] = []
@@ -196,7 +215,9 @@ class _Growth:
         leading = True
         while pos < m and count < limit:
             part = self.order[pos : pos + chunk]
-            own = self.owner[part]
+            own = self.owner[part].copy()
+            if self.settled is not None:
+                own[(own == FREE) & self.settled[self.units[part]]] = 0
             if leading:
                 done = own >= 0
                 if done.all():
@@ -247,6 +268,11 @@ class _Growth:
         """Give `region` the next instance label and report progress (may cancel)."""
         self.region_steps.append((len(region), steps))
         self.owner[region] = self.regions
+        if self.settled is not None:
+            unit, count = np.unique(self.units[region], return_counts=True)
+            self.settled[unit[2 * count > self.unit_size[unit]]] = True
+            if steps > 0 and len(region) < self.config.small_region:
+                self.settled[unit] = True
         self.regions += 1
         self.labelled += len(region)
         self.report()
@@ -554,6 +580,8 @@ def grow(
         grow_reference(g)
     else:
         grow_batched(g)
+    if g.settled is not None:
+        _label_settled(g)
     return GrowthResult(
         labels=g.owner.copy(),
         regions=g.regions,
@@ -562,6 +590,17 @@ def grow(
         evaluations=g.evaluations,
         extra={"region_steps": np.array(g.region_steps, dtype=np.int64).reshape(-1, 2)},
     )
+
+
+def _label_settled(g: _Growth) -> None:
+    """Give the free points of settled units the majority region label of their unit."""
+    free = g.owner == FREE
+    if not free.any():
+        return
+    done = g.owner >= 0
+    majority = majority_per_group(g.units[done], g.owner[done], len(g.unit_size))
+    free &= g.settled[g.units]
+    g.owner[free] = majority[g.units[free]]
 
 
 def _spread_coordinates(features: np.ndarray, normal_weight: float) -> np.ndarray:
@@ -597,29 +636,48 @@ def growth_config(
     reference = bool(options.get("reference", False))
     default_rule = REFERENCE_RULE if reference else FAST_RULE
     rule = StepRule(
-        margin=int(options.get("margin", default_rule.margin)),
+        margin=_int_option(options, "margin", default_rule.margin),
         margin_ratio=float(options.get("margin_ratio", default_rule.margin_ratio)),
-        max_margin=int(options.get("max_margin", default_rule.max_margin)),
+        max_margin=_int_option(options, "max_margin", default_rule.max_margin),
     )
-    batch = options.get("batch_regions")
-    if batch is None:
-        batch = DEFAULT_BATCH_GPU if on_gpu else DEFAULT_BATCH_CPU
+    batch = _int_option(
+        options, "batch_regions", DEFAULT_BATCH_GPU if on_gpu else DEFAULT_BATCH_CPU
+    )
+    trained_inliers = int(meta.get("inlier_points") or getattr(net_cfg, "inlier_points", 128))
+    trained_neighbours = int(
+        meta.get("neighbour_points") or getattr(net_cfg, "neighbour_points", 128)
+    )
     return GrowthConfig(
-        inlier_points=int(meta.get("inlier_points") or getattr(net_cfg, "inlier_points", 128)),
-        neighbour_points=int(
-            meta.get("neighbour_points") or getattr(net_cfg, "neighbour_points", 128)
-        ),
+        inlier_points=_int_option(options, "inlier_points", trained_inliers),
+        neighbour_points=_int_option(options, "neighbour_points", trained_neighbours),
         rule=rule,
         threshold=float(options.get("threshold", 0.5)),
         sampling=str(options.get("sampling", "threshold")),
-        patience=int(options.get("patience", 2)),
-        step_cap=int(options.get("step_cap", 500)),
-        batch_regions=int(batch),
-        local_search=int(options.get("local_search", 0)),
+        patience=_int_option(options, "patience", 2),
+        step_cap=_int_option(options, "step_cap", 500),
+        batch_regions=batch,
+        local_search=_int_option(options, "local_search", 0),
         fragment_points=(min_region_points if options.get("skip_fragments", not reference) else 0),
         tail_fraction=0.0 if reference else float(options.get("tail_fraction", 0.0)),
         spread_normal=float(options.get("spread_normal", DEFAULT_SPREAD_NORMAL)) * voxel_size,
+        unit_settle=_flag(options, "unit_settle"),
+        small_region=min_region_points,
     )
+
+
+def _int_option(options: dict, name: str, default: int) -> int:
+    """Return the whole-number option `name` (`default` when absent or None); GrowthError
+    for anything that is not a whole number, such as "abc" or 2.5."""
+    value = options.get(name)
+    if value is None:
+        return default
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not np.isfinite(number) or number != int(number) or isinstance(value, bool):
+        raise GrowthError(f"option {name} must be a whole number, got {value!r}")
+    return int(number)
 
 
 def _working_voxel(xyz: np.ndarray, voxel_size: float | str | None) -> float:
@@ -659,6 +717,9 @@ _KNOWN_OPTIONS = {
     "units",
     "unit_votes",
     "unit_snap",
+    "unit_settle",
+    "inlier_points",
+    "neighbour_points",
 }
 
 
@@ -819,6 +880,9 @@ _DEFAULTS = {
     "units": "auto",
     "unit_votes": True,
     "unit_snap": True,
+    "unit_settle": True,
+    "inlier_points": None,  # None: the set sizes the weights were trained with
+    "neighbour_points": None,
 }
 
 

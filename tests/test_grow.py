@@ -371,3 +371,37 @@ def test_spread_normal_option_scales_with_the_voxel(room) -> None:
     ari_b = evaluate(b.labels, room.instances)["ari"]
     assert ari_a > 0.8 and ari_b > 0.8, (ari_a, ari_b)
     assert not np.array_equal(a.labels, b.labels)  # the option reaches the growth loop
+
+
+def test_set_size_options_change_what_the_policy_sees(room) -> None:
+    seen: list[tuple[int, int]] = []
+    oracle = _oracle_for(room, 0.1)
+
+    def recording(inl, nb, inlier_index, neighbour_index):
+        seen.append((inl.shape[1], nb.shape[1]))
+        return oracle(inl, nb, inlier_index, neighbour_index)
+
+    kw = {"voxel_size": 0.1, "policy": recording}
+    segment_with_network("lrgnet", room.xyz, room.rgb, **kw)
+    assert set(seen) == {(128, 128)}  # the trained sizes (the network config's defaults)
+    seen.clear()
+    segment_with_network("lrgnet", room.xyz, room.rgb, inlier_points=32, neighbour_points=48, **kw)
+    assert set(seen) == {(32, 48)}
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"inlier_points": "abc"}, "option inlier_points must be a whole number, got 'abc'"),
+        ({"neighbour_points": 2.5}, "option neighbour_points must be a whole number"),
+        ({"inlier_points": 0}, "inlier_points must be at least 1"),
+        ({"batch_regions": "many"}, "option batch_regions must be a whole number"),
+        ({"margin": "nan"}, "option margin must be a whole number"),
+        ({"patience": True}, "option patience must be a whole number"),
+    ],
+)
+def test_whole_number_options_reject_other_values(room, options: dict, message: str) -> None:
+    with pytest.raises(GrowthError, match=message):
+        segment_with_network(
+            "lrgnet", room.xyz, room.rgb, voxel_size=0.1, policy=_oracle_for(room, 0.1), **options
+        )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from policies import Oracle
@@ -144,3 +146,80 @@ def test_bad_unit_options_are_clear_errors(room, options: dict, message: str) ->
             policy=ConstantAdd(0.6),
             **options,
         )
+
+
+def _strip(columns: int, rows: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (features, keys, local keys) of a flat strip of points 0.1 m apart."""
+    x, y = np.meshgrid(np.arange(columns) * 0.1, np.arange(rows) * 0.1, indexing="ij")
+    xyz = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    feats, vox = compute_features(xyz, None, 0.1)
+    return feats, vox.keys, vox.keys - vox.keys.min(axis=0)
+
+
+class Counting(ConstantAdd):
+    """ConstantAdd that counts the regions it was asked about."""
+
+    def __init__(self, p: float) -> None:
+        super().__init__(p)
+        self.evaluations = 0
+
+    def __call__(self, inl, nb, inlier_index, neighbour_index):
+        self.evaluations += len(inl)
+        return super().__call__(inl, nb, inlier_index, neighbour_index)
+
+
+def test_a_unit_the_network_refuses_is_settled_after_one_evaluation() -> None:
+    from model.grow import GrowthConfig, grow
+    from model.region import StepRule
+
+    # The policy adds nothing, so every seed stays a region of one point. Without settling,
+    # every point of the strip is a seed and costs an evaluation; with it, each unit costs
+    # one and its other points end with the label of the unit's first region.
+    feats, keys, local = _strip(40)
+    units = (local[:, 0] >= 20).astype(np.int64)
+    cfg = GrowthConfig(batch_regions=1, rule=StepRule(margin=2), unit_settle=False)
+    plain_policy = Counting(0.1)
+    plain = grow(feats, keys, plain_policy, cfg, units=units)
+    # (the last seeds have no free neighbour left and finish without a call)
+    assert plain_policy.evaluations > 0.9 * len(feats) and plain.regions == len(feats)
+
+    settled_policy = Counting(0.1)
+    settled = grow(feats, keys, settled_policy, replace(cfg, unit_settle=True), units=units)
+    assert settled_policy.evaluations == settled.evaluations == 2
+    assert settled.regions == 2 and (settled.labels >= 0).all()
+    for unit in (0, 1):
+        assert len(np.unique(settled.labels[units == unit])) == 1
+    assert settled.labels[units == 0][0] != settled.labels[units == 1][0]
+
+
+def test_a_unit_held_by_one_finished_region_is_seeded_no_more() -> None:
+    from model.grow import GrowthConfig, _Growth, _label_settled
+    from model.region import VoxelGrid
+
+    feats, keys, local = _strip(10, rows=1)
+    units = np.where(local[:, 0] < 5, 0, 1).astype(np.int64)  # five points each
+    g = _Growth(
+        features=feats,
+        grid=VoxelGrid(keys),
+        xyz=feats[:, :3].astype(np.float64),
+        policy=ConstantAdd(0.1),
+        config=GrowthConfig(small_region=2),
+        rng=np.random.default_rng(0),
+        progress=None,
+        units=units,
+    )
+    unit0 = np.flatnonzero(units == 0)
+    g.finish(unit0[:2], steps=3)  # two of five points, not under small_region: not settled
+    assert not g.settled[0]
+    g.finish(unit0[2:3], steps=0)  # a crumb finished without a call settles nothing
+    assert not g.settled[0]
+    assert set(g.free_candidates(100)) == set(unit0[3:]) | set(np.flatnonzero(units == 1))
+    g.finish(unit0[3:4], steps=2)  # one point the network refused: settled
+    assert g.settled[0] and not g.settled[1]
+    assert set(g.free_candidates(100)) == set(np.flatnonzero(units == 1))
+    big = np.flatnonzero(units == 1)[:3]
+    g.finish(big, steps=0)  # three of five points, held by one region: settled
+    assert g.settled[1] and len(g.free_candidates(100)) == 0
+    _label_settled(g)
+    assert g.owner[unit0[4]] == 0  # unit 0's majority region (two points)
+    assert (g.owner[np.flatnonzero(units == 1)[3:]] == 3).all()
