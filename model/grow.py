@@ -71,6 +71,11 @@ LEARNED_AUTO_VOXEL = AutoVoxel(fraction=1 / 40, low=0.025, high=0.1)
 # scans, 0.800 to 0.816 on the ScanNet training scans, 0.966 to 0.971 on mOSD training
 # scans; 1 and 4 voxels were worse on ScanNet (docs/benchmarks.md "Growth").
 DEFAULT_SPREAD_NORMAL = 2.0
+# The batched loop's step rule: FAST_RULE with at least 3 voxels of margin (2 before
+# 2026-12-14 15:00; 3 was faster and as accurate on the training scans, docs/benchmarks.md).
+BATCHED_RULE = StepRule(
+    margin=3, margin_ratio=FAST_RULE.margin_ratio, max_margin=FAST_RULE.max_margin
+)
 _ACTIVE = -2
 _SEED_CANDIDATES = 4096
 _REPORT_INTERVAL = 0.05  # seconds between progress callbacks
@@ -110,6 +115,15 @@ class GrowthConfig:
     # of settled units are no seeds; they end with the majority label of their unit.
     unit_settle: bool = True
     small_region: int = 8  # regions under this many points are merged after growth
+    # Regions of one point (fresh seeds) are evaluated in their own call with a one-point
+    # inlier set instead of `inlier_points` copies of it: the same outputs (kNN, attention
+    # and pooling over copies of one point do not depend on how many there are) at a
+    # fraction of the CPU cost. Off on GPUs, where the extra call costs more than it saves.
+    single_seed_inliers: bool = True
+    # Batched loop with surface units: a region whose next neighbour set holds only units it
+    # declined (added none of) in its last step finishes without an evaluation, the spec's
+    # rule 2 applied to the units it has already been asked about.
+    skip_declined: bool = True
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLING_MODES:
@@ -254,15 +268,28 @@ class _Growth:
         cfg = self.config
         in_pos = [sample_fixed(len(r), cfg.inlier_points, self.rng) for r in regions]
         nb_pos = [sample_fixed(len(n), cfg.neighbour_points, self.rng) for n in neighbours]
-        inl_index = np.stack([r[p] for r, p in zip(regions, in_pos, strict=True)])
-        nb_index = np.stack([n[p] for n, p in zip(neighbours, nb_pos, strict=True)])
-        inl, nb = normalized_batch(self.features, inl_index, nb_index)
-        p_remove, p_add = self.policy(inl, nb, inl_index, nb_index)
-        self.calls += 1
+        p_remove: list[np.ndarray] = [np.empty(0)] * len(regions)
+        p_add: list[np.ndarray] = [np.empty(0)] * len(regions)
+        single = np.array([len(r) == 1 for r in regions])
+        if not cfg.single_seed_inliers or single.all() or not single.any():
+            groups = [np.arange(len(regions))]
+        else:
+            groups = [np.flatnonzero(single), np.flatnonzero(~single)]
+        for group in groups:
+            if cfg.single_seed_inliers and single[group[0]]:
+                for i in group:
+                    in_pos[i] = in_pos[i][:1]
+            inl_index = np.stack([regions[i][in_pos[i]] for i in group])
+            nb_index = np.stack([neighbours[i][nb_pos[i]] for i in group])
+            inl, nb = normalized_batch(self.features, inl_index, nb_index)
+            removes, adds = self.policy(inl, nb, inl_index, nb_index)
+            for j, i in enumerate(group):
+                p_remove[i], p_add[i] = removes[j], adds[j]
+            self.calls += 1
         self.steps += 1
         self.evaluations += len(regions)
         self.report()  # also between region ends, so a long growth stays cancellable
-        return in_pos, nb_pos, list(p_remove), list(p_add)
+        return in_pos, nb_pos, p_remove, p_add
 
     def finish(self, region: np.ndarray, steps: int = 0) -> None:
         """Give `region` the next instance label and report progress (may cancel)."""
@@ -351,6 +378,7 @@ class _Slot:
     code: int  # owner code of this growing region's points (<= -2, unique per region)
     stalled: int = 0
     steps: int = 0
+    declined: np.ndarray | None = None  # units of its last neighbour set it did not add
 
 
 def _expanded_boxes(g: _Growth, slots: list[_Slot]) -> tuple[np.ndarray, np.ndarray]:
@@ -459,7 +487,14 @@ def grow_batched(g: _Growth) -> None:
         for slot in slots:
             nb = neighbour_set(g.grid, g.owner, slot.region, cfg.rule, self_code=slot.code)
             crumb = slot.steps == 0 and len(nb) + 1 < cfg.fragment_points
-            if len(nb) == 0 or slot.steps >= cfg.step_cap or crumb:  # rule 1 (or cap, crumb)
+            declined = (
+                cfg.skip_declined
+                and slot.declined is not None
+                and len(nb) > 0
+                and np.isin(g.units[nb], slot.declined).all()
+            )
+            # rule 1 (or the step cap, a crumb, or nothing but units it just declined)
+            if len(nb) == 0 or slot.steps >= cfg.step_cap or crumb or declined:
                 g.finish(slot.region, slot.steps)
             else:
                 live.append(slot)
@@ -514,6 +549,10 @@ def grow_batched(g: _Growth) -> None:
             slot.steps = sum(live[j].steps for j in members) + len(members)
             slot.region = new_region
             g.owner[new_region] = slot.code
+            if cfg.skip_declined and g.units is not None and len(members) == 1:
+                slot.declined = np.unique(g.units[neighbours[i][~adds[i]]])
+            else:
+                slot.declined = None
             if len(members) == 1 and (not adds[i].any() or slot.stalled >= cfg.patience):
                 g.finish(slot.region, slot.steps)  # rules 2 and 3
             else:
@@ -634,7 +673,7 @@ def growth_config(
     """Return the GrowthConfig the learned methods' `options` ask for, with set sizes from
     the weights' `meta` (or the network config `net_cfg`) and spread in metres."""
     reference = bool(options.get("reference", False))
-    default_rule = REFERENCE_RULE if reference else FAST_RULE
+    default_rule = REFERENCE_RULE if reference else BATCHED_RULE
     rule = StepRule(
         margin=_int_option(options, "margin", default_rule.margin),
         margin_ratio=float(options.get("margin_ratio", default_rule.margin_ratio)),
@@ -662,6 +701,8 @@ def growth_config(
         spread_normal=float(options.get("spread_normal", DEFAULT_SPREAD_NORMAL)) * voxel_size,
         unit_settle=_flag(options, "unit_settle"),
         small_region=min_region_points,
+        single_seed_inliers=_flag(options, "single_seed_inliers") and not on_gpu,
+        skip_declined=_flag(options, "skip_declined"),
     )
 
 
@@ -720,6 +761,8 @@ _KNOWN_OPTIONS = {
     "unit_settle",
     "inlier_points",
     "neighbour_points",
+    "single_seed_inliers",
+    "skip_declined",
 }
 
 
@@ -864,9 +907,9 @@ _DEFAULTS = {
     "sampling": "threshold",
     "local_search": 0,
     "reference": False,
-    "margin": FAST_RULE.margin,
-    "margin_ratio": FAST_RULE.margin_ratio,
-    "max_margin": FAST_RULE.max_margin,
+    "margin": BATCHED_RULE.margin,  # batched loop; reference=true uses REFERENCE_RULE
+    "margin_ratio": BATCHED_RULE.margin_ratio,
+    "max_margin": BATCHED_RULE.max_margin,
     "patience": 2,
     "step_cap": 500,
     "skip_fragments": True,  # batched loop only
@@ -883,6 +926,8 @@ _DEFAULTS = {
     "unit_settle": True,
     "inlier_points": None,  # None: the set sizes the weights were trained with
     "neighbour_points": None,
+    "single_seed_inliers": True,  # CPU only (see GrowthConfig)
+    "skip_declined": True,  # batched growth with units
 }
 
 

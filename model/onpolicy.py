@@ -13,7 +13,7 @@ of (the DAgger recipe: aggregate the learner's states, label them with the exper
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -130,6 +130,8 @@ def onpolicy_scene(
     config = growth_config(
         meta, meta.get("network_config"), options, False, MIN_REGION_POINTS, voxel_size
     )
+    # Shards hold sets of the trained sizes, so seeds are recorded as inlier_points copies.
+    config = replace(config, single_seed_inliers=False)
     source = unit_source(options)
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from policies import Oracle
 
 from model.features import auto_voxel_size, compute_features, voxelize
@@ -15,6 +16,7 @@ from model.grow import (
     LEARNED_AUTO_VOXEL,
     GrowthConfig,
     GrowthError,
+    NetworkPolicy,
     grow,
     segment_with_network,
 )
@@ -381,7 +383,7 @@ def test_set_size_options_change_what_the_policy_sees(room) -> None:
         seen.append((inl.shape[1], nb.shape[1]))
         return oracle(inl, nb, inlier_index, neighbour_index)
 
-    kw = {"voxel_size": 0.1, "policy": recording}
+    kw = {"voxel_size": 0.1, "policy": recording, "single_seed_inliers": False}
     segment_with_network("lrgnet", room.xyz, room.rgb, **kw)
     assert set(seen) == {(128, 128)}  # the trained sizes (the network config's defaults)
     seen.clear()
@@ -405,3 +407,32 @@ def test_whole_number_options_reject_other_values(room, options: dict, message: 
         segment_with_network(
             "lrgnet", room.xyz, room.rgb, voxel_size=0.1, policy=_oracle_for(room, 0.1), **options
         )
+
+
+@pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
+def test_one_point_inlier_set_gives_the_outputs_of_its_copies(arch: str) -> None:
+    from model.network import build_network
+
+    net = build_network(arch, "tiny").eval()
+    policy = NetworkPolicy(net, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    seed = rng.normal(size=(2, 1, 13)).astype(np.float32)
+    nb = rng.normal(size=(2, 40, 13)).astype(np.float32)
+    index = np.zeros((2, 1), np.int64)
+    one_remove, one_add = policy(seed, nb, index, index)
+    many_remove, many_add = policy(np.repeat(seed, 64, axis=1), nb, index, index)
+    assert one_remove.shape == (2, 1) and many_remove.shape == (2, 64)
+    np.testing.assert_allclose(many_remove, np.repeat(one_remove, 64, axis=1), atol=1e-5)
+    np.testing.assert_allclose(many_add, one_add, atol=1e-5)
+
+
+def test_single_seed_calls_change_calls_but_not_labels() -> None:
+    scene = generate_scene("room", 8_000, seed=5)
+    kw = {"voxel_size": 0.1, "device": "cpu", "threads": 1}
+    split = segment_with_network("region-transformer", scene.xyz, scene.rgb, **kw)
+    joined = segment_with_network(
+        "region-transformer", scene.xyz, scene.rgb, single_seed_inliers=False, **kw
+    )
+    np.testing.assert_array_equal(split.labels, joined.labels)
+    assert split.stats["evaluations"] == joined.stats["evaluations"]
+    assert split.stats["network_calls"] > joined.stats["network_calls"]

@@ -223,3 +223,24 @@ def test_a_unit_held_by_one_finished_region_is_seeded_no_more() -> None:
     _label_settled(g)
     assert g.owner[unit0[4]] == 0  # unit 0's majority region (two points)
     assert (g.owner[np.flatnonzero(units == 1)[3:]] == 3).all()
+
+
+def test_a_region_with_only_declined_units_in_reach_finishes_without_a_call() -> None:
+    from model.grow import GrowthConfig, grow
+    from model.region import StepRule
+
+    # Two slabs, one unit each, all in every neighbour box. A region takes its own slab in
+    # its first step and declines the other; its next neighbour set holds only the declined
+    # unit, so it finishes without asking again. The second slab then grows in one step.
+    feats, keys, local = _strip(20, rows=10)
+    units = (local[:, 0] >= 10).astype(np.int64)
+    cfg = GrowthConfig(
+        batch_regions=1, inlier_points=256, neighbour_points=256, rule=StepRule(margin=100)
+    )
+    asked = grow(feats, keys, Oracle(units), replace(cfg, skip_declined=False), units=units)
+    skipped = grow(feats, keys, Oracle(units), cfg, units=units)
+    assert asked.evaluations == 3 and skipped.evaluations == 2
+    np.testing.assert_array_equal(asked.labels, skipped.labels)
+    assert len(np.unique(skipped.labels)) == 2
+    for unit in (0, 1):
+        assert len(np.unique(skipped.labels[units == unit])) == 1
