@@ -71,11 +71,6 @@ LEARNED_AUTO_VOXEL = AutoVoxel(fraction=1 / 40, low=0.025, high=0.1)
 # scans, 0.800 to 0.816 on the ScanNet training scans, 0.966 to 0.971 on mOSD training
 # scans; 1 and 4 voxels were worse on ScanNet (docs/benchmarks.md "Growth").
 DEFAULT_SPREAD_NORMAL = 2.0
-# The batched loop's step rule: FAST_RULE with at least 3 voxels of margin (2 before
-# 2026-12-14 15:00; 3 was faster and as accurate on the training scans, docs/benchmarks.md).
-BATCHED_RULE = StepRule(
-    margin=3, margin_ratio=FAST_RULE.margin_ratio, max_margin=FAST_RULE.max_margin
-)
 _ACTIVE = -2
 _SEED_CANDIDATES = 4096
 _REPORT_INTERVAL = 0.05  # seconds between progress callbacks
@@ -673,7 +668,7 @@ def growth_config(
     """Return the GrowthConfig the learned methods' `options` ask for, with set sizes from
     the weights' `meta` (or the network config `net_cfg`) and spread in metres."""
     reference = bool(options.get("reference", False))
-    default_rule = REFERENCE_RULE if reference else BATCHED_RULE
+    default_rule = REFERENCE_RULE if reference else FAST_RULE
     rule = StepRule(
         margin=_int_option(options, "margin", default_rule.margin),
         margin_ratio=float(options.get("margin_ratio", default_rule.margin_ratio)),
@@ -907,9 +902,9 @@ _DEFAULTS = {
     "sampling": "threshold",
     "local_search": 0,
     "reference": False,
-    "margin": BATCHED_RULE.margin,  # batched loop; reference=true uses REFERENCE_RULE
-    "margin_ratio": BATCHED_RULE.margin_ratio,
-    "max_margin": BATCHED_RULE.max_margin,
+    "margin": FAST_RULE.margin,  # batched loop; reference=true uses REFERENCE_RULE
+    "margin_ratio": FAST_RULE.margin_ratio,
+    "max_margin": FAST_RULE.max_margin,
     "patience": 2,
     "step_cap": 500,
     "skip_fragments": True,  # batched loop only
