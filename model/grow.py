@@ -107,7 +107,7 @@ class GrowthConfig:
     # its working points, or once the network, asked at least once, left a region of the unit
     # under `small_region` points: the final snap gives each unit one label whatever grows
     # from its other points, and seeds next to a refused one are refused alike. Free points
-    # of settled units are no seeds; they end with the majority label of their unit.
+    # of settled units are not seeds; they end with the majority label of their unit.
     unit_settle: bool = True
     small_region: int = 8  # regions under this many points are merged after growth
     # Regions of one point (fresh seeds) are evaluated in their own call with a one-point
@@ -265,15 +265,12 @@ class _Growth:
         nb_pos = [sample_fixed(len(n), cfg.neighbour_points, self.rng) for n in neighbours]
         p_remove: list[np.ndarray] = [np.empty(0)] * len(regions)
         p_add: list[np.ndarray] = [np.empty(0)] * len(regions)
-        single = np.array([len(r) == 1 for r in regions])
-        if not cfg.single_seed_inliers or single.all() or not single.any():
-            groups = [np.arange(len(regions))]
-        else:
-            groups = [np.flatnonzero(single), np.flatnonzero(~single)]
-        for group in groups:
-            if cfg.single_seed_inliers and single[group[0]]:
-                for i in group:
-                    in_pos[i] = in_pos[i][:1]
+        single = np.array([cfg.single_seed_inliers and len(r) == 1 for r in regions])
+        for i in np.flatnonzero(single):
+            in_pos[i] = in_pos[i][:1]
+        for group in (np.flatnonzero(single), np.flatnonzero(~single)):
+            if len(group) == 0:
+                continue
             inl_index = np.stack([regions[i][in_pos[i]] for i in group])
             nb_index = np.stack([neighbours[i][nb_pos[i]] for i in group])
             inl, nb = normalized_batch(self.features, inl_index, nb_index)
