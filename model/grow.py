@@ -44,9 +44,11 @@ from model.region import (
 from model.regionmerge import MergeConfig, merge_touching_regions
 from model.units import (
     UNIT_METHODS,
+    UNIT_OPTION_PREFIX,
     majority_per_group,
     snap_to_units,
     surface_units,
+    unit_method_options,
     unit_vote,
 )
 
@@ -778,13 +780,22 @@ def segment_with_network(
     """
     from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
-    unknown = set(options) - _KNOWN_OPTIONS
+    unit_options = unit_method_options(options)
+    unknown = {key for key in options if key not in _KNOWN_OPTIONS} - {
+        UNIT_OPTION_PREFIX + key for key in unit_options
+    }
     if unknown:
         raise GrowthError(
             f"unknown option(s) for {arch}: {', '.join(sorted(unknown))}; "
-            f"known: {', '.join(sorted(_KNOWN_OPTIONS))}"
+            f"known: {', '.join(sorted(_KNOWN_OPTIONS))}, and {UNIT_OPTION_PREFIX}NAME for "
+            "an option of the unit method"
         )
     source = unit_source(options)
+    if unit_options and source is None:
+        raise GrowthError(
+            f"{', '.join(sorted(UNIT_OPTION_PREFIX + k for k in unit_options))} given, but "
+            "this run uses no surface units"
+        )
     started = time.perf_counter()
     meta: dict = {}
     net_cfg = None
@@ -808,7 +819,7 @@ def segment_with_network(
     t_units = time.perf_counter()
     units = None
     if source is not None:
-        units = surface_units(xyz, rgb, vox, source)
+        units = surface_units(xyz, rgb, vox, source, unit_options)
     t1 = time.perf_counter()
     result = grow(
         features,

@@ -23,7 +23,7 @@ from model.features import compute_features
 from model.grow import Policy, grow, growth_config, unit_source
 from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
-from model.units import majority_per_group, surface_units
+from model.units import majority_per_group, surface_units, unit_method_options
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")
 MIN_REGION_POINTS = 8  # the learned methods' default: smaller seeds finish without a call
@@ -139,7 +139,11 @@ def onpolicy_scene(
         features, vox = compute_features(xyz, scene.rgb, voxel_size)
         truth = voxel_majority(vox.inverse, scene.instances, len(features))
         recorder = RecordingPolicy(policy, truth)
-        units = None if source is None else surface_units(xyz, scene.rgb, vox, source).working
+        units = (
+            None
+            if source is None
+            else surface_units(xyz, scene.rgb, vox, source, unit_method_options(options)).working
+        )
         seed = int(rng.integers(2**31))
         result = grow(features, vox.keys, recorder, config, seed=seed, units=units)
         if not recorder.inliers:

@@ -21,6 +21,8 @@ from model.features import Voxelization
 
 # Methods whose segments may serve as units (classic, fast, torch-free).
 UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
+# Learned-method options named "unit.NAME" go to the unit method as its option NAME.
+UNIT_OPTION_PREFIX = "unit."
 
 
 class UnitError(ValueError):
@@ -53,17 +55,35 @@ def majority_per_group(groups: np.ndarray, values: np.ndarray, n_groups: int) ->
 
 
 def surface_units(
-    xyz: np.ndarray, rgb: np.ndarray | None, vox: Voxelization, method: str
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    vox: Voxelization,
+    method: str,
+    options: dict | None = None,
 ) -> SurfaceUnits:
-    """Return the units of `method` (one of UNIT_METHODS, run with its own defaults on the
-    full cloud) for every input point and every working voxel of `vox`."""
+    """Return the units of `method` (one of UNIT_METHODS, run on the full cloud with its own
+    defaults updated by `options`) for every input point and every working voxel of `vox`."""
     if method not in UNIT_METHODS:
         raise UnitError(f"units must be one of {', '.join(UNIT_METHODS)} or none, got {method!r}")
     from model.methods import get_method
 
-    points = get_method(method)(xyz, rgb).labels.astype(np.int64)
+    try:
+        points = get_method(method)(xyz, rgb, **(options or {})).labels.astype(np.int64)
+    except ValueError as e:
+        if not options:
+            raise
+        raise UnitError(f"surface units ({method}, options {UNIT_OPTION_PREFIX}NAME): {e}") from e
     working = majority_per_group(vox.inverse, points, len(vox.keys))
     return SurfaceUnits(points=points, working=working)
+
+
+def unit_method_options(options: dict) -> dict:
+    """Return the options meant for the unit method: those named `unit.NAME`, as NAME."""
+    return {
+        key[len(UNIT_OPTION_PREFIX) :]: value
+        for key, value in options.items()
+        if key.startswith(UNIT_OPTION_PREFIX)
+    }
 
 
 def unit_vote(units: np.ndarray, probs: np.ndarray) -> np.ndarray:

@@ -134,10 +134,14 @@ def test_unit_votes_overrule_a_minority_of_point_decisions() -> None:
     [
         ({"units": "dbscan"}, "units must be auto, none or one of"),
         ({"unit_snap": "maybe"}, "unit_snap must be true or false"),
+        ({"unit.foo": 1}, r"surface units \(region-growing.*unknown option.*foo"),
+        ({"unit.normal_threshold": "abc"}, "normal_threshold.*must be like"),
+        ({"unit.k": 8, "units": "none"}, "unit.k given, but this run uses no surface units"),
+        ({"unitk": 8}, "unknown option"),
     ],
 )
 def test_bad_unit_options_are_clear_errors(room, options: dict, message: str) -> None:
-    with pytest.raises(GrowthError, match=message):
+    with pytest.raises((GrowthError, UnitError), match=message):
         segment_with_network(
             "region-transformer",
             room.xyz,
@@ -244,3 +248,20 @@ def test_a_region_with_only_declined_units_in_reach_finishes_without_a_call() ->
     assert len(np.unique(skipped.labels)) == 2
     for unit in (0, 1):
         assert len(np.unique(skipped.labels[units == unit])) == 1
+
+
+def test_unit_options_reach_the_unit_method(room) -> None:
+    from model.units import unit_method_options
+
+    assert unit_method_options({"unit.k": 8, "units": "auto", "k": 3}) == {"k": 8}
+    _, vox = compute_features(room.xyz, room.rgb, 0.1)
+    coarse = surface_units(room.xyz, room.rgb, vox, "region-growing")
+    fine = surface_units(room.xyz, room.rgb, vox, "region-growing", {"normal_threshold": 0.995})
+    assert not np.array_equal(fine.points, coarse.points)  # another angle test, other units
+    kw = {"voxel_size": 0.1, "policy": ConstantAdd(0.6)}
+    default = segment_with_network("region-transformer", room.xyz, room.rgb, **kw)
+    strict = segment_with_network(
+        "region-transformer", room.xyz, room.rgb, **{"unit.normal_threshold": 0.995}, **kw
+    )
+    assert default.stats["units"] == coarse.points.max() + 1
+    assert strict.stats["units"] == fine.points.max() + 1
