@@ -18,7 +18,8 @@ ResultFormat = Literal["ply", "las", "laz"]
 RESULT_FORMATS: tuple[str, ...] = ("ply", "las", "laz")
 # Options that are separate params (or belong to the worker) and may not hide in `options`.
 RESERVED_OPTIONS = frozenset({"voxel_size", "min_region_points", "device", "progress", "seed"})
-_OPTION_NAME = re.compile(r"^[a-z_][a-z0-9_]{0,63}$")
+# A lower_case identifier, or namespace.identifier (`unit.k`: option k of the unit method).
+_OPTION_NAME = re.compile(r"^[a-z_][a-z0-9_]{0,63}(\.[a-z_][a-z0-9_]{0,63})?$")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 OptionValue = bool | int | float | str | None | list[bool | int | float | str]
@@ -59,7 +60,9 @@ class JobParams(BaseModel):
     def _option_names(cls, value: dict[str, OptionValue]) -> dict[str, OptionValue]:
         for name in value:
             if not _OPTION_NAME.match(name):
-                raise ValueError(f"option name {name!r} is not a lower_case identifier")
+                raise ValueError(
+                    f"option name {name!r} is not a lower_case identifier (or namespace.identifier)"
+                )
             if name in RESERVED_OPTIONS:
                 raise ValueError(f"{name!r} is a top-level parameter, not a method option")
         return value

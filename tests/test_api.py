@@ -253,6 +253,7 @@ BAD_SUBMISSIONS: dict[str, tuple[int, str]] = {
     "params-negative-voxel": (422, "invalid-params"),
     "params-bad-device": (422, "invalid-params"),
     "params-reserved-option": (422, "invalid-params"),
+    "params-bad-option-name": (422, "invalid-params"),
     "params-bad-webhook": (422, "invalid-params"),
     "params-nan": (422, "invalid-params"),
     "params-nan-option": (422, "invalid-params"),
@@ -320,6 +321,8 @@ def test_bad_submissions_are_4xx_before_queueing(
         response = _submit(client, ply, params={"device": "tpu"})
     elif case == "params-reserved-option":
         response = _submit(client, ply, params={"options": {"voxel_size": 0.1}})
+    elif case == "params-bad-option-name":
+        response = _submit(client, ply, params={"options": {"unit..k": 8}})
     elif case == "params-bad-webhook":
         response = _submit(client, ply, params={"webhook_url": "ftp://example.org/hook"})
     elif case == "params-nan":

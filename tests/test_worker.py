@@ -384,6 +384,20 @@ def test_region_transformer_job(worker_stack: Stack, scene_files: dict[str, Any]
     record = worker_stack.wait_for_job(job_id, timeout_s=300)
     assert record["status"] == "succeeded", record["error"]
     assert record["instances"] > 1 and record["metrics"]["ari"] > 0.0
+    # Options of the unit method travel with the job; a bad one fails it with its message.
+    finer = {"unit.normal_threshold": 0.995}
+    bad = {"unit.normal_threshold": "steep"}
+    ok_id, bad_id = (
+        submit_direct(
+            worker_stack, scene_files["ply"], "ply", method="region-transformer", options=o
+        )
+        for o in (finer, bad)
+    )
+    ok = worker_stack.wait_for_job(ok_id, timeout_s=300)
+    assert ok["status"] == "succeeded", ok["error"]
+    failed = worker_stack.wait_for_job(bad_id, timeout_s=300)
+    assert failed["status"] == "failed"
+    assert "normal_threshold" in str(failed["error"]) and "steep" in str(failed["error"])
 
 
 def test_weights_are_loaded_once_per_process_and_reloaded_when_retrained(
