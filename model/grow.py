@@ -781,8 +781,10 @@ def segment_with_network(
     from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
     unit_options = unit_method_options(options)
-    unknown = {key for key in options if key not in _KNOWN_OPTIONS} - {
-        UNIT_OPTION_PREFIX + key for key in unit_options
+    unknown = {
+        key
+        for key in options
+        if key not in _KNOWN_OPTIONS and not key.startswith(UNIT_OPTION_PREFIX)
     }
     if unknown:
         raise GrowthError(
