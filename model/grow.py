@@ -244,12 +244,22 @@ class _Growth:
             return np.empty(0, dtype=np.int64)
         return np.concatenate(found)[:limit]
 
-    def vote(self, members: np.ndarray, probs: np.ndarray) -> np.ndarray:
-        """Return `probs` of the points `members` averaged over each surface unit (as they
-        are without units)."""
+    def spread(
+        self, members: np.ndarray, positions: np.ndarray, probs: np.ndarray, keep: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Return (decisions, probabilities) for every point of the set `members` from the
+        policy's `probs` on its sampled `positions`.
+
+        Without units the sampled decisions are spread (probabilities too when `keep`, else
+        None); with units the spread probabilities are averaged over each unit first and
+        decided after, so a unit is decided as a whole.
+        """
+        xyz = self.xyz[members]
         if self.units is None:
-            return probs
-        return unit_vote(self.units[members], probs)
+            decided = spread_decisions(xyz, positions, self.decide(probs))
+            return decided, spread_decisions(xyz, positions, probs) if keep else None
+        voted = unit_vote(self.units[members], spread_decisions(xyz, positions, probs))
+        return self.decide(voted), voted
 
     def decide(self, p: np.ndarray) -> np.ndarray:
         """Return the boolean decisions for probabilities `p` (threshold or Bernoulli)."""
@@ -327,12 +337,8 @@ def _grow_one(g: _Growth, seed: int) -> tuple[np.ndarray, int]:
             break
         [in_pos], [nb_pos], [p_remove], [p_add] = g.evaluate([region], [nb])
         steps += 1
-        if g.units is None:
-            add = spread_decisions(g.xyz[nb], nb_pos, g.decide(p_add))
-            remove = spread_decisions(g.xyz[region], in_pos, g.decide(p_remove))
-        else:
-            add = g.decide(g.vote(nb, spread_decisions(g.xyz[nb], nb_pos, p_add)))
-            remove = g.decide(g.vote(region, spread_decisions(g.xyz[region], in_pos, p_remove)))
+        add, _ = g.spread(nb, nb_pos, p_add)
+        remove, _ = g.spread(region, in_pos, p_remove)
         new_region = apply_step(region, nb, remove, add)
         stalled = stalled + 1 if len(new_region) <= len(region) else 0
         g.owner[region] = FREE
@@ -507,19 +513,10 @@ def grow_batched(g: _Growth) -> None:
         add_probs: list[np.ndarray] = []
         removes: list[np.ndarray] = []
         for i, slot in enumerate(live):
-            nb = neighbours[i]
-            if g.units is None:
-                adds.append(spread_decisions(g.xyz[nb], nb_pos[i], g.decide(p_add[i])))
-                add_probs.append(spread_decisions(g.xyz[nb], nb_pos[i], p_add[i]))
-                removes.append(
-                    spread_decisions(g.xyz[slot.region], in_pos[i], g.decide(p_remove[i]))
-                )
-            else:
-                probs = g.vote(nb, spread_decisions(g.xyz[nb], nb_pos[i], p_add[i]))
-                add_probs.append(probs)
-                adds.append(g.decide(probs))
-                rem = spread_decisions(g.xyz[slot.region], in_pos[i], p_remove[i])
-                removes.append(g.decide(g.vote(slot.region, rem)))
+            add, probs = g.spread(neighbours[i], nb_pos[i], p_add[i], keep=True)
+            adds.append(add)
+            add_probs.append(probs)
+            removes.append(g.spread(slot.region, in_pos[i], p_remove[i])[0])
         groups = _merge_groups(live, g.owner, neighbours, adds)
         free_adds = [a & (g.owner[nb] == FREE) for a, nb in zip(adds, neighbours, strict=True)]
         won = _resolve_claims(neighbours, free_adds, add_probs)
