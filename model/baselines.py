@@ -44,6 +44,9 @@ REGION_GROWING_DEFAULTS: dict[str, Any] = {
     # Only points with raw curvature l_min/(l0+l1+l2) below this keep growing (PCL); None:
     # every point grows (LRGNet's baseline: graph="voxel", normal_threshold=0.99, None).
     "curvature_threshold": 0.07,
+    # Neighbours also need mean voxel colours (RGB in 0..1) closer than this (PCL's
+    # RegionGrowingRGB); None: colour is not used. Clouds without colour skip the test.
+    "color_threshold": None,
 }
 SMOOTHNESS_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
@@ -219,6 +222,19 @@ class _WorkingSet:
         )
 
 
+def voxel_mean_colour(rgb: np.ndarray, vox: Voxelization) -> np.ndarray:
+    """Return the (V,3) float64 mean colour of each working voxel, 8-bit RGB scaled to 0..1."""
+    rgb = np.asarray(rgb, dtype=np.float64)
+    if rgb.size and rgb.max() > 1.0:
+        rgb = rgb / 255.0
+    count = np.bincount(vox.inverse, minlength=len(vox.keys)).astype(np.float64)
+    sums = np.stack(
+        [np.bincount(vox.inverse, weights=rgb[:, c], minlength=len(vox.keys)) for c in range(3)],
+        axis=1,
+    )
+    return sums / np.maximum(count, 1.0)[:, None]
+
+
 def _unsigned_cosine(normal: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     return np.abs(np.einsum("ij,ij->i", normal[i], normal[j]))
 
@@ -252,6 +268,10 @@ def region_growing(
     _report(progress, 0.3, {"working_points": len(work)})
     i, j = work.pairs(opts["graph"], opts["k"])
     similar = _unsigned_cosine(work.shape.normal, i, j) > opts["normal_threshold"]
+    if opts["color_threshold"] is not None and rgb is not None:
+        _positive("region-growing", opts, "color_threshold")
+        colour = voxel_mean_colour(rgb, work.vox)
+        similar &= np.linalg.norm(colour[i] - colour[j], axis=1) < opts["color_threshold"]
     if opts["curvature_threshold"] is None:
         eligible = np.ones(len(work), dtype=bool)
     else:

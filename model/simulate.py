@@ -36,6 +36,7 @@ from model.region import (
     spread_decisions,
 )
 from model.scene import Scene
+from model.units import UNIT_OPTION_PREFIX
 
 MISTAKE_PROBABILITIES = (0.2, 0.3, 0.4)
 MISTAKE_DECAY = 0.01
@@ -410,9 +411,27 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="surface units the --policy network's growth votes over, as in inference "
         "(auto: region-growing segments)",
     )
+    parser.add_argument(
+        "--unit-option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="option of the unit method, as inference's --option unit.NAME=VALUE (repeatable)",
+    )
     parser.add_argument("--shard-samples", type=int, default=SHARD_SAMPLES)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _unit_options(pairs: list[str]) -> dict[str, str]:
+    """Return the --unit-option NAME=VALUE pairs as a dict; SimulationError if malformed."""
+    options = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name.strip() or not value.strip():
+            raise SimulationError(f"--unit-option must look like NAME=VALUE, got {pair!r}")
+        options[name.strip()] = value.strip()
+    return options
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -426,6 +445,9 @@ def run(args: argparse.Namespace) -> dict:
     if not names:
         raise SimulationError(f"no scenes selected from {args.dataset!r}")
     policy_name = getattr(args, "policy", "ground-truth")
+    unit_options = _unit_options(getattr(args, "unit_option", []))
+    if unit_options and (policy_name == "ground-truth" or args.units == "none"):
+        raise SimulationError("--unit-option needs a --policy network growing with --units")
     network = None
     settings = {"step_cap": args.step_cap, "decision_spread": "nearest sampled point"}
     if policy_name == "ground-truth":
@@ -456,7 +478,11 @@ def run(args: argparse.Namespace) -> dict:
             "rotate": bool(args.rotate),
             "seed": args.seed,
             "policy": policy_name,
-            **({"weights": network[2], "units": args.units} if network else {}),
+            **(
+                {"weights": network[2], "units": args.units, "unit_options": unit_options}
+                if network
+                else {}
+            ),
         }
     )
     from tqdm import tqdm
@@ -490,7 +516,11 @@ def run(args: argparse.Namespace) -> dict:
                 network[0],
                 network[1],
                 rotate=args.rotate,
-                options={"step_cap": args.step_cap, "units": args.units},
+                options={
+                    "step_cap": args.step_cap,
+                    "units": args.units,
+                    **{UNIT_OPTION_PREFIX + k: v for k, v in unit_options.items()},
+                },
             )
         for inl, nb, remove, add, _regions in copies:
             if len(inl):

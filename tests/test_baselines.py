@@ -84,6 +84,28 @@ def test_region_growing_separates_planes(planes, options) -> None:
     assert evaluate(result.labels, gt)["ari"] > 0.95
 
 
+def test_region_growing_colour_threshold_splits_a_coplanar_patch_of_another_colour() -> None:
+    # A grey floor and a red rug flush with its edge: one plane, two instances.
+    rng = np.random.default_rng(4)
+    xyz, gt = _scene(
+        [_rect(rng, (0, 0, 0), (4, 0, 0), (0, 4, 0), 20_000),
+         _rect(rng, (4, 0, 0), (2, 0, 0), (0, 4, 0), 10_000)],
+        rng,
+    )  # fmt: skip
+    rgb = np.where((gt == 1)[:, None], [120, 120, 120], [200, 30, 30]).astype(np.uint8)
+    method = get_method("region-growing")
+    assert len(np.unique(method(xyz, rgb).labels)) == 1  # normals alone: one segment
+    split = method(xyz, rgb, color_threshold="0.1").labels
+    assert evaluate(split, gt)["ari"] > 0.95
+    # Without colour the test is skipped, not failed.
+    assert len(np.unique(method(xyz, None, color_threshold=0.1).labels)) == 1
+    for bad in (0, -0.2):
+        with pytest.raises(BaselineOptionError, match="color_threshold"):
+            method(xyz, rgb, color_threshold=bad)
+    with pytest.raises(BaselineOptionError, match="color_threshold"):
+        method(xyz, rgb, color_threshold="red")
+
+
 def test_smoothness_separates_planes(planes) -> None:
     xyz, gt = planes
     assert evaluate(get_method("smoothness")(xyz, None).labels, gt)["ari"] > 0.95

@@ -88,8 +88,12 @@ def test_onpolicy_states_are_the_network_growth_labelled_exactly() -> None:
     assert len(second[0]) > 0 and not np.array_equal(second[0][:1], inl[:1])
 
 
-@pytest.mark.parametrize("units", ["auto", "none"])
-def test_onpolicy_growth_votes_over_units_as_inference_does(units: str) -> None:
+@pytest.mark.parametrize(
+    ("units", "unit_options"),
+    [("auto", {}), ("none", {}), ("auto", {"color_threshold": "0.1"})],
+    ids=["units", "no-units", "colour-units"],
+)
+def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_options) -> None:
     # One recorded state per evaluation of the batched loop run with the same units: with
     # units on (the default) the recorded trajectory is the unit-voting one.
     from model.features import compute_features
@@ -102,14 +106,14 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str) -> None:
     [(inl, _nb, _remove, _add, regions)] = list(
         onpolicy_scene(
             scene, 0.1, 1, np.random.default_rng(0), policy, meta, rotate=False,
-            options={"units": units},
+            options={"units": units, **{f"unit.{k}": v for k, v in unit_options.items()}},
         )
     )  # fmt: skip
     xyz = augment_xyz(scene.xyz, 0, 0.0)
     features, vox = compute_features(xyz, scene.rgb, 0.1)
     unit_ids = None
     if units == "auto":
-        unit_ids = surface_units(xyz, scene.rgb, vox, "region-growing").working
+        unit_ids = surface_units(xyz, scene.rgb, vox, "region-growing", unit_options).working
     config = growth_config(meta, meta["network_config"], {}, False, 8, 0.1)
     seed = int(np.random.default_rng(0).integers(2**31))
     direct = grow(features, vox.keys, policy, config, seed=seed, units=unit_ids)
@@ -131,6 +135,25 @@ def test_cli_on_policy_writes_shards_with_the_policy_recorded(tmp_path: Path) ->
     shards = sorted(out.glob("shard-*.npz"))
     with np.load(shards[0]) as z:
         assert z["inliers"].shape[1:] == (128, 13) and len(z["add"]) == source["samples"] > 0
+
+
+def test_cli_on_policy_unit_options_reach_the_units(tmp_path: Path) -> None:
+    common = ["--dataset", "synthetic-room", "--scenes", "1", "--scene-points", "6000",
+              "--augment", "1", "--policy", "lrgnet", "--no-progress"]  # fmt: skip
+    out = tmp_path / "colour"
+    done = _cli(*common, "--unit-option", "color_threshold=0.1", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    [source] = json.loads((out / "meta.json").read_text())["sources"]
+    assert source["unit_options"] == {"color_threshold": "0.1"}
+    for bad in (["--unit-option", "color_threshold"], ["--unit-option", "=0.1"]):
+        done = _cli(*common, *bad, "--out", str(tmp_path / "bad"))
+        assert done.returncode == 2 and "NAME=VALUE" in done.stderr, done.stderr
+    done = _cli(*common, "--unit-option", "color_threshold=-1", "--out", str(tmp_path / "neg"))
+    assert done.returncode == 2 and "color_threshold" in done.stderr
+    assert "Traceback" not in done.stderr
+    done = _cli(*common, "--units", "none", "--unit-option", "color_threshold=0.1",
+                "--out", str(tmp_path / "none"))  # fmt: skip
+    assert done.returncode == 2 and "--unit-option" in done.stderr
 
 
 def test_cli_on_policy_bad_input_is_a_clear_error(tmp_path: Path) -> None:
