@@ -23,6 +23,12 @@ from model.features import Voxelization
 UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
 # Learned-method options named "unit.NAME" go to the unit method as its option NAME.
 UNIT_OPTION_PREFIX = "unit."
+# Options the units start from, before "unit.NAME" options: region-growing units also need
+# similar colours, so a door or a board flush with its wall is a unit of its own. With them
+# the best possible labelling of the units (every unit its ground-truth majority) rises from
+# ARI 0.820 to 0.892 on the ScanNet validation scans, 0.739 to 0.775 on the ScanNet training
+# scans and 0.966 to 0.985 on the mOSD training scans (docs/accuracy.md).
+UNIT_DEFAULTS: dict[str, dict[str, object]] = {"region-growing": {"color_threshold": 0.1}}
 
 
 class UnitError(ValueError):
@@ -62,13 +68,15 @@ def surface_units(
     options: dict | None = None,
 ) -> SurfaceUnits:
     """Return the units of `method` (one of UNIT_METHODS, run on the full cloud with its own
-    defaults updated by `options`) for every input point and every working voxel of `vox`."""
+    defaults, then UNIT_DEFAULTS, then `options`) for every input point and every working
+    voxel of `vox`."""
     if method not in UNIT_METHODS:
         raise UnitError(f"units must be one of {', '.join(UNIT_METHODS)} or none, got {method!r}")
     from model.methods import get_method
 
+    settings = {**UNIT_DEFAULTS.get(method, {}), **(options or {})}
     try:
-        points = get_method(method)(xyz, rgb, **(options or {})).labels.astype(np.int64)
+        points = get_method(method)(xyz, rgb, **settings).labels.astype(np.int64)
     except ValueError as e:
         if not options:
             raise

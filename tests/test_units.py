@@ -250,6 +250,22 @@ def test_a_region_with_only_declined_units_in_reach_finishes_without_a_call() ->
         assert len(np.unique(skipped.labels[units == unit])) == 1
 
 
+def test_default_units_are_colour_aware_region_growing(room) -> None:
+    from model.methods import get_method
+
+    _, vox = compute_features(room.xyz, room.rgb, 0.1)
+    units = surface_units(room.xyz, room.rgb, vox, "region-growing").points
+    colour = get_method("region-growing")(room.xyz, room.rgb, color_threshold=0.1).labels
+    np.testing.assert_array_equal(units, colour)
+    normals_only = surface_units(
+        room.xyz, room.rgb, vox, "region-growing", {"color_threshold": "none"}
+    ).points
+    np.testing.assert_array_equal(
+        normals_only, get_method("region-growing")(room.xyz, room.rgb).labels
+    )
+    assert not np.array_equal(normals_only, units)
+
+
 def test_unit_options_reach_the_unit_method(room) -> None:
     from model.units import unit_method_options
 
