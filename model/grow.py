@@ -73,6 +73,14 @@ LEARNED_AUTO_VOXEL = AutoVoxel(fraction=1 / 40, low=0.025, high=0.1)
 # scans, 0.800 to 0.816 on the ScanNet training scans, 0.966 to 0.971 on mOSD training
 # scans; 1 and 4 voxels were worse on ScanNet (docs/benchmarks.md "Growth").
 DEFAULT_SPREAD_NORMAL = 2.0
+# Opt-in (`tile_extent`, metres): learned growth on clouds much wider than the rooms the
+# shipped weights were trained on (4.5-9 m) runs in xy tiles with 1 m overlap, stitched by
+# model/tiling.py. On the generated 200k plant (38 x 30 m) 10 m tiles lifted the round-6
+# network from ARI 0.664 to 0.958, but on the 1M plant they gave 0.628 against 0.692
+# (docs/benchmarks.md), so it is off by default. DEFAULT_TILE_EXTENT is the size tests use.
+DEFAULT_TILE_EXTENT = 10.0
+TILE_ABOVE_FACTOR = 1.5  # clouds wider than this many tiles in x or y are tiled
+TILE_OVERLAP = 1.0
 _ACTIVE = -2
 _SEED_CANDIDATES = 4096
 _REPORT_INTERVAL = 0.05  # seconds between progress callbacks
@@ -754,6 +762,7 @@ _KNOWN_OPTIONS = {
     "neighbour_points",
     "single_seed_inliers",
     "skip_declined",
+    "tile_extent",
 }
 
 
@@ -795,6 +804,12 @@ def segment_with_network(
             f"{', '.join(sorted(UNIT_OPTION_PREFIX + k for k in unit_options))} given, but "
             "this run uses no surface units"
         )
+    tile = _float_option(options, "tile_extent", None)
+    if tile > 0 and _xy_extent(xyz) > TILE_ABOVE_FACTOR * tile:
+        return _grow_in_tiles(
+            arch, xyz, rgb, tile, voxel_size=voxel_size, min_region_points=min_region_points,
+            device=device, progress=progress, seed=seed, policy=policy, **options,
+        )  # fmt: skip
     started = time.perf_counter()
     meta: dict = {}
     net_cfg = None
@@ -875,6 +890,77 @@ def segment_with_network(
     return SegmentResult(labels=labels, stats=stats)
 
 
+def _float_option(options: dict, name: str, default: float | None) -> float:
+    """Return the option `name` as a number >= 0 (`default`, or _DEFAULTS[name] when that is
+    None, when absent); GrowthError for anything else."""
+    value = options.get(name)
+    if value is None:
+        value = _DEFAULTS[name] if default is None else default
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not np.isfinite(number) or number < 0 or isinstance(value, bool):
+        raise GrowthError(f"option {name} must be a number of metres >= 0, got {value!r}")
+    return number
+
+
+def _xy_extent(xyz: np.ndarray) -> float:
+    """Return the larger of the cloud's x and y ranges in metres (0 for an empty cloud)."""
+    if len(xyz) == 0:
+        return 0.0
+    return float((xyz[:, :2].max(axis=0) - xyz[:, :2].min(axis=0)).max())
+
+
+def _grow_in_tiles(
+    arch: str,
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    tile: float,
+    *,
+    voxel_size: float | str | None,
+    progress: ProgressFn | None,
+    **kwargs: Any,
+) -> SegmentResult:
+    """Return the labels of `segment_with_network` run on xy tiles of `tile` metres (one
+    after another, stitched by model/tiling.py); stats sum the tiles' counters."""
+    from functools import partial
+
+    from model.tiling import segment_tiled
+
+    started = time.perf_counter()
+    vs = _working_voxel(xyz, voxel_size)  # one working voxel for all tiles
+    kwargs["tile_extent"] = 0.0  # the tiles themselves are not tiled again
+    result = segment_tiled(
+        xyz,
+        rgb,
+        partial(segment_with_network, arch),
+        tile_size=tile,
+        overlap=TILE_OVERLAP,
+        workers=1,  # a worker process per core: tiles run in turn
+        progress=progress,
+        voxel_size=vs,
+        **kwargs,
+    )
+    per_tile = result.stats.pop("per_tile")
+    counters = ("working_points", "regions", "network_calls", "steps", "evaluations", "units")
+    stats = {key: sum(int(t.get(key, 0)) for t in per_tile) for key in counters}
+    stats |= {
+        key: float(sum(t.get(key, 0.0) for t in per_tile))
+        for key in ("feature_seconds", "unit_seconds", "growth_seconds", "merge_seconds")
+    }
+    stats |= {
+        "voxel_size": vs,
+        "instances": int(result.labels.max()) + 1 if len(result.labels) else 0,
+        "batch_regions": per_tile[0].get("batch_regions") if per_tile else None,
+        "tiles": result.stats["tiles"],
+        "tile_size": tile,
+        "joined_instances": result.stats["joined_instances"],
+        "seconds": time.perf_counter() - started,
+    }
+    return SegmentResult(labels=result.labels, stats=stats)
+
+
 def _flag(options: dict, name: str) -> bool:
     """Return the boolean option `name` (default from _DEFAULTS); strings like "false" work."""
     value = options.get(name, _DEFAULTS[name])
@@ -930,6 +1016,8 @@ _DEFAULTS = {
     "neighbour_points": None,
     "single_seed_inliers": True,  # CPU only (see GrowthConfig)
     "skip_declined": True,  # batched growth with units
+    # xy tiles of this many metres for clouds wider than TILE_ABOVE_FACTOR tiles; 0 = never
+    "tile_extent": 0.0,
 }
 
 

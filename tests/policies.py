@@ -24,3 +24,17 @@ class Oracle:
         remove = (g_in != target[:, None]).astype(np.float32)
         add = (g_nb == target[:, None]).astype(np.float32)
         return remove, add
+
+
+class ColourOracle:
+    """Policy for scenes where every instance has its own colour: a point belongs to the
+    region when its colour equals the colour of most of the region's inliers.
+
+    It reads only the features (region-normalized colours, columns 6..8), not indices into
+    one working set, so it answers alike in every tile of a tiled run."""
+
+    def __call__(self, inl, nb, inlier_index, neighbour_index):
+        """Return (p_remove, p_add) from colour distances to the inliers' median colour."""
+        same_in = np.abs(inl[..., 6:9]).max(axis=-1) < 0.01
+        same_nb = np.abs(nb[..., 6:9]).max(axis=-1) < 0.01
+        return (~same_in).astype(np.float32), same_nb.astype(np.float32)

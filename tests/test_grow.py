@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from policies import Oracle
+from policies import ColourOracle, Oracle
 
 from model.features import auto_voxel_size, compute_features, voxelize
 from model.grow import (
@@ -436,3 +436,56 @@ def test_single_seed_calls_change_calls_but_not_labels() -> None:
     np.testing.assert_array_equal(split.labels, joined.labels)
     assert split.stats["evaluations"] == joined.stats["evaluations"]
     assert split.stats["network_calls"] > joined.stats["network_calls"]
+
+
+def _colour_coded(kind: str, points: int, seed: int):
+    """A generated scene whose every instance has a colour of its own (for ColourOracle)."""
+    scene = generate_scene(kind, points, seed=seed)
+    palette = np.random.default_rng(seed).permutation(256**3 - 1)[: scene.instances.max() + 1]
+    codes = palette[scene.instances]
+    rgb = np.stack([codes >> 16, (codes >> 8) & 255, codes & 255], axis=1).astype(np.uint8)
+    return scene, rgb
+
+
+def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
+    from functools import partial
+
+    from model.grow import DEFAULT_TILE_EXTENT, TILE_ABOVE_FACTOR
+    from model.tiling import segment_tiled
+
+    plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 30 m
+    kw = {"voxel_size": 0.1, "policy": ColourOracle()}
+    tiled = segment_with_network(
+        "region-transformer", plant.xyz, rgb, tile_extent=DEFAULT_TILE_EXTENT, **kw
+    )
+    assert tiled.stats["tiles"] > 1 and tiled.stats["tile_size"] == DEFAULT_TILE_EXTENT
+    assert (tiled.labels >= 0).all() and len(tiled.labels) == len(plant.xyz)
+    # The same as tiling by hand: tiles of 10 m with 1 m overlap, none tiled again.
+    by_hand = segment_tiled(
+        plant.xyz, rgb, partial(segment_with_network, "region-transformer", tile_extent=0),
+        tile_size=DEFAULT_TILE_EXTENT, overlap=1.0, **kw,
+    )  # fmt: skip
+    np.testing.assert_array_equal(tiled.labels, by_hand.labels)
+    per_tile = by_hand.stats["per_tile"]
+    assert tiled.stats["evaluations"] == sum(t["evaluations"] for t in per_tile)
+    # Instances cut by tile borders are joined again: as good as growing it whole.
+    whole = segment_with_network("region-transformer", plant.xyz, rgb, **kw)  # off by default
+    assert "tiles" not in whole.stats
+    ari_tiled = evaluate(tiled.labels, plant.instances)["ari"]
+    assert ari_tiled > 0.9 and ari_tiled > evaluate(whole.labels, plant.instances)["ari"] - 0.05
+    # Clouds narrower than TILE_ABOVE_FACTOR tiles are grown whole even when tiles are asked.
+    room, room_rgb = _colour_coded("room", 20_000, seed=2)
+    assert np.ptp(room.xyz[:, :2], axis=0).max() < TILE_ABOVE_FACTOR * DEFAULT_TILE_EXTENT
+    small = segment_with_network(
+        "region-transformer", room.xyz, room_rgb, tile_extent=DEFAULT_TILE_EXTENT, **kw
+    )
+    assert "tiles" not in small.stats
+
+
+@pytest.mark.parametrize("bad", ["wide", -1, float("nan"), True])
+def test_tile_extent_must_be_metres(bad) -> None:
+    xyz = np.random.default_rng(0).uniform(0, 30, size=(2000, 3))
+    with pytest.raises(GrowthError, match="tile_extent"):
+        segment_with_network(
+            "region-transformer", xyz, None, tile_extent=bad, policy=ColourOracle()
+        )
