@@ -804,7 +804,7 @@ def segment_with_network(
             f"{', '.join(sorted(UNIT_OPTION_PREFIX + k for k in unit_options))} given, but "
             "this run uses no surface units"
         )
-    tile = _float_option(options, "tile_extent", None)
+    tile = _float_option(options, "tile_extent")
     if tile > 0 and _xy_extent(xyz) > TILE_ABOVE_FACTOR * tile:
         return _grow_in_tiles(
             arch, xyz, rgb, tile, voxel_size=voxel_size, min_region_points=min_region_points,
@@ -890,12 +890,12 @@ def segment_with_network(
     return SegmentResult(labels=labels, stats=stats)
 
 
-def _float_option(options: dict, name: str, default: float | None) -> float:
-    """Return the option `name` as a number >= 0 (`default`, or _DEFAULTS[name] when that is
-    None, when absent); GrowthError for anything else."""
+def _float_option(options: dict, name: str) -> float:
+    """Return the option `name` as a number >= 0 (_DEFAULTS[name] when absent or None);
+    GrowthError for anything else."""
     value = options.get(name)
     if value is None:
-        value = _DEFAULTS[name] if default is None else default
+        value = _DEFAULTS[name]
     try:
         number = float(value)
     except (TypeError, ValueError):
