@@ -227,12 +227,11 @@ def voxel_mean_colour(rgb: np.ndarray, vox: Voxelization) -> np.ndarray:
     rgb = np.asarray(rgb, dtype=np.float64)
     if rgb.size and rgb.max() > 1.0:
         rgb = rgb / 255.0
-    count = np.bincount(vox.inverse, minlength=len(vox.keys)).astype(np.float64)
     sums = np.stack(
         [np.bincount(vox.inverse, weights=rgb[:, c], minlength=len(vox.keys)) for c in range(3)],
         axis=1,
     )
-    return sums / np.maximum(count, 1.0)[:, None]
+    return sums / vox.counts()[:, None]  # every voxel holds at least one point
 
 
 def _unsigned_cosine(normal: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
@@ -268,8 +267,9 @@ def region_growing(
     _report(progress, 0.3, {"working_points": len(work)})
     i, j = work.pairs(opts["graph"], opts["k"])
     similar = _unsigned_cosine(work.shape.normal, i, j) > opts["normal_threshold"]
+    if opts["color_threshold"] is not None:
+        _positive("region-growing", opts, "color_threshold")  # also for clouds without colour
     if opts["color_threshold"] is not None and rgb is not None:
-        _positive("region-growing", opts, "color_threshold")
         colour = voxel_mean_colour(rgb, work.vox)
         similar &= np.linalg.norm(colour[i] - colour[j], axis=1) < opts["color_threshold"]
     if opts["curvature_threshold"] is None:

@@ -907,9 +907,7 @@ def _float_option(options: dict, name: str) -> float:
 
 def _xy_extent(xyz: np.ndarray) -> float:
     """Return the larger of the cloud's x and y ranges in metres (0 for an empty cloud)."""
-    if len(xyz) == 0:
-        return 0.0
-    return float((xyz[:, :2].max(axis=0) - xyz[:, :2].min(axis=0)).max())
+    return float(np.ptp(xyz[:, :2], axis=0).max()) if len(xyz) else 0.0
 
 
 def _grow_in_tiles(
