@@ -129,6 +129,11 @@ class GrowthConfig:
     # declined (added none of) in its last step finishes without an evaluation, the spec's
     # rule 2 applied to the units it has already been asked about.
     skip_declined: bool = True
+    # Batched loop with surface units: a fresh seed starts as every free point of its unit.
+    unit_seeds: bool = False
+    # Batched loop: a step expands the region only when it grows past its largest size so
+    # far, so a region that adds and removes the same points in turn stalls too.
+    stall_on_best: bool = False
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLING_MODES:
@@ -386,6 +391,7 @@ class _Slot:
     code: int  # owner code of this growing region's points (<= -2, unique per region)
     stalled: int = 0
     steps: int = 0
+    best: int = 0  # the largest size it has had
     declined: np.ndarray | None = None  # units of its last neighbour set it did not add
 
 
@@ -429,12 +435,17 @@ def _refill(g: _Growth, slots: list[_Slot], next_code: int) -> int:
             open_ = np.array([0])
         pick = int(open_[0])
         seed = int(cand[pick])
-        slots.append(_Slot(region=np.array([seed], dtype=np.int64), code=next_code))
-        g.owner[seed] = next_code
+        region = np.array([seed], dtype=np.int64)
+        if g.config.unit_seeds and g.units is not None:
+            region = np.flatnonzero((g.units == g.units[seed]) & (g.owner == FREE))
+        slots.append(_Slot(region=region, code=next_code, best=len(region)))
+        g.owner[region] = next_code
         next_code -= 1
         # The new region's own neighbour box blocks later seeds of this refill.
         blocked |= np.all(np.abs(keys - keys[pick]) <= 2 * seed_margin, axis=1)
         blocked[pick] = True
+        if len(region) > 1:
+            blocked |= g.owner[cand] != FREE
     return next_code
 
 
@@ -543,7 +554,9 @@ def grow_batched(g: _Growth) -> None:
                 if len(members) == 1
                 else np.sort(np.concatenate([grown[j] for j in members]))
             )
-            slot.stalled = slot.stalled + 1 if len(new_region) <= len(slot.region) else 0
+            previous = slot.best if cfg.stall_on_best else len(slot.region)
+            slot.stalled = slot.stalled + 1 if len(new_region) <= previous else 0
+            slot.best = max(slot.best, len(new_region))
             # A merged region carries the evaluations spent on all of its parts.
             slot.steps = sum(live[j].steps for j in members) + len(members)
             slot.region = new_region
@@ -702,6 +715,8 @@ def growth_config(
         small_region=min_region_points,
         single_seed_inliers=_flag(options, "single_seed_inliers") and not on_gpu,
         skip_declined=_flag(options, "skip_declined"),
+        unit_seeds=_flag(options, "unit_seeds"),
+        stall_on_best=_flag(options, "stall_on_best"),
     )
 
 
@@ -763,6 +778,8 @@ _KNOWN_OPTIONS = {
     "single_seed_inliers",
     "skip_declined",
     "tile_extent",
+    "unit_seeds",
+    "stall_on_best",
 }
 
 
@@ -1016,6 +1033,8 @@ _DEFAULTS = {
     "skip_declined": True,  # batched growth with units
     # xy tiles of this many metres for clouds wider than TILE_ABOVE_FACTOR tiles; 0 = never
     "tile_extent": 0.0,
+    "unit_seeds": False,
+    "stall_on_best": False,
 }
 
 

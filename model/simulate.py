@@ -418,19 +418,43 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         metavar="NAME=VALUE",
         help="option of the unit method, as inference's --option unit.NAME=VALUE (repeatable)",
     )
+    parser.add_argument(
+        "--grow-option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="growth option of the --policy network, as inference's --option NAME=VALUE, "
+        "e.g. unit_seeds=true (repeatable)",
+    )
     parser.add_argument("--shard-samples", type=int, default=SHARD_SAMPLES)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _unit_options(pairs: list[str]) -> dict[str, str]:
-    """Return the --unit-option NAME=VALUE pairs as a dict; SimulationError if malformed."""
+def _pair_options(flag: str, pairs: list[str]) -> dict[str, str]:
+    """Return the `flag` NAME=VALUE pairs as a dict; SimulationError if malformed."""
     options = {}
     for pair in pairs:
         name, sep, value = pair.partition("=")
         if not sep or not name.strip() or not value.strip():
-            raise SimulationError(f"--unit-option must look like NAME=VALUE, got {pair!r}")
+            raise SimulationError(f"{flag} must look like NAME=VALUE, got {pair!r}")
         options[name.strip()] = value.strip()
+    return options
+
+
+def _grow_options(pairs: list[str]) -> dict[str, str]:
+    """Return the --grow-option pairs as a dict; SimulationError for a malformed pair or a
+    name that is not a growth option (or that simulate sets itself)."""
+    from model.grow import _KNOWN_OPTIONS
+
+    options = _pair_options("--grow-option", pairs)
+    allowed = _KNOWN_OPTIONS - {"weights", "step_cap", "units", "reference", "local_search"}
+    unknown = sorted(set(options) - allowed)
+    if unknown:
+        raise SimulationError(
+            f"--grow-option: unknown growth option(s) {', '.join(unknown)}; "
+            f"known: {', '.join(sorted(allowed))}"
+        )
     return options
 
 
@@ -445,9 +469,12 @@ def run(args: argparse.Namespace) -> dict:
     if not names:
         raise SimulationError(f"no scenes selected from {args.dataset!r}")
     policy_name = getattr(args, "policy", "ground-truth")
-    unit_options = _unit_options(getattr(args, "unit_option", []))
+    unit_options = _pair_options("--unit-option", getattr(args, "unit_option", []))
     if unit_options and (policy_name == "ground-truth" or args.units == "none"):
         raise SimulationError("--unit-option needs a --policy network growing with --units")
+    grow_options = _grow_options(getattr(args, "grow_option", []))
+    if grow_options and policy_name == "ground-truth":
+        raise SimulationError("--grow-option needs a --policy network")
     network = None
     settings = {"step_cap": args.step_cap, "decision_spread": "nearest sampled point"}
     if policy_name == "ground-truth":
@@ -479,7 +506,12 @@ def run(args: argparse.Namespace) -> dict:
             "seed": args.seed,
             "policy": policy_name,
             **(
-                {"weights": network[2], "units": args.units, "unit_options": unit_options}
+                {
+                    "weights": network[2],
+                    "units": args.units,
+                    "unit_options": unit_options,
+                    **({"grow_options": grow_options} if grow_options else {}),
+                }
                 if network
                 else {}
             ),
@@ -517,6 +549,7 @@ def run(args: argparse.Namespace) -> dict:
                 network[1],
                 rotate=args.rotate,
                 options={
+                    **grow_options,
                     "step_cap": args.step_cap,
                     "units": args.units,
                     **{UNIT_OPTION_PREFIX + k: v for k, v in unit_options.items()},

@@ -167,3 +167,28 @@ def test_cli_on_policy_bad_input_is_a_clear_error(tmp_path: Path) -> None:
     assert done.returncode == 2 and "not found" in done.stderr and "Traceback" not in done.stderr
     done = _cli(*common, "--policy", "oracle", "--out", str(tmp_path / "c"))
     assert done.returncode == 2 and "--policy" in done.stderr
+
+
+def test_cli_on_policy_grow_options_reach_the_growth(tmp_path: Path) -> None:
+    common = ["--dataset", "synthetic-room", "--scenes", "1", "--scene-points", "6000",
+              "--augment", "1", "--policy", "lrgnet", "--no-progress"]  # fmt: skip
+    samples = {}
+    for name, extra in (("plain", []), ("units", ["--grow-option", "unit_seeds=true"])):
+        out = tmp_path / name
+        done = _cli(*common, *extra, "--out", str(out))
+        assert done.returncode == 0, done.stderr
+        [source] = json.loads((out / "meta.json").read_text())["sources"]
+        samples[name] = source["samples"]
+        assert source.get("grow_options", {}) == ({"unit_seeds": "true"} if extra else {})
+    assert samples["units"] < samples["plain"]  # whole-unit seeds need fewer evaluations
+    for bad, message in (
+        (["--grow-option", "unit_seeds"], "NAME=VALUE"),
+        (["--grow-option", "no_such_option=1"], "no_such_option"),
+        (["--grow-option", "step_cap=3"], "step_cap"),  # simulate's own --step-cap
+        (["--grow-option", "unit_seeds=maybe"], "unit_seeds"),
+    ):
+        done = _cli(*common, *bad, "--out", str(tmp_path / "bad"))
+        assert done.returncode == 2 and message in done.stderr, done.stderr
+        assert "Traceback" not in done.stderr
+    done = _cli(*common[:6], "--grow-option", "unit_seeds=true", "--out", str(tmp_path / "gt"))
+    assert done.returncode == 2 and "--grow-option" in done.stderr

@@ -281,3 +281,65 @@ def test_unit_options_reach_the_unit_method(room) -> None:
     )
     assert default.stats["units"] == coarse.points.max() + 1
     assert strict.stats["units"] == fine.points.max() + 1
+
+
+def test_unit_seeds_start_each_region_as_its_whole_unit() -> None:
+    from model.grow import GrowthConfig, grow
+    from model.region import StepRule
+
+    # Two 20-point units side by side on a long strip; the oracle adds its own unit only.
+    # From one-point seeds the 1-voxel margin needs many steps to cross a unit; seeded as
+    # whole units, each region has nothing left to add after its first evaluation.
+    feats, keys, local = _strip(40, rows=1)
+    units = (local[:, 0] >= 20).astype(np.int64)
+    cfg = GrowthConfig(
+        batch_regions=2, inlier_points=64, neighbour_points=64, rule=StepRule(margin=1)
+    )
+    by_points = grow(feats, keys, Oracle(units), cfg, units=units)
+    by_units = grow(feats, keys, Oracle(units), replace(cfg, unit_seeds=True), units=units)
+    for result in (by_points, by_units):
+        assert result.regions == 2
+        for unit in (0, 1):
+            assert len(np.unique(result.labels[units == unit])) == 1
+    assert by_units.evaluations <= 2 < by_points.evaluations
+    # Without units the option changes nothing.
+    plain = grow(feats, keys, Oracle(units), replace(cfg, unit_seeds=True))
+    np.testing.assert_array_equal(plain.labels, grow(feats, keys, Oracle(units), cfg).labels)
+
+
+class Seesaw:
+    """Adds the lowest free neighbour on odd calls; on even calls adds it too but removes the
+    two highest inliers. A region of four points then swings 4 -> 3 -> 4 -> 3 ..., growing
+    at every other step, so the last-step rule never sees two steps without expansion."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, inl, nb, inlier_index, neighbour_index):
+        self.calls += 1
+        add = (neighbour_index == neighbour_index.min(axis=1, keepdims=True)).astype(np.float32)
+        remove = np.zeros(inl.shape[:2], np.float32)
+        if self.calls % 2 == 0:
+            top_two = np.sort(np.unique(inlier_index))[-2:]
+            remove = np.isin(inlier_index, top_two).astype(np.float32)
+        return remove, add
+
+
+def test_stall_on_best_ends_a_region_that_grows_and_shrinks_in_turn() -> None:
+    from model.grow import GrowthConfig, grow
+    from model.region import StepRule
+
+    feats, keys, _ = _strip(8, rows=1)
+    cfg = GrowthConfig(
+        batch_regions=1,
+        inlier_points=16,
+        neighbour_points=16,
+        rule=StepRule(margin=100),
+        step_cap=40,
+        fragment_points=0,
+        single_seed_inliers=False,
+    )
+    last_step = grow(feats, keys, Seesaw(), cfg)
+    best = grow(feats, keys, Seesaw(), replace(cfg, stall_on_best=True))
+    assert last_step.extra["region_steps"][0, 1] == 40  # the first region hit the step cap
+    assert best.extra["region_steps"][0, 1] == 5  # 1 -> 2 -> 3 -> 4 -> 3 -> 4: two stalls
