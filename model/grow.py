@@ -129,8 +129,10 @@ class GrowthConfig:
     # declined (added none of) in its last step finishes without an evaluation, the spec's
     # rule 2 applied to the units it has already been asked about.
     skip_declined: bool = True
-    # Batched loop with surface units: a fresh seed starts as every free point of its unit.
+    # Batched loop with surface units: a fresh seed starts as every free point of its unit
+    # (within `unit_seed_radius` voxels of the seed in each axis when that is positive).
     unit_seeds: bool = False
+    unit_seed_radius: int = 0
     # Batched loop: a step expands the region only when it grows past its largest size so
     # far, so a region that adds and removes the same points in turn stalls too.
     stall_on_best: bool = False
@@ -149,6 +151,8 @@ class GrowthConfig:
             raise GrowthError(f"tail_fraction must be in [0, 1), got {self.tail_fraction}")
         if self.local_search < 0:
             raise GrowthError(f"local_search must be >= 0, got {self.local_search}")
+        if self.unit_seed_radius < 0:
+            raise GrowthError(f"unit_seed_radius must be >= 0, got {self.unit_seed_radius}")
         if not np.isfinite(self.spread_normal) or self.spread_normal < 0:
             raise GrowthError(f"spread_normal must be >= 0, got {self.spread_normal}")
 
@@ -437,7 +441,11 @@ def _refill(g: _Growth, slots: list[_Slot], next_code: int) -> int:
         seed = int(cand[pick])
         region = np.array([seed], dtype=np.int64)
         if g.config.unit_seeds and g.units is not None:
-            region = np.flatnonzero((g.units == g.units[seed]) & (g.owner == FREE))
+            member = (g.units == g.units[seed]) & (g.owner == FREE)
+            radius = g.config.unit_seed_radius
+            if radius > 0:
+                member &= np.all(np.abs(g.grid.keys - g.grid.keys[seed]) <= radius, axis=1)
+            region = np.flatnonzero(member)
         slots.append(_Slot(region=region, code=next_code, best=len(region)))
         g.owner[region] = next_code
         next_code -= 1
@@ -716,6 +724,7 @@ def growth_config(
         single_seed_inliers=_flag(options, "single_seed_inliers") and not on_gpu,
         skip_declined=_flag(options, "skip_declined"),
         unit_seeds=_flag(options, "unit_seeds"),
+        unit_seed_radius=_int_option(options, "unit_seed_radius", 0),
         stall_on_best=_flag(options, "stall_on_best"),
     )
 
@@ -779,6 +788,7 @@ _KNOWN_OPTIONS = {
     "skip_declined",
     "tile_extent",
     "unit_seeds",
+    "unit_seed_radius",
     "stall_on_best",
 }
 
@@ -1034,6 +1044,7 @@ _DEFAULTS = {
     # xy tiles of this many metres for clouds wider than TILE_ABOVE_FACTOR tiles; 0 = never
     "tile_extent": 0.0,
     "unit_seeds": False,
+    "unit_seed_radius": 0,
     "stall_on_best": False,
 }
 

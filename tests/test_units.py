@@ -307,6 +307,40 @@ def test_unit_seeds_start_each_region_as_its_whole_unit() -> None:
     np.testing.assert_array_equal(plain.labels, grow(feats, keys, Oracle(units), cfg).labels)
 
 
+def test_unit_seed_radius_keeps_the_seed_region_near_the_seed() -> None:
+    from model.grow import GrowthConfig, GrowthError, grow
+    from model.region import StepRule
+
+    feats, keys, local = _strip(40, rows=1)
+    units = (local[:, 0] >= 20).astype(np.int64)
+    first: list[np.ndarray] = []
+
+    class FirstInliers(Oracle):
+        def __call__(self, inl, nb, inlier_index, neighbour_index):
+            if not first:
+                first.append(np.unique(inlier_index[0]))
+            return super().__call__(inl, nb, inlier_index, neighbour_index)
+
+    cfg = GrowthConfig(
+        batch_regions=1,
+        inlier_points=64,
+        neighbour_points=64,
+        rule=StepRule(margin=1),
+        unit_seeds=True,
+        unit_seed_radius=3,
+    )
+    result = grow(feats, keys, FirstInliers(units), cfg, units=units)
+    [seed_region] = first
+    seed_x = local[seed_region, 0]
+    # the seed and the unit's points up to 3 voxels either side of it: at most 7, contiguous
+    assert 4 <= len(seed_region) <= 7 and np.ptp(seed_x) == len(seed_region) - 1
+    assert len(np.unique(units[seed_region])) == 1
+    for unit in (0, 1):
+        assert len(np.unique(result.labels[units == unit])) == 1
+    with pytest.raises(GrowthError, match="unit_seed_radius"):
+        GrowthConfig(unit_seed_radius=-1)
+
+
 class Seesaw:
     """Adds the lowest free neighbour on odd calls; on even calls adds it too but removes the
     two highest inliers. A region of four points then swings 4 -> 3 -> 4 -> 3 ..., growing
