@@ -73,6 +73,11 @@ LEARNED_AUTO_VOXEL = AutoVoxel(fraction=1 / 40, low=0.025, high=0.1)
 # scans, 0.800 to 0.816 on the ScanNet training scans, 0.966 to 0.971 on mOSD training
 # scans; 1 and 4 voxels were worse on ScanNet (docs/benchmarks.md "Growth").
 DEFAULT_SPREAD_NORMAL = 2.0
+# Unit seeds (opt-in `unit_seeds`, the speed mode) keep their unit's points within this many
+# voxels of the seed (FAST_RULE's largest margin): a table seeded whole reaches every object
+# on it. They cut evaluations 2.6x on ScanNet at about the same ARI, but cost the mOSD
+# tabletops 0.02-0.10 (docs/accuracy.md), so one-point seeds stay the default.
+UNIT_SEED_RADIUS = 8
 # Opt-in (`tile_extent`, metres): learned growth on clouds much wider than the rooms the
 # shipped weights were trained on (4.5-9 m) runs in xy tiles with 1 m overlap, stitched by
 # model/tiling.py. On the generated 200k plant (38 x 30 m) 10 m tiles lifted the round-6
@@ -724,8 +729,12 @@ def growth_config(
         single_seed_inliers=_flag(options, "single_seed_inliers") and not on_gpu,
         skip_declined=_flag(options, "skip_declined"),
         unit_seeds=_flag(options, "unit_seeds"),
-        unit_seed_radius=_int_option(options, "unit_seed_radius", 0),
-        stall_on_best=_flag(options, "stall_on_best"),
+        unit_seed_radius=_int_option(options, "unit_seed_radius", UNIT_SEED_RADIUS),
+        stall_on_best=(
+            _flag(options, "unit_seeds")
+            if options.get("stall_on_best") is None
+            else _flag(options, "stall_on_best")
+        ),
     )
 
 
@@ -1043,9 +1052,9 @@ _DEFAULTS = {
     "skip_declined": True,  # batched growth with units
     # xy tiles of this many metres for clouds wider than TILE_ABOVE_FACTOR tiles; 0 = never
     "tile_extent": 0.0,
-    "unit_seeds": False,
-    "unit_seed_radius": 0,
-    "stall_on_best": False,
+    "unit_seeds": False,  # batched growth with units: the speed mode (docs/benchmarks.md)
+    "unit_seed_radius": UNIT_SEED_RADIUS,
+    "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
 }
 
 

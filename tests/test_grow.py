@@ -454,6 +454,8 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     from model.tiling import segment_tiled
 
     plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 30 m
+    # One-point seeds (the default): with unit_seeds this plant's tiled ARI is 0.870 against
+    # 0.946 whole (docs/benchmarks.md, "Unit seeds").
     kw = {"voxel_size": 0.1, "policy": ColourOracle()}
     tiled = segment_with_network(
         "region-transformer", plant.xyz, rgb, tile_extent=DEFAULT_TILE_EXTENT, **kw

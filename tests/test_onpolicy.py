@@ -173,14 +173,14 @@ def test_cli_on_policy_grow_options_reach_the_growth(tmp_path: Path) -> None:
     common = ["--dataset", "synthetic-room", "--scenes", "1", "--scene-points", "6000",
               "--augment", "1", "--policy", "lrgnet", "--no-progress"]  # fmt: skip
     samples = {}
-    for name, extra in (("plain", []), ("units", ["--grow-option", "unit_seeds=true"])):
+    for name, extra in (("default", []), ("units", ["--grow-option", "unit_seeds=true"])):
         out = tmp_path / name
         done = _cli(*common, *extra, "--out", str(out))
         assert done.returncode == 0, done.stderr
         [source] = json.loads((out / "meta.json").read_text())["sources"]
         samples[name] = source["samples"]
         assert source.get("grow_options", {}) == ({"unit_seeds": "true"} if extra else {})
-    assert samples["units"] < samples["plain"]  # whole-unit seeds need fewer evaluations
+    assert samples["units"] < samples["default"]  # unit seeds need fewer evaluations
     for bad, message in (
         (["--grow-option", "unit_seeds"], "NAME=VALUE"),
         (["--grow-option", "no_such_option=1"], "no_such_option"),

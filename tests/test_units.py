@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from policies import Oracle
+from policies import ColourOracle, Oracle
 
 from model.features import compute_features, voxelize
 from model.grow import GrowthError, segment_with_network
@@ -377,3 +377,28 @@ def test_stall_on_best_ends_a_region_that_grows_and_shrinks_in_turn() -> None:
     best = grow(feats, keys, Seesaw(), replace(cfg, stall_on_best=True))
     assert last_step.extra["region_steps"][0, 1] == 40  # the first region hit the step cap
     assert best.extra["region_steps"][0, 1] == 5  # 1 -> 2 -> 3 -> 4 -> 3 -> 4: two stalls
+
+
+def test_unit_seed_options_reach_learned_growth() -> None:
+    from model.grow import growth_config
+
+    config = growth_config({}, None, {"unit_seeds": "true"}, False, 8)
+    assert config.unit_seeds and config.stall_on_best and config.unit_seed_radius == 8
+    config = growth_config({}, None, {"unit_seeds": True, "stall_on_best": False}, False, 8)
+    assert config.unit_seeds and not config.stall_on_best
+    default = growth_config({}, None, {}, False, 8)
+    assert not default.unit_seeds and not default.stall_on_best  # off by default
+    # A room whose every instance has its own colour, grown with colour decisions.
+    scene = generate_scene("room", 20_000, seed=4)
+    palette = np.random.default_rng(4).permutation(256**3 - 1)[: scene.instances.max() + 1]
+    codes = palette[scene.instances]
+    rgb = np.stack([codes >> 16, (codes >> 8) & 255, codes & 255], axis=1).astype(np.uint8)
+    kw = {"voxel_size": 0.1, "policy": ColourOracle()}
+    points = segment_with_network("region-transformer", scene.xyz, rgb, **kw)
+    units = segment_with_network("region-transformer", scene.xyz, rgb, unit_seeds=True, **kw)
+    assert units.stats["evaluations"] < points.stats["evaluations"]
+    for result in (points, units):
+        assert evaluate(result.labels, scene.instances)["ari"] > 0.9
+    for bad in ({"unit_seeds": "maybe"}, {"unit_seed_radius": 2.5}, {"unit_seed_radius": -1}):
+        with pytest.raises(GrowthError):
+            segment_with_network("region-transformer", scene.xyz, rgb, **bad, **kw)
