@@ -73,10 +73,9 @@ LEARNED_AUTO_VOXEL = AutoVoxel(fraction=1 / 40, low=0.025, high=0.1)
 # scans, 0.800 to 0.816 on the ScanNet training scans, 0.966 to 0.971 on mOSD training
 # scans; 1 and 4 voxels were worse on ScanNet (docs/benchmarks.md "Growth").
 DEFAULT_SPREAD_NORMAL = 2.0
-# Unit seeds (opt-in `unit_seeds`, the speed mode) keep their unit's points within this many
-# voxels of the seed (FAST_RULE's largest margin): a table seeded whole reaches every object
-# on it. They cut evaluations 2.6x on ScanNet at about the same ARI, but cost the mOSD
-# tabletops 0.02-0.10 (docs/accuracy.md), so one-point seeds stay the default.
+# Unit seeds (`unit_seeds`) keep their unit's points within this many voxels of the seed
+# (FAST_RULE's largest margin): a table seeded whole reaches every object on it (mOSD train
+# 0.855 with whole units against 0.938 with 8 voxels, seed 0, before join_shared_units).
 UNIT_SEED_RADIUS = 8
 # Opt-in (`tile_extent`, metres): learned growth on clouds much wider than the rooms the
 # shipped weights were trained on (4.5-9 m) runs in xy tiles with 1 m overlap, stitched by
@@ -141,6 +140,9 @@ class GrowthConfig:
     # Batched loop: a step expands the region only when it grows past its largest size so
     # far, so a region that adds and removes the same points in turn stalls too.
     stall_on_best: bool = False
+    # Batched loop with surface units: two growing regions merge only when they also hold
+    # points of one unit (two seeds on one table do; a table and a box on it do not).
+    join_shared_units: bool = False
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLING_MODES:
@@ -463,16 +465,22 @@ def _refill(g: _Growth, slots: list[_Slot], next_code: int) -> int:
 
 
 def _merge_groups(
-    live: list[_Slot], owner: np.ndarray, neighbours: list[np.ndarray], adds: list[np.ndarray]
+    live: list[_Slot],
+    owner: np.ndarray,
+    neighbours: list[np.ndarray],
+    adds: list[np.ndarray],
+    units: np.ndarray | None = None,
 ) -> list[int]:
     """Return for every live slot the slot it merges into (itself if none).
 
     Slot i asks to merge with growing region j when it adds at least half of j's points in
-    its neighbour set; requests are symmetric, groups are connected components, and every
-    group merges into its lowest slot index.
+    its neighbour set (and, when `units` is given, the two regions hold points of one unit);
+    requests are symmetric, groups are connected components, and every group merges into its
+    lowest slot index.
     """
     index = {s.code: i for i, s in enumerate(live)}
     parent = list(range(len(live)))
+    held = None if units is None else [np.unique(units[s.region]) for s in live]
 
     def root(i: int) -> int:
         while parent[i] != i:
@@ -493,10 +501,13 @@ def _merge_groups(
         total = dict(zip(seen.tolist(), seen_count.tolist(), strict=True))
         for code, count in zip(added_codes.tolist(), added_count.tolist(), strict=True):
             j = index.get(code)
-            if j is not None and 2 * count >= total[code]:
-                a, b = root(i), root(j)
-                if a != b:
-                    parent[max(a, b)] = min(a, b)
+            if j is None or 2 * count < total[code]:
+                continue
+            if held is not None and not np.intersect1d(held[i], held[j]).size:
+                continue
+            a, b = root(i), root(j)
+            if a != b:
+                parent[max(a, b)] = min(a, b)
     return [root(i) for i in range(len(live))]
 
 
@@ -549,7 +560,8 @@ def grow_batched(g: _Growth) -> None:
             adds.append(add)
             add_probs.append(probs)
             removes.append(g.spread(slot.region, in_pos[i], p_remove[i])[0])
-        groups = _merge_groups(live, g.owner, neighbours, adds)
+        shared = g.units if cfg.join_shared_units else None
+        groups = _merge_groups(live, g.owner, neighbours, adds, shared)
         free_adds = [a & (g.owner[nb] == FREE) for a, nb in zip(adds, neighbours, strict=True)]
         won = _resolve_claims(neighbours, free_adds, add_probs)
         grown = [
@@ -730,12 +742,16 @@ def growth_config(
         skip_declined=_flag(options, "skip_declined"),
         unit_seeds=_flag(options, "unit_seeds"),
         unit_seed_radius=_int_option(options, "unit_seed_radius", UNIT_SEED_RADIUS),
-        stall_on_best=(
-            _flag(options, "unit_seeds")
-            if options.get("stall_on_best") is None
-            else _flag(options, "stall_on_best")
-        ),
+        stall_on_best=_follows_unit_seeds(options, "stall_on_best"),
+        join_shared_units=_follows_unit_seeds(options, "join_shared_units"),
     )
+
+
+def _follows_unit_seeds(options: dict, name: str) -> bool:
+    """Return the boolean option `name`; unset (None), it is on exactly when unit_seeds is."""
+    if options.get(name) is None:
+        return _flag(options, "unit_seeds")
+    return _flag(options, name)
 
 
 def _int_option(options: dict, name: str, default: int) -> int:
@@ -799,6 +815,7 @@ _KNOWN_OPTIONS = {
     "unit_seeds",
     "unit_seed_radius",
     "stall_on_best",
+    "join_shared_units",
 }
 
 
@@ -822,6 +839,7 @@ def segment_with_network(
     """
     from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
+    options = arch_options(arch, options)
     unit_options = unit_method_options(options)
     unknown = {
         key
@@ -1052,13 +1070,31 @@ _DEFAULTS = {
     "skip_declined": True,  # batched growth with units
     # xy tiles of this many metres for clouds wider than TILE_ABOVE_FACTOR tiles; 0 = never
     "tile_extent": 0.0,
-    "unit_seeds": False,  # batched growth with units: the speed mode (docs/benchmarks.md)
+    "unit_seeds": False,  # batched growth with units; on for the region-transformer
     "unit_seed_radius": UNIT_SEED_RADIUS,
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
+    "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
 }
 
 
-@register("region-transformer", defaults=_DEFAULTS, auto_voxel=LEARNED_AUTO_VOXEL)
+# Per-network defaults over _DEFAULTS. The region-transformer grows from unit seeds (with
+# stall_on_best and join_shared_units): on the ScanNet val scans 10.2x faster than the reference
+# loop, at ARI 0.819 / 0.964 / 0.625 / 0.941 (ScanNet val, mOSD val, ScanNet train, mOSD train)
+# against 0.816 / 0.966 / 0.624 / 0.956 with one-point seeds. lrgnet keeps one-point seeds:
+# unit seeds cost it 0.018 on ScanNet val and 0.026 on ScanNet train (docs/accuracy.md).
+ARCH_DEFAULTS: dict[str, dict[str, Any]] = {"region-transformer": {"unit_seeds": True}}
+
+
+def arch_options(arch: str, options: dict) -> dict:
+    """Return `options` over the per-network defaults of `arch` (ARCH_DEFAULTS)."""
+    return {**ARCH_DEFAULTS.get(arch, {}), **options}
+
+
+@register(
+    "region-transformer",
+    defaults={**_DEFAULTS, **ARCH_DEFAULTS["region-transformer"]},
+    auto_voxel=LEARNED_AUTO_VOXEL,
+)
 def region_transformer(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return Region-Transformer labels for `xyz` (see `segment_with_network`)."""
     return segment_with_network("region-transformer", xyz, rgb, **kwargs)

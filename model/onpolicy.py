@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from model.features import compute_features
-from model.grow import Policy, grow, growth_config, unit_source
+from model.grow import Policy, arch_options, grow, growth_config, unit_source
 from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
 from model.units import majority_per_group, surface_units, unit_method_options
@@ -126,7 +126,7 @@ def onpolicy_scene(
     votes over surface units as inference does (`units` option, default "auto"), so the
     states are those the shipped inference visits.
     """
-    options = dict(options or {})
+    options = arch_options(str(meta.get("arch", "")), dict(options or {}))
     config = growth_config(
         meta, meta.get("network_config"), options, False, MIN_REGION_POINTS, voxel_size
     )

@@ -79,7 +79,12 @@ def test_batched_needs_fewer_calls_than_reference(room) -> None:
 
 @pytest.mark.parametrize(
     "options",
-    [{"reference": True}, {"batch_regions": 8}, {"batch_regions": 8, "sampling": "bernoulli"}],
+    [
+        {"reference": True},
+        {"batch_regions": 8},  # the region-transformer's unit seeds
+        {"batch_regions": 8, "unit_seeds": False},
+        {"batch_regions": 8, "sampling": "bernoulli"},
+    ],
 )
 def test_growth_is_deterministic(room, options: dict) -> None:
     runs = [
@@ -204,7 +209,9 @@ def test_progress_reports_and_cancels(room) -> None:
         return info["regions"] >= 2
 
     oracle = _oracle_for(room, 0.1)
-    for options in ({"reference": True}, {"batch_regions": 4}):
+    # One-point seeds: unit seeds grow this small room within one report interval, and
+    # cancellation is checked when progress is reported.
+    for options in ({"reference": True}, {"batch_regions": 4, "unit_seeds": False}):
         with pytest.raises(SegmentationCancelled):
             segment_with_network(
                 "region-transformer",
@@ -428,7 +435,8 @@ def test_one_point_inlier_set_gives_the_outputs_of_its_copies(arch: str) -> None
 
 def test_single_seed_calls_change_calls_but_not_labels() -> None:
     scene = generate_scene("room", 8_000, seed=5)
-    kw = {"voxel_size": 0.1, "device": "cpu", "threads": 1}
+    # one-point seeds: unit seeds rarely leave a region of one point to evaluate
+    kw = {"voxel_size": 0.1, "device": "cpu", "threads": 1, "unit_seeds": False}
     split = segment_with_network("region-transformer", scene.xyz, scene.rgb, **kw)
     joined = segment_with_network(
         "region-transformer", scene.xyz, scene.rgb, single_seed_inliers=False, **kw

@@ -97,7 +97,7 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_opt
     # One recorded state per evaluation of the batched loop run with the same units: with
     # units on (the default) the recorded trajectory is the unit-voting one.
     from model.features import compute_features
-    from model.grow import grow, growth_config
+    from model.grow import arch_options, grow, growth_config
     from model.simulate import augment_xyz
     from model.units import surface_units
 
@@ -114,7 +114,8 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_opt
     unit_ids = None
     if units == "auto":
         unit_ids = surface_units(xyz, scene.rgb, vox, "region-growing", unit_options).working
-    config = growth_config(meta, meta["network_config"], {}, False, 8, 0.1)
+    options = arch_options("region-transformer", {})  # the network's defaults: unit seeds
+    config = growth_config(meta, meta["network_config"], options, False, 8, 0.1)
     seed = int(np.random.default_rng(0).integers(2**31))
     direct = grow(features, vox.keys, policy, config, seed=seed, units=unit_ids)
     assert len(inl) == direct.evaluations and regions == direct.regions

@@ -380,25 +380,56 @@ def test_stall_on_best_ends_a_region_that_grows_and_shrinks_in_turn() -> None:
 
 
 def test_unit_seed_options_reach_learned_growth() -> None:
-    from model.grow import growth_config
+    from model.grow import arch_options, growth_config
 
     config = growth_config({}, None, {"unit_seeds": "true"}, False, 8)
-    assert config.unit_seeds and config.stall_on_best and config.unit_seed_radius == 8
+    assert config.unit_seeds and config.stall_on_best and config.join_shared_units
+    assert config.unit_seed_radius == 8
     config = growth_config({}, None, {"unit_seeds": True, "stall_on_best": False}, False, 8)
     assert config.unit_seeds and not config.stall_on_best
     default = growth_config({}, None, {}, False, 8)
-    assert not default.unit_seeds and not default.stall_on_best  # off by default
+    assert not default.unit_seeds and not default.stall_on_best  # off unless a network's
+    assert arch_options("region-transformer", {})["unit_seeds"]  # defaults turn them on
+    assert "unit_seeds" not in arch_options("lrgnet", {})
     # A room whose every instance has its own colour, grown with colour decisions.
     scene = generate_scene("room", 20_000, seed=4)
     palette = np.random.default_rng(4).permutation(256**3 - 1)[: scene.instances.max() + 1]
     codes = palette[scene.instances]
     rgb = np.stack([codes >> 16, (codes >> 8) & 255, codes & 255], axis=1).astype(np.uint8)
     kw = {"voxel_size": 0.1, "policy": ColourOracle()}
-    points = segment_with_network("region-transformer", scene.xyz, rgb, **kw)
-    units = segment_with_network("region-transformer", scene.xyz, rgb, unit_seeds=True, **kw)
+    points = segment_with_network("region-transformer", scene.xyz, rgb, unit_seeds=False, **kw)
+    units = segment_with_network("region-transformer", scene.xyz, rgb, **kw)  # the default
     assert units.stats["evaluations"] < points.stats["evaluations"]
     for result in (points, units):
         assert evaluate(result.labels, scene.instances)["ari"] > 0.9
     for bad in ({"unit_seeds": "maybe"}, {"unit_seed_radius": 2.5}, {"unit_seed_radius": -1}):
         with pytest.raises(GrowthError):
             segment_with_network("region-transformer", scene.xyz, rgb, **bad, **kw)
+
+
+def test_join_shared_units_merges_growing_regions_only_within_a_unit() -> None:
+    from model.grow import _merge_groups, _Slot
+
+    # Region 0 (points 0, 1) adds all of region 1 (points 2, 3) in its neighbour set.
+    live = [_Slot(region=np.array([0, 1]), code=-2), _Slot(region=np.array([2, 3]), code=-3)]
+    owner = np.array([-2, -2, -3, -3])
+    neighbours = [np.array([2, 3]), np.array([], dtype=np.int64)]
+    adds = [np.array([True, True]), np.array([], dtype=bool)]
+    assert _merge_groups(live, owner, neighbours, adds) == [0, 0]
+    one_unit = np.array([5, 5, 5, 5])
+    assert _merge_groups(live, owner, neighbours, adds, one_unit) == [0, 0]
+    two_units = np.array([5, 5, 7, 7])  # a table and a box on it
+    assert _merge_groups(live, owner, neighbours, adds, two_units) == [0, 1]
+    straddling = np.array([5, 7, 7, 7])  # region 0 holds a point of region 1's unit
+    assert _merge_groups(live, owner, neighbours, adds, straddling) == [0, 0]
+
+
+def test_join_shared_units_follows_unit_seeds_unless_set() -> None:
+    from model.grow import growth_config
+
+    assert growth_config({}, None, {"unit_seeds": True}, False, 8).join_shared_units
+    assert not growth_config({}, None, {}, False, 8).join_shared_units
+    both = {"unit_seeds": False, "join_shared_units": "true"}
+    assert growth_config({}, None, both, False, 8).join_shared_units
+    with pytest.raises(GrowthError, match="join_shared_units"):
+        growth_config({}, None, {"join_shared_units": "often"}, False, 8)
