@@ -217,6 +217,9 @@ class _Growth:
     order: np.ndarray = field(init=False)
     unit_size: np.ndarray | None = field(init=False, default=None)
     settled: np.ndarray | None = field(init=False, default=None)  # per unit
+    # working points grouped by unit: unit u's points are by_unit[unit_start[u]:unit_start[u+1]]
+    by_unit: np.ndarray | None = field(init=False, default=None)
+    unit_start: np.ndarray | None = field(init=False, default=None)
     ptr: int = 0
     regions: int = 0
     calls: int = 0
@@ -234,6 +237,22 @@ class _Growth:
         if self.units is not None and self.config.unit_settle:
             self.unit_size = np.bincount(self.units)
             self.settled = np.zeros(len(self.unit_size), dtype=bool)
+        if self.units is not None and self.config.unit_seeds:
+            self.by_unit = np.argsort(self.units, kind="stable")
+            counts = np.bincount(self.units)
+            self.unit_start = np.concatenate([[0], np.cumsum(counts)])
+
+    def unit_seed_region(self, seed: int) -> np.ndarray:
+        """Return the free points (ascending) of `seed`'s unit within `unit_seed_radius`
+        voxels of it in each axis (the whole unit when the radius is 0)."""
+        unit = self.units[seed]
+        members = self.by_unit[self.unit_start[unit] : self.unit_start[unit + 1]]
+        members = members[self.owner[members] == FREE]
+        radius = self.config.unit_seed_radius
+        if radius > 0:
+            near = np.abs(self.grid.keys[members] - self.grid.keys[seed]) <= radius
+            members = members[near.all(axis=1)]
+        return members
 
     def free_candidates(self, limit: int) -> np.ndarray:
         """Return up to `limit` free points in seed order.
@@ -447,12 +466,8 @@ def _refill(g: _Growth, slots: list[_Slot], next_code: int) -> int:
         pick = int(open_[0])
         seed = int(cand[pick])
         region = np.array([seed], dtype=np.int64)
-        if g.config.unit_seeds and g.units is not None:
-            member = (g.units == g.units[seed]) & (g.owner == FREE)
-            radius = g.config.unit_seed_radius
-            if radius > 0:
-                member &= np.all(np.abs(g.grid.keys - g.grid.keys[seed]) <= radius, axis=1)
-            region = np.flatnonzero(member)
+        if g.by_unit is not None:
+            region = g.unit_seed_region(seed)
         slots.append(_Slot(region=region, code=next_code, best=len(region)))
         g.owner[region] = next_code
         next_code -= 1
