@@ -4,6 +4,7 @@ determinism, real networks and a real scan."""
 from __future__ import annotations
 
 import itertools
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ from policies import ColourOracle, Oracle
 
 from model.features import auto_voxel_size, compute_features, voxelize
 from model.grow import (
+    _REPORT_INTERVAL,
     LEARNED_AUTO_VOXEL,
     GrowthConfig,
     GrowthError,
@@ -208,17 +210,27 @@ def test_progress_reports_and_cancels(room) -> None:
     def cancel_after_two_regions(fraction: float, info: dict) -> bool:
         return info["regions"] >= 2
 
+    # Progress (and so cancellation) is reported at most every _REPORT_INTERVAL seconds; a
+    # policy that takes that long per call makes every step a chance to cancel, however
+    # fast the growth itself is.
     oracle = _oracle_for(room, 0.1)
-    # One-point seeds: unit seeds grow this small room within one report interval, and
-    # cancellation is checked when progress is reported.
-    for options in ({"reference": True}, {"batch_regions": 4, "unit_seeds": False}):
+
+    def slow_oracle(*args):
+        time.sleep(_REPORT_INTERVAL)
+        return oracle(*args)
+
+    for options in (
+        {"reference": True},
+        {"batch_regions": 4},
+        {"batch_regions": 4, "unit_seeds": False},
+    ):
         with pytest.raises(SegmentationCancelled):
             segment_with_network(
                 "region-transformer",
                 room.xyz,
                 room.rgb,
                 voxel_size=0.1,
-                policy=oracle,
+                policy=slow_oracle,
                 progress=cancel_after_two_regions,
                 **options,
             )
