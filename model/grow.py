@@ -495,7 +495,12 @@ def _merge_groups(
     """
     index = {s.code: i for i, s in enumerate(live)}
     parent = list(range(len(live)))
-    held = None if units is None else [np.unique(units[s.region]) for s in live]
+    held: dict[int, np.ndarray] = {}  # units of a slot's region, found when first needed
+
+    def units_of(k: int) -> np.ndarray:
+        if k not in held:
+            held[k] = np.unique(units[live[k].region])
+        return held[k]
 
     def root(i: int) -> int:
         while parent[i] != i:
@@ -518,7 +523,7 @@ def _merge_groups(
             j = index.get(code)
             if j is None or 2 * count < total[code]:
                 continue
-            if held is not None and not np.intersect1d(held[i], held[j]).size:
+            if units is not None and not np.intersect1d(units_of(i), units_of(j)).size:
                 continue
             a, b = root(i), root(j)
             if a != b:
