@@ -234,12 +234,14 @@ class _Growth:
         self.owner = np.full(m, FREE, dtype=np.int64)
         # Seeds by lowest curvature; ties by index, so the order is deterministic.
         self.order = np.lexsort((np.arange(m), self.features[:, 12]))
-        if self.units is not None and self.config.unit_settle:
-            self.unit_size = np.bincount(self.units)
-            self.settled = np.zeros(len(self.unit_size), dtype=bool)
-        if self.units is not None and self.config.unit_seeds:
+        if self.units is None:
+            return
+        counts = np.bincount(self.units)
+        if self.config.unit_settle:
+            self.unit_size = counts
+            self.settled = np.zeros(len(counts), dtype=bool)
+        if self.config.unit_seeds:
             self.by_unit = np.argsort(self.units, kind="stable")
-            counts = np.bincount(self.units)
             self.unit_start = np.concatenate([[0], np.cumsum(counts)])
 
     def unit_seed_region(self, seed: int) -> np.ndarray:
