@@ -807,38 +807,42 @@ def _working_voxel(xyz: np.ndarray, voxel_size: float | str | None) -> float:
     return size
 
 
-_KNOWN_OPTIONS = {
-    "weights",
-    "batch_regions",
-    "threshold",
-    "sampling",
-    "local_search",
-    "reference",
-    "margin",
-    "margin_ratio",
-    "max_margin",
-    "patience",
-    "step_cap",
-    "threads",
-    "skip_fragments",
-    "tail_fraction",
-    "spread_normal",
-    "merge",
-    "merge_threshold",
-    "units",
-    "unit_votes",
-    "unit_snap",
-    "unit_settle",
-    "inlier_points",
-    "neighbour_points",
-    "single_seed_inliers",
-    "skip_declined",
-    "tile_extent",
-    "unit_seeds",
-    "unit_seed_radius",
-    "stall_on_best",
-    "join_shared_units",
-}
+# Every option the learned methods accept (besides unit.NAME for the unit method); also what
+# `regiontx simulate --grow-option` validates against.
+KNOWN_OPTIONS = frozenset(
+    {
+        "weights",
+        "batch_regions",
+        "threshold",
+        "sampling",
+        "local_search",
+        "reference",
+        "margin",
+        "margin_ratio",
+        "max_margin",
+        "patience",
+        "step_cap",
+        "threads",
+        "skip_fragments",
+        "tail_fraction",
+        "spread_normal",
+        "merge",
+        "merge_threshold",
+        "units",
+        "unit_votes",
+        "unit_snap",
+        "unit_settle",
+        "inlier_points",
+        "neighbour_points",
+        "single_seed_inliers",
+        "skip_declined",
+        "tile_extent",
+        "unit_seeds",
+        "unit_seed_radius",
+        "stall_on_best",
+        "join_shared_units",
+    }
+)
 
 
 def segment_with_network(
@@ -861,17 +865,19 @@ def segment_with_network(
     """
     from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise GrowthError(f"seed must be a non-negative integer, got {seed!r}")
     options = arch_options(arch, options)
     unit_options = unit_method_options(options)
     unknown = {
         key
         for key in options
-        if key not in _KNOWN_OPTIONS and not key.startswith(UNIT_OPTION_PREFIX)
+        if key not in KNOWN_OPTIONS and not key.startswith(UNIT_OPTION_PREFIX)
     }
     if unknown:
         raise GrowthError(
             f"unknown option(s) for {arch}: {', '.join(sorted(unknown))}; "
-            f"known: {', '.join(sorted(_KNOWN_OPTIONS))}, and {UNIT_OPTION_PREFIX}NAME for "
+            f"known: {', '.join(sorted(KNOWN_OPTIONS))}, and {UNIT_OPTION_PREFIX}NAME for "
             "an option of the unit method"
         )
     source = unit_source(options)

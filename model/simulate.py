@@ -445,10 +445,10 @@ def _pair_options(flag: str, pairs: list[str]) -> dict[str, str]:
 def _grow_options(pairs: list[str]) -> dict[str, str]:
     """Return the --grow-option pairs as a dict; SimulationError for a malformed pair or a
     name that is not a growth option (or that simulate sets itself)."""
-    from model.grow import _KNOWN_OPTIONS
+    from model.grow import KNOWN_OPTIONS
 
     options = _pair_options("--grow-option", pairs)
-    allowed = _KNOWN_OPTIONS - {"weights", "step_cap", "units", "reference", "local_search"}
+    allowed = KNOWN_OPTIONS - {"weights", "step_cap", "units", "reference", "local_search"}
     unknown = sorted(set(options) - allowed)
     if unknown:
         raise SimulationError(

@@ -36,6 +36,15 @@ def room():
     return generate_scene("room", 30_000, seed=3)
 
 
+@pytest.mark.parametrize("seed", ["0", -1, 1.5, True])
+def test_a_seed_that_is_not_a_non_negative_integer_is_a_clear_error(room, seed) -> None:
+    with pytest.raises(GrowthError, match="seed must be a non-negative integer"):
+        segment_with_network(
+            "region-transformer", room.xyz, room.rgb, voxel_size=0.1,
+            policy=ConstantAdd(0.6), seed=seed,
+        )  # fmt: skip
+
+
 def test_majority_per_group_breaks_ties_by_the_smallest_value() -> None:
     groups = np.array([0, 0, 0, 2, 2, 3, 3])
     values = np.array([5, 5, 1, 4, 2, 7, 7])
