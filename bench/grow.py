@@ -118,6 +118,8 @@ def run_one(scene_name: str, config: str, common: dict) -> dict:
 
             size = options.get("voxel_size") or auto_voxel_size(scene.xyz, LEARNED_AUTO_VOXEL)
             options["policy"] = oracle_policy(scene.xyz, scene.instances, float(size))
+            # It answers by index into the whole working set, which tiles renumber.
+            options.setdefault("tile_extent", 0)
             method = "region-transformer"  # the weights are not loaded with a policy
     cloud = PointCloud(xyz=scene.xyz, rgb=scene.rgb)
     started = time.perf_counter()

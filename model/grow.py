@@ -77,11 +77,12 @@ DEFAULT_SPREAD_NORMAL = 2.0
 # (FAST_RULE's largest margin): a table seeded whole reaches every object on it (mOSD train
 # 0.855 with whole units against 0.938 with 8 voxels, seed 0, before join_shared_units).
 UNIT_SEED_RADIUS = 8
-# Opt-in (`tile_extent`, metres): learned growth on clouds much wider than the rooms the
-# shipped weights were trained on (4.5-9 m) runs in xy tiles with 1 m overlap, stitched by
-# model/tiling.py. On the generated 200k plant (38 x 30 m) 10 m tiles lifted the round-6
-# network from ARI 0.664 to 0.958, but on the 1M plant they gave 0.628 against 0.692
-# (docs/benchmarks.md), so it is off by default. DEFAULT_TILE_EXTENT is the size tests use.
+# `tile_extent` (metres): learned growth on clouds much wider than the rooms the shipped
+# weights were trained on (4.5-10 m) runs in xy tiles with 1 m overlap, stitched by
+# model/tiling.py. The region-transformer's file merges columns and pipes into the floor of
+# a 38 x 30 m generated plant when it grows it whole; 10 m tiles lift it from ARI 0.559 to
+# 0.903 (200k points) and 0.676 to 0.918 (1M), so they are its default (ARCH_DEFAULTS;
+# docs/benchmarks.md, "Tiles for wide scenes"). No real scan here is wide enough to be tiled.
 DEFAULT_TILE_EXTENT = 10.0
 TILE_ABOVE_FACTOR = 1.5  # clouds wider than this many tiles in x or y are tiled
 TILE_OVERLAP = 1.0
@@ -1003,28 +1004,33 @@ def _grow_in_tiles(
     **kwargs: Any,
 ) -> SegmentResult:
     """Return the labels of `segment_with_network` run on xy tiles of `tile` metres (one
-    after another, stitched by model/tiling.py); stats sum the tiles' counters."""
+    after another, stitched by model/tiling.py); stats sum the tiles' counters.
+
+    The cloud is reduced to its working set once (`segment_large`), so every tile sees the
+    voxel representatives the untiled growth would, and overlaps agree point for point.
+    """
     from functools import partial
 
-    from model.tiling import segment_tiled
+    from model.tiling import segment_large
 
     started = time.perf_counter()
     vs = _working_voxel(xyz, voxel_size)  # one working voxel for all tiles
     kwargs["tile_extent"] = 0.0  # the tiles themselves are not tiled again
-    result = segment_tiled(
+    result = segment_large(
         xyz,
         rgb,
         partial(segment_with_network, arch),
+        voxel_size=vs,
         tile_size=tile,
         overlap=TILE_OVERLAP,
         workers=1,  # a worker process per core: tiles run in turn
         progress=progress,
-        voxel_size=vs,
         **kwargs,
     )
     per_tile = result.stats.pop("per_tile")
-    counters = ("working_points", "regions", "network_calls", "steps", "evaluations", "units")
+    counters = ("regions", "network_calls", "steps", "evaluations", "units")
     stats = {key: sum(int(t.get(key, 0)) for t in per_tile) for key in counters}
+    stats["working_points"] = result.stats["working_points"]  # each counted once
     stats |= {
         key: float(sum(t.get(key, 0.0) for t in per_tile))
         for key in ("feature_seconds", "unit_seconds", "growth_seconds", "merge_seconds")
@@ -1110,7 +1116,11 @@ _DEFAULTS = {
 # loop, at ARI 0.819 / 0.964 / 0.625 / 0.941 (ScanNet val, mOSD val, ScanNet train, mOSD train)
 # against 0.816 / 0.966 / 0.624 / 0.956 with one-point seeds. lrgnet keeps one-point seeds:
 # unit seeds cost it 0.018 on ScanNet val and 0.026 on ScanNet train (docs/accuracy.md).
-ARCH_DEFAULTS: dict[str, dict[str, Any]] = {"region-transformer": {"unit_seeds": True}}
+# The region-transformer also grows clouds wider than TILE_ABOVE_FACTOR x 10 m in 10 m tiles
+# (see DEFAULT_TILE_EXTENT); lrgnet's file grows the plants whole (200k plant 0.960).
+ARCH_DEFAULTS: dict[str, dict[str, Any]] = {
+    "region-transformer": {"unit_seeds": True, "tile_extent": DEFAULT_TILE_EXTENT}
+}
 
 
 def arch_options(arch: str, options: dict) -> dict:

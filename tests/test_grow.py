@@ -44,9 +44,11 @@ def test_oracle_growth_recovers_generated_instances(kind: str, options: dict) ->
     scene = generate_scene(kind, 30_000, seed=4)
     vs = 0.1 if kind == "room" else 0.2
     oracle = _oracle_for(scene, vs)
+    # The Oracle answers by working-set index, which tiles renumber: grow the plant whole.
     result = segment_with_network(
-        "region-transformer", scene.xyz, scene.rgb, voxel_size=vs, policy=oracle, **options
-    )
+        "region-transformer", scene.xyz, scene.rgb, voxel_size=vs, policy=oracle,
+        tile_extent=0, **options,
+    )  # fmt: skip
     assert result.labels.shape == (len(scene.xyz),)
     assert result.labels.min() == 0
     ari = evaluate(result.labels, scene.instances)["ari"]
@@ -471,27 +473,26 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     from functools import partial
 
     from model.grow import DEFAULT_TILE_EXTENT, TILE_ABOVE_FACTOR
-    from model.tiling import segment_tiled
+    from model.tiling import segment_large
 
     plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 30 m
-    # One-point seeds (the default): with unit_seeds this plant's tiled ARI is 0.870 against
-    # 0.946 whole (docs/benchmarks.md, "Unit seeds").
     kw = {"voxel_size": 0.1, "policy": ColourOracle()}
     tiled = segment_with_network(
         "region-transformer", plant.xyz, rgb, tile_extent=DEFAULT_TILE_EXTENT, **kw
     )
     assert tiled.stats["tiles"] > 1 and tiled.stats["tile_size"] == DEFAULT_TILE_EXTENT
     assert (tiled.labels >= 0).all() and len(tiled.labels) == len(plant.xyz)
-    # The same as tiling by hand: tiles of 10 m with 1 m overlap, none tiled again.
-    by_hand = segment_tiled(
+    # The same as tiling the working set by hand: 10 m tiles, 1 m overlap, none tiled again.
+    by_hand = segment_large(
         plant.xyz, rgb, partial(segment_with_network, "region-transformer", tile_extent=0),
         tile_size=DEFAULT_TILE_EXTENT, overlap=1.0, **kw,
     )  # fmt: skip
     np.testing.assert_array_equal(tiled.labels, by_hand.labels)
     per_tile = by_hand.stats["per_tile"]
     assert tiled.stats["evaluations"] == sum(t["evaluations"] for t in per_tile)
+    assert tiled.stats["working_points"] == by_hand.stats["working_points"]
     # Instances cut by tile borders are joined again: as good as growing it whole.
-    whole = segment_with_network("region-transformer", plant.xyz, rgb, **kw)  # off by default
+    whole = segment_with_network("region-transformer", plant.xyz, rgb, tile_extent=0, **kw)
     assert "tiles" not in whole.stats
     ari_tiled = evaluate(tiled.labels, plant.instances)["ari"]
     assert ari_tiled > 0.9 and ari_tiled > evaluate(whole.labels, plant.instances)["ari"] - 0.05
@@ -502,6 +503,25 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
         "region-transformer", room.xyz, room_rgb, tile_extent=DEFAULT_TILE_EXTENT, **kw
     )
     assert "tiles" not in small.stats
+
+
+def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not() -> None:
+    from model.grow import DEFAULT_TILE_EXTENT
+
+    plant, rgb = _colour_coded("industrial", 30_000, seed=4)
+    xyz, truth, policy = plant.xyz, plant.instances, ColourOracle()
+    assert np.ptp(xyz[:, :2], axis=0).max() > 2 * DEFAULT_TILE_EXTENT
+    rt = segment_with_network("region-transformer", xyz, rgb, voxel_size=0.1, policy=policy)
+    assert rt.stats["tiles"] > 1 and rt.stats["tile_size"] == DEFAULT_TILE_EXTENT
+    whole = segment_with_network(
+        "region-transformer", xyz, rgb, voxel_size=0.1, policy=policy, tile_extent=0
+    )
+    assert "tiles" not in whole.stats
+    # This sparse plant is hard even for the oracle (ARI 0.79 whole); tiles must not cost.
+    tiled_ari = evaluate(rt.labels, truth)["ari"]
+    assert tiled_ari > 0.7 and tiled_ari > evaluate(whole.labels, truth)["ari"] - 0.02
+    lrg = segment_with_network("lrgnet", xyz, rgb, voxel_size=0.1, policy=policy)
+    assert "tiles" not in lrg.stats
 
 
 @pytest.mark.parametrize("bad", ["wide", -1, float("nan"), True])
