@@ -475,7 +475,7 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     from model.grow import DEFAULT_TILE_EXTENT, TILE_ABOVE_FACTOR
     from model.tiling import segment_large
 
-    plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 30 m
+    plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 45 m
     kw = {"voxel_size": 0.1, "policy": ColourOracle()}
     tiled = segment_with_network(
         "region-transformer", plant.xyz, rgb, tile_extent=DEFAULT_TILE_EXTENT, **kw
