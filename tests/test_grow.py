@@ -524,6 +524,29 @@ def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not
     assert "tiles" not in lrg.stats
 
 
+def test_tiled_growth_reports_progress_over_all_tiles_and_can_be_cancelled() -> None:
+    plant, rgb = _colour_coded("industrial", 30_000, seed=4)  # 29 x 22 m: tiled by default
+    reports: list[tuple[float, dict]] = []
+
+    def record(fraction: float, info: dict) -> bool:
+        reports.append((fraction, info))
+        return False
+
+    kw = {"voxel_size": 0.1, "policy": ColourOracle()}
+    result = segment_with_network("region-transformer", plant.xyz, rgb, progress=record, **kw)
+    fractions = [f for f, _ in reports]
+    assert result.stats["tiles"] > 1
+    assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
+    assert {info["tile"] for _, info in reports if "tile" in info} == set(
+        range(result.stats["tiles"])
+    )
+    # Asking to stop once a third of the tile points are done stops the run there.
+    with pytest.raises(SegmentationCancelled):
+        segment_with_network(
+            "region-transformer", plant.xyz, rgb, progress=lambda f, _: f > 1 / 3, **kw
+        )
+
+
 @pytest.mark.parametrize("bad", ["wide", -1, float("nan"), True])
 def test_tile_extent_must_be_metres(bad) -> None:
     xyz = np.random.default_rng(0).uniform(0, 30, size=(2000, 3))
