@@ -186,6 +186,7 @@ def test_cli_on_policy_grow_options_reach_the_growth(tmp_path: Path) -> None:
         (["--grow-option", "unit_seeds"], "NAME=VALUE"),
         (["--grow-option", "no_such_option=1"], "no_such_option"),
         (["--grow-option", "step_cap=3"], "step_cap"),  # simulate's own --step-cap
+        (["--grow-option", "tile_extent=10"], "tile_extent"),  # inference only: no tiles here
         (["--grow-option", "unit_seeds=maybe"], "unit_seeds"),
     ):
         done = _cli(*common, *bad, "--out", str(tmp_path / "bad"))
