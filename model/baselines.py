@@ -238,6 +238,38 @@ def _unsigned_cosine(normal: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.nda
     return np.abs(np.einsum("ij,ij->i", normal[i], normal[j]))
 
 
+def _region_growing_graph(
+    xyz: np.ndarray, rgb: np.ndarray | None, voxel_size: float | str | None, options: dict
+) -> tuple[dict[str, Any], _WorkingSet, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Return (options, working set, i, j, normal test, colour test or None) of one
+    region-growing run: the neighbour pairs (i, j) and which of them pass each test."""
+    opts = _resolve_options("region-growing", REGION_GROWING_DEFAULTS, voxel_size, options, xyz)
+    if opts["graph"] not in _GRAPHS:
+        raise BaselineOptionError(f"option 'graph' must be one of {_GRAPHS}, got {opts['graph']!r}")
+    _positive("region-growing", opts, "k", "normal_threshold")
+    if opts["color_threshold"] is not None:
+        _positive("region-growing", opts, "color_threshold")  # also for clouds without colour
+    work = _WorkingSet(xyz, opts["voxel_size"])
+    i, j = work.pairs(opts["graph"], opts["k"])
+    normal_ok = _unsigned_cosine(work.shape.normal, i, j) > opts["normal_threshold"]
+    colour_ok = None
+    if opts["color_threshold"] is not None and rgb is not None:
+        colour = voxel_mean_colour(rgb, work.vox)
+        colour_ok = np.linalg.norm(colour[i] - colour[j], axis=1) < opts["color_threshold"]
+    return opts, work, i, j, normal_ok, colour_ok
+
+
+def _grown(
+    work: _WorkingSet, opts: dict, i: np.ndarray, j: np.ndarray, ok: np.ndarray
+) -> np.ndarray:
+    """Return the working-set region ids of growing over the pairs that pass `ok`."""
+    if opts["curvature_threshold"] is None:
+        eligible = np.ones(len(work), dtype=bool)
+    else:
+        eligible = work.curvature < opts["curvature_threshold"]
+    return grow_regions(len(work), i[ok], j[ok], eligible, work.curvature)
+
+
 @register("region-growing", defaults=REGION_GROWING_DEFAULTS)
 def region_growing(
     xyz: np.ndarray,
@@ -259,25 +291,37 @@ def region_growing(
     normal_threshold=0.99, curvature_threshold=None.
     """
     started = time.perf_counter()
-    opts = _resolve_options("region-growing", REGION_GROWING_DEFAULTS, voxel_size, options, xyz)
-    if opts["graph"] not in _GRAPHS:
-        raise BaselineOptionError(f"option 'graph' must be one of {_GRAPHS}, got {opts['graph']!r}")
-    _positive("region-growing", opts, "k", "normal_threshold")
-    work = _WorkingSet(xyz, opts["voxel_size"])
+    opts, work, i, j, normal_ok, colour_ok = _region_growing_graph(xyz, rgb, voxel_size, options)
     _report(progress, 0.3, {"working_points": len(work)})
-    i, j = work.pairs(opts["graph"], opts["k"])
-    similar = _unsigned_cosine(work.shape.normal, i, j) > opts["normal_threshold"]
-    if opts["color_threshold"] is not None:
-        _positive("region-growing", opts, "color_threshold")  # also for clouds without colour
-    if opts["color_threshold"] is not None and rgb is not None:
-        colour = voxel_mean_colour(rgb, work.vox)
-        similar &= np.linalg.norm(colour[i] - colour[j], axis=1) < opts["color_threshold"]
-    if opts["curvature_threshold"] is None:
-        eligible = np.ones(len(work), dtype=bool)
-    else:
-        eligible = work.curvature < opts["curvature_threshold"]
-    labels = grow_regions(len(work), i[similar], j[similar], eligible, work.curvature)
+    ok = normal_ok if colour_ok is None else normal_ok & colour_ok
+    labels = _grown(work, opts, i, j, ok)
     return work.finish(labels, min_region_points, started, opts["voxel_size"], progress)
+
+
+def region_growing_with_surfaces(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    voxel_size: float | str | None = None,
+    min_region_points: int = 8,
+    **options: Any,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return int64 labels for every point of `xyz`: (region growing with `options`, the
+    same growth without its colour test), from one working set and neighbour graph.
+
+    The second labelling is the smooth surfaces that the colour test cuts into segments; it
+    equals the first when no colour test applies (no colour_threshold, or no colours).
+    """
+    opts, work, i, j, normal_ok, colour_ok = _region_growing_graph(xyz, rgb, voxel_size, options)
+
+    def per_point(ok: np.ndarray) -> np.ndarray:
+        merged = merge_small_segments(work.points, _grown(work, opts, i, j, ok), min_region_points)
+        return merged[work.vox.inverse].astype(np.int64)
+
+    smooth = per_point(normal_ok)
+    if colour_ok is None:
+        return smooth, smooth.copy()
+    return per_point(normal_ok & colour_ok), smooth
 
 
 @register("smoothness", defaults=SMOOTHNESS_DEFAULTS)

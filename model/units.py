@@ -38,10 +38,15 @@ class UnitError(ValueError):
 @dataclass(frozen=True)
 class SurfaceUnits:
     """Unit ids of every input point (`points`, (N,)) and of every working point (`working`,
-    (M,): the unit most of the voxel's points belong to), both int64 0..U-1."""
+    (M,): the unit most of the voxel's points belong to), both int64 0..U-1.
+
+    `surfaces` (M,), when asked for: per working point the smooth surface (region-growing
+    segment without the colour test) that holds it, int64; None otherwise.
+    """
 
     points: np.ndarray
     working: np.ndarray
+    surfaces: np.ndarray | None = None
 
 
 def majority_per_group(groups: np.ndarray, values: np.ndarray, n_groups: int) -> np.ndarray:
@@ -66,23 +71,39 @@ def surface_units(
     vox: Voxelization,
     method: str,
     options: dict | None = None,
+    *,
+    surfaces: bool = False,
 ) -> SurfaceUnits:
     """Return the units of `method` (one of UNIT_METHODS, run on the full cloud with its own
     defaults, then UNIT_DEFAULTS, then `options`) for every input point and every working
-    voxel of `vox`."""
+    voxel of `vox`.
+
+    With `surfaces`, region-growing units also come with their smooth surfaces (the same
+    growth without its colour test, from the same neighbour graph); other unit methods have
+    no colour test, so their surfaces are the units themselves.
+    """
     if method not in UNIT_METHODS:
         raise UnitError(f"units must be one of {', '.join(UNIT_METHODS)} or none, got {method!r}")
+    from model.baselines import region_growing_with_surfaces
     from model.methods import get_method
 
     settings = {**UNIT_DEFAULTS.get(method, {}), **(options or {})}
+    smooth = None
     try:
-        points = get_method(method)(xyz, rgb, **settings).labels.astype(np.int64)
+        if surfaces and method == "region-growing":
+            points, smooth = region_growing_with_surfaces(xyz, rgb, **settings)
+        else:
+            points = get_method(method)(xyz, rgb, **settings).labels.astype(np.int64)
     except ValueError as e:
         if not options:
             raise
         raise UnitError(f"surface units ({method}, options {UNIT_OPTION_PREFIX}NAME): {e}") from e
     working = majority_per_group(vox.inverse, points, len(vox.keys))
-    return SurfaceUnits(points=points, working=working)
+    if surfaces:
+        smooth = (
+            working if smooth is None else majority_per_group(vox.inverse, smooth, len(vox.keys))
+        )
+    return SurfaceUnits(points=points, working=working, surfaces=smooth)
 
 
 def unit_method_options(options: dict) -> dict:

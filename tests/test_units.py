@@ -442,3 +442,78 @@ def test_join_shared_units_follows_unit_seeds_unless_set() -> None:
     assert growth_config({}, None, both, False, 8).join_shared_units
     with pytest.raises(GrowthError, match="join_shared_units"):
         growth_config({}, None, {"join_shared_units": "often"}, False, 8)
+
+
+def test_region_growing_with_surfaces_equals_two_region_growing_runs(room) -> None:
+    from model.baselines import region_growing_with_surfaces
+    from model.methods import get_method
+
+    grow_rg = get_method("region-growing")
+    units, surfaces = region_growing_with_surfaces(room.xyz, room.rgb, color_threshold=0.1)
+    np.testing.assert_array_equal(units, grow_rg(room.xyz, room.rgb, color_threshold=0.1).labels)
+    np.testing.assert_array_equal(surfaces, grow_rg(room.xyz, room.rgb).labels)
+    assert not np.array_equal(units, surfaces)  # the colour test cuts some surfaces
+    # Without a colour test (or without colours) both labellings are plain region growing.
+    for rgb, options in ((room.rgb, {}), (None, {"color_threshold": 0.1})):
+        first, second = region_growing_with_surfaces(room.xyz, rgb, **options)
+        np.testing.assert_array_equal(first, grow_rg(room.xyz, None).labels)
+        np.testing.assert_array_equal(second, first)
+
+
+def test_surface_units_give_smooth_surfaces_only_when_asked(room) -> None:
+    _, vox = compute_features(room.xyz, room.rgb, 0.1)
+    plain = surface_units(room.xyz, room.rgb, vox, "region-growing")
+    both = surface_units(room.xyz, room.rgb, vox, "region-growing", surfaces=True)
+    assert plain.surfaces is None
+    np.testing.assert_array_equal(both.points, plain.points)
+    np.testing.assert_array_equal(both.working, plain.working)
+    smooth = surface_units(room.xyz, room.rgb, vox, "region-growing", {"color_threshold": None})
+    np.testing.assert_array_equal(both.surfaces, smooth.working)
+    # Most working points of every unit lie on one surface.
+    on_main = majority_per_group(both.working, both.surfaces, int(both.working.max()) + 1)
+    assert np.mean(on_main[both.working] == both.surfaces) > 0.95
+    # Units without a colour test are their own surfaces.
+    other = surface_units(room.xyz, room.rgb, vox, "smoothness", surfaces=True)
+    np.testing.assert_array_equal(other.surfaces, other.working)
+
+
+def test_seed_fragments_join_the_small_units_of_the_seed_surface() -> None:
+    from model.grow import GrowthConfig, grow
+    from model.region import StepRule
+
+    # A strip of 40 points: one smooth surface of three colour units (20 + 5 + 5 points)
+    # and a second surface of one unit (10 points). The policy adds nothing, so every
+    # region is its seed region; seeds go in index order.
+    feats, keys, local = _strip(40, rows=1)
+    feats[:, 12] = np.arange(len(feats)) * 1e-3  # curvature: the seed order
+    x = local[:, 0]
+    units = np.digitize(x, [20, 25, 30]).astype(np.int64)
+    surfaces = (x >= 30).astype(np.int64)
+    cfg = GrowthConfig(
+        batch_regions=1, rule=StepRule(margin=1), unit_seeds=True, unit_seed_radius=0
+    )
+
+    def regions(seed_fragments: int) -> list[set[int]]:
+        config = replace(cfg, seed_fragments=seed_fragments)
+        result = grow(feats, keys, ConstantAdd(0.1), config, units=units, surfaces=surfaces)
+        return [set(x[result.labels == r].tolist()) for r in range(result.regions)]
+
+    assert regions(5) == [set(range(30)), set(range(30, 40))]  # 5-point units join the seed
+    expected = [set(range(20)), set(range(20, 25)), set(range(25, 30)), set(range(30, 40))]
+    assert regions(4) == expected  # too large to join
+    assert regions(0) == expected  # off
+    # Without surfaces the option changes nothing.
+    off = grow(feats, keys, ConstantAdd(0.1), replace(cfg, seed_fragments=5), units=units)
+    assert off.regions == 4
+
+
+def test_seed_fragments_are_the_region_transformers_default() -> None:
+    from model.grow import SEED_FRAGMENT_POINTS, arch_options, growth_config
+
+    assert arch_options("region-transformer", {})["seed_fragments"] == SEED_FRAGMENT_POINTS
+    assert "seed_fragments" not in arch_options("lrgnet", {})
+    assert growth_config({}, None, {}, False, 8).seed_fragments == 0
+    assert growth_config({}, None, {"seed_fragments": "50"}, False, 8).seed_fragments == 50
+    for bad in (-1, 2.5, "many"):
+        with pytest.raises(GrowthError, match="seed_fragments"):
+            growth_config({}, None, {"seed_fragments": bad}, False, 8)
