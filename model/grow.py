@@ -77,6 +77,13 @@ DEFAULT_SPREAD_NORMAL = 2.0
 # (FAST_RULE's largest margin): a table seeded whole reaches every object on it (mOSD train
 # 0.855 with whole units against 0.938 with 8 voxels, seed 0, before join_shared_units).
 UNIT_SEED_RADIUS = 8
+# `seed_fragments` (working points): a unit seed also takes the colour units of at most this
+# many working points that lie on its smooth surface (region-growing without the colour
+# test). A textured object is one smooth surface cut into small colour units, and the network
+# declines to join them one by one (test51's largest box: adds of 0.17-0.20 for its other
+# units); a door or a board flush with a wall is a large unit and stays out. 100 was best of
+# 32 / 64 / 100 over seeds 0-2 (docs/accuracy.md, "Seed fragments").
+SEED_FRAGMENT_POINTS = 100
 # `tile_extent` (metres): learned growth on clouds much wider than the rooms the shipped
 # weights were trained on (4.5-10 m) runs in xy tiles with 1 m overlap, stitched by
 # model/tiling.py. The region-transformer's file merges columns and pipes into the floor of
@@ -138,6 +145,10 @@ class GrowthConfig:
     # (within `unit_seed_radius` voxels of the seed in each axis when that is positive).
     unit_seeds: bool = False
     unit_seed_radius: int = 0
+    # With unit seeds and smooth surfaces given to `grow`: the seed region also takes the
+    # points of units of at most this many working points on the seed's smooth surface
+    # (within `unit_seed_radius` too); 0 = only the seed's own unit.
+    seed_fragments: int = 0
     # Batched loop: a step expands the region only when it grows past its largest size so
     # far, so a region that adds and removes the same points in turn stalls too.
     stall_on_best: bool = False
@@ -161,6 +172,8 @@ class GrowthConfig:
             raise GrowthError(f"local_search must be >= 0, got {self.local_search}")
         if self.unit_seed_radius < 0:
             raise GrowthError(f"unit_seed_radius must be >= 0, got {self.unit_seed_radius}")
+        if self.seed_fragments < 0:
+            raise GrowthError(f"seed_fragments must be >= 0, got {self.seed_fragments}")
         if not np.isfinite(self.spread_normal) or self.spread_normal < 0:
             raise GrowthError(f"spread_normal must be >= 0, got {self.spread_normal}")
 
@@ -214,6 +227,7 @@ class _Growth:
     rng: np.random.Generator
     progress: ProgressFn | None
     units: np.ndarray | None = None
+    surfaces: np.ndarray | None = None  # smooth surface of every working point (seed_fragments)
     owner: np.ndarray = field(init=False)
     order: np.ndarray = field(init=False)
     unit_size: np.ndarray | None = field(init=False, default=None)
@@ -221,6 +235,10 @@ class _Growth:
     # working points grouped by unit: unit u's points are by_unit[unit_start[u]:unit_start[u+1]]
     by_unit: np.ndarray | None = field(init=False, default=None)
     unit_start: np.ndarray | None = field(init=False, default=None)
+    # the same by smooth surface, and which units are small enough to join a seed
+    by_surface: np.ndarray | None = field(init=False, default=None)
+    surface_start: np.ndarray | None = field(init=False, default=None)
+    fragment_unit: np.ndarray | None = field(init=False, default=None)
     ptr: int = 0
     regions: int = 0
     calls: int = 0
@@ -244,12 +262,26 @@ class _Growth:
         if self.config.unit_seeds:
             self.by_unit = np.argsort(self.units, kind="stable")
             self.unit_start = np.concatenate([[0], np.cumsum(counts)])
+            if self.surfaces is not None and self.config.seed_fragments > 0:
+                self.by_surface = np.argsort(self.surfaces, kind="stable")
+                self.surface_start = np.concatenate([[0], np.cumsum(np.bincount(self.surfaces))])
+                self.fragment_unit = counts <= self.config.seed_fragments
 
     def unit_seed_region(self, seed: int) -> np.ndarray:
         """Return the free points (ascending) of `seed`'s unit within `unit_seed_radius`
-        voxels of it in each axis (the whole unit when the radius is 0)."""
+        voxels of it in each axis (the whole unit when the radius is 0).
+
+        With `seed_fragments` these are the points of the seed's smooth surface that belong
+        to its unit or to a unit of at most `seed_fragments` working points.
+        """
         unit = self.units[seed]
-        members = self.by_unit[self.unit_start[unit] : self.unit_start[unit + 1]]
+        if self.fragment_unit is None:
+            members = self.by_unit[self.unit_start[unit] : self.unit_start[unit + 1]]
+        else:
+            surface = self.surfaces[seed]
+            members = self.by_surface[self.surface_start[surface] : self.surface_start[surface + 1]]
+            unit_of = self.units[members]
+            members = members[(unit_of == unit) | self.fragment_unit[unit_of]]
         members = members[self.owner[members] == FREE]
         radius = self.config.unit_seed_radius
         if radius > 0:
@@ -654,13 +686,15 @@ def grow(
     seed: int = 0,
     progress: ProgressFn | None = None,
     units: np.ndarray | None = None,
+    surfaces: np.ndarray | None = None,
 ) -> GrowthResult:
     """Return the working-set labels of growing regions over `features` (M,13).
 
     `keys` are the working points' voxel keys. `reference=True` (or local search) runs the
     faithful one-region loop; otherwise `config.batch_regions` regions grow per call.
     Every working point ends with a region label 0..R-1 (small regions not yet merged),
-    except points left free by `tail_fraction`, which are -1.
+    except points left free by `tail_fraction`, which are -1. `units` are the working
+    points' surface units, `surfaces` their smooth surfaces (used by `seed_fragments`).
     """
     if len(features) == 0:
         raise GrowthError("the working set is empty")
@@ -673,6 +707,7 @@ def grow(
         rng=np.random.default_rng(seed),
         progress=progress,
         units=None if units is None else np.asarray(units, dtype=np.int64),
+        surfaces=None if surfaces is None else np.asarray(surfaces, dtype=np.int64),
     )
     g.report()
     if reference or config.local_search > 0:
@@ -765,9 +800,15 @@ def growth_config(
         skip_declined=_flag(options, "skip_declined"),
         unit_seeds=_flag(options, "unit_seeds"),
         unit_seed_radius=_int_option(options, "unit_seed_radius", UNIT_SEED_RADIUS),
+        seed_fragments=_int_option(options, "seed_fragments", 0),
         stall_on_best=_follows_unit_seeds(options, "stall_on_best"),
         join_shared_units=_follows_unit_seeds(options, "join_shared_units"),
     )
+
+
+def _wants_surfaces(config: GrowthConfig) -> bool:
+    """Return whether growth under `config` uses the units' smooth surfaces."""
+    return config.unit_seeds and config.seed_fragments > 0
 
 
 def _follows_unit_seeds(options: dict, name: str) -> bool:
@@ -842,6 +883,7 @@ KNOWN_OPTIONS = frozenset(
         "unit_seed_radius",
         "stall_on_best",
         "join_shared_units",
+        "seed_fragments",
     }
 )
 
@@ -916,7 +958,7 @@ def segment_with_network(
     t_units = time.perf_counter()
     units = None
     if source is not None:
-        units = surface_units(xyz, rgb, vox, source, unit_options)
+        units = surface_units(xyz, rgb, vox, source, unit_options, surfaces=_wants_surfaces(config))
     t1 = time.perf_counter()
     result = grow(
         features,
@@ -927,6 +969,7 @@ def segment_with_network(
         seed=seed,
         progress=progress,
         units=units.working if units is not None and _flag(options, "unit_votes") else None,
+        surfaces=None if units is None else units.surfaces,
     )
     t2 = time.perf_counter()
     grown = result.labels
@@ -1106,6 +1149,7 @@ _DEFAULTS = {
     "tile_extent": 0.0,
     "unit_seeds": False,  # batched growth with units; on for the region-transformer
     "unit_seed_radius": UNIT_SEED_RADIUS,
+    "seed_fragments": 0,  # batched growth with unit seeds; SEED_FRAGMENT_POINTS for the RT
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
     "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
 }
@@ -1119,7 +1163,11 @@ _DEFAULTS = {
 # The region-transformer also grows clouds wider than TILE_ABOVE_FACTOR x 10 m in 10 m tiles
 # (see DEFAULT_TILE_EXTENT); lrgnet's file grows the plants whole (200k plant 0.960).
 ARCH_DEFAULTS: dict[str, dict[str, Any]] = {
-    "region-transformer": {"unit_seeds": True, "tile_extent": DEFAULT_TILE_EXTENT}
+    "region-transformer": {
+        "unit_seeds": True,
+        "seed_fragments": SEED_FRAGMENT_POINTS,
+        "tile_extent": DEFAULT_TILE_EXTENT,
+    }
 }
 
 

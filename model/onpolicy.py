@@ -133,6 +133,7 @@ def onpolicy_scene(
     # Shards hold sets of the trained sizes, so seeds are recorded as inlier_points copies.
     config = replace(config, single_seed_inliers=False)
     source = unit_source(options)
+    surfaces = config.unit_seeds and config.seed_fragments > 0
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
         xyz = augment_xyz(scene.xyz, copy % 8, angle)
@@ -142,10 +143,20 @@ def onpolicy_scene(
         units = (
             None
             if source is None
-            else surface_units(xyz, scene.rgb, vox, source, unit_method_options(options)).working
+            else surface_units(
+                xyz, scene.rgb, vox, source, unit_method_options(options), surfaces=surfaces
+            )
         )
         seed = int(rng.integers(2**31))
-        result = grow(features, vox.keys, recorder, config, seed=seed, units=units)
+        result = grow(
+            features,
+            vox.keys,
+            recorder,
+            config,
+            seed=seed,
+            units=None if units is None else units.working,
+            surfaces=None if units is None else units.surfaces,
+        )
         if not recorder.inliers:
             empty = empty_samples(config.inlier_points, config.neighbour_points)
             yield (*empty, result.regions)

@@ -111,13 +111,15 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_opt
     )  # fmt: skip
     xyz = augment_xyz(scene.xyz, 0, 0.0)
     features, vox = compute_features(xyz, scene.rgb, 0.1)
-    unit_ids = None
+    unit_ids = surfaces = None
     if units == "auto":
-        unit_ids = surface_units(xyz, scene.rgb, vox, "region-growing", unit_options).working
-    options = arch_options("region-transformer", {})  # the network's defaults: unit seeds
+        found = surface_units(xyz, scene.rgb, vox, "region-growing", unit_options, surfaces=True)
+        unit_ids, surfaces = found.working, found.surfaces
+    # the network's defaults: unit seeds, with the small units of the seed's smooth surface
+    options = arch_options("region-transformer", {})
     config = growth_config(meta, meta["network_config"], options, False, 8, 0.1)
     seed = int(np.random.default_rng(0).integers(2**31))
-    direct = grow(features, vox.keys, policy, config, seed=seed, units=unit_ids)
+    direct = grow(features, vox.keys, policy, config, seed=seed, units=unit_ids, surfaces=surfaces)
     assert len(inl) == direct.evaluations and regions == direct.regions
 
 
