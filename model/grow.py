@@ -79,10 +79,10 @@ DEFAULT_SPREAD_NORMAL = 2.0
 UNIT_SEED_RADIUS = 8
 # `seed_fragments` (working points): a unit seed also takes the colour units of at most this
 # many working points that lie on its smooth surface (region-growing without the colour
-# test). A textured object is one smooth surface cut into small colour units, and the network
-# declines to join them one by one (test51's largest box: adds of 0.17-0.20 for its other
-# units); a door or a board flush with a wall is a large unit and stays out. 100 was best of
-# 32 / 64 / 100 over seeds 0-2 (docs/accuracy.md, "Seed fragments").
+# test). Colour edges cut a smooth object into small colour units, and the network declines
+# to join them one by one (test51's largest object: adds of 0.15-0.20 for its other units); a
+# door or a board flush with a wall is a large unit and stays out. Over seeds 0-2, 100 and
+# 200 tied for best of 32-200 (docs/accuracy.md, "Defaults since 2026-12-15 00:45 UTC").
 SEED_FRAGMENT_POINTS = 100
 # `tile_extent` (metres): learned growth on clouds much wider than the rooms the shipped
 # weights were trained on (4.5-10 m) runs in xy tiles with 1 m overlap, stitched by
@@ -1162,6 +1162,8 @@ _DEFAULTS = {
 # unit seeds cost it 0.018 on ScanNet val and 0.026 on ScanNet train (docs/accuracy.md).
 # The region-transformer also grows clouds wider than TILE_ABOVE_FACTOR x 10 m in 10 m tiles
 # (see DEFAULT_TILE_EXTENT); lrgnet's file grows the plants whole (200k plant 0.960).
+# Since 2026-12-15 its unit seeds also take the small colour units of their smooth surface
+# (SEED_FRAGMENT_POINTS): 0.828 / 0.971 / 0.627 / 0.944 on the same four sets, 10.0x.
 ARCH_DEFAULTS: dict[str, dict[str, Any]] = {
     "region-transformer": {
         "unit_seeds": True,
