@@ -929,8 +929,8 @@ def segment_with_network(
             f"{', '.join(sorted(UNIT_OPTION_PREFIX + k for k in unit_options))} given, but "
             "this run uses no surface units"
         )
-    tile = _float_option(options, "tile_extent")
-    if tile > 0 and _xy_extent(xyz) > TILE_ABOVE_FACTOR * tile:
+    tile = growth_tile_extent(options, xyz)
+    if tile > 0:
         return _grow_in_tiles(
             arch, xyz, rgb, tile, voxel_size=voxel_size, min_region_points=min_region_points,
             device=device, progress=progress, seed=seed, policy=policy, **options,
@@ -1029,6 +1029,14 @@ def _float_option(options: dict, name: str) -> float:
     if not np.isfinite(number) or number < 0 or isinstance(value, bool):
         raise GrowthError(f"option {name} must be a number of metres >= 0, got {value!r}")
     return number
+
+
+def growth_tile_extent(options: dict, xyz: np.ndarray) -> float:
+    """Return the xy tile size in metres that learned growth of `xyz` uses under `options`
+    (`tile_extent`, for clouds wider than TILE_ABOVE_FACTOR tiles), or 0 when it grows the
+    cloud whole; GrowthError for a bad `tile_extent`."""
+    tile = _float_option(options, "tile_extent")
+    return tile if tile > 0 and _xy_extent(xyz) > TILE_ABOVE_FACTOR * tile else 0.0
 
 
 def _xy_extent(xyz: np.ndarray) -> float:

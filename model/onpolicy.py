@@ -19,8 +19,16 @@ from typing import Any
 
 import numpy as np
 
-from model.features import compute_features
-from model.grow import Policy, arch_options, grow, growth_config, unit_source
+from model.features import compute_features, voxelize
+from model.grow import (
+    TILE_OVERLAP,
+    Policy,
+    arch_options,
+    grow,
+    growth_config,
+    growth_tile_extent,
+    unit_source,
+)
 from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
 from model.units import majority_per_group, surface_units, unit_method_options
@@ -123,8 +131,9 @@ def onpolicy_scene(
 
     Items have the layout of `model.simulate.simulate_scene`: (inliers (S,Ni,13) f32,
     neighbours (S,Nn,13) f32, remove (S,Ni) u8, add (S,Nn) u8, regions grown). Growth
-    votes over surface units as inference does (`units` option, default "auto"), so the
-    states are those the shipped inference visits.
+    votes over surface units as inference does (`units` option, default "auto"), and a
+    cloud wider than the network's tiles is grown tile by tile as inference grows it
+    (`tile_extent`), so the states are those the shipped inference visits.
     """
     options = arch_options(str(meta.get("arch", "")), dict(options or {}))
     config = growth_config(
@@ -137,28 +146,57 @@ def onpolicy_scene(
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
         xyz = augment_xyz(scene.xyz, copy % 8, angle)
-        features, vox = compute_features(xyz, scene.rgb, voxel_size)
-        truth = voxel_majority(vox.inverse, scene.instances, len(features))
-        recorder = RecordingPolicy(policy, truth)
-        units = (
-            None
-            if source is None
-            else surface_units(
-                xyz, scene.rgb, vox, source, unit_method_options(options), surfaces=surfaces
+        states: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        regions = 0
+        for part_xyz, part_rgb, part_instances in _growth_parts(
+            xyz, scene, voxel_size, growth_tile_extent(options, xyz)
+        ):
+            features, vox = compute_features(part_xyz, part_rgb, voxel_size)
+            truth = voxel_majority(vox.inverse, part_instances, len(features))
+            recorder = RecordingPolicy(policy, truth)
+            units = (
+                None
+                if source is None
+                else surface_units(
+                    part_xyz, part_rgb, vox, source, unit_method_options(options), surfaces=surfaces
+                )
             )
-        )
-        seed = int(rng.integers(2**31))
-        result = grow(
-            features,
-            vox.keys,
-            recorder,
-            config,
-            seed=seed,
-            units=None if units is None else units.working,
-            surfaces=None if units is None else units.surfaces,
-        )
-        if not recorder.inliers:
+            seed = int(rng.integers(2**31))
+            result = grow(
+                features,
+                vox.keys,
+                recorder,
+                config,
+                seed=seed,
+                units=None if units is None else units.working,
+                surfaces=None if units is None else units.surfaces,
+            )
+            regions += result.regions
+            if recorder.inliers:
+                states.append(recorder.samples())
+        if not states:
             empty = empty_samples(config.inlier_points, config.neighbour_points)
-            yield (*empty, result.regions)
+            yield (*empty, regions)
             continue
-        yield (*recorder.samples(), result.regions)
+        yield (*(np.concatenate(arrays) for arrays in zip(*states, strict=True)), regions)
+
+
+def _growth_parts(
+    xyz: np.ndarray, scene: Scene, voxel_size: float, tile: float
+) -> Iterator[tuple[np.ndarray, np.ndarray | None, np.ndarray]]:
+    """Yield (xyz, rgb, instances) of every growth inference would run on `xyz` (one copy of
+    `scene`): the cloud itself, or with `tile` > 0 the xy tiles of its working set, as
+    `model.grow._grow_in_tiles` cuts them (voxel representatives, 1 m overlap; each
+    representative carries its voxel's majority instance)."""
+    if tile <= 0:
+        yield xyz, scene.rgb, scene.instances
+        return
+    from model.tiling import plan_tiles
+
+    vox = voxelize(xyz, voxel_size)
+    rep = vox.representative
+    instances = voxel_majority(vox.inverse, scene.instances, len(rep))
+    for part in plan_tiles(xyz[rep], tile, TILE_OVERLAP):
+        points = rep[part.points]
+        rgb = None if scene.rgb is None else scene.rgb[points]
+        yield xyz[points], rgb, instances[part.points]

@@ -448,12 +448,12 @@ def _grow_options(pairs: list[str]) -> dict[str, str]:
     from model.grow import KNOWN_OPTIONS
 
     options = _pair_options("--grow-option", pairs)
-    # Recording runs the batched loop alone: options simulate sets itself, and those applied
-    # around the loop at inference (threads, tiles, the merge pass, unit voting and snapping),
-    # would be accepted and then do nothing.
+    # Recording runs the batched loop (in tiles where inference would): options simulate sets
+    # itself, and those applied around the loop at inference (threads, the merge pass, unit
+    # voting and snapping), would be accepted and then do nothing.
     allowed = KNOWN_OPTIONS - {
         "weights", "step_cap", "units", "reference", "local_search",
-        "threads", "tile_extent", "merge", "merge_threshold", "unit_votes", "unit_snap",
+        "threads", "merge", "merge_threshold", "unit_votes", "unit_snap",
     }  # fmt: skip
     unknown = sorted(set(options) - allowed)
     if unknown:

@@ -188,7 +188,7 @@ def test_cli_on_policy_grow_options_reach_the_growth(tmp_path: Path) -> None:
         (["--grow-option", "unit_seeds"], "NAME=VALUE"),
         (["--grow-option", "no_such_option=1"], "no_such_option"),
         (["--grow-option", "step_cap=3"], "step_cap"),  # simulate's own --step-cap
-        (["--grow-option", "tile_extent=10"], "tile_extent"),  # inference only: no tiles here
+        (["--grow-option", "merge=true"], "merge"),  # the merge pass runs after growth
         (["--grow-option", "unit_seeds=maybe"], "unit_seeds"),
     ):
         done = _cli(*common, *bad, "--out", str(tmp_path / "bad"))
@@ -196,3 +196,42 @@ def test_cli_on_policy_grow_options_reach_the_growth(tmp_path: Path) -> None:
         assert "Traceback" not in done.stderr
     done = _cli(*common[:6], "--grow-option", "unit_seeds=true", "--out", str(tmp_path / "gt"))
     assert done.returncode == 2 and "--grow-option" in done.stderr
+
+
+class _AddAll:
+    """Adds every neighbour (probability 0.9) and never removes: growth does not depend on
+    which points are sampled, so runs with other seeds grow the same regions."""
+
+    def __call__(self, inl, nb, inlier_index, neighbour_index):
+        return np.zeros(inl.shape[:2], np.float32), np.full(nb.shape[:2], 0.9, np.float32)
+
+
+def test_onpolicy_recording_tiles_a_wide_cloud_as_inference_does() -> None:
+    from model.grow import segment_with_network
+    from model.simulate import augment_xyz
+
+    scene = generate_scene("industrial", 20_000, seed=0)
+    assert np.ptp(scene.xyz[:, :2], axis=0).max() > 15  # wider than 1.5 tiles of 10 m
+    meta = {"arch": "region-transformer", "inlier_points": 32, "neighbour_points": 32}
+    sets = {"inlier_points": 32, "neighbour_points": 32}
+    recorded = {}
+    inferred = {}
+    for name, options in (("tiled", {}), ("whole", {"tile_extent": 0})):
+        [(inl, _nb, _remove, _add, regions)] = list(
+            onpolicy_scene(
+                scene, 0.1, 1, np.random.default_rng(0), _AddAll(), meta, rotate=False,
+                options=options,
+            )
+        )  # fmt: skip
+        assert len(inl) > 0
+        recorded[name] = regions
+        result = segment_with_network(
+            "region-transformer", augment_xyz(scene.xyz, 0, 0.0), scene.rgb, voxel_size=0.1,
+            policy=_AddAll(), **sets, **options,
+        )  # fmt: skip
+        inferred[name] = result.stats
+    assert inferred["tiled"]["tiles"] > 1 and "tiles" not in inferred["whole"]
+    # The recorded growth is the one inference runs: region for region, tiles included.
+    assert recorded["tiled"] == inferred["tiled"]["regions"]
+    assert recorded["whole"] == inferred["whole"]["regions"]
+    assert recorded["tiled"] != recorded["whole"]
