@@ -806,7 +806,7 @@ def growth_config(
     )
 
 
-def _wants_surfaces(config: GrowthConfig) -> bool:
+def wants_surfaces(config: GrowthConfig) -> bool:
     """Return whether growth under `config` uses the units' smooth surfaces."""
     return config.unit_seeds and config.seed_fragments > 0
 
@@ -958,7 +958,7 @@ def segment_with_network(
     t_units = time.perf_counter()
     units = None
     if source is not None:
-        units = surface_units(xyz, rgb, vox, source, unit_options, surfaces=_wants_surfaces(config))
+        units = surface_units(xyz, rgb, vox, source, unit_options, surfaces=wants_surfaces(config))
     t1 = time.perf_counter()
     result = grow(
         features,

@@ -28,6 +28,7 @@ from model.grow import (
     growth_config,
     growth_tile_extent,
     unit_source,
+    wants_surfaces,
 )
 from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
@@ -142,7 +143,7 @@ def onpolicy_scene(
     # Shards hold sets of the trained sizes, so seeds are recorded as inlier_points copies.
     config = replace(config, single_seed_inliers=False)
     source = unit_source(options)
-    surfaces = config.unit_seeds and config.seed_fragments > 0
+    surfaces = wants_surfaces(config)
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
         xyz = augment_xyz(scene.xyz, copy % 8, angle)
