@@ -309,8 +309,8 @@ def region_growing_with_surfaces(
     """Return int64 labels for every point of `xyz`: (region growing with `options`, the
     same growth without its colour test), from one working set and neighbour graph.
 
-    The second labelling is the smooth surfaces that the colour test cuts into segments; it
-    equals the first when no colour test applies (no colour_threshold, or no colours).
+    The second labelling is the smooth surfaces that the colour test cuts into segments;
+    when no colour test applies (no colour_threshold, or no colours) both are one array.
     """
     opts, work, i, j, normal_ok, colour_ok = _region_growing_graph(xyz, rgb, voxel_size, options)
 
@@ -320,7 +320,7 @@ def region_growing_with_surfaces(
 
     smooth = per_point(normal_ok)
     if colour_ok is None:
-        return smooth, smooth.copy()
+        return smooth, smooth
     return per_point(normal_ok & colour_ok), smooth
 
 

@@ -99,10 +99,9 @@ def surface_units(
             raise
         raise UnitError(f"surface units ({method}, options {UNIT_OPTION_PREFIX}NAME): {e}") from e
     working = majority_per_group(vox.inverse, points, len(vox.keys))
-    if surfaces:
-        smooth = (
-            working if smooth is None else majority_per_group(vox.inverse, smooth, len(vox.keys))
-        )
+    if surfaces:  # without a colour test the surfaces are the units: no second majority
+        same = smooth is None or smooth is points
+        smooth = working if same else majority_per_group(vox.inverse, smooth, len(vox.keys))
     return SurfaceUnits(points=points, working=working, surfaces=smooth)
 
 
