@@ -45,6 +45,7 @@ from model.regionmerge import MergeConfig, merge_touching_regions
 from model.units import (
     UNIT_METHODS,
     UNIT_OPTION_PREFIX,
+    follow_surfaces,
     majority_per_group,
     snap_to_units,
     surface_units,
@@ -884,6 +885,7 @@ KNOWN_OPTIONS = frozenset(
         "stall_on_best",
         "join_shared_units",
         "seed_fragments",
+        "surface_snap",
     }
 )
 
@@ -958,7 +960,8 @@ def segment_with_network(
     t_units = time.perf_counter()
     units = None
     if source is not None:
-        units = surface_units(xyz, rgb, vox, source, unit_options, surfaces=wants_surfaces(config))
+        surfaces = wants_surfaces(config) or _flag(options, "surface_snap")
+        units = surface_units(xyz, rgb, vox, source, unit_options, surfaces=surfaces)
     t1 = time.perf_counter()
     result = grow(
         features,
@@ -994,6 +997,8 @@ def segment_with_network(
     labels = working[vox.inverse].astype(np.int32)
     if units is not None and _flag(options, "unit_snap"):
         labels = snap_to_units(units.points, labels).astype(np.int32)
+    if units is not None and units.point_surfaces is not None and _flag(options, "surface_snap"):
+        labels = follow_surfaces(labels, units.point_surfaces).astype(np.int32)
     if progress is not None:
         progress(1.0, {"regions": int(working.max()) + 1, "network_calls": result.network_calls})
     stats = {
@@ -1158,6 +1163,9 @@ _DEFAULTS = {
     "unit_seeds": False,  # batched growth with units; on for the region-transformer
     "unit_seed_radius": UNIT_SEED_RADIUS,
     "seed_fragments": 0,  # batched growth with unit seeds; SEED_FRAGMENT_POINTS for the RT
+    # After growth, stray pieces of a smooth surface join the region holding most of it
+    # (units.follow_surfaces); needs units
+    "surface_snap": True,
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
     "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
 }

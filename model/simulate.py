@@ -453,7 +453,7 @@ def _grow_options(pairs: list[str]) -> dict[str, str]:
     # voting and snapping), would be accepted and then do nothing.
     allowed = KNOWN_OPTIONS - {
         "weights", "step_cap", "units", "reference", "local_search",
-        "threads", "merge", "merge_threshold", "unit_votes", "unit_snap",
+        "threads", "merge", "merge_threshold", "unit_votes", "unit_snap", "surface_snap",
     }  # fmt: skip
     unknown = sorted(set(options) - allowed)
     if unknown:

@@ -8,7 +8,9 @@ default) computed on the full-resolution cloud; they rarely cross an object boun
 Growth then averages the network's add and remove probabilities over each unit of the set
 (`unit_vote`) and, after growth, every unit takes the majority label of its points
 (`snap_to_units`), so instance boundaries fall on unit boundaries. Units never join two
-regions by themselves: only the network's votes do. Measured in docs/accuracy.md.
+regions by themselves: only the network's votes do. Last, a piece of a smooth surface that
+a region took across an edge goes to the region holding most of that surface
+(`follow_surfaces`). Measured in docs/accuracy.md.
 """
 
 from __future__ import annotations
@@ -42,11 +44,13 @@ class SurfaceUnits:
 
     `surfaces` (M,), when asked for: per working point the smooth surface (region-growing
     segment without the colour test) that holds it, int64; None otherwise.
+    `point_surfaces` (N,): the same for every input point, given with `surfaces`.
     """
 
     points: np.ndarray
     working: np.ndarray
     surfaces: np.ndarray | None = None
+    point_surfaces: np.ndarray | None = None
 
 
 def majority_per_group(groups: np.ndarray, values: np.ndarray, n_groups: int) -> np.ndarray:
@@ -99,10 +103,12 @@ def surface_units(
             raise
         raise UnitError(f"surface units ({method}, options {UNIT_OPTION_PREFIX}NAME): {e}") from e
     working = majority_per_group(vox.inverse, points, len(vox.keys))
-    if surfaces:  # without a colour test the surfaces are the units: no second majority
-        same = smooth is None or smooth is points
-        smooth = working if same else majority_per_group(vox.inverse, smooth, len(vox.keys))
-    return SurfaceUnits(points=points, working=working, surfaces=smooth)
+    if not surfaces:
+        return SurfaceUnits(points=points, working=working)
+    if smooth is None or smooth is points:  # no colour test: the surfaces are the units
+        return SurfaceUnits(points, working, surfaces=working, point_surfaces=points)
+    smooth_working = majority_per_group(vox.inverse, smooth, len(vox.keys))
+    return SurfaceUnits(points, working, surfaces=smooth_working, point_surfaces=smooth)
 
 
 def unit_method_options(options: dict) -> dict:
@@ -120,6 +126,27 @@ def unit_vote(units: np.ndarray, probs: np.ndarray) -> np.ndarray:
     _, inverse = np.unique(units, return_inverse=True)
     total = np.bincount(inverse, weights=probs)
     return (total / np.bincount(inverse))[inverse]
+
+
+def follow_surfaces(labels: np.ndarray, surfaces: np.ndarray) -> np.ndarray:
+    """Return labels (int64, the same label values) where every stray piece of a smooth
+    surface joins the region that holds most of that surface.
+
+    A piece is the points of one surface in one region (both int arrays >= 0, one entry per
+    point). It is stray when its region is not the one holding most of the surface and the
+    region's own largest surface is another one: a face of an object that a neighbouring
+    region took across an edge. A region built on the surface keeps its piece, so a door or
+    a flat object that shares its wall's or table's surface stays apart from it, and no
+    region is left empty.
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    surfaces = np.asarray(surfaces, dtype=np.int64)
+    if not len(labels):
+        return labels.copy()
+    holder = majority_per_group(surfaces, labels, int(surfaces.max()) + 1)
+    basis = majority_per_group(labels, surfaces, int(labels.max()) + 1)
+    stray = (holder[surfaces] != labels) & (basis[labels] != surfaces)
+    return np.where(stray, holder[surfaces], labels)
 
 
 def snap_to_units(units: np.ndarray, labels: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ from model.metrics import evaluate
 from model.synthetic import generate_scene
 from model.units import (
     UnitError,
+    follow_surfaces,
     majority_per_group,
     snap_to_units,
     surface_units,
@@ -80,9 +81,10 @@ def test_surface_units_cover_the_cloud_and_rarely_cross_instances(room) -> None:
 
 
 def test_snapped_labels_are_constant_on_every_unit(room) -> None:
+    # The surface snap after it moves pieces of smooth surfaces, which need not be whole units.
     oracle = Oracle(room.instances[voxelize(room.xyz, 0.1).representative])
     result = segment_with_network(
-        "region-transformer", room.xyz, room.rgb, voxel_size=0.1, policy=oracle
+        "region-transformer", room.xyz, room.rgb, voxel_size=0.1, policy=oracle, surface_snap=False
     )
     assert result.stats["units"] > 0 and result.stats["unit_seconds"] >= 0
     _, vox = compute_features(room.xyz, room.rgb, 0.1)
@@ -517,3 +519,52 @@ def test_seed_fragments_are_the_region_transformers_default() -> None:
     for bad in (-1, 2.5, "many"):
         with pytest.raises(GrowthError, match="seed_fragments"):
             growth_config({}, None, {"seed_fragments": bad}, False, 8)
+
+
+def test_a_stray_piece_of_a_surface_joins_the_region_holding_most_of_it() -> None:
+    # Surface 0 is a table (10 points), surface 1 a box face (6), surface 2 a second box
+    # face (4). Region 0 is built on the table but took two points of the box face; region 1
+    # holds the rest of that face; region 2 is a flat object lying on the table's surface.
+    surfaces = np.array([0] * 8 + [1, 1] + [1] * 4 + [2] * 4 + [0, 0])
+    labels = np.array([0] * 8 + [0, 0] + [1] * 4 + [1] * 4 + [2, 2])
+    np.testing.assert_array_equal(
+        follow_surfaces(labels, surfaces), [0] * 8 + [1, 1] + [1] * 8 + [2, 2]
+    )
+    # A region built on the surface keeps its piece even when another region holds more of
+    # it: region 2 (on the table's surface) is not moved into region 0.
+    assert (follow_surfaces(labels, surfaces)[-2:] == 2).all()
+    # A region made of one piece is built on that piece: it stays, so none is left empty.
+    only_piece = np.array([0] * 8 + [3, 3] + [1] * 8 + [2, 2])
+    np.testing.assert_array_equal(follow_surfaces(only_piece, surfaces), only_piece)
+    assert follow_surfaces(np.array([], np.int64), np.array([], np.int64)).shape == (0,)
+
+
+def test_surface_units_give_smooth_surfaces_for_every_point(room) -> None:
+    _, vox = compute_features(room.xyz, room.rgb, 0.1)
+    both = surface_units(room.xyz, room.rgb, vox, "region-growing", surfaces=True)
+    smooth = surface_units(room.xyz, room.rgb, vox, "region-growing", {"color_threshold": None})
+    np.testing.assert_array_equal(both.point_surfaces, smooth.points)
+    assert surface_units(room.xyz, room.rgb, vox, "region-growing").point_surfaces is None
+    other = surface_units(room.xyz, room.rgb, vox, "smoothness", surfaces=True)
+    np.testing.assert_array_equal(other.point_surfaces, other.points)
+
+
+@pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
+def test_surface_snap_follows_surfaces_after_growth_unless_switched_off(room, arch) -> None:
+    # Growth that follows the ground truth ends with regions that cross smooth surfaces
+    # where a surface runs over an instance edge, so the snap changes some labels.
+    kw = {"voxel_size": 0.1}
+
+    def labels(**options) -> np.ndarray:
+        oracle = Oracle(room.instances[voxelize(room.xyz, 0.1).representative])
+        return segment_with_network(arch, room.xyz, room.rgb, policy=oracle, **kw, **options).labels
+
+    on, off = labels(), labels(surface_snap="false")
+    _, vox = compute_features(room.xyz, room.rgb, 0.1)
+    surfaces = surface_units(room.xyz, room.rgb, vox, "region-growing", surfaces=True)
+    assert not np.array_equal(on, off)
+    np.testing.assert_array_equal(on, follow_surfaces(off, surfaces.point_surfaces))
+    # Without units there are no surfaces, and the option changes nothing.
+    np.testing.assert_array_equal(labels(units="none"), labels(units="none", surface_snap=False))
+    with pytest.raises(GrowthError, match="surface_snap must be true or false"):
+        labels(surface_snap="sometimes")
