@@ -511,13 +511,14 @@ def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not
     plant, rgb = _colour_coded("industrial", 30_000, seed=4)
     xyz, truth, policy = plant.xyz, plant.instances, ColourOracle()
     assert np.ptp(xyz[:, :2], axis=0).max() > 2 * DEFAULT_TILE_EXTENT
-    rt = segment_with_network("region-transformer", xyz, rgb, voxel_size=0.1, policy=policy)
+    # The surface snap only moves an oracle's pieces where smooth surfaces run over two
+    # instances, as they do here (0.80 -> 0.79 whole); this test is about the tiles alone.
+    kw = {"voxel_size": 0.1, "policy": policy, "surface_snap": False}
+    rt = segment_with_network("region-transformer", xyz, rgb, **kw)
     assert rt.stats["tiles"] > 1 and rt.stats["tile_size"] == DEFAULT_TILE_EXTENT
-    whole = segment_with_network(
-        "region-transformer", xyz, rgb, voxel_size=0.1, policy=policy, tile_extent=0
-    )
+    whole = segment_with_network("region-transformer", xyz, rgb, tile_extent=0, **kw)
     assert "tiles" not in whole.stats
-    # This sparse plant is hard even for the oracle (ARI 0.79 whole); tiles must not cost.
+    # This sparse plant is hard even for the oracle (ARI 0.80 whole); tiles must not cost.
     tiled_ari = evaluate(rt.labels, truth)["ari"]
     assert tiled_ari > 0.7 and tiled_ari > evaluate(whole.labels, truth)["ari"] - 0.02
     lrg = segment_with_network("lrgnet", xyz, rgb, voxel_size=0.1, policy=policy)
