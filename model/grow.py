@@ -83,7 +83,8 @@ UNIT_SEED_RADIUS = 8
 # test). Colour edges cut a smooth object into small colour units, and the network declines
 # to join them one by one (test51's largest object: adds of 0.15-0.20 for its other units); a
 # door or a board flush with a wall is a large unit and stays out. Over seeds 0-2, 100 and
-# 200 tied for best of 32-200 (docs/accuracy.md, "Defaults since 2026-12-15 00:45 UTC").
+# 200 tied for best of 32-200 (docs/accuracy.md, "Defaults from 2026-12-15 00:45 UTC to
+# 02:10 UTC").
 SEED_FRAGMENT_POINTS = 100
 # `tile_extent` (metres): learned growth on clouds much wider than the rooms the shipped
 # weights were trained on (4.5-10 m) runs in xy tiles with 1 m overlap, stitched by
