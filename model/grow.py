@@ -932,6 +932,7 @@ def segment_with_network(
             f"{', '.join(sorted(UNIT_OPTION_PREFIX + k for k in unit_options))} given, but "
             "this run uses no surface units"
         )
+    surface_snap = _flag(options, "surface_snap")
     tile = growth_tile_extent(options, xyz)
     if tile > 0:
         return _grow_in_tiles(
@@ -961,7 +962,7 @@ def segment_with_network(
     t_units = time.perf_counter()
     units = None
     if source is not None:
-        surfaces = wants_surfaces(config) or _flag(options, "surface_snap")
+        surfaces = wants_surfaces(config) or surface_snap
         units = surface_units(xyz, rgb, vox, source, unit_options, surfaces=surfaces)
     t1 = time.perf_counter()
     result = grow(
@@ -998,7 +999,7 @@ def segment_with_network(
     labels = working[vox.inverse].astype(np.int32)
     if units is not None and _flag(options, "unit_snap"):
         labels = snap_to_units(units.points, labels).astype(np.int32)
-    if units is not None and units.point_surfaces is not None and _flag(options, "surface_snap"):
+    if units is not None and surface_snap:
         labels = follow_surfaces(labels, units.point_surfaces).astype(np.int32)
     if progress is not None:
         progress(1.0, {"regions": int(working.max()) + 1, "network_calls": result.network_calls})

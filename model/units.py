@@ -134,18 +134,18 @@ def follow_surfaces(labels: np.ndarray, surfaces: np.ndarray) -> np.ndarray:
 
     A piece is the points of one surface in one region (both int arrays >= 0, one entry per
     point). It is stray when its region is not the one holding most of the surface and the
-    region's own largest surface is another one: a face of an object that a neighbouring
-    region took across an edge. A region built on the surface keeps its piece, so a door or
-    a flat object that shares its wall's or table's surface stays apart from it, and no
-    region is left empty.
+    region's main surface (the one most of its points lie on) is another one: a face of an
+    object that a neighbouring region took across an edge. A region built on the surface
+    keeps its piece, so a door or a flat object that shares its wall's or table's surface
+    stays apart from it, and no region is left empty.
     """
     labels = np.asarray(labels, dtype=np.int64)
     surfaces = np.asarray(surfaces, dtype=np.int64)
     if not len(labels):
         return labels.copy()
     holder = majority_per_group(surfaces, labels, int(surfaces.max()) + 1)
-    basis = majority_per_group(labels, surfaces, int(labels.max()) + 1)
-    stray = (holder[surfaces] != labels) & (basis[labels] != surfaces)
+    main = majority_per_group(labels, surfaces, int(labels.max()) + 1)
+    stray = (holder[surfaces] != labels) & (main[labels] != surfaces)
     return np.where(stray, holder[surfaces], labels)
 
 

@@ -566,5 +566,6 @@ def test_surface_snap_follows_surfaces_after_growth_unless_switched_off(room, ar
     np.testing.assert_array_equal(on, follow_surfaces(off, surfaces.point_surfaces))
     # Without units there are no surfaces, and the option changes nothing.
     np.testing.assert_array_equal(labels(units="none"), labels(units="none", surface_snap=False))
-    with pytest.raises(GrowthError, match="surface_snap must be true or false"):
-        labels(surface_snap="sometimes")
+    for units in ("auto", "none"):
+        with pytest.raises(GrowthError, match="surface_snap must be true or false"):
+            labels(units=units, surface_snap="sometimes")
