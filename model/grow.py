@@ -1166,7 +1166,8 @@ _DEFAULTS = {
     "unit_seed_radius": UNIT_SEED_RADIUS,
     "seed_fragments": 0,  # batched growth with unit seeds; SEED_FRAGMENT_POINTS for the RT
     # After growth, stray pieces of a smooth surface join the region holding most of it
-    # (units.follow_surfaces); needs units
+    # (units.follow_surfaces; needs units). Both networks gain on all four real sets
+    # (docs/accuracy.md, "Defaults since 2026-12-15 02:10 UTC").
     "surface_snap": True,
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
     "join_shared_units": None,  # batched growth with units; None: on with unit_seeds

@@ -466,17 +466,19 @@ def test_surface_units_give_smooth_surfaces_only_when_asked(room) -> None:
     _, vox = compute_features(room.xyz, room.rgb, 0.1)
     plain = surface_units(room.xyz, room.rgb, vox, "region-growing")
     both = surface_units(room.xyz, room.rgb, vox, "region-growing", surfaces=True)
-    assert plain.surfaces is None
+    assert plain.surfaces is None and plain.point_surfaces is None
     np.testing.assert_array_equal(both.points, plain.points)
     np.testing.assert_array_equal(both.working, plain.working)
     smooth = surface_units(room.xyz, room.rgb, vox, "region-growing", {"color_threshold": None})
     np.testing.assert_array_equal(both.surfaces, smooth.working)
+    np.testing.assert_array_equal(both.point_surfaces, smooth.points)
     # Most working points of every unit lie on one surface.
     on_main = majority_per_group(both.working, both.surfaces, int(both.working.max()) + 1)
     assert np.mean(on_main[both.working] == both.surfaces) > 0.95
     # Units without a colour test are their own surfaces.
     other = surface_units(room.xyz, room.rgb, vox, "smoothness", surfaces=True)
     np.testing.assert_array_equal(other.surfaces, other.working)
+    np.testing.assert_array_equal(other.point_surfaces, other.points)
 
 
 def test_seed_fragments_join_the_small_units_of_the_seed_surface() -> None:
@@ -537,16 +539,6 @@ def test_a_stray_piece_of_a_surface_joins_the_region_holding_most_of_it() -> Non
     only_piece = np.array([0] * 8 + [3, 3] + [1] * 8 + [2, 2])
     np.testing.assert_array_equal(follow_surfaces(only_piece, surfaces), only_piece)
     assert follow_surfaces(np.array([], np.int64), np.array([], np.int64)).shape == (0,)
-
-
-def test_surface_units_give_smooth_surfaces_for_every_point(room) -> None:
-    _, vox = compute_features(room.xyz, room.rgb, 0.1)
-    both = surface_units(room.xyz, room.rgb, vox, "region-growing", surfaces=True)
-    smooth = surface_units(room.xyz, room.rgb, vox, "region-growing", {"color_threshold": None})
-    np.testing.assert_array_equal(both.point_surfaces, smooth.points)
-    assert surface_units(room.xyz, room.rgb, vox, "region-growing").point_surfaces is None
-    other = surface_units(room.xyz, room.rgb, vox, "smoothness", surfaces=True)
-    np.testing.assert_array_equal(other.point_surfaces, other.points)
 
 
 @pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
