@@ -46,6 +46,7 @@ from model.units import (
     UNIT_METHODS,
     UNIT_OPTION_PREFIX,
     follow_surfaces,
+    join_detached_pieces,
     majority_per_group,
     snap_to_units,
     surface_units,
@@ -887,6 +888,7 @@ KNOWN_OPTIONS = frozenset(
         "join_shared_units",
         "seed_fragments",
         "surface_snap",
+        "detached_snap",
     }
 )
 
@@ -933,6 +935,7 @@ def segment_with_network(
             "this run uses no surface units"
         )
     surface_snap = _flag(options, "surface_snap")
+    detached_snap = _flag(options, "detached_snap")
     tile = growth_tile_extent(options, xyz)
     if tile > 0:
         return _grow_in_tiles(
@@ -962,7 +965,7 @@ def segment_with_network(
     t_units = time.perf_counter()
     units = None
     if source is not None:
-        surfaces = wants_surfaces(config) or surface_snap
+        surfaces = wants_surfaces(config) or surface_snap or detached_snap
         units = surface_units(xyz, rgb, vox, source, unit_options, surfaces=surfaces)
     t1 = time.perf_counter()
     result = grow(
@@ -1001,6 +1004,10 @@ def segment_with_network(
         labels = snap_to_units(units.points, labels).astype(np.int32)
     if units is not None and surface_snap:
         labels = follow_surfaces(labels, units.point_surfaces).astype(np.int32)
+    if units is not None and detached_snap:
+        labels = join_detached_pieces(
+            labels, units.point_surfaces, xyz, auto_voxel_size(xyz)
+        ).astype(np.int32)
     if progress is not None:
         progress(1.0, {"regions": int(working.max()) + 1, "network_calls": result.network_calls})
     stats = {
@@ -1169,6 +1176,10 @@ _DEFAULTS = {
     # (units.follow_surfaces; needs units). Both networks gain on all four real sets
     # (docs/accuracy.md, "Defaults since 2026-12-15 02:10 UTC").
     "surface_snap": True,
+    # Then a piece of another surface that touches nothing else of its region joins the
+    # smaller region it touches most (units.join_detached_pieces; needs units). Measured in
+    # docs/accuracy.md, "Defaults since 2026-12-15 04:00 UTC".
+    "detached_snap": True,
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
     "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
 }

@@ -10,7 +10,9 @@ Growth then averages the network's add and remove probabilities over each unit o
 (`snap_to_units`), so instance boundaries fall on unit boundaries. Units never join two
 regions by themselves: only the network's votes do. Last, a piece of a smooth surface that
 a region took across an edge goes to the region holding most of that surface
-(`follow_surfaces`). Measured in docs/accuracy.md.
+(`follow_surfaces`), and a piece of another surface that does not touch the rest of its
+region goes to the smaller region it touches (`join_detached_pieces`). Measured in
+docs/accuracy.md.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.features import Voxelization
+from model.features import Voxelization, voxel_neighbour_pairs, voxelize
 
 # Methods whose segments may serve as units (classic, fast, torch-free).
 UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
@@ -31,6 +33,10 @@ UNIT_OPTION_PREFIX = "unit."
 # ARI 0.820 to 0.892 on the ScanNet validation scans, 0.739 to 0.775 on the ScanNet training
 # scans and 0.966 to 0.985 on the mOSD training scans (docs/accuracy.md).
 UNIT_DEFAULTS: dict[str, dict[str, object]] = {"region-growing": {"color_threshold": 0.1}}
+# A detached piece whose points lie this close (median, in contact voxels) to the plane of
+# its region's main surface is that surface seen around an occluder, and stays. Between 2.5
+# and 5 voxels the validation and training scans give the same labels (docs/accuracy.md).
+DETACHED_PLANE_VOXELS = 3.0
 
 
 class UnitError(ValueError):
@@ -147,6 +153,134 @@ def follow_surfaces(labels: np.ndarray, surfaces: np.ndarray) -> np.ndarray:
     main = majority_per_group(labels, surfaces, int(labels.max()) + 1)
     stray = (holder[surfaces] != labels) & (main[labels] != surfaces)
     return np.where(stray, holder[surfaces], labels)
+
+
+def join_detached_pieces(
+    labels: np.ndarray, surfaces: np.ndarray, xyz: np.ndarray, voxel: float
+) -> np.ndarray:
+    """Return labels (int64, the same label values) where every detached guest piece joins
+    the region it touches most, when that region is not the larger of the two.
+
+    A guest piece is the points of one smooth surface (`surfaces`) in a region (`labels`)
+    whose main surface is another one. It is detached when no other point of its region lies
+    in its voxels or the 26 voxels around them (a grid of `voxel` metres over `xyz`): growth
+    took it through the coarser working voxels, or across a gap. It then goes to the region
+    it shares the most touching voxel pairs with, unless that region is larger than its own
+    (floors, walls and tables touch everything standing on them, so touching them says
+    little) or the piece lies in the plane of its region's main surface (median distance
+    under DETACHED_PLANE_VOXELS voxels: the same surface seen around an occluder). Main
+    pieces never move, so no region empties.
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    surfaces = np.asarray(surfaces, dtype=np.int64)
+    if not len(labels):
+        return labels.copy()
+    n_regions, n_surfaces = int(labels.max()) + 1, int(surfaces.max()) + 1
+    main = majority_per_group(labels, surfaces, n_regions)
+    codes, piece = np.unique(labels * n_surfaces + surfaces, return_inverse=True)
+    piece = piece.ravel()
+    region, surface = codes // n_surfaces, codes % n_surfaces
+    guest = main[region] != surface
+    if not guest.any():
+        return labels.copy()
+    first, second = _touching_pieces(xyz, piece, voxel)
+    same = region[first] == region[second]
+    detached = guest & (np.bincount(first[same], minlength=len(codes)) == 0)
+    target = _most_touched(first[~same], region[second[~same]], len(codes))
+    sizes = np.bincount(labels, minlength=n_regions)
+    move = detached & (target >= 0)
+    move &= sizes[np.maximum(target, 0)] <= sizes[region]
+    if move.any():
+        move &= ~_in_main_plane(labels, surfaces, main, xyz, piece, region, move, voxel)
+    return np.where(move, target, region)[piece]
+
+
+def _touching_pieces(
+    xyz: np.ndarray, piece: np.ndarray, voxel: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (a, b) int64 piece pairs, both directions, one per pair of touching voxels
+    (the same voxel or one of its 26 neighbours) that holds points of two different pieces."""
+    vox = voxelize(xyz, voxel)
+    n_pieces = int(piece.max()) + 1
+    nodes = np.unique(vox.inverse * n_pieces + piece)  # (voxel, piece), sorted by voxel
+    node_voxel, node_piece = nodes // n_pieces, nodes % n_pieces
+    start = np.searchsorted(node_voxel, np.arange(len(vox.keys)))
+    count = np.bincount(node_voxel, minlength=len(vox.keys))
+    a, b = voxel_neighbour_pairs(vox.keys)
+    a = np.concatenate([a, np.arange(len(vox.keys))])
+    b = np.concatenate([b, np.arange(len(vox.keys))])
+    pairs = count[a] * count[b]  # every node of voxel a with every node of voxel b
+    which = np.repeat(np.arange(len(a)), pairs)
+    rank = np.arange(int(pairs.sum())) - np.repeat(np.cumsum(pairs) - pairs, pairs)
+    x = node_piece[start[a[which]] + rank // count[b[which]]]
+    y = node_piece[start[b[which]] + rank % count[b[which]]]
+    keep = x != y
+    x, y = x[keep], y[keep]
+    return np.concatenate([x, y]), np.concatenate([y, x])
+
+
+def _most_touched(pieces: np.ndarray, regions: np.ndarray, n_pieces: int) -> np.ndarray:
+    """Return (n_pieces,) int64: the region each piece touches most often in the pairs
+    (`pieces`, `regions`) (ties: the smallest region), -1 for a piece without pairs."""
+    if not len(pieces):
+        return np.full(n_pieces, -1, dtype=np.int64)
+    return majority_per_group(pieces, regions, n_pieces)
+
+
+def _in_main_plane(
+    labels: np.ndarray,
+    surfaces: np.ndarray,
+    main: np.ndarray,
+    xyz: np.ndarray,
+    piece: np.ndarray,
+    region: np.ndarray,
+    asked: np.ndarray,
+    voxel: float,
+) -> np.ndarray:
+    """Return (P,) bool: for each piece in `asked`, whether its points lie (median distance
+    under DETACHED_PLANE_VOXELS * `voxel`) on the least-squares plane of its region's main
+    surface; False for the other pieces."""
+    hosts = np.unique(region[asked])
+    on_main = (surfaces == main[labels]) & np.isin(labels, hosts)
+    pts = np.asarray(xyz, dtype=np.float64)[on_main]
+    owner = labels[on_main]
+    n_regions = len(main)
+    count = np.maximum(np.bincount(owner, minlength=n_regions), 1)
+    centre = (
+        np.stack(
+            [np.bincount(owner, weights=pts[:, d], minlength=n_regions) for d in range(3)], axis=1
+        )
+        / count[:, None]
+    )
+    local = pts - centre[owner]
+    cov = np.zeros((n_regions, 3, 3))
+    for r in range(3):
+        for c in range(r, 3):
+            cov[:, r, c] = cov[:, c, r] = np.bincount(
+                owner, weights=local[:, r] * local[:, c], minlength=n_regions
+            )
+    normal = np.linalg.eigh(cov[hosts])[1][:, :, 0]  # eigenvalues ascending
+    plane_normal = np.zeros((n_regions, 3))
+    plane_normal[hosts] = normal
+    ask_points = np.flatnonzero(asked[piece])
+    host = region[piece[ask_points]]
+    offset = np.asarray(xyz, dtype=np.float64)[ask_points] - centre[host]
+    distance = np.abs(np.einsum("ij,ij->i", offset, plane_normal[host]))
+    median = _median_per_group(piece[ask_points], distance, len(region))
+    return asked & (median < DETACHED_PLANE_VOXELS * voxel)
+
+
+def _median_per_group(groups: np.ndarray, values: np.ndarray, n_groups: int) -> np.ndarray:
+    """Return (n_groups,) float64: the median (lower middle) of `values` in each group,
+    +inf for a group without members."""
+    order = np.lexsort((values, groups))
+    groups, values = groups[order], values[order]
+    start = np.searchsorted(groups, np.arange(n_groups))
+    count = np.bincount(groups, minlength=n_groups)
+    out = np.full(n_groups, np.inf)
+    has = count > 0
+    out[has] = values[start[has] + (count[has] - 1) // 2]
+    return out
 
 
 def snap_to_units(units: np.ndarray, labels: np.ndarray) -> np.ndarray:

@@ -15,6 +15,7 @@ from model.synthetic import generate_scene
 from model.units import (
     UnitError,
     follow_surfaces,
+    join_detached_pieces,
     majority_per_group,
     snap_to_units,
     surface_units,
@@ -545,7 +546,7 @@ def test_a_stray_piece_of_a_surface_joins_the_region_holding_most_of_it() -> Non
 def test_surface_snap_follows_surfaces_after_growth_unless_switched_off(room, arch) -> None:
     # Growth that follows the ground truth ends with regions that cross smooth surfaces
     # where a surface runs over an instance edge, so the snap changes some labels.
-    kw = {"voxel_size": 0.1}
+    kw = {"voxel_size": 0.1, "detached_snap": False}
 
     def labels(**options) -> np.ndarray:
         oracle = Oracle(room.instances[voxelize(room.xyz, 0.1).representative])
@@ -561,3 +562,89 @@ def test_surface_snap_follows_surfaces_after_growth_unless_switched_off(room, ar
     for units in ("auto", "none"):
         with pytest.raises(GrowthError, match="surface_snap must be true or false"):
             labels(units=units, surface_snap="sometimes")
+
+
+def _grid(x: tuple[float, float], y: tuple[float, float], z: tuple[float, float]) -> np.ndarray:
+    """Points every 5 cm over a box (one axis range may be a single value: a plane)."""
+    axes = [np.arange(lo, hi + 1e-9, 0.05) for lo, hi in (x, y, z)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def _detached_scene(box_points: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz, labels, surfaces): a table (region 0, surface 0, the plane z = 0), a box face
+    one metre away (region 1, surface 1), and pieces region 0 took: a face that touches only
+    the box (surface 2), a piece of the table's plane that touches only the box (surface 3),
+    and a face standing on the table (surface 4). `box_points` more box points far away."""
+    parts = [
+        (_grid((0, 2), (0, 2), (0, 0)), 0, 0),
+        (_grid((3, 3), (0, 2), (0, 1)), 1, 1),
+        (_grid((2.95, 2.95), (0.2, 0.4), (0.5, 0.7)), 0, 2),
+        (_grid((2.75, 2.95), (1.6, 1.8), (0, 0)), 0, 3),
+        (_grid((1, 1.2), (1, 1), (0.05, 0.3)), 0, 4),
+    ]
+    if box_points:
+        far = _grid((3, 3), (3, 13), (0, 3))[:box_points]
+        parts.append((far, 1, 1))
+    xyz = np.concatenate([p for p, _, _ in parts])
+    labels = np.concatenate([np.full(len(p), r) for p, r, _ in parts])
+    surfaces = np.concatenate([np.full(len(p), s) for p, _, s in parts])
+    return xyz, labels, surfaces
+
+
+def test_a_detached_piece_joins_the_smaller_region_it_touches() -> None:
+    xyz, labels, surfaces = _detached_scene()
+    out = join_detached_pieces(labels, surfaces, xyz, 0.1)
+    # The face that touches only the box goes to the box region ...
+    assert (out[surfaces == 2] == 1).all()
+    # ... the piece of the table's own plane stays (the table seen around an occluder),
+    # so does the face standing on the table (it touches the rest of its region), and the
+    # main pieces never move.
+    for surface, region in ((3, 0), (4, 0), (0, 0), (1, 1)):
+        assert (out[surfaces == surface] == region).all(), surface
+    # Nothing moves into a region larger than the piece's own: there touching says little.
+    xyz, labels, surfaces = _detached_scene(box_points=2000)
+    assert np.bincount(labels)[1] > np.bincount(labels)[0]
+    np.testing.assert_array_equal(join_detached_pieces(labels, surfaces, xyz, 0.1), labels)
+    # At a voxel of 1.2 m the face touches the table: attached, it stays.
+    xyz, labels, surfaces = _detached_scene()
+    np.testing.assert_array_equal(join_detached_pieces(labels, surfaces, xyz, 1.2), labels)
+    empty = np.array([], np.int64)
+    assert join_detached_pieces(empty, empty, np.zeros((0, 3)), 0.1).shape == (0,)
+
+
+def test_a_region_of_one_surface_is_left_as_it_is() -> None:
+    xyz, labels, surfaces = _detached_scene()
+    one = surfaces <= 1
+    np.testing.assert_array_equal(
+        join_detached_pieces(labels[one], surfaces[one], xyz[one], 0.1), labels[one]
+    )
+
+
+@pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
+def test_detached_snap_runs_after_the_surface_snap_unless_switched_off(arch) -> None:
+    from model.features import auto_voxel_size
+
+    # Growth that follows the ground truth of a small generated plant, untiled: at 20k
+    # points its pipes and tray pieces leave detached pieces in neighbouring regions.
+    plant = generate_scene("industrial", 20_000, seed=1)
+    oracle_labels = plant.instances[voxelize(plant.xyz, 0.1).representative]
+
+    def labels(**options) -> np.ndarray:
+        return segment_with_network(
+            arch, plant.xyz, plant.rgb, voxel_size=0.1, policy=Oracle(oracle_labels),
+            tile_extent=0, **options,
+        ).labels  # fmt: skip
+
+    on, off = labels(), labels(detached_snap="false")
+    _, vox = compute_features(plant.xyz, plant.rgb, 0.1)
+    surfaces = surface_units(plant.xyz, plant.rgb, vox, "region-growing", surfaces=True)
+    expected = join_detached_pieces(
+        off, surfaces.point_surfaces, plant.xyz, auto_voxel_size(plant.xyz)
+    )
+    assert not np.array_equal(on, off)
+    np.testing.assert_array_equal(on, expected)
+    assert evaluate(on, plant.instances)["ari"] > evaluate(off, plant.instances)["ari"]
+    np.testing.assert_array_equal(labels(units="none"), labels(units="none", detached_snap=False))
+    for units in ("auto", "none"):
+        with pytest.raises(GrowthError, match="detached_snap must be true or false"):
+            labels(units=units, detached_snap="maybe")
