@@ -1174,11 +1174,11 @@ _DEFAULTS = {
     "seed_fragments": 0,  # batched growth with unit seeds; SEED_FRAGMENT_POINTS for the RT
     # After growth, stray pieces of a smooth surface join the region holding most of it
     # (units.follow_surfaces; needs units). Both networks gain on all four real sets
-    # (docs/accuracy.md, "Defaults since 2026-12-15 02:10 UTC").
+    # (docs/accuracy.md, "Defaults from 2026-12-15 02:10 UTC to 03:40 UTC").
     "surface_snap": True,
     # Then a piece of another surface that touches nothing else of its region joins the
     # smaller region it touches most (units.join_detached_pieces; needs units). Measured in
-    # docs/accuracy.md, "Defaults since 2026-12-15 04:00 UTC".
+    # docs/accuracy.md, "Defaults since 2026-12-15 03:40 UTC".
     "detached_snap": True,
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
     "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
