@@ -35,7 +35,7 @@ UNIT_OPTION_PREFIX = "unit."
 UNIT_DEFAULTS: dict[str, dict[str, object]] = {"region-growing": {"color_threshold": 0.1}}
 # A detached piece whose points lie this close (median, in contact voxels) to the plane of
 # its region's main surface is that surface seen around an occluder, and stays. Between 2.5
-# and 5 voxels the validation and training scans give the same labels (docs/accuracy.md).
+# and 5 voxels the validation scans give the same ARI to three places (docs/accuracy.md).
 DETACHED_PLANE_VOXELS = 3.0
 
 
@@ -64,13 +64,15 @@ def majority_per_group(groups: np.ndarray, values: np.ndarray, n_groups: int) ->
     (ties: the smallest value); groups without members get -1. Both inputs are ints >= 0."""
     groups = np.asarray(groups, dtype=np.int64)
     values = np.asarray(values, dtype=np.int64)
-    width = int(values.max()) + 1 if len(values) else 1
+    out = np.full(n_groups, -1, dtype=np.int64)
+    if not len(groups):
+        return out
+    width = int(values.max()) + 1
     pair, count = np.unique(groups * width + values, return_counts=True)
     group, value = pair // width, pair % width
     # Per group: highest count first, then the smallest value (np.unique sorted by value).
     order = np.lexsort((value, -count, group))
     first = np.r_[True, group[order][1:] != group[order][:-1]]
-    out = np.full(n_groups, -1, dtype=np.int64)
     out[group[order][first]] = value[order][first]
     return out
 
@@ -173,6 +175,7 @@ def join_detached_pieces(
     """
     labels = np.asarray(labels, dtype=np.int64)
     surfaces = np.asarray(surfaces, dtype=np.int64)
+    xyz = np.asarray(xyz, dtype=np.float64)
     if not len(labels):
         return labels.copy()
     n_regions, n_surfaces = int(labels.max()) + 1, int(surfaces.max()) + 1
@@ -186,7 +189,8 @@ def join_detached_pieces(
     first, second = _touching_pieces(xyz, piece, voxel)
     same = region[first] == region[second]
     detached = guest & (np.bincount(first[same], minlength=len(codes)) == 0)
-    target = _most_touched(first[~same], region[second[~same]], len(codes))
+    # -1 for a piece that touches no other region
+    target = majority_per_group(first[~same], region[second[~same]], len(codes))
     sizes = np.bincount(labels, minlength=n_regions)
     move = detached & (target >= 0)
     move &= sizes[np.maximum(target, 0)] <= sizes[region]
@@ -219,14 +223,6 @@ def _touching_pieces(
     return np.concatenate([x, y]), np.concatenate([y, x])
 
 
-def _most_touched(pieces: np.ndarray, regions: np.ndarray, n_pieces: int) -> np.ndarray:
-    """Return (n_pieces,) int64: the region each piece touches most often in the pairs
-    (`pieces`, `regions`) (ties: the smallest region), -1 for a piece without pairs."""
-    if not len(pieces):
-        return np.full(n_pieces, -1, dtype=np.int64)
-    return majority_per_group(pieces, regions, n_pieces)
-
-
 def _in_main_plane(
     labels: np.ndarray,
     surfaces: np.ndarray,
@@ -237,12 +233,12 @@ def _in_main_plane(
     asked: np.ndarray,
     voxel: float,
 ) -> np.ndarray:
-    """Return (P,) bool: for each piece in `asked`, whether its points lie (median distance
-    under DETACHED_PLANE_VOXELS * `voxel`) on the least-squares plane of its region's main
-    surface; False for the other pieces."""
+    """Return (P,) bool: for each piece in `asked`, whether its points (`xyz`, float64)
+    lie (median distance under DETACHED_PLANE_VOXELS * `voxel`) on the least-squares plane of
+    its region's main surface; False for the other pieces."""
     hosts = np.unique(region[asked])
     on_main = (surfaces == main[labels]) & np.isin(labels, hosts)
-    pts = np.asarray(xyz, dtype=np.float64)[on_main]
+    pts = xyz[on_main]
     owner = labels[on_main]
     n_regions = len(main)
     count = np.maximum(np.bincount(owner, minlength=n_regions), 1)
@@ -264,7 +260,7 @@ def _in_main_plane(
     plane_normal[hosts] = normal
     ask_points = np.flatnonzero(asked[piece])
     host = region[piece[ask_points]]
-    offset = np.asarray(xyz, dtype=np.float64)[ask_points] - centre[host]
+    offset = xyz[ask_points] - centre[host]
     distance = np.abs(np.einsum("ij,ij->i", offset, plane_normal[host]))
     median = _median_per_group(piece[ask_points], distance, len(region))
     return asked & (median < DETACHED_PLANE_VOXELS * voxel)

@@ -51,6 +51,8 @@ def test_majority_per_group_breaks_ties_by_the_smallest_value() -> None:
     groups = np.array([0, 0, 0, 2, 2, 3, 3])
     values = np.array([5, 5, 1, 4, 2, 7, 7])
     np.testing.assert_array_equal(majority_per_group(groups, values, 5), [5, -1, 2, 7, -1])
+    empty = np.array([], np.int64)
+    np.testing.assert_array_equal(majority_per_group(empty, empty, 3), [-1, -1, -1])
 
 
 def test_unit_vote_averages_within_each_unit_only() -> None:
