@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.features import Voxelization, voxel_neighbour_pairs, voxelize
+from model.features import Voxelization, symmetric_eig3, voxel_neighbour_pairs, voxelize
 
 # Methods whose segments may serve as units (classic, fast, torch-free).
 UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
@@ -255,7 +255,7 @@ def _in_main_plane(
             cov[:, r, c] = cov[:, c, r] = np.bincount(
                 owner, weights=local[:, r] * local[:, c], minlength=n_regions
             )
-    normal = np.linalg.eigh(cov[hosts])[1][:, :, 0]  # eigenvalues ascending
+    normal = symmetric_eig3(cov[hosts])[1]  # the smallest eigenvalue's eigenvector
     plane_normal = np.zeros((n_regions, 3))
     plane_normal[hosts] = normal
     ask_points = np.flatnonzero(asked[piece])
