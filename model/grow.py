@@ -889,6 +889,7 @@ KNOWN_OPTIONS = frozenset(
         "seed_fragments",
         "surface_snap",
         "detached_snap",
+        "guest_surfaces",
     }
 )
 
@@ -936,6 +937,7 @@ def segment_with_network(
         )
     surface_snap = _flag(options, "surface_snap")
     detached_snap = _flag(options, "detached_snap")
+    guest_surfaces = _flag(options, "guest_surfaces")
     tile = growth_tile_extent(options, xyz)
     if tile > 0:
         return _grow_in_tiles(
@@ -1003,7 +1005,9 @@ def segment_with_network(
     if units is not None and _flag(options, "unit_snap"):
         labels = snap_to_units(units.points, labels).astype(np.int32)
     if units is not None and surface_snap:
-        labels = follow_surfaces(labels, units.point_surfaces).astype(np.int32)
+        labels = follow_surfaces(
+            labels, units.point_surfaces, guests_to_smallest=guest_surfaces
+        ).astype(np.int32)
     if units is not None and detached_snap:
         labels = join_detached_pieces(
             labels, units.point_surfaces, xyz, auto_voxel_size(xyz)
@@ -1176,6 +1180,10 @@ _DEFAULTS = {
     # (units.follow_surfaces; needs units). Both networks gain on all four real sets
     # (docs/accuracy.md, "Defaults from 2026-12-15 02:10 UTC to 03:40 UTC").
     "surface_snap": True,
+    # In that snap, a surface that no region is built on goes to the smallest region holding
+    # a share of it, not the one holding most (units.follow_surfaces). Measured in
+    # docs/accuracy.md, "Defaults since 2026-12-15 05:00 UTC".
+    "guest_surfaces": True,
     # Then a piece of another surface that touches nothing else of its region joins the
     # smaller region it touches most (units.join_detached_pieces; needs units). Measured in
     # docs/accuracy.md, "Defaults since 2026-12-15 03:40 UTC".

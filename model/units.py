@@ -9,8 +9,9 @@ Growth then averages the network's add and remove probabilities over each unit o
 (`unit_vote`) and, after growth, every unit takes the majority label of its points
 (`snap_to_units`), so instance boundaries fall on unit boundaries. Units never join two
 regions by themselves: only the network's votes do. Last, a piece of a smooth surface that
-a region took across an edge goes to the region holding most of that surface
-(`follow_surfaces`), and a piece of another surface that does not touch the rest of its
+a region took across an edge goes to the region holding most of that surface, or, when no
+region is built on the surface, to the smallest region holding a share of it
+(`follow_surfaces`); and a piece of another surface that does not touch the rest of its
 region goes to the smaller region it touches (`join_detached_pieces`). Measured in
 docs/accuracy.md.
 """
@@ -37,6 +38,10 @@ UNIT_DEFAULTS: dict[str, dict[str, object]] = {"region-growing": {"color_thresho
 # its region's main surface is that surface seen around an occluder, and stays. Between 2.5
 # and 5 voxels the validation scans give the same ARI to three places (docs/accuracy.md).
 DETACHED_PLANE_VOXELS = 3.0
+# A surface that no region is built on goes to the smallest region holding at least this
+# share of it. From 0.1 to 0.4 the four real sets move by under 0.003 (docs/accuracy.md); 0
+# lets a few stray points decide, which costs ScanNet train 0.014.
+GUEST_SHARE = 0.25
 
 
 class UnitError(ValueError):
@@ -136,25 +141,57 @@ def unit_vote(units: np.ndarray, probs: np.ndarray) -> np.ndarray:
     return (total / np.bincount(inverse))[inverse]
 
 
-def follow_surfaces(labels: np.ndarray, surfaces: np.ndarray) -> np.ndarray:
+def follow_surfaces(
+    labels: np.ndarray, surfaces: np.ndarray, *, guests_to_smallest: bool = True
+) -> np.ndarray:
     """Return labels (int64, the same label values) where every stray piece of a smooth
-    surface joins the region that holds most of that surface.
+    surface joins the region the surface belongs to.
 
     A piece is the points of one surface in one region (both int arrays >= 0, one entry per
-    point). It is stray when its region is not the one holding most of the surface and the
-    region's main surface (the one most of its points lie on) is another one: a face of an
-    object that a neighbouring region took across an edge. A region built on the surface
-    keeps its piece, so a door or a flat object that shares its wall's or table's surface
-    stays apart from it, and no region is left empty.
+    point). It is stray when its region's main surface (the one most of its points lie on)
+    is another one and its region is not the surface's owner. The owner is the region
+    holding most of the surface. With `guests_to_smallest`, the owner of a surface that no
+    region is built on (is the main surface of no region: the bottom rim of an object,
+    split between the object and the table it stands on) is instead the smallest region
+    holding at least GUEST_SHARE of it: a support (floor, wall, table) is larger than the
+    objects on it, and a wrong join into a large region costs the most. A region built on
+    the surface keeps its piece, so a door or a flat object that shares its wall's or
+    table's surface stays apart from it, and no region is left empty.
     """
     labels = np.asarray(labels, dtype=np.int64)
     surfaces = np.asarray(surfaces, dtype=np.int64)
     if not len(labels):
         return labels.copy()
-    holder = majority_per_group(surfaces, labels, int(surfaces.max()) + 1)
-    main = majority_per_group(labels, surfaces, int(labels.max()) + 1)
-    stray = (holder[surfaces] != labels) & (main[labels] != surfaces)
-    return np.where(stray, holder[surfaces], labels)
+    n_surfaces, n_regions = int(surfaces.max()) + 1, int(labels.max()) + 1
+    owner = majority_per_group(surfaces, labels, n_surfaces)
+    main = majority_per_group(labels, surfaces, n_regions)
+    if guests_to_smallest:
+        owner = _smallest_guest_hosts(labels, surfaces, main, owner)
+    stray = (owner[surfaces] != labels) & (main[labels] != surfaces)
+    return np.where(stray, owner[surfaces], labels)
+
+
+def _smallest_guest_hosts(
+    labels: np.ndarray, surfaces: np.ndarray, main: np.ndarray, owner: np.ndarray
+) -> np.ndarray:
+    """Return `owner` (per surface, int64) where, for every surface that is no region's main
+    surface (`main`, per region), the owner is the smallest region (fewest points; ties: the
+    lowest label) holding at least GUEST_SHARE of it."""
+    n_surfaces, n_regions = len(owner), len(main)
+    region_size = np.bincount(labels, minlength=n_regions)
+    surface_size = np.bincount(surfaces, minlength=n_surfaces)
+    codes, count = np.unique(surfaces * n_regions + labels, return_counts=True)
+    surface, region = codes // n_regions, codes % n_regions
+    host = (main[region] != surface) & (count >= GUEST_SHARE * surface_size[surface])
+    surface, region = surface[host], region[host]
+    order = np.lexsort((region, region_size[region], surface))
+    surface, region = surface[order], region[order]
+    first = np.r_[True, surface[1:] != surface[:-1]]
+    smallest = np.full(n_surfaces, -1, dtype=np.int64)
+    smallest[surface[first]] = region[first]
+    built_on = np.zeros(n_surfaces, dtype=bool)
+    built_on[main[main >= 0]] = True
+    return np.where(~built_on & (smallest >= 0), smallest, owner)
 
 
 def join_detached_pieces(

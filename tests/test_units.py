@@ -544,6 +544,58 @@ def test_a_stray_piece_of_a_surface_joins_the_region_holding_most_of_it() -> Non
     assert follow_surfaces(np.array([], np.int64), np.array([], np.int64)).shape == (0,)
 
 
+def test_a_surface_no_region_is_built_on_goes_to_the_smallest_region_holding_a_share() -> None:
+    # Surface 0 is a table (region 0, 20 points), surface 1 an object (region 1, 10) and
+    # surface 2 the object's bottom rim: the table holds 4 of its 8 points, the object 3 and
+    # a small region built on surface 3 one. No region is built on the rim.
+    surfaces = np.array([0] * 20 + [2] * 4 + [1] * 10 + [2] * 3 + [3] * 5 + [2])
+    labels = np.array([0] * 24 + [1] * 13 + [2] * 6)
+    rim = surfaces == 2
+    out = follow_surfaces(labels, surfaces)
+    # The rim goes to the object: of the regions holding a quarter of it (the table, 24
+    # points, and the object, 13), the smallest; region 2 holds only an eighth of it.
+    assert (out[rim] == 1).all()
+    np.testing.assert_array_equal(out[~rim], labels[~rim])
+    # Before, the region holding most of the rim took it all.
+    assert (follow_surfaces(labels, surfaces, guests_to_smallest=False)[rim] == 0).all()
+    # Once region 2 is built on the rim (three more of its points are rim), the rim is no
+    # longer a guest everywhere: region 2 keeps its piece and the object's piece goes to the
+    # region holding most of the rim, as before.
+    surfaces[-4:-1] = 2
+    out = follow_surfaces(labels, surfaces)
+    np.testing.assert_array_equal(out, follow_surfaces(labels, surfaces, guests_to_smallest=False))
+    assert (out[(surfaces == 2) & (labels == 1)] == 0).all()
+    assert (out[labels == 2] == 2).all()
+    assert follow_surfaces(np.array([], np.int64), np.array([], np.int64)).shape == (0,)
+
+
+@pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
+def test_guest_surfaces_go_to_the_smallest_host_on_a_real_scan(mosd_dir, arch) -> None:
+    from model.datasets import load_scene
+    from model.features import auto_voxel_size
+
+    # mOSD test54: the bottom rim of an object is split between the object and the table,
+    # and the object is built on another of its surfaces, so no region is built on the rim.
+    scene = load_scene("mosd", mosd_dir, "test54")
+
+    def labels(**options) -> np.ndarray:
+        return segment_with_network(arch, scene.xyz, scene.rgb, threads=1, **options).labels
+
+    on, off = labels(), labels(guest_surfaces="false")
+    grown = labels(surface_snap=False, detached_snap=False)
+    _, vox = compute_features(scene.xyz, scene.rgb, 0.025)
+    surfaces = surface_units(scene.xyz, scene.rgb, vox, "region-growing", surfaces=True)
+    snapped = follow_surfaces(grown, surfaces.point_surfaces)
+    voxel = auto_voxel_size(scene.xyz)
+    np.testing.assert_array_equal(
+        on, join_detached_pieces(snapped, surfaces.point_surfaces, scene.xyz, voxel)
+    )
+    assert not np.array_equal(on, off)
+    assert evaluate(on, scene.instances)["ari"] > evaluate(off, scene.instances)["ari"]
+    with pytest.raises(GrowthError, match="guest_surfaces must be true or false"):
+        labels(guest_surfaces="perhaps")
+
+
 @pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
 def test_surface_snap_follows_surfaces_after_growth_unless_switched_off(room, arch) -> None:
     # Growth that follows the ground truth ends with regions that cross smooth surfaces
