@@ -1186,7 +1186,7 @@ _DEFAULTS = {
     "guest_surfaces": True,
     # Then a piece of another surface that touches nothing else of its region joins the
     # smaller region it touches most (units.join_detached_pieces; needs units). Measured in
-    # docs/accuracy.md, "Defaults since 2026-12-15 03:40 UTC".
+    # docs/accuracy.md, "Defaults from 2026-12-15 03:40 UTC to 05:00 UTC".
     "detached_snap": True,
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
     "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
