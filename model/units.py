@@ -186,7 +186,8 @@ def _smallest_guest_hosts(
     surface, region = surface[host], region[host]
     order = np.lexsort((region, region_size[region], surface))
     surface, region = surface[order], region[order]
-    first = np.r_[True, surface[1:] != surface[:-1]]
+    first = np.ones(len(surface), dtype=bool)  # the first (smallest) host of each surface
+    first[1:] = surface[1:] != surface[:-1]
     smallest = np.full(n_surfaces, -1, dtype=np.int64)
     smallest[surface[first]] = region[first]
     built_on = np.zeros(n_surfaces, dtype=bool)

@@ -567,6 +567,12 @@ def test_a_surface_no_region_is_built_on_goes_to_the_smallest_region_holding_a_s
     assert (out[(surfaces == 2) & (labels == 1)] == 0).all()
     assert (out[labels == 2] == 2).all()
     assert follow_surfaces(np.array([], np.int64), np.array([], np.int64)).shape == (0,)
+    # Every surface some region's main one (no guest at all): nothing moves.
+    one = np.zeros(5, dtype=np.int64)
+    np.testing.assert_array_equal(follow_surfaces(one, one), one)
+    np.testing.assert_array_equal(
+        follow_surfaces(np.r_[one, one + 1], np.r_[one, one + 1]), np.r_[one, one + 1]
+    )
 
 
 @pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
