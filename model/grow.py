@@ -43,6 +43,7 @@ from model.region import (
 )
 from model.regionmerge import MergeConfig, merge_touching_regions
 from model.units import (
+    SMALL_GUEST_RATIO,
     UNIT_METHODS,
     UNIT_OPTION_PREFIX,
     follow_surfaces,
@@ -890,6 +891,7 @@ KNOWN_OPTIONS = frozenset(
         "surface_snap",
         "detached_snap",
         "guest_surfaces",
+        "small_guests",
     }
 )
 
@@ -938,6 +940,7 @@ def segment_with_network(
     surface_snap = _flag(options, "surface_snap")
     detached_snap = _flag(options, "detached_snap")
     guest_surfaces = _flag(options, "guest_surfaces")
+    small_guests = _flag(options, "small_guests")
     tile = growth_tile_extent(options, xyz)
     if tile > 0:
         return _grow_in_tiles(
@@ -1010,7 +1013,11 @@ def segment_with_network(
         ).astype(np.int32)
     if units is not None and detached_snap:
         labels = join_detached_pieces(
-            labels, units.point_surfaces, xyz, auto_voxel_size(xyz)
+            labels,
+            units.point_surfaces,
+            xyz,
+            auto_voxel_size(xyz),
+            small_guest_ratio=SMALL_GUEST_RATIO if small_guests else None,
         ).astype(np.int32)
     if progress is not None:
         progress(1.0, {"regions": int(working.max()) + 1, "network_calls": result.network_calls})
@@ -1188,6 +1195,10 @@ _DEFAULTS = {
     # smaller region it touches most (units.join_detached_pieces; needs units). Measured in
     # docs/accuracy.md, "Defaults from 2026-12-15 03:40 UTC to 05:00 UTC".
     "detached_snap": True,
+    # In that step, a guest piece whose region is at least SMALL_GUEST_RATIO times its size
+    # goes the same way, attached or not. Measured in docs/accuracy.md, "Defaults since
+    # 2026-12-15 06:10 UTC".
+    "small_guests": True,
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
     "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
 }

@@ -454,7 +454,7 @@ def _grow_options(pairs: list[str]) -> dict[str, str]:
     allowed = KNOWN_OPTIONS - {
         "weights", "step_cap", "units", "reference", "local_search",
         "threads", "merge", "merge_threshold", "unit_votes", "unit_snap", "surface_snap",
-        "detached_snap", "guest_surfaces",
+        "detached_snap", "guest_surfaces", "small_guests",
     }  # fmt: skip
     unknown = sorted(set(options) - allowed)
     if unknown:

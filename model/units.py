@@ -38,6 +38,10 @@ UNIT_DEFAULTS: dict[str, dict[str, object]] = {"region-growing": {"color_thresho
 # its region's main surface is that surface seen around an occluder, and stays. Between 2.5
 # and 5 voxels the validation scans give the same ARI to three places (docs/accuracy.md).
 DETACHED_PLANE_VOXELS = 3.0
+# A guest piece whose region is at least this many times its size joins the smaller region
+# it touches most even when it is attached. From 10 to 50 the four real sets move by under
+# 0.001 (docs/accuracy.md).
+SMALL_GUEST_RATIO = 30.0
 # A surface that no region is built on goes to the smallest region holding at least this
 # share of it. From 0.1 to 0.4 the four real sets move by under 0.003 (docs/accuracy.md); 0
 # lets a few stray points decide, which costs ScanNet train 0.014.
@@ -196,10 +200,16 @@ def _smallest_guest_hosts(
 
 
 def join_detached_pieces(
-    labels: np.ndarray, surfaces: np.ndarray, xyz: np.ndarray, voxel: float
+    labels: np.ndarray,
+    surfaces: np.ndarray,
+    xyz: np.ndarray,
+    voxel: float,
+    *,
+    small_guest_ratio: float | None = SMALL_GUEST_RATIO,
 ) -> np.ndarray:
-    """Return labels (int64, the same label values) where every detached guest piece joins
-    the region it touches most, when that region is not the larger of the two.
+    """Return labels (int64, the same label values) where every detached guest piece, and
+    every guest piece whose region is at least `small_guest_ratio` times its size (None:
+    none), joins the region it touches most, when that region is not the larger of the two.
 
     A guest piece is the points of one smooth surface (`surfaces`) in a region (`labels`)
     whose main surface is another one. It is detached when no other point of its region lies
@@ -208,7 +218,9 @@ def join_detached_pieces(
     it shares the most touching voxel pairs with, unless that region is larger than its own
     (floors, walls and tables touch everything standing on them, so touching them says
     little) or the piece lies in the plane of its region's main surface (median distance
-    under DETACHED_PLANE_VOXELS voxels: the same surface seen around an occluder). Main
+    under DETACHED_PLANE_VOXELS voxels: the same surface seen around an occluder). A small
+    guest of a much larger region is most often a part of an object standing on a floor or
+    a table that the support's region took, so it goes the same way, attached or not. Main
     pieces never move, so no region empties.
     """
     labels = np.asarray(labels, dtype=np.int64)
@@ -230,7 +242,11 @@ def join_detached_pieces(
     # -1 for a piece that touches no other region
     target = majority_per_group(first[~same], region[second[~same]], len(codes))
     sizes = np.bincount(labels, minlength=n_regions)
-    move = detached & (target >= 0)
+    loose = detached
+    if small_guest_ratio is not None:
+        piece_size = np.bincount(piece, minlength=len(codes))
+        loose = loose | (guest & (sizes[region] >= small_guest_ratio * piece_size))
+    move = loose & (target >= 0)
     move &= sizes[np.maximum(target, 0)] <= sizes[region]
     if move.any():
         move &= ~_in_main_plane(labels, surfaces, main, xyz, piece, region, move, voxel)

@@ -672,6 +672,68 @@ def test_a_detached_piece_joins_the_smaller_region_it_touches() -> None:
     assert join_detached_pieces(empty, empty, np.zeros((0, 3)), 0.1).shape == (0,)
 
 
+def test_a_small_guest_of_a_much_larger_region_joins_the_smaller_region_it_touches() -> None:
+    # A table (region 0, 6,561 points on z = 0), a box face half a metre past its edge
+    # (region 1), and a face standing on the table's edge that reaches the box (190 points):
+    # the table took it, and it touches the rest of the table, so it is not detached.
+    parts = [
+        (_grid((0, 4), (0, 4), (0, 0)), 0, 0),
+        (_grid((4.5, 4.5), (0, 1), (0, 1)), 1, 1),
+        (_grid((4.0, 4.45), (0.4, 0.4), (0.05, 0.95)), 0, 2),
+    ]
+    xyz = np.concatenate([p for p, _, _ in parts])
+    labels = np.concatenate([np.full(len(p), r) for p, r, _ in parts])
+    surfaces = np.concatenate([np.full(len(p), s) for p, _, s in parts])
+    face = surfaces == 2
+    assert np.bincount(labels)[0] >= 30 * face.sum() > np.bincount(labels)[0] / 40
+    # The table is over 30 times the face: the face goes to the box it touches.
+    out = join_detached_pieces(labels, surfaces, xyz, 0.1)
+    assert (out[face] == 1).all()
+    np.testing.assert_array_equal(out[~face], labels[~face])
+    # Not as a detached piece alone, nor at a ratio the table does not reach.
+    for ratio in (None, 40.0):
+        kept = join_detached_pieces(labels, surfaces, xyz, 0.1, small_guest_ratio=ratio)
+        np.testing.assert_array_equal(kept, labels)
+    # Laid flat in the table's plane (still touching the box), the piece is the table seen
+    # past an occluder: it stays.
+    flat = xyz.copy()
+    flat[face, 1] = 0.4 + xyz[face, 2]
+    flat[face, 2] = 0.0
+    np.testing.assert_array_equal(join_detached_pieces(labels, surfaces, flat, 0.1)[face], 0)
+
+
+@pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
+def test_small_guests_join_in_the_detached_step_on_a_real_scan(scannet_dir, arch) -> None:
+    from model.datasets import load_scene
+    from model.features import auto_voxel_size
+
+    # ScanNet scene0005_00, seed 0: the wall and floor regions hold small pieces of the
+    # furniture next to them, which the step gives to the furniture.
+    scene = load_scene("scannet", scannet_dir, "scene0005_00")
+
+    def labels(**options) -> np.ndarray:
+        return segment_with_network(arch, scene.xyz, scene.rgb, threads=1, **options).labels
+
+    on, off = labels(), labels(small_guests="false")
+    snapped = labels(detached_snap=False)
+    _, vox = compute_features(scene.xyz, scene.rgb, 0.1)
+    surfaces = surface_units(scene.xyz, scene.rgb, vox, "region-growing", surfaces=True)
+    voxel = auto_voxel_size(scene.xyz)
+    np.testing.assert_array_equal(
+        on, join_detached_pieces(snapped, surfaces.point_surfaces, scene.xyz, voxel)
+    )
+    np.testing.assert_array_equal(
+        off,
+        join_detached_pieces(
+            snapped, surfaces.point_surfaces, scene.xyz, voxel, small_guest_ratio=None
+        ),
+    )
+    assert not np.array_equal(on, off)
+    assert evaluate(on, scene.instances)["ari"] > evaluate(off, scene.instances)["ari"]
+    with pytest.raises(GrowthError, match="small_guests must be true or false"):
+        labels(small_guests="often")
+
+
 def test_a_region_of_one_surface_is_left_as_it_is() -> None:
     xyz, labels, surfaces = _detached_scene()
     one = surfaces <= 1
