@@ -1189,7 +1189,7 @@ _DEFAULTS = {
     "surface_snap": True,
     # In that snap, a surface that no region is built on goes to the smallest region holding
     # a share of it, not the one holding most (units.follow_surfaces). Measured in
-    # docs/accuracy.md, "Defaults since 2026-12-15 05:00 UTC".
+    # docs/accuracy.md, "Defaults from 2026-12-15 05:00 UTC to 05:50 UTC".
     "guest_surfaces": True,
     # Then a piece of another surface that touches nothing else of its region joins the
     # smaller region it touches most (units.join_detached_pieces; needs units). Measured in
@@ -1197,7 +1197,7 @@ _DEFAULTS = {
     "detached_snap": True,
     # In that step, a guest piece whose region is at least SMALL_GUEST_RATIO times its size
     # goes the same way, attached or not. Measured in docs/accuracy.md, "Defaults since
-    # 2026-12-15 06:10 UTC".
+    # 2026-12-15 05:50 UTC".
     "small_guests": True,
     "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
     "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
