@@ -12,8 +12,8 @@ regions by themselves: only the network's votes do. Last, a piece of a smooth su
 a region took across an edge goes to the region holding most of that surface, or, when no
 region is built on the surface, to the smallest region holding a share of it
 (`follow_surfaces`); and a piece of another surface that does not touch the rest of its
-region goes to the smaller region it touches (`join_detached_pieces`). Measured in
-docs/accuracy.md.
+region, or is small against it, goes to the smaller region it touches
+(`join_detached_pieces`). Measured in docs/accuracy.md.
 """
 
 from __future__ import annotations
