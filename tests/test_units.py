@@ -84,11 +84,13 @@ def test_surface_units_cover_the_cloud_and_rarely_cross_instances(room) -> None:
 
 
 def test_snapped_labels_are_constant_on_every_unit(room) -> None:
-    # The surface snap after it moves pieces of smooth surfaces, which need not be whole units.
+    # The surface snap and the detached step after it move pieces of smooth surfaces, which
+    # need not be whole units, so both are off here.
     oracle = Oracle(room.instances[voxelize(room.xyz, 0.1).representative])
     result = segment_with_network(
-        "region-transformer", room.xyz, room.rgb, voxel_size=0.1, policy=oracle, surface_snap=False
-    )
+        "region-transformer", room.xyz, room.rgb, voxel_size=0.1, policy=oracle,
+        surface_snap=False, detached_snap=False,
+    )  # fmt: skip
     assert result.stats["units"] > 0 and result.stats["unit_seconds"] >= 0
     _, vox = compute_features(room.xyz, room.rgb, 0.1)
     units = surface_units(room.xyz, room.rgb, vox, "region-growing").points
