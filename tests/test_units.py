@@ -577,27 +577,30 @@ def test_a_surface_no_region_is_built_on_goes_to_the_smallest_region_holding_a_s
     )
 
 
-@pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
-def test_guest_surfaces_go_to_the_smallest_host_on_a_real_scan(mosd_dir, arch) -> None:
+def _real_scan_runner(dataset: str, folder, name: str, arch: str, voxel: float):
+    """(scene, labels(**options) of `arch` on it at seed 0, the smooth surface of every point,
+    the detached step's voxel) for a real scan."""
     from model.datasets import load_scene
     from model.features import auto_voxel_size
 
-    # mOSD test54: the bottom rim of an object is split between the object and the table,
-    # and the object is built on another of its surfaces, so no region is built on the rim.
-    scene = load_scene("mosd", mosd_dir, "test54")
+    scene = load_scene(dataset, folder, name)
 
     def labels(**options) -> np.ndarray:
         return segment_with_network(arch, scene.xyz, scene.rgb, threads=1, **options).labels
 
-    on, off = labels(), labels(guest_surfaces="false")
-    grown = labels(surface_snap=False, detached_snap=False)
-    _, vox = compute_features(scene.xyz, scene.rgb, 0.025)
+    _, vox = compute_features(scene.xyz, scene.rgb, voxel)
     surfaces = surface_units(scene.xyz, scene.rgb, vox, "region-growing", surfaces=True)
-    snapped = follow_surfaces(grown, surfaces.point_surfaces)
-    voxel = auto_voxel_size(scene.xyz)
-    np.testing.assert_array_equal(
-        on, join_detached_pieces(snapped, surfaces.point_surfaces, scene.xyz, voxel)
-    )
+    return scene, labels, surfaces.point_surfaces, auto_voxel_size(scene.xyz)
+
+
+@pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
+def test_guest_surfaces_go_to_the_smallest_host_on_a_real_scan(mosd_dir, arch) -> None:
+    # mOSD test54: the bottom rim of an object is split between the object and the table,
+    # and the object is built on another of its surfaces, so no region is built on the rim.
+    scene, labels, surfaces, voxel = _real_scan_runner("mosd", mosd_dir, "test54", arch, 0.025)
+    on, off = labels(), labels(guest_surfaces="false")
+    snapped = follow_surfaces(labels(surface_snap=False, detached_snap=False), surfaces)
+    np.testing.assert_array_equal(on, join_detached_pieces(snapped, surfaces, scene.xyz, voxel))
     assert not np.array_equal(on, off)
     assert evaluate(on, scene.instances)["ari"] > evaluate(off, scene.instances)["ari"]
     with pytest.raises(GrowthError, match="guest_surfaces must be true or false"):
@@ -706,29 +709,16 @@ def test_a_small_guest_of_a_much_larger_region_joins_the_smaller_region_it_touch
 
 @pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
 def test_small_guests_join_in_the_detached_step_on_a_real_scan(scannet_dir, arch) -> None:
-    from model.datasets import load_scene
-    from model.features import auto_voxel_size
-
     # ScanNet scene0005_00, seed 0: the wall and floor regions hold small pieces of the
     # furniture next to them, which the step gives to the furniture.
-    scene = load_scene("scannet", scannet_dir, "scene0005_00")
-
-    def labels(**options) -> np.ndarray:
-        return segment_with_network(arch, scene.xyz, scene.rgb, threads=1, **options).labels
-
+    scene, labels, surfaces, voxel = _real_scan_runner(
+        "scannet", scannet_dir, "scene0005_00", arch, 0.1
+    )
     on, off = labels(), labels(small_guests="false")
     snapped = labels(detached_snap=False)
-    _, vox = compute_features(scene.xyz, scene.rgb, 0.1)
-    surfaces = surface_units(scene.xyz, scene.rgb, vox, "region-growing", surfaces=True)
-    voxel = auto_voxel_size(scene.xyz)
+    np.testing.assert_array_equal(on, join_detached_pieces(snapped, surfaces, scene.xyz, voxel))
     np.testing.assert_array_equal(
-        on, join_detached_pieces(snapped, surfaces.point_surfaces, scene.xyz, voxel)
-    )
-    np.testing.assert_array_equal(
-        off,
-        join_detached_pieces(
-            snapped, surfaces.point_surfaces, scene.xyz, voxel, small_guest_ratio=None
-        ),
+        off, join_detached_pieces(snapped, surfaces, scene.xyz, voxel, small_guest_ratio=None)
     )
     assert not np.array_equal(on, off)
     assert evaluate(on, scene.instances)["ari"] > evaluate(off, scene.instances)["ari"]
