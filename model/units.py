@@ -145,6 +145,34 @@ def unit_vote(units: np.ndarray, probs: np.ndarray) -> np.ndarray:
     return (total / np.bincount(inverse))[inverse]
 
 
+@dataclass(frozen=True)
+class _Pieces:
+    """The pieces of a labelling: the points of one smooth surface in one region."""
+
+    of_point: np.ndarray  # (N,) the piece of every point
+    region: np.ndarray  # (P,) the region of each piece
+    surface: np.ndarray  # (P,) the surface of each piece
+    size: np.ndarray  # (P,) points per piece
+    main: np.ndarray  # (R,) each region's main surface (the one most of its points lie on)
+
+    @property
+    def guest(self) -> np.ndarray:
+        """Return (P,) bool: whether each piece lies on another surface than its region's
+        main one."""
+        return self.main[self.region] != self.surface
+
+
+def _pieces(labels: np.ndarray, surfaces: np.ndarray) -> _Pieces:
+    """Return the pieces of `labels` (int64 regions, one per point, not empty) over
+    `surfaces` (int64, one per point)."""
+    n_regions, n_surfaces = int(labels.max()) + 1, int(surfaces.max()) + 1
+    codes, of_point, size = np.unique(
+        labels * n_surfaces + surfaces, return_inverse=True, return_counts=True
+    )
+    main = majority_per_group(labels, surfaces, n_regions)
+    return _Pieces(of_point.ravel(), codes // n_surfaces, codes % n_surfaces, size, main)
+
+
 def follow_surfaces(
     labels: np.ndarray, surfaces: np.ndarray, *, guests_to_smallest: bool = True
 ) -> np.ndarray:
@@ -166,28 +194,24 @@ def follow_surfaces(
     surfaces = np.asarray(surfaces, dtype=np.int64)
     if not len(labels):
         return labels.copy()
-    n_surfaces, n_regions = int(surfaces.max()) + 1, int(labels.max()) + 1
-    owner = majority_per_group(surfaces, labels, n_surfaces)
-    main = majority_per_group(labels, surfaces, n_regions)
+    pieces = _pieces(labels, surfaces)
+    owner = majority_per_group(surfaces, labels, int(surfaces.max()) + 1)
     if guests_to_smallest:
-        owner = _smallest_guest_hosts(labels, surfaces, main, owner)
-    stray = (owner[surfaces] != labels) & (main[labels] != surfaces)
+        owner = _smallest_guest_hosts(pieces, owner, np.bincount(labels))
+    stray = (owner[surfaces] != labels) & (pieces.main[labels] != surfaces)
     return np.where(stray, owner[surfaces], labels)
 
 
 def _smallest_guest_hosts(
-    labels: np.ndarray, surfaces: np.ndarray, main: np.ndarray, owner: np.ndarray
+    pieces: _Pieces, owner: np.ndarray, region_size: np.ndarray
 ) -> np.ndarray:
     """Return `owner` (per surface, int64) where, for every surface that is no region's main
-    surface (`main`, per region), the owner is the smallest region (fewest points; ties: the
-    lowest label) holding at least GUEST_SHARE of it."""
-    n_surfaces, n_regions = len(owner), len(main)
-    region_size = np.bincount(labels, minlength=n_regions)
-    surface_size = np.bincount(surfaces, minlength=n_surfaces)
-    codes, count = np.unique(surfaces * n_regions + labels, return_counts=True)
-    surface, region = codes // n_regions, codes % n_regions
-    host = (main[region] != surface) & (count >= GUEST_SHARE * surface_size[surface])
-    surface, region = surface[host], region[host]
+    surface, the owner is the smallest region (fewest points, `region_size`; ties: the lowest
+    label) holding at least GUEST_SHARE of it."""
+    n_surfaces = len(owner)
+    surface_size = np.bincount(pieces.surface, weights=pieces.size, minlength=n_surfaces)
+    host = pieces.guest & (pieces.size >= GUEST_SHARE * surface_size[pieces.surface])
+    surface, region = pieces.surface[host], pieces.region[host]
     order = np.lexsort((region, region_size[region], surface))
     surface, region = surface[order], region[order]
     first = np.ones(len(surface), dtype=bool)  # the first (smallest) host of each surface
@@ -195,7 +219,7 @@ def _smallest_guest_hosts(
     smallest = np.full(n_surfaces, -1, dtype=np.int64)
     smallest[surface[first]] = region[first]
     built_on = np.zeros(n_surfaces, dtype=bool)
-    built_on[main[main >= 0]] = True
+    built_on[pieces.main[pieces.main >= 0]] = True
     return np.where(~built_on & (smallest >= 0), smallest, owner)
 
 
@@ -228,28 +252,23 @@ def join_detached_pieces(
     xyz = np.asarray(xyz, dtype=np.float64)
     if not len(labels):
         return labels.copy()
-    n_regions, n_surfaces = int(labels.max()) + 1, int(surfaces.max()) + 1
-    main = majority_per_group(labels, surfaces, n_regions)
-    codes, piece = np.unique(labels * n_surfaces + surfaces, return_inverse=True)
-    piece = piece.ravel()
-    region, surface = codes // n_surfaces, codes % n_surfaces
-    guest = main[region] != surface
+    pieces = _pieces(labels, surfaces)
+    piece, region, guest = pieces.of_point, pieces.region, pieces.guest
     if not guest.any():
         return labels.copy()
     first, second = _touching_pieces(xyz, piece, voxel)
     same = region[first] == region[second]
-    detached = guest & (np.bincount(first[same], minlength=len(codes)) == 0)
+    detached = guest & (np.bincount(first[same], minlength=len(region)) == 0)
     # -1 for a piece that touches no other region
-    target = majority_per_group(first[~same], region[second[~same]], len(codes))
-    sizes = np.bincount(labels, minlength=n_regions)
+    target = majority_per_group(first[~same], region[second[~same]], len(region))
+    sizes = np.bincount(labels)
     loose = detached
     if small_guest_ratio is not None:
-        piece_size = np.bincount(piece, minlength=len(codes))
-        loose = loose | (guest & (sizes[region] >= small_guest_ratio * piece_size))
+        loose = loose | (guest & (sizes[region] >= small_guest_ratio * pieces.size))
     move = loose & (target >= 0)
     move &= sizes[np.maximum(target, 0)] <= sizes[region]
     if move.any():
-        move &= ~_in_main_plane(labels, surfaces, main, xyz, piece, region, move, voxel)
+        move &= ~_in_main_plane(labels, surfaces, pieces.main, xyz, piece, region, move, voxel)
     return np.where(move, target, region)[piece]
 
 
