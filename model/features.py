@@ -300,8 +300,9 @@ def compute_features(
 ) -> tuple[np.ndarray, Voxelization]:
     """Return the (M,13) float32 features of the working set and its Voxelization.
 
-    Columns are FEATURE_NAMES: the representative's xyz (x and y relative to the working
-    set's minimum, so float32 keeps mm precision in georeferenced scans), room coordinates
+    Columns are FEATURE_NAMES: the representative's xyz relative to the working set's
+    minimum (so float32 keeps mm precision in georeferenced scans, and z is the height above
+    the cloud's lowest point, never an absolute elevation), room coordinates
     of the working set, rgb/255 - 0.5 (zeros without colour), |normal| and normalized
     curvature.
     """
@@ -314,12 +315,11 @@ def compute_features(
     normals, curvature = normals_and_curvature(xyz, vox)
     work = xyz[vox.representative]
     features = np.empty((len(vox), N_FEATURES), dtype=np.float32)
-    # x and y are taken relative to the scene's minimum before the float32 cast: scans in
-    # georeferenced coordinates (x, y ~ 1e5-1e7 m) would otherwise lose 1-50 cm of precision.
-    # Region normalization subtracts the inlier median from x and y, so the network's inputs
-    # do not depend on this offset; z is kept absolute (it is a feature as it is).
-    features[:, 0:2] = work[:, 0:2] - work[:, 0:2].min(axis=0)
-    features[:, 2] = work[:, 2]
+    # Coordinates are taken relative to the working set's minimum before the float32 cast:
+    # georeferenced scans (x, y ~ 1e5-1e7 m) would otherwise lose 1-50 cm of precision, and an
+    # absolute z (an elevation of 300 m) would be a height the network never saw. Region
+    # normalization also subtracts the inlier median from x and y; z stays a height feature.
+    features[:, 0:3] = work - work.min(axis=0)
     features[:, 3:6] = room_coordinates(work)
     if rgb is None:
         features[:, 6:9] = 0.0

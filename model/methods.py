@@ -7,6 +7,7 @@ import torch.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import time
 from collections.abc import Callable
@@ -73,18 +74,47 @@ _DEFAULTS: dict[str, dict[str, Any]] = {}
 _AUTO_VOXEL: dict[str, AutoVoxel] = {}
 
 
+def own_frame(xyz: np.ndarray) -> np.ndarray:
+    """Return float64 `xyz` minus its per-axis minimum (a copy), or `xyz` unchanged when it is
+    not a non-empty finite (N, 3) array (the method then refuses it with its own message).
+
+    Every registered method works in this frame, so the same scan moved by any offset (UTM,
+    ECEF: coordinates in the millions of metres) gets the same voxel grid, the same features
+    and the same labels; the subtraction is done in float64, before anything is cast down.
+    """
+    array = np.asarray(xyz)
+    if array.ndim != 2 or array.shape[1] != 3 or len(array) == 0:
+        return xyz
+    array = array.astype(np.float64, copy=False)
+    if not np.isfinite(array).all():
+        return xyz
+    return array - array.min(axis=0)
+
+
+def _in_own_frame(fn: MethodFn) -> MethodFn:
+    @functools.wraps(fn)
+    def run(xyz: np.ndarray, rgb: np.ndarray | None, **options: Any) -> SegmentResult:
+        return fn(own_frame(xyz), rgb, **options)
+
+    return run
+
+
 def register(
     name: str, defaults: dict[str, Any] | None = None, auto_voxel: AutoVoxel | None = None
 ) -> Callable[[MethodFn], MethodFn]:
     """Return a decorator that registers a method under `name` with its documented defaults
-    and the rule its "auto" voxel size follows (None: `features.BASELINE_AUTO_VOXEL`)."""
+    and the rule its "auto" voxel size follows (None: `features.BASELINE_AUTO_VOXEL`).
+
+    The decorated function (what `get_method` returns, and the module's own name for it)
+    runs the method on `own_frame(xyz)`: labels do not depend on where the cloud lies."""
 
     def decorator(fn: MethodFn) -> MethodFn:
-        _REGISTRY[name] = fn
+        wrapped = _in_own_frame(fn)
+        _REGISTRY[name] = wrapped
         _DEFAULTS[name] = dict(defaults or {})
         if auto_voxel is not None:
             _AUTO_VOXEL[name] = auto_voxel
-        return fn
+        return wrapped
 
     return decorator
 
