@@ -20,6 +20,7 @@ from model.cli_common import CommandError, add_method_arguments, fail, method_kw
 from model.datasets import DATASETS, SPLITS, list_scenes, load_scene, shared_data_dir
 from model.methods import SegmentationCancelled, get_method
 from model.metrics import evaluate, mean_metrics
+from model.robust import SOURCES, VARIANTS, format_summary, pick, run_suite, summarize
 
 DEFAULT_METHOD = "region-growing"
 ROW_KEYS = (
@@ -40,7 +41,7 @@ _HEADERS = ("scene", "points", "true", "pred", "ARI", "AMI", "NMI", "prec", "rec
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Add the arguments of `regiontx eval` to `parser`."""
-    parser.add_argument("--dataset", required=True, help=f"one of: {', '.join(DATASETS)}")
+    parser.add_argument("--dataset", default=None, help=f"one of: {', '.join(DATASETS)}")
     parser.add_argument(
         "--data-dir",
         default=None,
@@ -56,6 +57,24 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, metavar="PATH", help="write results as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     add_method_arguments(parser, DEFAULT_METHOD)
+    suite = parser.add_argument_group("robustness suite (--suite robust; model/robust.py)")
+    suite.add_argument(
+        "--suite",
+        choices=("robust",),
+        default=None,
+        help="every real labelled scan and generated scene under every variant, "
+        "instead of one --dataset",
+    )
+    suite.add_argument(
+        "--sources", default=None, help=f"comma-separated; default all of: {', '.join(SOURCES)}"
+    )
+    suite.add_argument(
+        "--variants", default=None, help=f"comma-separated; default all of: {', '.join(VARIANTS)}"
+    )
+    suite.add_argument("--seeds", default=None, help="comma-separated seeds (default: --seed)")
+    suite.add_argument(
+        "--max-scans", type=int, default=None, help="at most this many scans per source"
+    )
 
 
 def choose_scenes(dataset: str, data_dir: Path, scenes: str | None, split: str) -> list[str]:
@@ -124,8 +143,55 @@ def format_table(rows: list[dict[str, Any]], mean: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def run_robust(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the robustness suite for args.method; return the JSON-able result dict."""
+    fn = get_method(args.method)
+    kwargs = method_kwargs(args)
+    try:
+        sources = pick(args.sources, SOURCES, "source")
+        variants = pick(args.variants, VARIANTS, "variant")
+        seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else [args.seed]
+    except ValueError as err:
+        raise CommandError(
+            f"--seeds: {err}" if "invalid literal" in str(err) else str(err)
+        ) from None
+    if args.max_scans is not None and args.max_scans < 1:
+        raise CommandError("--max-scans must be at least 1")
+
+    def segment(xyz: Any, rgb: Any, seed: int) -> Any:
+        return fn(xyz, rgb, **(kwargs | {"seed": seed})).labels
+
+    def report(row: dict[str, Any]) -> None:
+        if not args.quiet:
+            extra = f" agreement={row['agreement']:.3f}" if "agreement" in row else ""
+            extra += f" refused: {row['error']}" if "error" in row else ""
+            print(
+                f"{row['source']} {row['scan']} {row['variant']} seed {row['seed']}: "
+                f"ari={row['ari']:.3f} miou={row['miou']:.3f}{extra}",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    rows = run_suite(
+        segment, sources, variants, seeds, args.max_scans, on_row=report, split=args.split
+    )
+    return {
+        "method": args.method,
+        "suite": "robust",
+        "options": {k: v for k, v in kwargs.items() if k not in ("device", "seed")},
+        "seeds": seeds,
+        "split": args.split,
+        "rows": rows,
+        "summary": summarize(rows),
+    }
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Evaluate args.method on the chosen scenes; return the JSON-able result dict."""
+    if getattr(args, "suite", None) == "robust":
+        return run_robust(args)
+    if args.dataset is None:
+        raise CommandError("give --dataset (or --suite robust)")
     if args.dataset not in DATASETS:
         raise CommandError(
             f"unknown dataset {args.dataset!r}; choose one of: {', '.join(DATASETS)}"
@@ -180,5 +246,8 @@ def main(args: argparse.Namespace) -> int:
         return fail("cancelled")
     except (ValueError, OSError) as err:  # DatasetError, PointCloudError, unknown method...
         return fail(str(err))
-    print(format_table(result["scenes"], result["mean"]))
+    if "summary" in result:
+        print(format_summary(result["method"], result["summary"]))
+    else:
+        print(format_table(result["scenes"], result["mean"]))
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -233,3 +234,36 @@ def test_segment_a_real_pcd_scan_to_laz(mosd_dir, tmp_path) -> None:
     assert len(labels) == 640 * 480
     assert int((labels < 0).sum()) == summary["invalid_points"]
     assert len(np.unique(labels[labels >= 0])) == summary["instances"]
+
+
+def test_eval_robust_suite_reports_families_and_translation_agreement(tmp_path) -> None:
+    out = tmp_path / "suite.json"
+    proc = regiontx(
+        "eval", "--suite", "robust", "--method", "region-growing", "--sources", "generated-room",
+        "--max-scans", "1", "--variants", "as-is,no-colour,ecef,density-0.25", "--seeds", "0,1",
+        "--json", str(out), "--quiet",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(out.read_text())
+    rows = result["rows"]
+    assert {r["variant"] for r in rows} == {"as-is", "no-colour", "ecef", "density-0.25"}
+    assert {r["seed"] for r in rows} == {0, 1} and {r["source"] for r in rows} == {"generated-room"}
+    quarter = next(r for r in rows if r["variant"] == "density-0.25")
+    assert quarter["points"] == 25_000
+    moved = [r for r in rows if r["variant"] == "ecef"]
+    assert all(r["identical"] and r["agreement"] == 1.0 for r in moved)
+    ecef = result["summary"]["variants"]["ecef"]
+    assert ecef["identical"] == [2, 2] and ecef["ari"][2] == 1  # one scan, seeds averaged
+    assert 0.3 < result["summary"]["mean"]["ari"] <= 1.0
+    assert "ecef" in proc.stdout and "(2/2 identical)" in proc.stdout
+
+
+def test_eval_robust_suite_bad_input(capsys) -> None:
+    run = functools.partial(in_process, capsys)
+    assert_clean_failure(
+        run("eval", "--suite", "robust", "--variants", "as-is,upside-down"), "unknown variant"
+    )
+    assert_clean_failure(run("eval", "--suite", "robust", "--sources", "lidar"), "unknown source")
+    assert_clean_failure(run("eval", "--suite", "robust", "--seeds", "0,x"), "--seeds")
+    assert_clean_failure(run("eval", "--suite", "robust", "--max-scans", "0"), "--max-scans")
+    assert_clean_failure(run("eval", "--method", "dbscan"), "give --dataset")
