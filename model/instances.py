@@ -1,0 +1,582 @@
+"""Instances as objects: per-instance geometry of a labelled cloud (numpy only, no torch).
+
+`instance_table(xyz, labels, rgb)` turns per-point labels into one record per instance:
+point count, centroid, axis-aligned box, oriented box (PCA axes and extents), xy footprint
+rectangle, dominant normal, linearity and planarity with a shape class (planar, linear,
+compact), mean colour, height above the scan's floor level and the fraction of points near
+each face of the oriented box. Unprocessed points (label -1) and non-finite points are not
+part of any instance.
+
+Everything is computed for all instances at once, in three passes over the points (each one
+sort of the labels and `reduceat` reductions, batched `np.linalg.eigh` on the (K,3,3)
+covariances): moments and boxes, then projections on the axes (oriented extents, footprint,
+floor histogram), then face counts. The passes take the points in chunks, so a file can be
+read chunk by chunk (`instance_table_from_file`) with memory bounded by one chunk plus a few
+arrays per instance.
+
+Coordinates stay in the input's frame and units, float64. Sums are taken relative to each
+instance's first point, so georeferenced (UTM) inputs keep their precision; boxes are
+minima and maxima of the input coordinates themselves.
+
+Shape features use the standard deviations s1 >= s2 >= s3 along the PCA axes:
+linearity = 1 - s2/s1 (1 for a line), planarity = 1 - s3/s2 (1 for a flat object, whatever its
+aspect ratio). An instance is `linear` when linearity >= LINEAR_THRESHOLD, else `planar` when
+planarity >= PLANAR_THRESHOLD, else `compact`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SHAPES = ("planar", "linear", "compact")
+FACES = ("-axis0", "+axis0", "-axis1", "+axis1", "-axis2", "+axis2")
+SORT_KEYS = ("points", "volume", "height")
+FILE_FORMATS = ("json", "geojson", "csv")
+LINEAR_THRESHOLD = 0.7
+PLANAR_THRESHOLD = 0.7
+# A point is near a face of its oriented box when it lies within this fraction of the box's
+# largest extent from the face.
+FACE_TOLERANCE = 0.05
+# The floor level: this percentile of the z of all finite points (a histogram of FLOOR_BINS
+# bins between the lowest and highest z, interpolated inside the bin).
+FLOOR_PERCENTILE = 1.0
+FLOOR_BINS = 1 << 16
+DEFAULT_CHUNK_POINTS = 2_000_000
+LARGEST_IN_SUMMARY = 5
+
+Chunk = tuple[np.ndarray, np.ndarray, np.ndarray | None]  # xyz (n,3), labels (n,), rgb | None
+ChunkSource = Callable[[], Iterable[Chunk]]  # called once per pass; yields the same chunks
+
+_I = np.array([0, 0, 0, 1, 1, 2])  # upper triangle of a 3x3 matrix, row-major
+_J = np.array([0, 1, 2, 1, 2, 2])
+
+
+class InstanceError(ValueError):
+    """Labels or points that cannot be turned into instances (str(e) is for a user)."""
+
+
+@dataclass
+class InstanceTable:
+    """Per-instance geometry, one row per instance, ids ascending (all float64 unless noted)."""
+
+    ids: np.ndarray  # (K,) int64 instance label
+    points: np.ndarray  # (K,) int64 point count
+    centroid: np.ndarray  # (K,3)
+    aabb_min: np.ndarray  # (K,3)
+    aabb_max: np.ndarray  # (K,3)
+    obb_center: np.ndarray  # (K,3)
+    obb_axes: np.ndarray  # (K,3,3) rows: unit axes, largest spread first, right-handed
+    obb_extents: np.ndarray  # (K,3) full lengths along the axes
+    footprint: np.ndarray  # (K,4,2) xy corners of the oriented footprint rectangle
+    normal: np.ndarray  # (K,3) unit normal (least-spread axis), largest component positive
+    linearity: np.ndarray  # (K,)
+    planarity: np.ndarray  # (K,)
+    shape: np.ndarray  # (K,) int8 index into SHAPES
+    color: np.ndarray | None  # (K,3) mean rgb 0..255, None when the input has no colour
+    height_above_floor: np.ndarray  # (K,) lowest z minus floor_z
+    face_fractions: np.ndarray  # (K,6) in FACES order
+    floor_z: float  # the scan's floor level (nan when no finite point)
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def volume(self) -> np.ndarray:
+        """Return the (K,) volumes of the oriented boxes."""
+        return np.prod(self.obb_extents, axis=1)
+
+    def order(self, sort: str = "points") -> np.ndarray:
+        """Return row indices sorted by `sort` (points, volume, height), largest first.
+
+        Ties keep ids ascending.
+        """
+        keys = {"points": self.points, "volume": self.volume, "height": self.height_above_floor}
+        if sort not in keys:
+            raise InstanceError(f"sort must be one of {', '.join(SORT_KEYS)}, not {sort!r}")
+        return np.lexsort((self.ids, -keys[sort].astype(np.float64)))
+
+    def records(self, rows: np.ndarray | None = None) -> list[dict[str, Any]]:
+        """Return JSON-ready dicts of the rows `rows` (default all, in id order)."""
+        rows = np.arange(len(self)) if rows is None else np.asarray(rows, dtype=np.int64)
+        volume = self.volume
+        columns = {
+            "id": self.ids[rows].tolist(),
+            "points": self.points[rows].tolist(),
+            "shape": [SHAPES[s] for s in self.shape[rows]],
+            "centroid": self.centroid[rows].tolist(),
+            "aabb_min": self.aabb_min[rows].tolist(),
+            "aabb_max": self.aabb_max[rows].tolist(),
+            "obb_center": self.obb_center[rows].tolist(),
+            "obb_axes": self.obb_axes[rows].tolist(),
+            "obb_extents": self.obb_extents[rows].tolist(),
+            "volume": volume[rows].tolist(),
+            "footprint": self.footprint[rows].tolist(),
+            "normal": self.normal[rows].tolist(),
+            "linearity": self.linearity[rows].tolist(),
+            "planarity": self.planarity[rows].tolist(),
+            "color": None if self.color is None else self.color[rows].tolist(),
+            "height_above_floor": self.height_above_floor[rows].tolist(),
+            "face_fractions": self.face_fractions[rows].tolist(),
+        }
+        out = []
+        for i in range(rows.shape[0]):
+            out.append(
+                {
+                    "id": columns["id"][i],
+                    "points": columns["points"][i],
+                    "shape": columns["shape"][i],
+                    "centroid": columns["centroid"][i],
+                    "aabb": {"min": columns["aabb_min"][i], "max": columns["aabb_max"][i]},
+                    "obb": {
+                        "center": columns["obb_center"][i],
+                        "axes": columns["obb_axes"][i],
+                        "extents": columns["obb_extents"][i],
+                    },
+                    "volume": columns["volume"][i],
+                    "footprint": columns["footprint"][i],
+                    "normal": columns["normal"][i],
+                    "linearity": columns["linearity"][i],
+                    "planarity": columns["planarity"][i],
+                    "color": None if columns["color"] is None else columns["color"][i],
+                    "height_above_floor": columns["height_above_floor"][i],
+                    "face_fractions": columns["face_fractions"][i],
+                }
+            )
+        return out
+
+    def summary(self, largest: int = LARGEST_IN_SUMMARY) -> dict[str, Any]:
+        """Return the short summary a job carries: count, floor, shape counts, largest ones."""
+        counts = np.bincount(self.shape.astype(np.int64), minlength=len(SHAPES))
+        top = self.order("points")[:largest]
+        return {
+            "count": len(self),
+            "floor_z": _finite_or_none(self.floor_z),
+            "shapes": {name: int(counts[i]) for i, name in enumerate(SHAPES)},
+            "largest": [
+                {
+                    "id": int(self.ids[r]),
+                    "points": int(self.points[r]),
+                    "shape": SHAPES[int(self.shape[r])],
+                    "centroid": self.centroid[r].tolist(),
+                    "obb_extents": self.obb_extents[r].tolist(),
+                }
+                for r in top
+            ],
+        }
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+# ----------------------------------------------------------------------------- computing
+
+
+def instance_table(
+    xyz: np.ndarray,
+    labels: np.ndarray,
+    rgb: np.ndarray | None = None,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+) -> InstanceTable:
+    """Return the InstanceTable of in-memory points `xyz` (N,3) with `labels` (N,) (-1: none).
+
+    `rgb` (N,3) uint8 gives mean colours. Work is done `chunk_points` points at a time.
+    """
+    xyz = np.asarray(xyz)
+    labels = np.asarray(labels).reshape(-1)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise InstanceError(f"xyz must be (N, 3), got {xyz.shape}")
+    if labels.shape[0] != xyz.shape[0]:
+        raise InstanceError(f"{labels.shape[0]} labels for {xyz.shape[0]} points")
+    if rgb is not None and np.asarray(rgb).shape != xyz.shape:
+        raise InstanceError(f"rgb must be (N, 3) like xyz, got {np.asarray(rgb).shape}")
+    if chunk_points < 1:
+        raise InstanceError("chunk_points must be at least 1")
+
+    def chunks() -> Iterator[Chunk]:
+        for start in range(0, max(xyz.shape[0], 1), chunk_points):
+            stop = start + chunk_points
+            yield xyz[start:stop], labels[start:stop], None if rgb is None else rgb[start:stop]
+
+    return instance_table_from_chunks(chunks)
+
+
+def instance_table_from_file(
+    path: str | Path,
+    labels: np.ndarray,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+) -> InstanceTable:
+    """Return the InstanceTable of the cloud file `path` with per-point `labels` (may be a
+    memmap), reading the file chunk by chunk once per pass (three passes)."""
+    from model.io import iter_point_chunks
+
+    labels = np.asarray(labels).reshape(-1) if not isinstance(labels, np.memmap) else labels
+
+    def chunks() -> Iterator[Chunk]:
+        start = 0
+        for cloud in iter_point_chunks(path, chunk_points, format=format):
+            stop = start + len(cloud)
+            if stop > labels.shape[0]:
+                raise InstanceError(f"{path} has more points than the {labels.shape[0]} labels")
+            yield cloud.xyz, np.asarray(labels[start:stop]), cloud.rgb
+            start = stop
+        if start != labels.shape[0]:
+            raise InstanceError(f"{path} has {start} points for {labels.shape[0]} labels")
+
+    return instance_table_from_chunks(chunks)
+
+
+@dataclass
+class _Sorted:
+    """One chunk's labelled finite points sorted by label, with group boundaries."""
+
+    labels: np.ndarray  # (n,) int64 sorted
+    xyz: np.ndarray  # (n,3)
+    rgb: np.ndarray | None  # (n,3)
+    starts: np.ndarray  # (g,) first row of each group
+    ids: np.ndarray  # (g,) the label of each group
+    z_all: np.ndarray  # z of every finite point of the chunk (labelled or not)
+
+
+def _sorted_chunk(xyz: np.ndarray, labels: np.ndarray, rgb: np.ndarray | None) -> _Sorted:
+    xyz = np.asarray(xyz, dtype=np.float64)
+    labels = np.asarray(labels)
+    if labels.dtype.kind not in "iu":
+        raise InstanceError(f"labels must be integers, got {labels.dtype}")
+    finite = np.isfinite(xyz).all(axis=1)
+    keep = finite & (labels >= 0)
+    lab = labels[keep].astype(np.int64)
+    order = np.argsort(lab)
+    lab = lab[order]
+    pts = xyz[keep][order]
+    colours = None if rgb is None else np.asarray(rgb)[keep][order]
+    if lab.size:
+        starts = np.flatnonzero(np.concatenate(([True], lab[1:] != lab[:-1])))
+    else:
+        starts = np.zeros(0, dtype=np.int64)
+    return _Sorted(lab, pts, colours, starts, lab[starts], xyz[finite, 2])
+
+
+def _ensure(arrays: dict[str, np.ndarray], size: int) -> None:
+    """Grow the per-label arrays of `arrays` in place to at least `size` rows."""
+    current = arrays["count"].shape[0]
+    if size <= current:
+        return
+    size = max(size, 2 * current)
+    fills = {"min": np.inf, "max": -np.inf}
+    for name, values in arrays.items():
+        grown = np.full((size, *values.shape[1:]), fills.get(name, 0), dtype=values.dtype)
+        grown[:current] = values
+        arrays[name] = grown
+
+
+def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
+    """Return the InstanceTable of the points `chunks()` yields (called three times, once per
+    pass; it must yield the same points each time)."""
+    # Pass 1: counts, sums relative to each instance's first point, boxes, colours, z range.
+    acc: dict[str, np.ndarray] = {
+        "count": np.zeros(0, np.int64),
+        "seen": np.zeros(0, bool),
+        "shift": np.zeros((0, 3)),
+        "s1": np.zeros((0, 3)),
+        "s2": np.zeros((0, 6)),
+        "min": np.zeros((0, 3)),
+        "max": np.zeros((0, 3)),
+        "rgb": np.zeros((0, 3)),
+    }
+    has_rgb = True
+    z_low, z_high, finite_points = np.inf, -np.inf, 0
+    for xyz, labels, rgb in chunks():
+        part = _sorted_chunk(xyz, labels, rgb)
+        has_rgb = has_rgb and rgb is not None
+        finite_points += part.z_all.size
+        if part.z_all.size:
+            z_low = min(z_low, float(part.z_all.min()))
+            z_high = max(z_high, float(part.z_all.max()))
+        if not part.ids.size:
+            continue
+        if part.ids[-1] > np.iinfo(np.int32).max:
+            raise InstanceError("labels must fit int32")
+        _ensure(acc, int(part.ids[-1]) + 1)
+        ids, starts = part.ids, part.starts
+        new = ~acc["seen"][ids]
+        acc["shift"][ids[new]] = part.xyz[starts[new]]
+        acc["seen"][ids] = True
+        d = part.xyz - acc["shift"][part.labels]
+        acc["count"][ids] += np.diff(np.append(starts, part.labels.size))
+        acc["s1"][ids] += np.add.reduceat(d, starts, axis=0)
+        acc["s2"][ids] += np.add.reduceat(d[:, _I] * d[:, _J], starts, axis=0)
+        acc["min"][ids] = np.minimum(acc["min"][ids], np.minimum.reduceat(part.xyz, starts, 0))
+        acc["max"][ids] = np.maximum(acc["max"][ids], np.maximum.reduceat(part.xyz, starts, 0))
+        if part.rgb is not None:
+            acc["rgb"][ids] += np.add.reduceat(part.rgb.astype(np.float64), starts, axis=0)
+
+    present = np.flatnonzero(acc["count"] > 0)
+    k = present.size
+    dense = np.full(acc["count"].shape[0], -1, dtype=np.int64)  # label -> row
+    dense[present] = np.arange(k)
+    n = acc["count"][present].astype(np.float64)
+    shift = acc["shift"][present]
+    mean = acc["s1"][present] / n[:, None]
+    second = acc["s2"][present] / n[:, None]
+    cov = np.empty((k, 3, 3))
+    cov[:, _I, _J] = second - mean[:, _I] * mean[:, _J]
+    cov[:, _J, _I] = cov[:, _I, _J]
+    values, vectors = np.linalg.eigh(cov)  # ascending; columns are eigenvectors
+    axes = _oriented_axes(vectors[:, :, ::-1].transpose(0, 2, 1))
+    sigma = np.sqrt(np.clip(values[:, ::-1], 0.0, None))  # s1 >= s2 >= s3
+    linearity = _one_minus_ratio(sigma[:, 1], sigma[:, 0])
+    planarity = _one_minus_ratio(sigma[:, 2], sigma[:, 1])
+    shape = np.full(k, SHAPES.index("compact"), dtype=np.int8)
+    shape[planarity >= PLANAR_THRESHOLD] = SHAPES.index("planar")
+    shape[linearity >= LINEAR_THRESHOLD] = SHAPES.index("linear")
+    xy_axes = _footprint_axes(cov[:, :2, :2])
+
+    # Pass 2: extents along the oriented and footprint axes, the floor histogram.
+    lo = np.full((k, 3), np.inf)
+    hi = np.full((k, 3), -np.inf)
+    lo2 = np.full((k, 2), np.inf)
+    hi2 = np.full((k, 2), -np.inf)
+    histogram = np.zeros(FLOOR_BINS, dtype=np.int64)
+    width = (z_high - z_low) / FLOOR_BINS if finite_points else 0.0
+    for xyz, labels, rgb in chunks():
+        part = _sorted_chunk(xyz, labels, None)
+        if part.z_all.size and width > 0:
+            bins = np.minimum(((part.z_all - z_low) / width).astype(np.int64), FLOOR_BINS - 1)
+            histogram += np.bincount(bins, minlength=FLOOR_BINS)
+        if not part.ids.size:
+            continue
+        rows = dense[part.ids]
+        proj, proj2 = _projections(part, dense, shift, axes, xy_axes)
+        lo[rows] = np.minimum(lo[rows], np.minimum.reduceat(proj, part.starts, axis=0))
+        hi[rows] = np.maximum(hi[rows], np.maximum.reduceat(proj, part.starts, axis=0))
+        lo2[rows] = np.minimum(lo2[rows], np.minimum.reduceat(proj2, part.starts, axis=0))
+        hi2[rows] = np.maximum(hi2[rows], np.maximum.reduceat(proj2, part.starts, axis=0))
+    floor_z = _floor_level(histogram, z_low, width, finite_points)
+    extents = hi - lo if k else np.zeros((0, 3))
+
+    # Pass 3: points near each face of the oriented box.
+    tolerance = FACE_TOLERANCE * (extents.max(axis=1) if k else np.zeros(0))
+    near = np.zeros((k, 6), dtype=np.int64)
+    for xyz, labels, rgb in chunks():
+        part = _sorted_chunk(xyz, labels, None)
+        if not part.ids.size:
+            continue
+        rows = dense[part.ids]
+        point_rows = dense[part.labels]
+        proj, _ = _projections(part, dense, shift, axes, xy_axes)
+        tol = tolerance[point_rows][:, None]
+        faces = np.empty((proj.shape[0], 6), dtype=np.int64)
+        faces[:, 0::2] = proj - lo[point_rows] <= tol
+        faces[:, 1::2] = hi[point_rows] - proj <= tol
+        near[rows] += np.add.reduceat(faces, part.starts, axis=0)
+
+    centre_local = (lo + hi) / 2.0
+    corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64)
+    span2 = lo2[:, None, :] + corners[None] * (hi2 - lo2)[:, None, :]  # (K,4,2) in xy axes
+    footprint = shift[:, None, :2] + np.einsum("kca,kai->kci", span2, xy_axes)
+    return InstanceTable(
+        ids=present.astype(np.int64),
+        points=acc["count"][present].astype(np.int64),
+        centroid=shift + mean,
+        aabb_min=acc["min"][present],
+        aabb_max=acc["max"][present],
+        obb_center=shift + np.einsum("ka,kai->ki", centre_local, axes),
+        obb_axes=axes,
+        obb_extents=extents,
+        footprint=footprint,
+        normal=_positive_largest(axes[:, 2]),
+        linearity=linearity,
+        planarity=planarity,
+        shape=shape,
+        color=acc["rgb"][present] / n[:, None] if has_rgb else None,
+        height_above_floor=acc["min"][present, 2] - floor_z,
+        face_fractions=near / np.maximum(n, 1.0)[:, None],
+        floor_z=floor_z,
+    )
+
+
+def _projections(
+    part: _Sorted, dense: np.ndarray, shift: np.ndarray, axes: np.ndarray, xy_axes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return each point's coordinates along its instance's oriented axes (n,3) and
+    footprint axes (n,2), relative to the instance's first point."""
+    rows = dense[part.labels]
+    d = part.xyz - shift[rows]
+    proj = np.einsum("ni,nai->na", d, axes[rows])
+    proj2 = np.einsum("ni,nai->na", d[:, :2], xy_axes[rows])
+    return proj, proj2
+
+
+def _one_minus_ratio(small: np.ndarray, large: np.ndarray) -> np.ndarray:
+    """Return 1 - small/large, 0 where large is 0 (a degenerate spread)."""
+    out = np.zeros_like(large)
+    ok = large > 0
+    out[ok] = 1.0 - small[ok] / large[ok]
+    return np.clip(out, 0.0, 1.0)
+
+
+def _positive_largest(vectors: np.ndarray) -> np.ndarray:
+    """Return `vectors` (..., d) each flipped so its largest-magnitude component is positive."""
+    index = np.argmax(np.abs(vectors), axis=-1)
+    sign = np.sign(np.take_along_axis(vectors, index[..., None], axis=-1))
+    return vectors * np.where(sign == 0, 1.0, sign)
+
+
+def _oriented_axes(rows: np.ndarray) -> np.ndarray:
+    """Return (K,3,3) right-handed frames: axes 0 and 1 with their largest component positive,
+    axis 2 their cross product."""
+    out = np.empty_like(rows)
+    out[:, 0] = _positive_largest(rows[:, 0])
+    out[:, 1] = _positive_largest(rows[:, 1])
+    out[:, 2] = np.cross(out[:, 0], out[:, 1])
+    return out
+
+
+def _footprint_axes(cov2: np.ndarray) -> np.ndarray:
+    """Return (K,2,2) unit xy axes (rows, largest spread first) of the xy covariances."""
+    if not cov2.shape[0]:
+        return np.zeros((0, 2, 2))
+    _, vectors = np.linalg.eigh(cov2)
+    major = _positive_largest(vectors[:, :, 1])
+    minor = np.stack([-major[:, 1], major[:, 0]], axis=1)  # major rotated +90 degrees
+    return np.stack([major, minor], axis=1)
+
+
+def _floor_level(histogram: np.ndarray, low: float, width: float, total: int) -> float:
+    """Return the FLOOR_PERCENTILE z of the histogrammed points (nan when there are none)."""
+    if total == 0:
+        return float("nan")
+    if width <= 0:
+        return float(low)
+    target = FLOOR_PERCENTILE / 100.0 * total
+    cumulative = np.cumsum(histogram)
+    index = int(np.searchsorted(cumulative, target))
+    before = float(cumulative[index - 1]) if index else 0.0
+    inside = max(float(histogram[index]), 1.0)
+    return float(low + width * (index + (target - before) / inside))
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def instance_file_format(path: str | Path, format: str | None = None) -> str:
+    """Return the instance file format of `path`: `format`, else .json/.geojson/.csv."""
+    if format is not None:
+        if format not in FILE_FORMATS:
+            raise InstanceError(f"instance format must be one of {', '.join(FILE_FORMATS)}")
+        return format
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix in FILE_FORMATS:
+        return suffix
+    raise InstanceError(
+        f"cannot tell the instance file format of {str(path)!r}; use .json, .geojson or .csv"
+    )
+
+
+def instances_json(table: InstanceTable) -> dict[str, Any]:
+    """Return the instances document: floor_z, count, faces order, summary and all records."""
+    return {
+        "count": len(table),
+        "floor_z": _finite_or_none(table.floor_z),
+        "faces": list(FACES),
+        "summary": table.summary(),
+        "instances": table.records(),
+    }
+
+
+def instances_geojson(table: InstanceTable) -> dict[str, Any]:
+    """Return a GeoJSON-like FeatureCollection: one Polygon footprint per instance (xy of the
+    input frame, not WGS84) with the instance's scalars and z range as properties."""
+    features = []
+    for record in table.records():
+        ring = [*record["footprint"], record["footprint"][0]]
+        features.append(
+            {
+                "type": "Feature",
+                "id": record["id"],
+                "geometry": {"type": "Polygon", "coordinates": [ring]},
+                "properties": {
+                    "id": record["id"],
+                    "points": record["points"],
+                    "shape": record["shape"],
+                    "z_min": record["aabb"]["min"][2],
+                    "z_max": record["aabb"]["max"][2],
+                    "height_above_floor": record["height_above_floor"],
+                    "volume": record["volume"],
+                    "linearity": record["linearity"],
+                    "planarity": record["planarity"],
+                    "centroid": record["centroid"],
+                },
+            }
+        )
+    return {
+        "type": "FeatureCollection",
+        "regiontx": {"frame": "input", "floor_z": _finite_or_none(table.floor_z)},
+        "features": features,
+    }
+
+
+CSV_COLUMNS = (
+    "id,points,shape,centroid_x,centroid_y,centroid_z,aabb_min_x,aabb_min_y,aabb_min_z,"
+    "aabb_max_x,aabb_max_y,aabb_max_z,obb_center_x,obb_center_y,obb_center_z,"
+    "axis0_x,axis0_y,axis0_z,axis1_x,axis1_y,axis1_z,axis2_x,axis2_y,axis2_z,"
+    "extent0,extent1,extent2,volume,normal_x,normal_y,normal_z,linearity,planarity,"
+    "color_r,color_g,color_b,height_above_floor,"
+    "face_min_axis0,face_max_axis0,face_min_axis1,face_max_axis1,face_min_axis2,face_max_axis2"
+).split(",")
+
+
+def instances_csv(table: InstanceTable) -> str:
+    """Return the instances as a CSV table (CSV_COLUMNS; floats in shortest exact form)."""
+    k = len(table)
+    colour = table.color if table.color is not None else np.full((k, 3), np.nan)
+    numbers = np.concatenate(
+        [
+            table.centroid,
+            table.aabb_min,
+            table.aabb_max,
+            table.obb_center,
+            table.obb_axes.reshape(k, 9),
+            table.obb_extents,
+            table.volume[:, None],
+            table.normal,
+            table.linearity[:, None],
+            table.planarity[:, None],
+            colour,
+            table.height_above_floor[:, None],
+            table.face_fractions,
+        ],
+        axis=1,
+    ).tolist()
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    for i, (ident, count, shape) in enumerate(
+        zip(table.ids.tolist(), table.points.tolist(), table.shape.tolist(), strict=True)
+    ):
+        values = ["" if v != v else repr(v) for v in numbers[i]]  # nan (no colour) -> empty
+        writer.writerow([ident, count, SHAPES[shape], *values])
+    return buffer.getvalue()
+
+
+def write_instances(path: str | Path, table: InstanceTable, format: str | None = None) -> str:
+    """Write `table` to `path` as json, geojson or csv (by `format` or extension); returns
+    the format written."""
+    fmt = instance_file_format(path, format)
+    if fmt == "csv":
+        text = instances_csv(table)
+    else:
+        document = instances_json(table) if fmt == "json" else instances_geojson(table)
+        text = json.dumps(document, allow_nan=False)
+    Path(path).write_text(text)
+    return fmt
