@@ -348,7 +348,7 @@ def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
     hi2 = np.full((k, 2), -np.inf)
     histogram = np.zeros(FLOOR_BINS, dtype=np.int64)
     width = (z_high - z_low) / FLOOR_BINS if finite_points else 0.0
-    for xyz, labels, rgb in chunks():
+    for xyz, labels, _ in chunks():
         part = _sorted_chunk(xyz, labels, None)
         if part.z_all.size and width > 0:
             bins = np.minimum(((part.z_all - z_low) / width).astype(np.int64), FLOOR_BINS - 1)
@@ -367,7 +367,7 @@ def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
     # Pass 3: points near each face of the oriented box.
     tolerance = FACE_TOLERANCE * (extents.max(axis=1) if k else np.zeros(0))
     near = np.zeros((k, 6), dtype=np.int64)
-    for xyz, labels, rgb in chunks():
+    for xyz, labels, _ in chunks():
         part = _sorted_chunk(xyz, labels, None)
         if not part.ids.size:
             continue
@@ -527,13 +527,50 @@ def instances_geojson(table: InstanceTable) -> dict[str, Any]:
 
 
 CSV_COLUMNS = (
-    "id,points,shape,centroid_x,centroid_y,centroid_z,aabb_min_x,aabb_min_y,aabb_min_z,"
-    "aabb_max_x,aabb_max_y,aabb_max_z,obb_center_x,obb_center_y,obb_center_z,"
-    "axis0_x,axis0_y,axis0_z,axis1_x,axis1_y,axis1_z,axis2_x,axis2_y,axis2_z,"
-    "extent0,extent1,extent2,volume,normal_x,normal_y,normal_z,linearity,planarity,"
-    "color_r,color_g,color_b,height_above_floor,"
-    "face_min_axis0,face_max_axis0,face_min_axis1,face_max_axis1,face_min_axis2,face_max_axis2"
-).split(",")
+    "id",
+    "points",
+    "shape",
+    "centroid_x",
+    "centroid_y",
+    "centroid_z",
+    "aabb_min_x",
+    "aabb_min_y",
+    "aabb_min_z",
+    "aabb_max_x",
+    "aabb_max_y",
+    "aabb_max_z",
+    "obb_center_x",
+    "obb_center_y",
+    "obb_center_z",
+    "axis0_x",
+    "axis0_y",
+    "axis0_z",
+    "axis1_x",
+    "axis1_y",
+    "axis1_z",
+    "axis2_x",
+    "axis2_y",
+    "axis2_z",
+    "extent0",
+    "extent1",
+    "extent2",
+    "volume",
+    "normal_x",
+    "normal_y",
+    "normal_z",
+    "linearity",
+    "planarity",
+    "color_r",
+    "color_g",
+    "color_b",
+    "height_above_floor",
+    "face_min_axis0",
+    "face_max_axis0",
+    "face_min_axis1",
+    "face_max_axis1",
+    "face_min_axis2",
+    "face_max_axis2",
+)
 
 
 def instances_csv(table: InstanceTable) -> str:

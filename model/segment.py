@@ -2,8 +2,9 @@
 
 The output format follows OUTPUT's extension (or --output-format): ply, las, laz and npz
 write the cloud with its instance field; npy, csv, txt and json write the labels alone
-(int32, -1 for points with non-finite coordinates). One JSON line on stdout summarizes the
-run: points, instances, seconds, and the metrics when ground truth is given.
+(int32, -1 for points with non-finite coordinates). `--instances FILE` also writes one
+record per instance (model.instances: .json, .geojson or .csv). One JSON line on stdout
+summarizes the run: points, instances, seconds, and the metrics when ground truth is given.
 """
 
 from __future__ import annotations
@@ -23,6 +24,13 @@ from model.cli_common import (
     fail,
     method_kwargs,
     progress_bar,
+)
+from model.instances import (
+    InstanceTable,
+    instance_file_format,
+    instance_table,
+    instance_table_from_file,
+    write_instances,
 )
 from model.io import (
     PointCloud,
@@ -55,6 +63,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     truth.add_argument("--ground-truth", default=None, help="instance labels file (0 = none)")
     truth.add_argument(
         "--ground-truth-field", default=None, help="per-point field of INPUT holding the truth"
+    )
+    parser.add_argument(
+        "--instances",
+        default=None,
+        metavar="FILE",
+        help="also write one record per instance (boxes, axes, shape, colour, floor height): "
+        ".json records, .geojson footprints or .csv table",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     add_method_arguments(parser, DEFAULT_METHOD)
@@ -148,6 +163,8 @@ def write_output(path: str, fmt: str, cloud: PointCloud, labels: np.ndarray) -> 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Segment args.input, write args.output; return the summary dict that main prints."""
     fmt = output_format(args.output, args.output_format)
+    if args.instances is not None:
+        instance_file_format(args.instances)  # a bad name fails before segmenting
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
     tiling = tiling_policy(args)
@@ -165,6 +182,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             bar.close()
     write_output(args.output, fmt, cloud, result.labels)
     summary = run_summary(args, result.stats)
+    if args.instances is not None:
+        table = instance_table(cloud.xyz, result.labels, cloud.rgb)
+        summary.update(instances_written(args.instances, table))
     if gt is not None:
         summary.update(rounded_metrics(result.labels, gt))
     return summary
@@ -186,6 +206,13 @@ def run_summary(args: argparse.Namespace, stats: dict[str, Any]) -> dict[str, An
     if "tiles" in stats:
         summary["tiles"] = int(stats["tiles"])
     return summary
+
+
+def instances_written(path: str, table: InstanceTable) -> dict[str, Any]:
+    """Write `table` to `path` (format by extension); returns the summary line's fields."""
+    write_instances(path, table)
+    shapes = table.summary()["shapes"]
+    return {"instances_file": path, "shapes": shapes}
 
 
 def rounded_metrics(labels: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
@@ -216,7 +243,8 @@ def run_streamed(
         )
     progress, bar = progress_bar(args.method, not args.quiet and sys.stderr.isatty())
     with tempfile.TemporaryDirectory(prefix="regiontx-segment-") as tmp:
-        want_labels = args.ground_truth is not None or args.ground_truth_field is not None
+        want_metrics = args.ground_truth is not None or args.ground_truth_field is not None
+        want_labels = want_metrics or args.instances is not None
         also = {"npy": Path(tmp) / "labels.npy"} if want_labels and fmt != "npy" else None
         try:
             stats, written = segment_file(
@@ -240,6 +268,12 @@ def run_streamed(
         summary = {**run_summary(args, stats), "streamed": True}
         if want_labels:
             labels = np.load(also["npy"] if also else args.output, mmap_mode="r")
+        if args.instances is not None:
+            table = instance_table_from_file(
+                args.input, labels, chunk_points=args.chunk_points, format=args.format
+            )
+            summary.update(instances_written(args.instances, table))
+        if want_metrics:
             if args.ground_truth is not None:
                 gt = read_labels(args.ground_truth, n_points=written.points)
             else:
@@ -247,6 +281,7 @@ def run_streamed(
             gt = np.where(gt > 0, gt, 0)
             gt[written.invalid_index] = 0
             summary.update(rounded_metrics(np.asarray(labels), gt))
+        if want_labels:
             del labels
     return summary
 

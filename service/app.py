@@ -25,6 +25,14 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import Authenticator
+from service.instances_api import (
+    DEFAULT_LIMIT,
+    MAX_LIMIT,
+    InstancePage,
+    InstanceSort,
+    instance_page,
+    load_instances,
+)
 from service.jobs import (
     FINAL_STATUSES,
     CursorError,
@@ -83,6 +91,9 @@ _RESULT_MEDIA = {
     "ply": "application/octet-stream",
     "las": "application/vnd.las",
     "laz": "application/vnd.laszip",
+    "json": "application/json",
+    "geojson": "application/geo+json",
+    "csv": "text/csv",
 }
 PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
     code: {"model": ProblemDetails, "content": {PROBLEM_MEDIA_TYPE: {}}}
@@ -735,10 +746,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/v1/jobs/{job_id}/result", tags=["results"], response_class=Response)
     def get_result(job_id: str, owner: Owner, ctx: Ctx, format: ResultFormat = "ply") -> Response:
-        """Return the input cloud with an instance field and per-instance colours."""
+        """Return the input cloud with an instance field and per-instance colours (ply, las,
+        laz), or the per-instance geometry (json, geojson footprints, csv table)."""
         record = _finished_job(ctx, job_id, owner)
         key = _result_key(record, f"result_{format}", f"{format} result")
         return _file_download(ctx, key, _RESULT_MEDIA[format], f"{job_id}-instances.{format}")
+
+    @app.get("/v1/jobs/{job_id}/instances", response_model=InstancePage, tags=["results"])
+    def get_instances(
+        job_id: str,
+        owner: Owner,
+        ctx: Ctx,
+        min_points: Annotated[int, Query(ge=0)] = 0,
+        limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
+        cursor: str | None = None,
+        sort: InstanceSort = "points",
+    ) -> JSONResponse:
+        """Return one page of the job's instances as objects (boxes, axes, shape, ...)."""
+        record = _finished_job(ctx, job_id, owner)
+        document = load_instances(ctx.storage, _result_key(record, "result_json", "instances"))
+        page = instance_page(
+            document, job_id, sort=sort, min_points=min_points, limit=limit, cursor=cursor
+        )
+        return JSONResponse(page)
 
     @app.get("/v1/jobs/{job_id}/metrics", tags=["results"])
     def get_metrics(job_id: str, owner: Owner, ctx: Ctx) -> dict[str, Any]:

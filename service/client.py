@@ -31,6 +31,7 @@ CHUNK_BYTES = 1024 * 1024
 FINAL_STATUSES = frozenset({"succeeded", "failed", "canceled"})
 LABEL_FORMATS = ("npy", "json", "csv")
 RESULT_FORMATS = ("ply", "las", "laz")
+INSTANCE_FORMATS = ("json", "geojson", "csv")
 
 ProgressCallback = Callable[[dict[str, Any]], None]
 
@@ -285,6 +286,26 @@ class RegionTxClient:
         fmt = format or Path(out).suffix.lstrip(".").lower() or "ply"
         if fmt not in RESULT_FORMATS:
             raise ValueError(f"result format must be one of {', '.join(RESULT_FORMATS)}")
+        return self._download(f"/v1/jobs/{job_id}/result", {"format": fmt}, Path(out))
+
+    def instances(
+        self, job_id: str, sort: str = "points", min_points: int = 0, page_size: int = 100
+    ) -> Iterator[dict[str, Any]]:
+        """Yield the job's instance records (sorted by points, volume or height, largest
+        first), following the pages' cursors."""
+        params: dict[str, Any] = {"sort": sort, "min_points": min_points, "limit": page_size}
+        while True:
+            page = self._request("GET", f"/v1/jobs/{job_id}/instances", params=params).json()
+            yield from page["items"]
+            if not page["next_cursor"]:
+                return
+            params["cursor"] = page["next_cursor"]
+
+    def download_instances(self, job_id: str, out: Path | str, format: str | None = None) -> Path:
+        """Save the per-instance geometry (json, geojson or csv; default from `out`'s suffix)."""
+        fmt = format or Path(out).suffix.lstrip(".").lower() or "json"
+        if fmt not in INSTANCE_FORMATS:
+            raise ValueError(f"instance format must be one of {', '.join(INSTANCE_FORMATS)}")
         return self._download(f"/v1/jobs/{job_id}/result", {"format": fmt}, Path(out))
 
 

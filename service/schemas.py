@@ -9,13 +9,15 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from service.instances_api import InstancesSummary
 from service.jobs import FINAL_STATUSES, parse_time, utcnow
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 JobStage = Literal["queued", "reading", "features", "segmenting", "writing", "done"]
 LabelFormat = Literal["npy", "json", "csv"]
-ResultFormat = Literal["ply", "las", "laz"]
-RESULT_FORMATS: tuple[str, ...] = ("ply", "las", "laz")
+# ply, las, laz: the labelled cloud; json, geojson, csv: the per-instance geometry files.
+ResultFormat = Literal["ply", "las", "laz", "json", "geojson", "csv"]
+RESULT_FORMATS: tuple[str, ...] = ("ply", "las", "laz", "json", "geojson", "csv")
 # Options that are separate params (or belong to the worker) and may not hide in `options`.
 RESERVED_OPTIONS = frozenset({"voxel_size", "min_region_points", "device", "progress", "seed"})
 # A lower_case identifier, or namespace.identifier (`unit.k`: option k of the unit method).
@@ -117,6 +119,9 @@ class Job(BaseModel):
     input: InputSummary
     points: int | None
     instances: int | None
+    instances_summary: InstancesSummary | None = Field(
+        default=None, description="count, shapes and largest instances once succeeded"
+    )
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
@@ -202,6 +207,8 @@ def job_links(record: dict[str, Any], base: str = "/v1/jobs") -> dict[str, str]:
         for fmt in RESULT_FORMATS:
             if f"result_{fmt}" in results:
                 links[f"result_{fmt}"] = f"{job}/result?format={fmt}"
+        if "result_json" in results:
+            links["instances"] = f"{job}/instances"
         if has_ground_truth(record):
             links["metrics"] = f"{job}/metrics"
     return links
@@ -239,6 +246,7 @@ def job_view(record: dict[str, Any]) -> dict[str, Any]:
         },
         "points": record.get("points"),
         "instances": record.get("instances"),
+        "instances_summary": record.get("instances_summary"),
         "created_at": record["created_at"],
         "started_at": record.get("started_at"),
         "finished_at": record.get("finished_at"),

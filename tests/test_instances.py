@@ -52,7 +52,7 @@ def scene(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     floor = np.c_[rng.uniform(0, 8, N), rng.uniform(-1, 5, N), rng.normal(0, 0.002, N)]
     t = rng.uniform(0, 2 * np.pi, N)
     pipe = np.c_[rng.uniform(0, 3, N), 0.05 * np.cos(t) + 1.0, 0.05 * np.sin(t) + 2.0]
-    crate = box_surface(rng, (1.0, 0.8, 0.6), N, top=False) + [1.0, 4.0, 0.3]
+    crate = box_surface(rng, (1.0, 0.8, 0.6), N, top=False) + np.array([1.0, 4.0, 0.3])
     xyz = np.concatenate([box, floor, pipe, crate])
     labels = np.repeat(np.arange(4, dtype=np.int32), N)
     rgb = np.zeros((4 * N, 3), dtype=np.uint8)
@@ -128,7 +128,7 @@ def test_translated_utm_input_gives_the_same_records_shifted(generated) -> None:
 
 
 def test_unprocessed_and_non_finite_points_are_no_instance_and_chunks_agree(generated) -> None:
-    xyz, labels, rgb, table = generated
+    xyz, labels, rgb, _ = generated
     xyz, labels = xyz.copy(), labels.copy()
     labels[:100] = -1
     xyz[100:110] = np.nan
@@ -160,7 +160,7 @@ def test_order_and_summary(generated) -> None:
 
 
 def test_files_round_trip_exactly(generated, tmp_path: Path) -> None:
-    xyz, labels, rgb, table = generated
+    xyz, labels, _, table = generated
     assert write_instances(tmp_path / "i.json", table) == "json"
     document = json.loads((tmp_path / "i.json").read_text())
     assert document["count"] == 4 and len(document["instances"]) == 4
@@ -178,11 +178,12 @@ def test_files_round_trip_exactly(generated, tmp_path: Path) -> None:
     assert corners.max(0) == pytest.approx(box_xy.max(0), abs=0.02)
     write_instances(tmp_path / "i.csv", table)
     rows = list(csv.reader(io.StringIO((tmp_path / "i.csv").read_text())))
-    assert rows[0] == CSV_COLUMNS and len(rows) == 5
+    assert tuple(rows[0]) == CSV_COLUMNS and len(rows) == 5
     assert float(rows[1][CSV_COLUMNS.index("centroid_x")]) == table.centroid[0, 0]
     no_colour = instance_table(xyz, labels)
     write_instances(tmp_path / "n.csv", no_colour)
-    assert list(csv.reader(open(tmp_path / "n.csv")))[1][CSV_COLUMNS.index("color_r")] == ""
+    no_colour_rows = list(csv.reader(io.StringIO((tmp_path / "n.csv").read_text())))
+    assert no_colour_rows[1][CSV_COLUMNS.index("color_r")] == ""
     with pytest.raises(InstanceError, match="cannot tell"):
         write_instances(tmp_path / "i.txt", table)
 

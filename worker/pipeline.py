@@ -33,6 +33,8 @@ READ_END = 0.05
 SEGMENT_END = 0.90
 PROGRESS_INTERVAL_S = 0.5
 RESULT_FORMATS = ("ply", "las", "laz")
+# Per-instance geometry files (model.instances), results `result_<fmt>` like the clouds.
+INSTANCE_FORMATS = ("json", "geojson", "csv")
 
 # The `type` URIs of service.problems (kept here so workers do not import the web framework;
 # tests/test_worker.py checks that both agree).
@@ -261,6 +263,23 @@ def _write_outputs(
     return results
 
 
+def store_instances(ctx: WorkerContext, job_id: str, table: Any) -> dict[str, str]:
+    """Write an InstanceTable as jobs/<id>/instances.{json,geojson,csv}; returns the
+    `results` entries (result_json, result_geojson, result_csv) naming their keys."""
+    from model.instances import write_instances
+
+    results: dict[str, str] = {}
+    ctx.settings.tmp_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f"job-{job_id}-", dir=ctx.settings.tmp_dir) as tmp:
+        for fmt in INSTANCE_FORMATS:
+            path = Path(tmp) / f"instances.{fmt}"
+            write_instances(path, table, fmt)
+            key = f"jobs/{job_id}/instances.{fmt}"
+            ctx.storage.put_file(key, path, move=True)
+            results[f"result_{fmt}"] = key
+    return results
+
+
 def _start(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> JobRecord | None:
     """Count an attempt and mark the job running; returns None when it must not run."""
     record = ctx.store.get(job_id)
@@ -349,6 +368,10 @@ def _run_started(
             raise SegmentationCancelled("canceled after segmentation")
         labels = np.asarray(result.labels, dtype=np.int32)
         results = _write_outputs(ctx, job_id, cloud, labels, reporter)
+        from model.instances import instance_table
+
+        table = instance_table(cloud.xyz, labels, cloud.rgb)
+        results.update(store_instances(ctx, job_id, table))
         metrics = instance_statistics(labels)
         if ground_truth is not None:
             from model.metrics import evaluate
@@ -373,6 +396,7 @@ def _run_started(
         progress=1.0,
         points=len(cloud),
         instances=metrics["instances"],
+        instances_summary=table.summary(),
         results=results,
         metrics=metrics,
         error=None,

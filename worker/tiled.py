@@ -46,6 +46,7 @@ from worker.pipeline import (
     error_info,
     fail_job,
     instance_statistics,
+    store_instances,
 )
 
 logger = logging.getLogger("regiontx.worker")
@@ -373,6 +374,7 @@ def fail_for_tiles(
 
 def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
     """Merge the tiles of job `job_id`, write its results and finish it; returns its status."""
+    from model.instances import instance_table_from_file
     from model.io import read_labels
     from model.streaming import WorkingSet, stream_labels
     from model.tiling import load_plan, merge_tile_labels
@@ -450,7 +452,8 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                     collect_field=summary.get("ground_truth_field"),
                     progress=progress,
                 )
-            labels = np.load(labels_path, mmap_mode="r")
+                labels = np.load(labels_path, mmap_mode="r")
+                table = instance_table_from_file(path, labels, format=summary.get("format"))
             metrics = instance_statistics(np.asarray(labels))
             ground_truth = None
             if summary.get("ground_truth_key"):
@@ -468,6 +471,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
             for fmt, path in outputs.items():
                 results[f"result_{fmt}"] = f"jobs/{job_id}/result.{fmt}"
                 ctx.storage.put_file(results[f"result_{fmt}"], path, move=True)
+        results.update(store_instances(ctx, job_id, table))
         metrics["method"] = record.get("params", {}).get("method") or ctx.settings.default_method
         metrics["stats"] = _json_scalars(
             {
@@ -490,6 +494,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
         progress=1.0,
         points=written.points,
         instances=metrics["instances"],
+        instances_summary=table.summary(),
         results=results,
         metrics=metrics,
         error=None,
