@@ -6,6 +6,7 @@ threshold, so a 50k-point generated hall is cut into 10 m tiles (4+ tiles).
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ import pytest
 import worker_plugins  # noqa: F401 (registers the test methods in this process too)
 from stack import Stack, start_stack
 
+from model.instances import instance_table
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.methods import Tiling, segment_cloud
 from model.streaming import resolve_voxel_size, stream_working_set
@@ -108,6 +110,16 @@ def test_chord_over_two_workers_matches_the_in_process_tiled_run(
     record = tile_stack.wait_for_job(job_id, timeout_s=240)
     assert record["status"] == "succeeded", record["error"]
     assert record["tiling"]["tiles"] >= 4
+    with tile_stack.storage().local_path(record["results"]["result_json"]) as path:
+        records = json.loads(path.read_text())["instances"]
+    tiled_labels = labels_of(tile_stack, record)
+    assert [r["points"] for r in records] == np.bincount(tiled_labels).tolist()
+    assert record["instances_summary"]["count"] == record["instances"] == len(records)
+    expected = instance_table(hall["cloud"].xyz, tiled_labels, hall["cloud"].rgb)
+    np.testing.assert_allclose([r["centroid"] for r in records], expected.centroid, atol=1e-9)
+    np.testing.assert_allclose(
+        [r["obb"]["extents"] for r in records], expected.obb_extents, atol=1e-9
+    )
     assert record["progress"] == 1.0 and record["points"] == N_POINTS
     labels = labels_of(tile_stack, record)
     expected = segment_cloud(

@@ -124,11 +124,18 @@ def test_job_succeeds_with_every_output_and_metrics(
     assert record["started_at"] and record["finished_at"]
     assert record["points"] == N_POINTS
     storage = worker_stack.storage()
-    assert set(record["results"]) == {"labels_npy", "result_ply", "result_las", "result_laz"}
+    assert set(record["results"]) == {
+        "labels_npy",
+        *(f"result_{fmt}" for fmt in ("ply", "las", "laz", "json", "geojson", "csv")),
+    }
     with storage.local_path(record["results"]["labels_npy"]) as path:
         labels = np.load(path)
     assert labels.dtype == np.int32 and labels.shape == (N_POINTS,)
     assert labels.min() == 0 and record["instances"] == len(np.unique(labels)) > 1
+    with storage.local_path(record["results"]["result_json"]) as path:
+        records = json.loads(path.read_text())["instances"]
+    assert [r["points"] for r in records] == np.bincount(labels).tolist()
+    assert record["instances_summary"]["count"] == record["instances"]
     for fmt in ("ply", "las", "laz"):
         with storage.local_path(record["results"][f"result_{fmt}"]) as path:
             result = read_point_cloud(path)
