@@ -198,3 +198,30 @@ def test_from_a_file_read_chunk_by_chunk(generated, tmp_path: Path) -> None:
     np.testing.assert_allclose(from_file.obb_extents, table.obb_extents, atol=1e-8)
     with pytest.raises(InstanceError, match="points for"):
         instance_table_from_file(path, np.zeros(len(xyz) + 1, dtype=np.int32))
+
+
+@pytest.mark.parametrize("tile_above", ["0", "5000"])  # in memory, and streamed in tiles
+def test_segment_command_writes_the_instances(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], tile_above: str
+) -> None:
+    from model.synthetic import generate_scene
+    from service.cli import main
+
+    room = generate_scene("room", 12_000, seed=4)
+    path = tmp_path / "room.ply"
+    write_point_cloud(path, PointCloud(room.xyz + UTM, room.rgb), None)
+    out, records = tmp_path / "labels.npy", tmp_path / "objects.json"
+    argv = ["segment", str(path), "-o", str(out), "--instances", str(records), "--quiet"]
+    assert main([*argv, "--tile-above", tile_above, "--workers", "1"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary.get("streamed", False) == (tile_above != "0")
+    labels = np.load(out)
+    document = json.loads(records.read_text())
+    assert summary["instances_file"] == str(records) and document["count"] == summary["instances"]
+    assert [r["points"] for r in document["instances"]] == np.bincount(labels).tolist()
+    expected = instance_table(room.xyz + UTM, labels, room.rgb)
+    centroids = np.array([r["centroid"] for r in document["instances"]])
+    np.testing.assert_allclose(centroids, expected.centroid, rtol=0, atol=1e-9)
+    assert summary["shapes"] == document["summary"]["shapes"]
+    assert main([*argv[:-3], "--instances", str(tmp_path / "objects.xml")]) == 2
+    assert "use .json, .geojson or .csv" in capsys.readouterr().err
