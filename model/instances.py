@@ -7,12 +7,13 @@ compact), mean colour, height above the scan's floor level and the fraction of p
 each face of the oriented box. Unprocessed points (label -1) and non-finite points are not
 part of any instance.
 
-Everything is computed for all instances at once, in three passes over the points (each one
-sort of the labels and `reduceat` reductions, batched `np.linalg.eigh` on the (K,3,3)
-covariances): moments and boxes, then projections on the axes (oriented extents, footprint,
-floor histogram), then face counts. The passes take the points in chunks, so a file can be
-read chunk by chunk (`instance_table_from_file`) with memory bounded by one chunk plus a few
-arrays per instance.
+Everything is computed for all instances at once, in three passes over the points, each a
+few scatters into label-indexed arrays (`np.bincount` with weights, `np.minimum.at`), with a
+batched `np.linalg.eigh` on the (K,3,3) covariances between passes 1 and 2: moments and
+boxes, then projections on the axes (oriented extents, footprint, floor histogram), then
+face counts. No pass sorts or gathers the points. The passes take the points in chunks, so
+a file can be read chunk by chunk (`instance_table_from_file`) with memory bounded by one
+chunk plus a few arrays per instance.
 
 Coordinates stay in the input's frame and units, float64. Sums are taken relative to each
 instance's first point, so georeferenced (UTM) inputs keep their precision; boxes are
@@ -45,11 +46,11 @@ PLANAR_THRESHOLD = 0.7
 # A point is near a face of its oriented box when it lies within this fraction of the box's
 # largest extent from the face.
 FACE_TOLERANCE = 0.05
-# The floor level: this percentile of the z of all finite points (a histogram of FLOOR_BINS
-# bins between the lowest and highest z, interpolated inside the bin).
+# The floor level: this percentile of the z of the instances' points (a histogram of
+# FLOOR_BINS bins between the lowest and highest z, interpolated inside the bin).
 FLOOR_PERCENTILE = 1.0
 FLOOR_BINS = 1 << 16
-DEFAULT_CHUNK_POINTS = 2_000_000
+DEFAULT_CHUNK_POINTS = 1_000_000
 LARGEST_IN_SUMMARY = 5
 
 Chunk = tuple[np.ndarray, np.ndarray, np.ndarray | None]  # xyz (n,3), labels (n,), rgb | None
@@ -219,7 +220,7 @@ def instance_table_from_file(
     memmap), reading the file chunk by chunk once per pass (three passes)."""
     from model.io import iter_point_chunks
 
-    labels = np.asarray(labels).reshape(-1) if not isinstance(labels, np.memmap) else labels
+    labels = labels if isinstance(labels, np.memmap) else np.asarray(labels).reshape(-1)
 
     def chunks() -> Iterator[Chunk]:
         start = 0
@@ -235,99 +236,95 @@ def instance_table_from_file(
     return instance_table_from_chunks(chunks)
 
 
-@dataclass
-class _Sorted:
-    """One chunk's labelled finite points sorted by label, with group boundaries."""
-
-    labels: np.ndarray  # (n,) int64 sorted
-    xyz: np.ndarray  # (n,3)
-    rgb: np.ndarray | None  # (n,3)
-    starts: np.ndarray  # (g,) first row of each group
-    ids: np.ndarray  # (g,) the label of each group
-    z_all: np.ndarray  # z of every finite point of the chunk (labelled or not)
-
-
-def _sorted_chunk(xyz: np.ndarray, labels: np.ndarray, rgb: np.ndarray | None) -> _Sorted:
+def _clean(
+    xyz: np.ndarray, labels: np.ndarray, rgb: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Return the chunk's finite, labelled points: xyz (n,3) f64, labels (n,) intp, rgb."""
     xyz = np.asarray(xyz, dtype=np.float64)
-    labels = np.asarray(labels)
+    labels = np.asarray(labels).reshape(-1)
     if labels.dtype.kind not in "iu":
         raise InstanceError(f"labels must be integers, got {labels.dtype}")
-    finite = np.isfinite(xyz).all(axis=1)
-    keep = finite & (labels >= 0)
-    lab = labels[keep].astype(np.int64)
-    order = np.argsort(lab)
-    lab = lab[order]
-    pts = xyz[keep][order]
-    colours = None if rgb is None else np.asarray(rgb)[keep][order]
-    if lab.size:
-        starts = np.flatnonzero(np.concatenate(([True], lab[1:] != lab[:-1])))
-    else:
-        starts = np.zeros(0, dtype=np.int64)
-    return _Sorted(lab, pts, colours, starts, lab[starts], xyz[finite, 2])
+    keep = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2]) & (labels >= 0)
+    if not keep.all():
+        xyz, labels = xyz[keep], labels[keep]
+        rgb = None if rgb is None else np.asarray(rgb)[keep]
+    if labels.size and labels.max() > np.iinfo(np.int32).max:
+        raise InstanceError("labels must fit int32")
+    return xyz, labels.astype(np.intp, copy=False), rgb
 
 
-def _ensure(arrays: dict[str, np.ndarray], size: int) -> None:
-    """Grow the per-label arrays of `arrays` in place to at least `size` rows."""
-    current = arrays["count"].shape[0]
+def _grow(arrays: dict[str, np.ndarray], size: int) -> None:
+    """Grow the label-indexed arrays of `arrays` (labels on the last axis) to >= `size`."""
+    current = arrays["count"].shape[-1]
     if size <= current:
         return
-    size = max(size, 2 * current)
+    size = max(size, 2 * current, 1024)
     fills = {"min": np.inf, "max": -np.inf}
     for name, values in arrays.items():
-        grown = np.full((size, *values.shape[1:]), fills.get(name, 0), dtype=values.dtype)
-        grown[:current] = values
+        grown = np.full((*values.shape[:-1], size), fills.get(name, 0), dtype=values.dtype)
+        grown[..., :current] = values
         arrays[name] = grown
+
+
+def _sums(labels: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """Return the (size,) per-label sums of `values` (one np.bincount)."""
+    return np.bincount(labels, weights=values, minlength=size)
 
 
 def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
     """Return the InstanceTable of the points `chunks()` yields (called three times, once per
-    pass; it must yield the same points each time)."""
+    pass; it must yield the same points each time).
+
+    Per-instance reductions are scatters into label-indexed arrays (np.bincount with
+    weights, np.minimum.at / np.maximum.at), so no pass sorts or gathers the points; the
+    per-point lookups read small per-instance tables.
+    """
     # Pass 1: counts, sums relative to each instance's first point, boxes, colours, z range.
     acc: dict[str, np.ndarray] = {
         "count": np.zeros(0, np.int64),
-        "seen": np.zeros(0, bool),
-        "shift": np.zeros((0, 3)),
-        "s1": np.zeros((0, 3)),
-        "s2": np.zeros((0, 6)),
-        "min": np.zeros((0, 3)),
-        "max": np.zeros((0, 3)),
-        "rgb": np.zeros((0, 3)),
+        "shift": np.zeros((3, 0)),
+        "s1": np.zeros((3, 0)),
+        "s2": np.zeros((6, 0)),
+        "min": np.zeros((3, 0)),
+        "max": np.zeros((3, 0)),
+        "rgb": np.zeros((3, 0)),
     }
     has_rgb = True
-    z_low, z_high, finite_points = np.inf, -np.inf, 0
-    for xyz, labels, rgb in chunks():
-        part = _sorted_chunk(xyz, labels, rgb)
-        has_rgb = has_rgb and rgb is not None
-        finite_points += part.z_all.size
-        if part.z_all.size:
-            z_low = min(z_low, float(part.z_all.min()))
-            z_high = max(z_high, float(part.z_all.max()))
-        if not part.ids.size:
+    z_low, z_high, total = np.inf, -np.inf, 0
+    for raw_xyz, raw_labels, raw_rgb in chunks():
+        has_rgb = has_rgb and raw_rgb is not None
+        xyz, lab, rgb = _clean(raw_xyz, raw_labels, raw_rgb)
+        if not lab.size:
             continue
-        if part.ids[-1] > np.iinfo(np.int32).max:
-            raise InstanceError("labels must fit int32")
-        _ensure(acc, int(part.ids[-1]) + 1)
-        ids, starts = part.ids, part.starts
-        new = ~acc["seen"][ids]
-        acc["shift"][ids[new]] = part.xyz[starts[new]]
-        acc["seen"][ids] = True
-        d = part.xyz - acc["shift"][part.labels]
-        acc["count"][ids] += np.diff(np.append(starts, part.labels.size))
-        acc["s1"][ids] += np.add.reduceat(d, starts, axis=0)
-        acc["s2"][ids] += np.add.reduceat(d[:, _I] * d[:, _J], starts, axis=0)
-        acc["min"][ids] = np.minimum(acc["min"][ids], np.minimum.reduceat(part.xyz, starts, 0))
-        acc["max"][ids] = np.maximum(acc["max"][ids], np.maximum.reduceat(part.xyz, starts, 0))
-        if part.rgb is not None:
-            acc["rgb"][ids] += np.add.reduceat(part.rgb.astype(np.float64), starts, axis=0)
+        _grow(acc, int(lab.max()) + 1)
+        size = acc["count"].shape[0]
+        counts = np.bincount(lab, minlength=size)
+        new = np.flatnonzero((counts > 0) & (acc["count"] == 0))
+        if new.size:  # each instance's first point: the origin of its sums
+            first = np.full(size, lab.size, dtype=np.intp)
+            np.minimum.at(first, lab, np.arange(lab.size))
+            acc["shift"][:, new] = xyz[first[new]].T
+        acc["count"] += counts
+        d = [xyz[:, i] - acc["shift"][i][lab] for i in range(3)]
+        for i in range(3):
+            acc["s1"][i] += _sums(lab, d[i], size)
+            np.minimum.at(acc["min"][i], lab, xyz[:, i])
+            np.maximum.at(acc["max"][i], lab, xyz[:, i])
+            if rgb is not None:
+                acc["rgb"][i] += _sums(lab, rgb[:, i].astype(np.float64), size)
+        for c, (i, j) in enumerate(zip(_I, _J, strict=True)):
+            acc["s2"][c] += _sums(lab, d[i] * d[j], size)
+        total += lab.size
+        z_low = min(z_low, float(xyz[:, 2].min()))
+        z_high = max(z_high, float(xyz[:, 2].max()))
 
+    size = acc["count"].shape[0]
     present = np.flatnonzero(acc["count"] > 0)
     k = present.size
-    dense = np.full(acc["count"].shape[0], -1, dtype=np.int64)  # label -> row
-    dense[present] = np.arange(k)
     n = acc["count"][present].astype(np.float64)
-    shift = acc["shift"][present]
-    mean = acc["s1"][present] / n[:, None]
-    second = acc["s2"][present] / n[:, None]
+    shift = acc["shift"][:, present].T
+    mean = acc["s1"][:, present].T / n[:, None]
+    second = acc["s2"][:, present].T / n[:, None]
     cov = np.empty((k, 3, 3))
     cov[:, _I, _J] = second - mean[:, _I] * mean[:, _J]
     cov[:, _J, _I] = cov[:, _I, _J]
@@ -340,81 +337,85 @@ def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
     shape[planarity >= PLANAR_THRESHOLD] = SHAPES.index("planar")
     shape[linearity >= LINEAR_THRESHOLD] = SHAPES.index("linear")
     xy_axes = _footprint_axes(cov[:, :2, :2])
+    # Label-indexed lookup tables for the per-point passes: [axis][component] -> (size,).
+    frame = _by_label(axes.reshape(k, 9), present, size).reshape(3, 3, size)
+    frame2 = _by_label(xy_axes.reshape(k, 4), present, size).reshape(2, 2, size)
+    origin = acc["shift"]
 
     # Pass 2: extents along the oriented and footprint axes, the floor histogram.
-    lo = np.full((k, 3), np.inf)
-    hi = np.full((k, 3), -np.inf)
-    lo2 = np.full((k, 2), np.inf)
-    hi2 = np.full((k, 2), -np.inf)
+    lo = np.full((3, size), np.inf)
+    hi = np.full((3, size), -np.inf)
+    lo2 = np.full((2, size), np.inf)
+    hi2 = np.full((2, size), -np.inf)
     histogram = np.zeros(FLOOR_BINS, dtype=np.int64)
-    width = (z_high - z_low) / FLOOR_BINS if finite_points else 0.0
-    for xyz, labels, _ in chunks():
-        part = _sorted_chunk(xyz, labels, None)
-        if part.z_all.size and width > 0:
-            bins = np.minimum(((part.z_all - z_low) / width).astype(np.int64), FLOOR_BINS - 1)
-            histogram += np.bincount(bins, minlength=FLOOR_BINS)
-        if not part.ids.size:
+    width = (z_high - z_low) / FLOOR_BINS if total else 0.0
+    for raw_xyz, raw_labels, _ in chunks():
+        xyz, lab, _ = _clean(raw_xyz, raw_labels, None)
+        if not lab.size:
             continue
-        rows = dense[part.ids]
-        proj, proj2 = _projections(part, dense, shift, axes, xy_axes)
-        lo[rows] = np.minimum(lo[rows], np.minimum.reduceat(proj, part.starts, axis=0))
-        hi[rows] = np.maximum(hi[rows], np.maximum.reduceat(proj, part.starts, axis=0))
-        lo2[rows] = np.minimum(lo2[rows], np.minimum.reduceat(proj2, part.starts, axis=0))
-        hi2[rows] = np.maximum(hi2[rows], np.maximum.reduceat(proj2, part.starts, axis=0))
-    floor_z = _floor_level(histogram, z_low, width, finite_points)
-    extents = hi - lo if k else np.zeros((0, 3))
+        if width > 0:
+            bins = np.minimum(((xyz[:, 2] - z_low) / width).astype(np.intp), FLOOR_BINS - 1)
+            histogram += np.bincount(bins, minlength=FLOOR_BINS)
+        d = [xyz[:, i] - origin[i][lab] for i in range(3)]
+        for a, proj in enumerate(_project(d, frame, lab)):
+            np.minimum.at(lo[a], lab, proj)
+            np.maximum.at(hi[a], lab, proj)
+        for a, proj in enumerate(_project(d[:2], frame2, lab)):
+            np.minimum.at(lo2[a], lab, proj)
+            np.maximum.at(hi2[a], lab, proj)
+    floor_z = _floor_level(histogram, z_low, width, total)
+    extents_by_label = np.where(acc["count"] > 0, hi - lo, 0.0)
 
     # Pass 3: points near each face of the oriented box.
-    tolerance = FACE_TOLERANCE * (extents.max(axis=1) if k else np.zeros(0))
-    near = np.zeros((k, 6), dtype=np.int64)
-    for xyz, labels, _ in chunks():
-        part = _sorted_chunk(xyz, labels, None)
-        if not part.ids.size:
+    tolerance = FACE_TOLERANCE * extents_by_label.max(axis=0, initial=0.0)
+    near = np.zeros((6, size))
+    for raw_xyz, raw_labels, _ in chunks():
+        xyz, lab, _ = _clean(raw_xyz, raw_labels, None)
+        if not lab.size:
             continue
-        rows = dense[part.ids]
-        point_rows = dense[part.labels]
-        proj, _ = _projections(part, dense, shift, axes, xy_axes)
-        tol = tolerance[point_rows][:, None]
-        faces = np.empty((proj.shape[0], 6), dtype=np.int64)
-        faces[:, 0::2] = proj - lo[point_rows] <= tol
-        faces[:, 1::2] = hi[point_rows] - proj <= tol
-        near[rows] += np.add.reduceat(faces, part.starts, axis=0)
+        d = [xyz[:, i] - origin[i][lab] for i in range(3)]
+        tol = tolerance[lab]
+        for a, proj in enumerate(_project(d, frame, lab)):
+            near[2 * a] += _sums(lab, (proj - lo[a][lab] <= tol).astype(np.float64), size)
+            near[2 * a + 1] += _sums(lab, (hi[a][lab] - proj <= tol).astype(np.float64), size)
 
-    centre_local = (lo + hi) / 2.0
+    lo, hi = lo[:, present].T, hi[:, present].T
+    lo2, hi2 = lo2[:, present].T, hi2[:, present].T
     corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64)
     span2 = lo2[:, None, :] + corners[None] * (hi2 - lo2)[:, None, :]  # (K,4,2) in xy axes
-    footprint = shift[:, None, :2] + np.einsum("kca,kai->kci", span2, xy_axes)
+    aabb_min = acc["min"][:, present].T
     return InstanceTable(
         ids=present.astype(np.int64),
         points=acc["count"][present].astype(np.int64),
         centroid=shift + mean,
-        aabb_min=acc["min"][present],
-        aabb_max=acc["max"][present],
-        obb_center=shift + np.einsum("ka,kai->ki", centre_local, axes),
+        aabb_min=aabb_min,
+        aabb_max=acc["max"][:, present].T,
+        obb_center=shift + np.einsum("ka,kai->ki", (lo + hi) / 2.0, axes),
         obb_axes=axes,
-        obb_extents=extents,
-        footprint=footprint,
+        obb_extents=hi - lo,
+        footprint=shift[:, None, :2] + np.einsum("kca,kai->kci", span2, xy_axes),
         normal=_positive_largest(axes[:, 2]),
         linearity=linearity,
         planarity=planarity,
         shape=shape,
-        color=acc["rgb"][present] / n[:, None] if has_rgb else None,
-        height_above_floor=acc["min"][present, 2] - floor_z,
-        face_fractions=near / np.maximum(n, 1.0)[:, None],
+        color=acc["rgb"][:, present].T / n[:, None] if has_rgb else None,
+        height_above_floor=aabb_min[:, 2] - floor_z,
+        face_fractions=near[:, present].T / np.maximum(n, 1.0)[:, None],
         floor_z=floor_z,
     )
 
 
-def _projections(
-    part: _Sorted, dense: np.ndarray, shift: np.ndarray, axes: np.ndarray, xy_axes: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Return each point's coordinates along its instance's oriented axes (n,3) and
-    footprint axes (n,2), relative to the instance's first point."""
-    rows = dense[part.labels]
-    d = part.xyz - shift[rows]
-    proj = np.einsum("ni,nai->na", d, axes[rows])
-    proj2 = np.einsum("ni,nai->na", d[:, :2], xy_axes[rows])
-    return proj, proj2
+def _by_label(rows: np.ndarray, present: np.ndarray, size: int) -> np.ndarray:
+    """Return the (c, size) label-indexed table of per-instance `rows` (k, c) (0 elsewhere)."""
+    table = np.zeros((rows.shape[1], size))
+    table[:, present] = rows.T
+    return table
+
+
+def _project(d: list[np.ndarray], frame: np.ndarray, labels: np.ndarray) -> list[np.ndarray]:
+    """Return each point's coordinates along its instance's axes: frame[a][i] is component i
+    of axis a by label, d[i] the points' offsets on input axis i."""
+    return [sum(d[i] * frame[a, i][labels] for i in range(len(d))) for a in range(frame.shape[0])]
 
 
 def _one_minus_ratio(small: np.ndarray, large: np.ndarray) -> np.ndarray:

@@ -86,7 +86,7 @@ class InstancesSummary(BaseModel):
     """What a job's instances are, in short (job status and webhook bodies carry it)."""
 
     count: int
-    floor_z: float | None = Field(description="1st percentile of the finite points' z")
+    floor_z: float | None = Field(description="1st percentile of the z of the instances' points")
     shapes: dict[str, int] = Field(description="instances per shape: planar, linear, compact")
     largest: list[InstanceBrief] = Field(description="the five with most points")
 
