@@ -757,12 +757,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         job_id: str,
         owner: Owner,
         ctx: Ctx,
-        min_points: Annotated[int, Query(ge=0)] = 0,
+        min_points: Annotated[int, Query(ge=0, description="skip smaller instances")] = 0,
         limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
-        cursor: str | None = None,
-        sort: InstanceSort = "points",
+        cursor: Annotated[str | None, Query(description="next_cursor of the last page")] = None,
+        sort: Annotated[
+            InstanceSort, Query(description="points, volume or height above the floor")
+        ] = "points",
     ) -> JSONResponse:
-        """Return one page of the job's instances as objects (boxes, axes, shape, ...)."""
+        """Return one page of the job's instances as objects (boxes, axes, shape, ...),
+        largest first by `sort` (ids ascending on ties)."""
         record = _finished_job(ctx, job_id, owner)
         document = load_instances(ctx.storage, _result_key(record, "result_json", "instances"))
         page = instance_page(
