@@ -31,7 +31,7 @@ from model.features import (
     voxel_neighbour_pairs,
     voxelize,
 )
-from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, register
+from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_frame, register
 from model.postprocess import merge_small_segments
 
 DEFAULT_VOXEL_SIZE = "auto"  # 1% of the cloud's largest extent, 5 mm..10 cm (features)
@@ -311,7 +311,10 @@ def region_growing_with_surfaces(
 
     The second labelling is the smooth surfaces that the colour test cuts into segments;
     when no colour test applies (no colour_threshold, or no colours) both are one array.
+    Like the registered methods, it works in the cloud's own frame (`methods.own_frame`), so
+    its first labelling is the `region-growing` method's.
     """
+    xyz = own_frame(xyz)
     opts, work, i, j, normal_ok, colour_ok = _region_growing_graph(xyz, rgb, voxel_size, options)
 
     def per_point(ok: np.ndarray) -> np.ndarray:

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from model.features import AutoVoxel, auto_voxel_size, compute_features
-from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, register
+from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_frame, register
 from model.region import (
     FAST_RULE,
     FREE,
@@ -912,8 +912,29 @@ def segment_with_network(
     """Return labels for every point of `xyz` grown with the `arch` network (or `policy`).
 
     Features on the voxel working set, growth (batched unless `reference=True`), merging of
-    regions under `min_region_points`, propagation to every input point.
+    regions under `min_region_points`, propagation to every input point. Everything runs in
+    the cloud's own frame (`methods.own_frame`), as the registered methods do.
     """
+    return _segment_in_frame(
+        arch, own_frame(xyz), rgb, voxel_size=voxel_size, min_region_points=min_region_points,
+        device=device, progress=progress, seed=seed, policy=policy, **options,
+    )  # fmt: skip
+
+
+def _segment_in_frame(
+    arch: str,
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    voxel_size: float | str | None = None,
+    min_region_points: int = 8,
+    device: str = "auto",
+    progress: ProgressFn | None = None,
+    seed: int = 0,
+    policy: Policy | None = None,
+    **options: Any,
+) -> SegmentResult:
+    """`segment_with_network` on `xyz` where it lies (tiles of one cloud share its frame)."""
     from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
@@ -1095,7 +1116,7 @@ def _grow_in_tiles(
     result = segment_large(
         xyz,
         rgb,
-        partial(segment_with_network, arch),
+        partial(_segment_in_frame, arch),
         voxel_size=vs,
         tile_size=tile,
         overlap=TILE_OVERLAP,
@@ -1234,13 +1255,13 @@ def arch_options(arch: str, options: dict) -> dict:
 )
 def region_transformer(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return Region-Transformer labels for `xyz` (see `segment_with_network`)."""
-    return segment_with_network("region-transformer", xyz, rgb, **kwargs)
+    return _segment_in_frame("region-transformer", xyz, rgb, **kwargs)
 
 
 @register("lrgnet", defaults=_DEFAULTS, auto_voxel=LEARNED_AUTO_VOXEL)
 def lrgnet(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return LRGNet labels for `xyz` (see `segment_with_network`)."""
-    return segment_with_network("lrgnet", xyz, rgb, **kwargs)
+    return _segment_in_frame("lrgnet", xyz, rgb, **kwargs)
 
 
 __all__ = [

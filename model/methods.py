@@ -70,6 +70,7 @@ _PROVIDERS: dict[str, str] = {
     "dbscan": "model.baselines",
 }
 _REGISTRY: dict[str, MethodFn] = {}
+_IN_GIVEN_FRAME: dict[str, MethodFn] = {}
 _DEFAULTS: dict[str, dict[str, Any]] = {}
 _AUTO_VOXEL: dict[str, AutoVoxel] = {}
 
@@ -111,6 +112,7 @@ def register(
     def decorator(fn: MethodFn) -> MethodFn:
         wrapped = _in_own_frame(fn)
         _REGISTRY[name] = wrapped
+        _IN_GIVEN_FRAME[name] = fn
         _DEFAULTS[name] = dict(defaults or {})
         if auto_voxel is not None:
             _AUTO_VOXEL[name] = auto_voxel
@@ -136,6 +138,14 @@ def get_method(name: str) -> MethodFn:
     if name not in _REGISTRY:
         raise UnknownMethodError(f"method {name!r} is not available in this installation")
     return _REGISTRY[name]
+
+
+def method_in_given_frame(name: str) -> MethodFn:
+    """Return method `name` without the `own_frame` step: for callers that cut one cloud into
+    pieces (tiles) and put every piece in the frame of the whole cloud themselves, so that the
+    pieces share one voxel grid. Raises UnknownMethodError as `get_method` does."""
+    get_method(name)
+    return _IN_GIVEN_FRAME[name]
 
 
 def auto_voxel_rule(name: str) -> AutoVoxel:

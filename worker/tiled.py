@@ -261,7 +261,7 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
     Raises the method's exception when the tile fails (the task retries it); a canceled
     job cancels the tile ("skipped").
     """
-    from model.methods import get_method
+    from model.methods import method_in_given_frame
 
     record = ctx.store.get(job_id)
     if record is None or record["status"] in FINAL_STATUSES:
@@ -288,7 +288,9 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
     from model.methods import SegmentationCancelled
 
     try:
-        result = get_method(method)(xyz, rgb, progress=progress, **kwargs)
+        # The tile holds working points on the streamed voxel grid of the whole input: it is
+        # segmented where it lies, so every tile keeps that one grid.
+        result = method_in_given_frame(method)(xyz, rgb, progress=progress, **kwargs)
     except SegmentationCancelled:
         _cancel_if_requested(ctx, job_id, on_final)
         return "skipped"
