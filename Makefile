@@ -4,8 +4,9 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.regiontx-installed
-# Debian packages the stack needs: open3d links libusb-1.0 and libgomp.
-APT_PACKAGES := libusb-1.0-0 libgomp1
+# Debian packages the stack needs: open3d links libusb-1.0 and libgomp; the console's
+# browser test drives chromium.
+APT_PACKAGES := libusb-1.0-0 libgomp1 chromium
 
 .PHONY: setup apt run test lint format clean
 

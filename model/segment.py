@@ -3,7 +3,9 @@
 The output format follows OUTPUT's extension (or --output-format): ply, las, laz and npz
 write the cloud with its instance field; npy, csv, txt and json write the labels alone
 (int32, -1 for points with non-finite coordinates). One JSON line on stdout summarizes the
-run: points, instances, seconds, and the metrics when ground truth is given.
+run: points, instances, seconds, and the metrics when ground truth is given. `--preview
+PNG` also draws the labelled cloud in instance colours (`model.preview`, the picture the
+service renders for a job).
 """
 
 from __future__ import annotations
@@ -57,6 +59,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--ground-truth-field", default=None, help="per-point field of INPUT holding the truth"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    pictures = parser.add_argument_group("preview picture")
+    pictures.add_argument(
+        "--preview", default=None, metavar="PNG", help="also write a preview picture (.png)"
+    )
+    pictures.add_argument(
+        "--preview-view", default="top", choices=("top", "perspective"), help="default top"
+    )
+    pictures.add_argument("--preview-width", type=int, default=960, metavar="PX")
+    pictures.add_argument("--preview-height", type=int, default=720, metavar="PX")
     add_method_arguments(parser, DEFAULT_METHOD)
     tiles = parser.add_argument_group("large scenes")
     default = Tiling()
@@ -145,9 +156,32 @@ def write_output(path: str, fmt: str, cloud: PointCloud, labels: np.ndarray) -> 
         write_point_cloud(path, cloud, labels, format=fmt)
 
 
+def check_preview(args: argparse.Namespace) -> None:
+    """Raise CommandError when the --preview arguments cannot make a picture."""
+    if args.preview is None:
+        return
+    from model.preview import PreviewError, check_request
+
+    if Path(args.preview).suffix.lower() != ".png":
+        raise CommandError(f"--preview writes a PNG: {args.preview!r} must end in .png")
+    try:
+        check_request(args.preview_view, args.preview_width, args.preview_height)
+    except PreviewError as err:
+        raise CommandError(f"--preview: {err}") from err
+
+
+def write_preview_file(args: argparse.Namespace, sample: Any) -> None:
+    """Render `sample` (a model.display.DisplaySample) to args.preview."""
+    from model.preview import render_preview
+
+    png = render_preview(sample, args.preview_view, args.preview_width, args.preview_height)
+    Path(args.preview).write_bytes(png)
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Segment args.input, write args.output; return the summary dict that main prints."""
     fmt = output_format(args.output, args.output_format)
+    check_preview(args)
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
     tiling = tiling_policy(args)
@@ -164,6 +198,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if bar is not None:
             bar.close()
     write_output(args.output, fmt, cloud, result.labels)
+    if args.preview is not None:
+        from model.display import sample_cloud
+        from model.preview import PREVIEW_POINTS
+
+        write_preview_file(args, sample_cloud(cloud.xyz, None, result.labels, PREVIEW_POINTS))
     summary = run_summary(args, result.stats)
     if gt is not None:
         summary.update(rounded_metrics(result.labels, gt))
@@ -216,7 +255,8 @@ def run_streamed(
         )
     progress, bar = progress_bar(args.method, not args.quiet and sys.stderr.isatty())
     with tempfile.TemporaryDirectory(prefix="regiontx-segment-") as tmp:
-        want_labels = args.ground_truth is not None or args.ground_truth_field is not None
+        want_metrics = args.ground_truth is not None or args.ground_truth_field is not None
+        want_labels = want_metrics or args.preview is not None
         also = {"npy": Path(tmp) / "labels.npy"} if want_labels and fmt != "npy" else None
         try:
             stats, written = segment_file(
@@ -240,6 +280,14 @@ def run_streamed(
         summary = {**run_summary(args, stats), "streamed": True}
         if want_labels:
             labels = np.load(also["npy"] if also else args.output, mmap_mode="r")
+        if args.preview is not None:
+            from model.display import sample_chunks
+            from model.io import iter_point_chunks
+            from model.preview import PREVIEW_POINTS
+
+            chunks = iter_point_chunks(args.input, args.chunk_points, format=args.format)
+            write_preview_file(args, sample_chunks(chunks, labels, PREVIEW_POINTS))
+        if want_metrics:
             if args.ground_truth is not None:
                 gt = read_labels(args.ground_truth, n_points=written.points)
             else:
@@ -247,6 +295,7 @@ def run_streamed(
             gt = np.where(gt > 0, gt, 0)
             gt[written.invalid_index] = 0
             summary.update(rounded_metrics(np.asarray(labels), gt))
+        if want_labels:
             del labels
     return summary
 

@@ -202,6 +202,11 @@ def job_links(record: dict[str, Any], base: str = "/v1/jobs") -> dict[str, str]:
         for fmt in RESULT_FORMATS:
             if f"result_{fmt}" in results:
                 links[f"result_{fmt}"] = f"{job}/result?format={fmt}"
+        for view in ("top", "perspective"):
+            if f"preview_{view}" in results:
+                links[f"preview_{view}"] = f"{job}/preview.png?view={view}"
+        if "display" in results:
+            links["points"] = f"{job}/points"
         if has_ground_truth(record):
             links["metrics"] = f"{job}/metrics"
     return links

@@ -7,7 +7,8 @@ start counts one attempt in the job record so a job that keeps killing its worke
 leaves it in a final state (succeeded, failed or canceled), never `running`.
 
 Progress in the record: reading 0-5 %, features and segmenting 5-90 % (the method's own
-fraction of working points labelled), writing 90-100 %.
+fraction of working points labelled), writing 90-100 % (labels, result files, then the
+display sample and preview pictures of `worker.previews`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import redis
 from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError, JobStore
 from service.settings import Settings
 from service.storage import Storage, get_storage
+from worker.previews import store_previews
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -331,6 +333,7 @@ def _run_started(
     ctx: WorkerContext, job_id: str, record: JobRecord, on_final: FinalHook | None
 ) -> str:
     """Run a job already marked running; returns its final status."""
+    from model.display import sample_cloud
     from model.methods import SegmentationCancelled, segment_cloud
 
     reporter = ProgressReporter(ctx.store, job_id)
@@ -349,6 +352,14 @@ def _run_started(
             raise SegmentationCancelled("canceled after segmentation")
         labels = np.asarray(result.labels, dtype=np.int32)
         results = _write_outputs(ctx, job_id, cloud, labels, reporter)
+        results.update(
+            store_previews(
+                ctx.storage,
+                job_id,
+                lambda: sample_cloud(cloud.xyz, cloud.rgb, labels),
+                ctx.settings.tmp_dir,
+            )
+        )
         metrics = instance_statistics(labels)
         if ground_truth is not None:
             from model.metrics import evaluate

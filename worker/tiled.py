@@ -28,6 +28,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from contextlib import closing, suppress
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +48,7 @@ from worker.pipeline import (
     fail_job,
     instance_statistics,
 )
+from worker.previews import store_previews
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -373,7 +375,8 @@ def fail_for_tiles(
 
 def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
     """Merge the tiles of job `job_id`, write its results and finish it; returns its status."""
-    from model.io import read_labels
+    from model.display import sample_chunks
+    from model.io import iter_point_chunks, read_labels
     from model.streaming import WorkingSet, stream_labels
     from model.tiling import load_plan, merge_tile_labels
 
@@ -462,8 +465,17 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 from model.metrics import evaluate
 
                 metrics.update(_json_scalars(evaluate(np.asarray(labels), ground_truth)))
+            with ctx.storage.local_path(summary["key"]) as path:
+                pictures = store_previews(
+                    ctx.storage,
+                    job_id,
+                    partial(
+                        sample_chunks, iter_point_chunks(path, format=summary.get("format")), labels
+                    ),
+                    _tmp(ctx),
+                )
             del labels
-            results = {"labels_npy": f"jobs/{job_id}/labels.npy"}
+            results = {"labels_npy": f"jobs/{job_id}/labels.npy", **pictures}
             ctx.storage.put_file(results["labels_npy"], labels_path, move=True)
             for fmt, path in outputs.items():
                 results[f"result_{fmt}"] = f"jobs/{job_id}/result.{fmt}"
