@@ -25,6 +25,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import Authenticator
+from service.console import router as console_router
 from service.jobs import (
     FINAL_STATUSES,
     CursorError,
@@ -549,6 +550,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return app.openapi_schema
 
     app.openapi = custom_openapi  # type: ignore[method-assign]
+    app.include_router(console_router)  # web console at /, preview and display-point routes
 
     @app.get("/healthz", tags=["ops"])
     def healthz() -> dict[str, str]:
