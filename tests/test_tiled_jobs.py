@@ -13,8 +13,10 @@ from typing import Any
 import numpy as np
 import pytest
 import worker_plugins  # noqa: F401 (registers the test methods in this process too)
+from scipy.spatial import cKDTree
 from stack import Stack, start_stack
 
+from model.display import decode_sample
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.methods import Tiling, segment_cloud
 from model.streaming import resolve_voxel_size, stream_working_set
@@ -125,6 +127,15 @@ def test_chord_over_two_workers_matches_the_in_process_tiled_run(
             np.testing.assert_array_equal(read_point_cloud(path).fields["instance"], labels)
     assert record["metrics"]["ari"] > 0.5  # ground truth from the input's `gt` field
     assert record["instances"] == len(np.unique(labels[labels >= 0]))
+    # the pictures, sampled from the streamed input: every point with its true label
+    sample = decode_sample(tile_stack.storage().path(record["results"]["display"]).read_bytes())
+    assert len(sample) == N_POINTS
+    assert np.array_equal(sample.instance_sizes, np.bincount(labels[labels >= 0]))
+    distance, index = cKDTree(hall["cloud"].xyz).query(sample.world_xyz())
+    assert distance.max() < 1e-3 and np.array_equal(sample.labels, labels[index])
+    for view in ("top", "perspective"):
+        png = tile_stack.storage().path(record["results"][f"preview_{view}"]).read_bytes()
+        assert png.startswith(b"\x89PNG")
     # the tile files are gone once the job is done
     assert not tile_stack.storage().list_keys(f"jobs/{job_id}/tiles")
 
