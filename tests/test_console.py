@@ -172,3 +172,25 @@ def test_no_pictures_before_the_job_succeeded(http: httpx.Client, tmp_path: Path
     response = http.get(f"/v1/jobs/{job_id}/preview.png")
     assert response.status_code == 409 and response.headers["content-type"] == PROBLEM
     http.post(f"/v1/jobs/{job_id}/cancel")
+
+
+def test_pictures_expire_with_the_results(
+    service_stack: Stack, http: httpx.Client, scene: Any, tmp_path: Path
+) -> None:
+    from service.jobs import isoformat, utcnow
+    from worker.queues import SWEEP_TASK
+
+    path = tmp_path / "room.ply"
+    mio.write_point_cloud(path, mio.PointCloud(xyz=scene.xyz), None)
+    with RegionTxClient(service_stack.api_url or "", api_key=API_KEYS["alice"]) as client:
+        job = client.wait(client.submit(path, method="dbscan")["id"], timeout_s=120)
+    assert job["status"] == "succeeded", job["error"]
+    sized = http.get(f"/v1/jobs/{job['id']}/preview.png", params={"height": 100})
+    assert sized.status_code == 200
+    storage = service_stack.storage()
+    assert f"jobs/{job['id']}/preview-top-960x100.png" in storage.list_keys(f"jobs/{job['id']}")
+    service_stack.store().update(job["id"], expires_at=isoformat(utcnow()))
+    removed = service_stack.celery.send_task(SWEEP_TASK).get(timeout=30)
+    assert removed["jobs"] >= 1
+    assert storage.list_keys(f"jobs/{job['id']}") == []
+    assert http.get(f"/v1/jobs/{job['id']}/preview.png").status_code == 404
