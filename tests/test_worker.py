@@ -124,7 +124,15 @@ def test_job_succeeds_with_every_output_and_metrics(
     assert record["started_at"] and record["finished_at"]
     assert record["points"] == N_POINTS
     storage = worker_stack.storage()
-    assert set(record["results"]) == {"labels_npy", "result_ply", "result_las", "result_laz"}
+    assert set(record["results"]) == {
+        "labels_npy",
+        "result_ply",
+        "result_las",
+        "result_laz",
+        "display",
+        "preview_top",
+        "preview_perspective",
+    }
     with storage.local_path(record["results"]["labels_npy"]) as path:
         labels = np.load(path)
     assert labels.dtype == np.int32 and labels.shape == (N_POINTS,)
