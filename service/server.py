@@ -272,7 +272,7 @@ def banner(settings: Settings, url: str, redis_note: str, workers: int, beat: bo
     )
     storage = settings.storage_url or f"local directory {Path(settings.storage_dir).resolve()}"
     lines = [
-        f"regiontx serving on {url}  (API docs {url}/docs)",
+        f"regiontx serving on {url}  (web console {url}/, API docs {url}/docs)",
         f"  auth:    {auth}",
         f"  storage: {storage}",
         f"  redis:   {redis_note}",

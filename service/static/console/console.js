@@ -85,8 +85,18 @@ function buildForm(config) {
     fields.append(label);
   }
   const budget = $("budget");
+  const start = softwareWebGL() ? BUDGETS[0] : config.default_point_limit;
   budget.replaceChildren(...BUDGETS.filter((n) => n <= config.display_points)
-    .map((n) => new Option(n.toLocaleString("en"), n, false, n === config.default_point_limit)));
+    .map((n) => new Option(n.toLocaleString("en"), n, false, n === start)));
+}
+
+// True when WebGL is drawn on the CPU (SwiftShader, llvmpipe): start with a small budget.
+function softwareWebGL() {
+  const gl = document.createElement("canvas").getContext("webgl");
+  if (!gl) return false;
+  const info = gl.getExtension("WEBGL_debug_renderer_info");
+  const renderer = info ? String(gl.getParameter(info.UNMASKED_RENDERER_WEBGL)) : "";
+  return /swiftshader|llvmpipe|software/i.test(renderer);
 }
 
 function params() {
