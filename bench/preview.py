@@ -41,9 +41,7 @@ def measure(points: int, seed: int) -> dict:
         png = render_preview(sample, view)
         row[f"{view}_s"] = round(time.perf_counter() - started, 3)
         row[f"{view}_png_bytes"] = len(png)
-    row["total_s"] = round(
-        row["sample_s"] + row["encode_s"] + sum(row[f"{v}_s"] for v in VIEWS), 3
-    )
+    row["total_s"] = round(row["sample_s"] + row["encode_s"] + sum(row[f"{v}_s"] for v in VIEWS), 3)
     return row
 
 
