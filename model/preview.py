@@ -3,8 +3,10 @@
 Points are drawn in their instance colours (`model.io.instance_colors`, the colours of the
 result files) with matplotlib's Agg canvas (no display, no GPU, no pyplot state), from a
 `model.display.DisplaySample` cut to `PREVIEW_POINTS`: large clouds are subsampled for the
-picture, never for the labels. The legend gives the instance count, the points and the
-largest instances. Torch-free: the API may render a size that was not pre-rendered.
+picture, never for the labels. Flat instances at the top (a ceiling, a roof:
+`overhead_mask`) are left out of the picture so the inside shows; the legend says so, and
+gives the instance count, the points and the largest instances. Torch-free: the API may
+render a size that was not pre-rendered.
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ LEGEND_INSTANCES = 8
 BACKGROUND = "#f4f4f2"
 _DPI = 100
 _PLOT_SHARE = 0.74  # of the width; the legend takes the rest
+OVERHEAD_BAND = 0.1  # of the height range: where a ceiling's mean height lies
+OVERHEAD_FLAT = 0.05  # of the height range: a ceiling's height spread is under this
+OVERHEAD_SHARE = 0.02  # of the drawn points: smaller high flat things (lamps) stay
 _AZIMUTH = np.deg2rad(-55.0)
 _ELEVATION = np.deg2rad(32.0)
 
@@ -66,12 +71,44 @@ def _perspective(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uv, np.argsort(-depth, kind="stable")
 
 
-def _legend_lines(sample: DisplaySample, drawn: int) -> tuple[str, list[tuple[int, int]]]:
+def overhead_mask(xyz: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Return a bool mask of the points of flat instances at the top (ceilings, roofs).
+
+    An instance is overhead when its mean height is in the top `OVERHEAD_BAND` of the
+    cloud's 1-99 % height range, its height spread is under `OVERHEAD_FLAT` of that range,
+    and it holds at least `OVERHEAD_SHARE` of the points: the pictures leave it out so the
+    room or hall under it shows. Tree tops and other uneven high instances stay.
+    """
+    valid = labels >= 0
+    if not valid.any():
+        return np.zeros(len(labels), dtype=bool)
+    z = xyz[:, 2]
+    low, high = np.percentile(z, 1), np.percentile(z, 99)
+    extent = max(float(high - low), 1e-9)
+    ids = np.where(valid, labels, 0).astype(np.int64)
+    counts = np.bincount(ids, weights=valid, minlength=1)
+    sums = np.bincount(ids, weights=np.where(valid, z, 0.0), minlength=1)
+    squares = np.bincount(ids, weights=np.where(valid, z * z, 0.0), minlength=1)
+    mean = sums / np.maximum(counts, 1)
+    spread = np.sqrt(np.maximum(squares / np.maximum(counts, 1) - mean**2, 0.0))
+    overhead = (
+        (mean > low + (1.0 - OVERHEAD_BAND) * extent)
+        & (spread < OVERHEAD_FLAT * extent)
+        & (counts >= OVERHEAD_SHARE * len(labels))
+    )
+    return valid & overhead[ids]
+
+
+def _legend_lines(
+    sample: DisplaySample, drawn: int, hidden: int
+) -> tuple[str, list[tuple[int, int]]]:
     sizes = np.asarray(sample.instance_sizes)
     count = int(np.count_nonzero(sizes))
     title = f"{count:,} instances\n{sample.total_points:,} points"
     if drawn < sample.total_points:
         title += f"\n({drawn:,} drawn)"
+    if hidden:
+        title += f"\nceiling hidden ({hidden} instance{'s' if hidden > 1 else ''})"
     largest = np.argsort(-sizes, kind="stable")[: min(LEGEND_INSTANCES, count)]
     return title, [(int(i), int(sizes[i])) for i in largest]
 
@@ -89,8 +126,15 @@ def render_preview(
     check_request(view, width, height)
     shown = sample.head(min(len(sample), max_points))
     xyz = shown.xyz.astype(np.float64)
+    labels = shown.labels
+    overhead = overhead_mask(xyz, labels)
+    hidden = int(np.unique(labels[overhead]).size)
+    if overhead.any() and not overhead.all():
+        xyz, labels = xyz[~overhead], labels[~overhead]
+    else:
+        hidden = 0
     uv, order = _top(xyz) if view == "top" else _perspective(xyz)
-    colours = instance_colors(shown.labels)[order] / 255.0
+    colours = instance_colors(labels)[order] / 255.0
     uv = uv[order]
 
     figure = Figure(figsize=(width / _DPI, height / _DPI), dpi=_DPI, facecolor=BACKGROUND)
@@ -108,7 +152,7 @@ def render_preview(
         axes.set_xlim(low[0] - pad, high[0] + pad)
         axes.set_ylim(low[1] - pad, high[1] + pad)
 
-    title, largest = _legend_lines(sample, len(shown))
+    title, largest = _legend_lines(sample, len(shown), hidden)
     scale = min(width, 1.4 * height) / DEFAULT_WIDTH
     font = max(6.0, 11.0 * scale)
     left = _PLOT_SHARE + 0.01

@@ -22,7 +22,7 @@ from model.display import (
     sample_cloud,
 )
 from model.io import instance_colors
-from model.preview import PreviewError, render_preview
+from model.preview import PreviewError, overhead_mask, render_preview
 from model.synthetic import generate_scene
 
 
@@ -198,3 +198,24 @@ def test_segment_cli_refuses_bad_preview_arguments(room, tmp_path) -> None:
     )  # fmt: skip
     assert done.returncode != 0 and "width" in done.stderr and "Traceback" not in done.stderr
     assert not out.exists()
+
+
+def test_ceilings_are_left_out_of_the_pictures() -> None:
+    covered = generate_scene("room", 20_000, seed=1, ceiling=True)
+    labels = (covered.instances - 1).astype(np.int32)
+    means = np.bincount(labels, weights=covered.xyz[:, 2]) / np.bincount(labels)
+    ceiling = int(np.argmax(means))
+    mask = overhead_mask(covered.xyz, labels)
+    assert np.array_equal(mask, labels == ceiling)
+    open_room = generate_scene("room", 20_000, seed=1, ceiling=False)
+    assert not overhead_mask(open_room.xyz, (open_room.instances - 1).astype(np.int32)).any()
+    hall = generate_scene("industrial", 20_000, seed=1)
+    hall_labels = (hall.instances - 1).astype(np.int32)
+    hidden = np.unique(hall_labels[overhead_mask(hall.xyz, hall_labels)])
+    assert hidden.size <= 1  # at most a roof, never the racks and pipes under it
+    # the top view shows the floor and furniture, not the ceiling's colour
+    pixels = _pixels(render_preview(sample_cloud(covered.xyz, None, labels), "top", 640, 480))
+    plot = _distinct(pixels[:, : int(640 * 0.72)])
+    floor = int(np.argmin(means))
+    assert tuple(int(v) for v in instance_colors(np.array([floor]))[0]) in plot
+    assert tuple(int(v) for v in instance_colors(np.array([ceiling]))[0]) not in plot
