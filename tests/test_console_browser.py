@@ -156,6 +156,45 @@ def test_console_says_when_the_key_is_wrong(service_stack: Stack, browser: Any) 
     page.close()
 
 
+def test_console_watches_cancels_and_shows_errors(
+    service_stack: Stack, browser: Any, scene_files: dict[str, Path]
+) -> None:
+    page = browser.new_page()
+    page.goto(f"{service_stack.api_url}/")
+    page.fill("#api-key", API_KEYS["alice"])
+    page.click("#key-form button")
+    page.wait_for_selector("#method option[value=test-slow]", state="attached")
+    page.set_input_files("#file", str(scene_files["cloud"]))
+    page.select_option("#method", "test-slow")
+    page.fill("#options", '{"seconds": 30, "steps": 300}')
+    page.fill("#param-seed", "3")
+    page.click("#submit")
+    page.wait_for_selector("#job-state[data-status=running]", timeout=60_000)
+    page.wait_for_function(
+        "document.querySelector('#job-state').textContent.includes('segmenting')", timeout=30_000
+    )
+    job_id = page.inner_text("#job-id").strip()
+    record = service_stack.store().get(job_id)
+    assert record["params"]["options"] == {"seconds": 30, "steps": 300}
+    assert record["params"]["seed"] == 3
+    page.click("#cancel-job")
+    page.wait_for_selector("#job-state[data-status=canceled]", timeout=60_000)
+
+    page.select_option("#method", "test-error")
+    page.fill("#options", "")
+    page.click("#submit")
+    page.wait_for_selector("#job-state[data-status=failed]", timeout=60_000)
+    assert "Segmentation failed" in page.inner_text("#job-error")
+    assert page.locator("#result").is_hidden()
+
+    page.fill("#options", "[1, 2]")  # not an object: refused before anything is sent
+    page.click("#submit")
+    page.wait_for_function(
+        "document.querySelector('#upload-state').textContent.includes('JSON object')"
+    )
+    page.close()
+
+
 @pytest.fixture(scope="module")
 def scene_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """A generated room as a PLY (with its colours) and its ground truth as .npy."""

@@ -153,6 +153,7 @@ function openJob(jobId) {
   $("job-id").textContent = jobId;
   $("result").hidden = true;
   $("job-error").hidden = true;
+  $("cancel-job").hidden = true;
   watch(jobId);
 }
 
@@ -170,6 +171,7 @@ async function watch(jobId) {
     + ` · ${job.input.filename} (${(job.input.points || 0).toLocaleString("en")} points, ${job.params.method})`;
   $("job-state").dataset.status = job.status;
   $("job-bar").style.width = `${(100 * job.progress).toFixed(1)}%`;
+  $("cancel-job").hidden = !["queued", "running"].includes(job.status) || job.cancel_requested;
   if (job.status === "succeeded") { showResult(job); listJobs(); return; }
   if (job.status === "failed" || job.status === "canceled") {
     if (job.error) { $("job-error").hidden = false; $("job-error").textContent = `${job.error.title}: ${job.error.detail}`; }
@@ -331,6 +333,11 @@ function wire() {
   });
   $("job-form").addEventListener("submit", submit);
   $("refresh-jobs").addEventListener("click", listJobs);
+  $("cancel-job").addEventListener("click", async () => {
+    if (!state.job) return;
+    try { await api(state.job.links.cancel, { method: "POST" }); } catch (error) { $("job-state").textContent = error.message; }
+    $("cancel-job").hidden = true;
+  });
   for (const mode of ["instance", "input"]) {
     $(`colour-${mode}`).addEventListener("click", () => {
       $("colour-instance").classList.toggle("on", mode === "instance");
