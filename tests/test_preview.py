@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -219,3 +220,24 @@ def test_ceilings_are_left_out_of_the_pictures() -> None:
     floor = int(np.argmin(means))
     assert tuple(int(v) for v in instance_colors(np.array([floor]))[0]) in plot
     assert tuple(int(v) for v in instance_colors(np.array([ceiling]))[0]) not in plot
+
+
+def test_worker_stores_the_pictures_or_nothing(room, tmp_path, caplog) -> None:
+    from service.storage import LocalStorage
+    from worker.previews import store_previews
+
+    scene, labels = room
+    storage = LocalStorage(tmp_path / "storage")
+    keys = store_previews(
+        storage, "j1", lambda: sample_cloud(scene.xyz, scene.rgb, labels), tmp_path / "tmp"
+    )
+    assert set(keys) == {"display", "preview_top", "preview_perspective"}
+    assert decode_sample(storage.path(keys["display"]).read_bytes()).total_points == len(labels)
+    assert _pixels(storage.path(keys["preview_top"]).read_bytes()).shape == (720, 960, 3)
+
+    def broken() -> Any:
+        raise DisplayError("the cloud has no finite point to show")
+
+    assert store_previews(storage, "j2", broken, tmp_path / "tmp") == {}
+    assert storage.list_keys("jobs/j2") == []
+    assert "preview pictures could not be made" in caplog.text

@@ -11,8 +11,12 @@ import logging
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from service.storage import Storage
+
+if TYPE_CHECKING:
+    from model.display import DisplaySample
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -25,7 +29,7 @@ def preview_result_name(view: str) -> str:
 
 
 def store_previews(
-    storage: Storage, job_id: str, make_sample: Callable[[], object], tmp_dir: Path
+    storage: Storage, job_id: str, make_sample: Callable[[], DisplaySample], tmp_dir: Path
 ) -> dict[str, str]:
     """Store the display sample and a default-size PNG per view; returns their result keys.
 
@@ -41,13 +45,13 @@ def store_previews(
         tmp_dir.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix=f"preview-{job_id}-", dir=tmp_dir) as tmp:
             path = Path(tmp) / "display.bin"
-            path.write_bytes(encode_sample(sample))  # type: ignore[arg-type]
+            path.write_bytes(encode_sample(sample))
             key = f"jobs/{job_id}/display.bin"
             storage.put_file(key, path, move=True)
             results[DISPLAY_KEY] = key
             for view in VIEWS:
                 path = Path(tmp) / f"preview-{view}.png"
-                path.write_bytes(render_preview(sample, view))  # type: ignore[arg-type]
+                path.write_bytes(render_preview(sample, view))
                 key = f"jobs/{job_id}/preview-{view}.png"
                 storage.put_file(key, path, move=True)
                 results[preview_result_name(view)] = key
