@@ -38,6 +38,7 @@ from stack import (
 )
 
 import model.io as mio
+from model.display import decode_sample
 from model.metrics import evaluate
 from model.synthetic import generate_scene
 from service.client import ClientError, RegionTxClient
@@ -311,6 +312,17 @@ def test_lifecycle_on_s3_storage(
     body = s3.get_object(Bucket="scans", Key=prefix + "labels.npy")["Body"].read()
     stored = np.load(io.BytesIO(body))
     np.testing.assert_array_equal(stored, labels)
+    # the console's pictures and points from the bucket, a new size stored there too
+    auth = {"Authorization": f"Bearer {API_KEYS['alice']}"}
+    base = f"{s3_stack.api_url}/v1/jobs/{job['id']}"
+    points = httpx.get(f"{base}/points", params={"limit": 100}, headers=auth)
+    assert points.status_code == 200 and decode_sample(points.content).total_points == N_POINTS
+    assert len(decode_sample(points.content)) == 100
+    for query in ({"view": "perspective"}, {"width": 200, "height": 150}):
+        picture = httpx.get(f"{base}/preview.png", params=query, headers=auth)
+        assert picture.status_code == 200 and picture.content.startswith(b"\x89PNG")
+    names = {o["Key"] for o in s3.list_objects_v2(Bucket="scans")["Contents"]}
+    assert prefix + "preview-top-200x150.png" in names and prefix + "display.bin" in names
     assert not (Path(s3_stack.env["REGIONTX_DATA_DIR"]) / "storage").exists()
 
 
