@@ -136,6 +136,53 @@ def sample_cloud(
     )
 
 
+class ChunkSampler:
+    """Collect a display sample from a cloud seen chunk by chunk (`add`), then `sample`.
+
+    `total` is the cloud's point count: each point is kept with probability
+    1.02 * budget / total, and `sample` shuffles the kept points and cuts them to `budget`.
+    Memory: the kept points only.
+    """
+
+    def __init__(self, total: int, budget: int = DISPLAY_POINTS, seed: int = 0) -> None:
+        if budget < 1:
+            raise DisplayError(f"the display budget must be at least 1, got {budget}")
+        self.total, self.budget, self.seen = int(total), int(budget), 0
+        self.rng = np.random.default_rng(seed)
+        self.keep = min(1.0, 1.02 * budget / max(self.total, 1))
+        self.has_rgb = True
+        self.parts: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []
+
+    def add(self, chunk: PointCloud, labels: np.ndarray) -> None:
+        """Keep a random share of the chunk's finite points with their labels."""
+        n = len(chunk)
+        if len(labels) != n:
+            raise DisplayError(f"{len(labels)} labels for a chunk of {n} points")
+        self.seen += n
+        if self.seen > self.total:
+            raise DisplayError(f"the cloud has more points than the {self.total} expected")
+        mask = chunk.finite_mask() & (self.rng.random(n) < self.keep)
+        self.has_rgb = self.has_rgb and chunk.rgb is not None
+        rgb = chunk.rgb[mask] if chunk.rgb is not None else None
+        self.parts.append((chunk.xyz[mask], rgb, np.asarray(labels)[mask].astype(np.int32)))
+
+    def sample(self, sizes: np.ndarray) -> DisplaySample:
+        """Return the sample; `sizes` = points per instance 0..K-1 of the whole cloud."""
+        if self.seen != self.total:
+            raise DisplayError(f"saw {self.seen} points of the {self.total} expected")
+        xyz = np.concatenate([p[0] for p in self.parts]) if self.parts else np.zeros((0, 3))
+        labels = np.concatenate([p[2] for p in self.parts]) if self.parts else np.zeros(0)
+        rgb = np.concatenate([p[1] for p in self.parts]) if self.has_rgb and self.parts else None
+        order = self.rng.permutation(len(xyz))[: self.budget]
+        return _build(
+            xyz[order],
+            None if rgb is None else rgb[order],
+            labels[order],
+            self.total,
+            np.asarray(sizes, dtype=np.int64),
+        )
+
+
 def sample_chunks(
     chunks: Iterable[PointCloud],
     labels: np.ndarray,
@@ -145,41 +192,19 @@ def sample_chunks(
     """Return at most `budget` random finite points of a cloud read chunk by chunk.
 
     `chunks` yields the cloud in order (`model.io.iter_point_chunks`), `labels` is aligned
-    with the whole cloud (a memory map is fine). Each point is kept with probability
-    budget / len(labels), then the kept points are shuffled and cut to `budget`.
+    with the whole cloud (a memory map is fine); see ChunkSampler.
     """
     labels = np.asarray(labels).reshape(-1)
-    total = int(labels.shape[0])
-    if budget < 1:
-        raise DisplayError(f"the display budget must be at least 1, got {budget}")
-    rng = np.random.default_rng(seed)
-    keep = min(1.0, 1.02 * budget / max(total, 1))
-    parts_xyz, parts_rgb, parts_labels = [], [], []
-    has_rgb = True
+    sampler = ChunkSampler(len(labels), budget, seed)
     start = 0
     for chunk in chunks:
-        n = len(chunk)
-        if start + n > total:
-            raise DisplayError(f"the cloud has more points than its {total} labels")
-        mask = chunk.finite_mask() & (rng.random(n) < keep)
-        parts_xyz.append(chunk.xyz[mask])
-        parts_labels.append(np.asarray(labels[start : start + n])[mask])
-        has_rgb = has_rgb and chunk.rgb is not None
-        parts_rgb.append(chunk.rgb[mask] if chunk.rgb is not None else None)
-        start += n
-    if start != total:
-        raise DisplayError(f"the cloud has {start} points but {total} labels")
-    xyz = np.concatenate(parts_xyz) if parts_xyz else np.zeros((0, 3))
-    picked = np.concatenate(parts_labels) if parts_labels else np.zeros(0, np.int32)
-    rgb = np.concatenate(parts_rgb) if has_rgb and parts_rgb else None
-    order = rng.permutation(len(xyz))[:budget]
-    return _build(
-        xyz[order],
-        None if rgb is None else rgb[order],
-        picked[order],
-        total,
-        instance_sizes(labels),
-    )
+        if start + len(chunk) > len(labels):
+            raise DisplayError(f"the cloud has more points than its {len(labels)} labels")
+        sampler.add(chunk, labels[start : start + len(chunk)])
+        start += len(chunk)
+    if start != len(labels):
+        raise DisplayError(f"the cloud has {start} points but {len(labels)} labels")
+    return sampler.sample(instance_sizes(labels))
 
 
 def encode_sample(sample: DisplaySample) -> bytes:

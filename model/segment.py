@@ -255,9 +255,15 @@ def run_streamed(
         )
     progress, bar = progress_bar(args.method, not args.quiet and sys.stderr.isatty())
     with tempfile.TemporaryDirectory(prefix="regiontx-segment-") as tmp:
-        want_metrics = args.ground_truth is not None or args.ground_truth_field is not None
-        want_labels = want_metrics or args.preview is not None
+        want_labels = args.ground_truth is not None or args.ground_truth_field is not None
         also = {"npy": Path(tmp) / "labels.npy"} if want_labels and fmt != "npy" else None
+        sampler = None
+        if args.preview is not None:
+            from model.display import ChunkSampler
+            from model.preview import PREVIEW_POINTS
+
+            total = inspect_point_cloud(args.input, format=args.format).points
+            sampler = ChunkSampler(total, PREVIEW_POINTS)
         try:
             stats, written = segment_file(
                 args.input,
@@ -272,22 +278,17 @@ def run_streamed(
                 progress=progress,
                 chunk_points=args.chunk_points,
                 format=args.format,
+                on_chunk=None if sampler is None else sampler.add,
                 **kwargs,
             )
         finally:
             if bar is not None:
                 bar.close()
         summary = {**run_summary(args, stats), "streamed": True}
+        if sampler is not None:
+            write_preview_file(args, sampler.sample(written.instance_sizes))
         if want_labels:
             labels = np.load(also["npy"] if also else args.output, mmap_mode="r")
-        if args.preview is not None:
-            from model.display import sample_chunks
-            from model.io import iter_point_chunks
-            from model.preview import PREVIEW_POINTS
-
-            chunks = iter_point_chunks(args.input, args.chunk_points, format=args.format)
-            write_preview_file(args, sample_chunks(chunks, labels, PREVIEW_POINTS))
-        if want_metrics:
             if args.ground_truth is not None:
                 gt = read_labels(args.ground_truth, n_points=written.points)
             else:
@@ -295,7 +296,6 @@ def run_streamed(
             gt = np.where(gt > 0, gt, 0)
             gt[written.invalid_index] = 0
             summary.update(rounded_metrics(np.asarray(labels), gt))
-        if want_labels:
             del labels
     return summary
 

@@ -394,6 +394,7 @@ def stream_labels(
     also: Mapping[str, PathLike] | None = None,
     collect_field: str | None = None,
     progress: ChunkProgress | None = None,
+    on_chunk: Callable[[PointCloud, np.ndarray], None] | None = None,
 ) -> StreamedLabels:
     """Label every point of the file at `path` by its voxel and write the outputs; returns counts.
 
@@ -403,7 +404,8 @@ def stream_labels(
     `model.io.write_point_cloud` writes it), and `also` maps more formats to paths written in
     the same pass. `collect_field` returns that per-point field of the input (e.g. ground
     truth) as int64, gathered chunk by chunk. The result also lists the indices of the
-    non-finite points. Never holds more than one chunk of points.
+    non-finite points. `on_chunk(chunk, labels)` sees every chunk with its int32 labels
+    (e.g. `model.display.ChunkSampler.add`). Never holds more than one chunk of points.
     """
     working_labels = np.asarray(working_labels)
     if working_labels.shape != (len(working),):
@@ -447,6 +449,8 @@ def stream_labels(
                 field[start : start + len(chunk)] = _integer_field(chunk, collect_field)
             for writer in writers:
                 writer.write(chunk, labels)
+            if on_chunk is not None:
+                on_chunk(chunk, labels)
             done += len(chunk)
             if progress is not None:
                 progress(done, working.points)
@@ -518,13 +522,15 @@ def segment_file(
     progress: Callable[[float, dict], bool | None] | None = None,
     chunk_points: int = DEFAULT_CHUNK_POINTS,
     format: str | None = None,
+    on_chunk: Callable[[PointCloud, np.ndarray], None] | None = None,
     **options: Any,
 ) -> tuple[dict[str, Any], StreamedLabels]:
     """Segment a file too large to load: stream its working set, tile it, stream labels out.
 
     Returns (stats, what stream_labels wrote). `progress` receives the fraction of the
     whole run (reading 0-10 %, tiles 10-90 %, writing 90-100 %); True from it cancels
-    (SegmentationCancelled). `options` go to the method (voxel_size resolved once here).
+    (SegmentationCancelled). `on_chunk` goes to stream_labels. `options` go to the method
+    (voxel_size resolved once here).
     """
     import time
 
@@ -576,6 +582,7 @@ def segment_file(
         format,
         also=also,
         collect_field=collect_field,
+        on_chunk=on_chunk,
         progress=lambda done, total: report(
             READ_SHARE
             + SEGMENT_SHARE

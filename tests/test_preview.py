@@ -224,7 +224,7 @@ def test_ceilings_are_left_out_of_the_pictures() -> None:
 
 def test_worker_stores_the_pictures_or_nothing(room, tmp_path, caplog) -> None:
     from service.storage import LocalStorage
-    from worker.previews import store_previews
+    from worker.previews import SampleTap, store_previews
 
     scene, labels = room
     storage = LocalStorage(tmp_path / "storage")
@@ -241,3 +241,16 @@ def test_worker_stores_the_pictures_or_nothing(room, tmp_path, caplog) -> None:
     assert store_previews(storage, "j2", broken, tmp_path / "tmp") == {}
     assert storage.list_keys("jobs/j2") == []
     assert "preview pictures could not be made" in caplog.text
+
+    # the tiled jobs' tap: a chunk it cannot take switches it off, the stream goes on
+    tap = SampleTap("j3", 100)
+    cloud = mio.PointCloud(xyz=scene.xyz[:150])
+    tap(cloud, labels[:150])  # more points than the 100 announced
+    tap(cloud.subset(np.arange(10)), labels[:10])
+    assert isinstance(tap.error, DisplayError)
+    assert store_previews(storage, "j3", lambda: tap.sample(np.ones(3)), tmp_path / "t") == {}
+    good = SampleTap("j4", 150)
+    good(cloud.subset(np.arange(100)), labels[:100])
+    good(cloud.subset(np.arange(100, 150)), labels[100:150])
+    sample = good.sample(np.bincount(labels[:150]))
+    assert len(sample) == 150 and sample.total_points == 150

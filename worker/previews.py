@@ -16,7 +16,10 @@ from typing import TYPE_CHECKING
 from service.storage import Storage
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from model.display import DisplaySample
+    from model.io import PointCloud
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -58,3 +61,34 @@ def store_previews(
     except Exception:
         logger.exception("job %s: the preview pictures could not be made", job_id)
     return results
+
+
+class SampleTap:
+    """`stream_labels`' on_chunk for a job: feeds a ChunkSampler while the labels stream out.
+
+    An error while sampling is logged and switches the tap off (the job keeps its labels);
+    `sample` then raises it, which `store_previews` turns into "no pictures".
+    """
+
+    def __init__(self, job_id: str, total_points: int) -> None:
+        from model.display import ChunkSampler
+
+        self.job_id = job_id
+        self.sampler = ChunkSampler(total_points)
+        self.error: Exception | None = None
+
+    def __call__(self, chunk: PointCloud, labels: np.ndarray) -> None:
+        """Add one chunk and its labels to the sample (nothing once an error happened)."""
+        if self.error is not None:
+            return
+        try:
+            self.sampler.add(chunk, labels)
+        except Exception as exc:
+            logger.warning("job %s: display sampling stopped: %s", self.job_id, exc)
+            self.error = exc
+
+    def sample(self, instance_sizes: np.ndarray) -> DisplaySample:
+        """Return the display sample (raises the sampling error, if any)."""
+        if self.error is not None:
+            raise self.error
+        return self.sampler.sample(instance_sizes)

@@ -48,7 +48,7 @@ from worker.pipeline import (
     fail_job,
     instance_statistics,
 )
-from worker.previews import store_previews
+from worker.previews import SampleTap, store_previews
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -375,8 +375,7 @@ def fail_for_tiles(
 
 def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
     """Merge the tiles of job `job_id`, write its results and finish it; returns its status."""
-    from model.display import sample_chunks
-    from model.io import iter_point_chunks, read_labels
+    from model.io import read_labels
     from model.streaming import WorkingSet, stream_labels
     from model.tiling import load_plan, merge_tile_labels
 
@@ -441,6 +440,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 "writing",
             )
 
+            tap = SampleTap(job_id, working.points)
             with ctx.storage.local_path(summary["key"]) as path:
                 written = stream_labels(
                     path,
@@ -452,6 +452,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                     also=outputs,
                     collect_field=summary.get("ground_truth_field"),
                     progress=progress,
+                    on_chunk=tap,
                 )
             labels = np.load(labels_path, mmap_mode="r")
             metrics = instance_statistics(np.asarray(labels))
@@ -465,16 +466,10 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 from model.metrics import evaluate
 
                 metrics.update(_json_scalars(evaluate(np.asarray(labels), ground_truth)))
-            with ctx.storage.local_path(summary["key"]) as path:
-                pictures = store_previews(
-                    ctx.storage,
-                    job_id,
-                    partial(
-                        sample_chunks, iter_point_chunks(path, format=summary.get("format")), labels
-                    ),
-                    _tmp(ctx),
-                )
             del labels
+            pictures = store_previews(
+                ctx.storage, job_id, partial(tap.sample, written.instance_sizes), _tmp(ctx)
+            )
             results = {"labels_npy": f"jobs/{job_id}/labels.npy", **pictures}
             ctx.storage.put_file(results["labels_npy"], labels_path, move=True)
             for fmt, path in outputs.items():
