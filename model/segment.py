@@ -5,6 +5,10 @@ write the cloud with its instance field; npy, csv, txt and json write the labels
 (int32, -1 for points with non-finite coordinates). `--instances FILE` also writes one
 record per instance (model.instances: .json, .geojson or .csv). One JSON line on stdout
 summarizes the run: points, instances, seconds, and the metrics when ground truth is given.
+(int32, -1 for points with non-finite coordinates). One JSON line on stdout summarizes the
+run: points, instances, seconds, and the metrics when ground truth is given. `--preview
+PNG` also draws the labelled cloud in instance colours (`model.preview`, the picture the
+service renders for a job).
 """
 
 from __future__ import annotations
@@ -72,6 +76,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         ".json records, .geojson footprints or .csv table",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    pictures = parser.add_argument_group("preview picture")
+    pictures.add_argument(
+        "--preview", default=None, metavar="PNG", help="also write a preview picture (.png)"
+    )
+    pictures.add_argument(
+        "--preview-view", default="top", choices=("top", "perspective"), help="default top"
+    )
+    pictures.add_argument("--preview-width", type=int, default=960, metavar="PX")
+    pictures.add_argument("--preview-height", type=int, default=720, metavar="PX")
     add_method_arguments(parser, DEFAULT_METHOD)
     tiles = parser.add_argument_group("large scenes")
     default = Tiling()
@@ -160,11 +173,34 @@ def write_output(path: str, fmt: str, cloud: PointCloud, labels: np.ndarray) -> 
         write_point_cloud(path, cloud, labels, format=fmt)
 
 
+def check_preview(args: argparse.Namespace) -> None:
+    """Raise CommandError when the --preview arguments cannot make a picture."""
+    if args.preview is None:
+        return
+    from model.preview import PreviewError, check_request
+
+    if Path(args.preview).suffix.lower() != ".png":
+        raise CommandError(f"--preview writes a PNG: {args.preview!r} must end in .png")
+    try:
+        check_request(args.preview_view, args.preview_width, args.preview_height)
+    except PreviewError as err:
+        raise CommandError(f"--preview: {err}") from err
+
+
+def write_preview_file(args: argparse.Namespace, sample: Any) -> None:
+    """Render `sample` (a model.display.DisplaySample) to args.preview."""
+    from model.preview import render_preview
+
+    png = render_preview(sample, args.preview_view, args.preview_width, args.preview_height)
+    Path(args.preview).write_bytes(png)
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Segment args.input, write args.output; return the summary dict that main prints."""
     fmt = output_format(args.output, args.output_format)
     if args.instances is not None:
         instance_file_format(args.instances)  # a bad name fails before segmenting
+    check_preview(args)
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
     tiling = tiling_policy(args)
@@ -181,6 +217,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if bar is not None:
             bar.close()
     write_output(args.output, fmt, cloud, result.labels)
+    if args.preview is not None:
+        from model.display import sample_cloud
+        from model.preview import PREVIEW_POINTS
+
+        write_preview_file(args, sample_cloud(cloud.xyz, None, result.labels, PREVIEW_POINTS))
     summary = run_summary(args, result.stats)
     if args.instances is not None:
         table = instance_table(cloud.xyz, result.labels, cloud.rgb)
@@ -246,6 +287,13 @@ def run_streamed(
         want_metrics = args.ground_truth is not None or args.ground_truth_field is not None
         want_labels = want_metrics or args.instances is not None
         also = {"npy": Path(tmp) / "labels.npy"} if want_labels and fmt != "npy" else None
+        sampler = None
+        if args.preview is not None:
+            from model.display import ChunkSampler
+            from model.preview import PREVIEW_POINTS
+
+            total = inspect_point_cloud(args.input, format=args.format).points
+            sampler = ChunkSampler(total, PREVIEW_POINTS)
         try:
             stats, written = segment_file(
                 args.input,
@@ -260,12 +308,15 @@ def run_streamed(
                 progress=progress,
                 chunk_points=args.chunk_points,
                 format=args.format,
+                on_chunk=None if sampler is None else sampler.add,
                 **kwargs,
             )
         finally:
             if bar is not None:
                 bar.close()
         summary = {**run_summary(args, stats), "streamed": True}
+        if sampler is not None:
+            write_preview_file(args, sampler.sample(written.instance_sizes))
         if want_labels:
             labels = np.load(also["npy"] if also else args.output, mmap_mode="r")
         if args.instances is not None:

@@ -127,6 +127,9 @@ def test_job_succeeds_with_every_output_and_metrics(
     assert set(record["results"]) == {
         "labels_npy",
         *(f"result_{fmt}" for fmt in ("ply", "las", "laz", "json", "geojson", "csv")),
+        "display",
+        "preview_top",
+        "preview_perspective",
     }
     with storage.local_path(record["results"]["labels_npy"]) as path:
         labels = np.load(path)

@@ -28,6 +28,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from contextlib import closing, suppress
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,7 @@ from worker.pipeline import (
     instance_statistics,
     store_instances,
 )
+from worker.previews import SampleTap, store_previews
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -442,6 +444,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 "writing",
             )
 
+            tap = SampleTap(job_id, working.points)
             with ctx.storage.local_path(summary["key"]) as path:
                 written = stream_labels(
                     path,
@@ -453,6 +456,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                     also=outputs,
                     collect_field=summary.get("ground_truth_field"),
                     progress=progress,
+                    on_chunk=tap,
                 )
                 labels = np.load(labels_path, mmap_mode="r")
                 table = instance_table_from_file(path, labels, format=summary.get("format"))
@@ -468,7 +472,10 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
 
                 metrics.update(_json_scalars(evaluate(np.asarray(labels), ground_truth)))
             del labels
-            results = {"labels_npy": f"jobs/{job_id}/labels.npy"}
+            pictures = store_previews(
+                ctx.storage, job_id, partial(tap.sample, written.instance_sizes), _tmp(ctx)
+            )
+            results = {"labels_npy": f"jobs/{job_id}/labels.npy", **pictures}
             ctx.storage.put_file(results["labels_npy"], labels_path, move=True)
             for fmt, path in outputs.items():
                 results[f"result_{fmt}"] = f"jobs/{job_id}/result.{fmt}"
