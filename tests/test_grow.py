@@ -22,14 +22,14 @@ from model.grow import (
     grow,
     segment_with_network,
 )
-from model.methods import SegmentationCancelled, get_method
+from model.methods import SegmentationCancelled, get_method, own_frame
 from model.metrics import evaluate
 from model.region import REFERENCE_RULE
 from model.synthetic import generate_scene
 
 
 def _oracle_for(scene, voxel_size: float) -> Oracle:
-    vox = voxelize(scene.xyz, voxel_size)
+    vox = voxelize(own_frame(scene.xyz), voxel_size)
     return Oracle(scene.instances[vox.representative])
 
 
@@ -182,7 +182,7 @@ def test_small_regions_merge_into_their_nearest_region() -> None:
     stray = np.array([[1.35, 0.5, 0.5], [0.5, 1.45, 0.5], [-0.4, 0.5, 0.5]])
     xyz = np.vstack([block, stray])
     gt = np.r_[np.ones(4000, np.int64), [2, 3, 4]]
-    vox = voxelize(xyz, 0.1)
+    vox = voxelize(own_frame(xyz), 0.1)
     oracle = Oracle(gt[vox.representative])
     result = segment_with_network(
         "region-transformer", xyz, None, voxel_size=0.1, policy=oracle, reference=True
@@ -291,7 +291,7 @@ def test_batched_agrees_with_reference_on_a_real_scan(scannet_dir: Path) -> None
     vert = np.load(scannet_dir / "scene0005_00_vert.npy")
     gt = np.load(scannet_dir / "scene0005_00_ins_label.npy").astype(np.int64)
     xyz, rgb = vert[:, :3].astype(np.float64), vert[:, 3:6].astype(np.uint8)
-    _, vox = compute_features(xyz, rgb, 0.1)
+    _, vox = compute_features(own_frame(xyz), rgb, 0.1)
     oracle = Oracle(gt[vox.representative])
     ref = segment_with_network(
         "region-transformer", xyz, rgb, voxel_size=0.1, policy=oracle, reference=True

@@ -10,6 +10,7 @@ from policies import ColourOracle, Oracle
 
 from model.features import compute_features, voxelize
 from model.grow import GrowthError, segment_with_network
+from model.methods import own_frame
 from model.metrics import evaluate
 from model.synthetic import generate_scene
 from model.units import (
@@ -86,7 +87,7 @@ def test_surface_units_cover_the_cloud_and_rarely_cross_instances(room) -> None:
 def test_snapped_labels_are_constant_on_every_unit(room) -> None:
     # The surface snap and the detached step after it move pieces of smooth surfaces, which
     # need not be whole units, so both are off here.
-    oracle = Oracle(room.instances[voxelize(room.xyz, 0.1).representative])
+    oracle = Oracle(room.instances[voxelize(own_frame(room.xyz), 0.1).representative])
     result = segment_with_network(
         "region-transformer", room.xyz, room.rgb, voxel_size=0.1, policy=oracle,
         surface_snap=False, detached_snap=False,
@@ -615,7 +616,7 @@ def test_surface_snap_follows_surfaces_after_growth_unless_switched_off(room, ar
     kw = {"voxel_size": 0.1, "detached_snap": False}
 
     def labels(**options) -> np.ndarray:
-        oracle = Oracle(room.instances[voxelize(room.xyz, 0.1).representative])
+        oracle = Oracle(room.instances[voxelize(own_frame(room.xyz), 0.1).representative])
         return segment_with_network(arch, room.xyz, room.rgb, policy=oracle, **kw, **options).labels
 
     on, off = labels(), labels(surface_snap="false")
@@ -742,7 +743,7 @@ def test_detached_snap_runs_after_the_surface_snap_unless_switched_off(arch) -> 
     # Growth that follows the ground truth of a small generated plant, untiled: at 20k
     # points its pipes and tray pieces leave detached pieces in neighbouring regions.
     plant = generate_scene("industrial", 20_000, seed=1)
-    oracle_labels = plant.instances[voxelize(plant.xyz, 0.1).representative]
+    oracle_labels = plant.instances[voxelize(own_frame(plant.xyz), 0.1).representative]
 
     def labels(**options) -> np.ndarray:
         return segment_with_network(
