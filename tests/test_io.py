@@ -118,8 +118,21 @@ def test_las_round_trip_mm_precision_instance_extra_dim(tmp_path: Path, ext: str
     import laspy
 
     las = laspy.read(str(path))
-    assert las.header.point_format.dimension_by_name("instance").dtype == np.uint32
-    assert int(np.asarray(las["instance"])[7]) == 0xFFFFFFFF  # the NaN point
+    assert las.header.point_format.dimension_by_name("instance").dtype == np.int32
+    assert int(np.asarray(las["instance"])[7]) == -1  # the NaN point
+
+
+def test_old_uint32_instance_files_still_read_minus_one(tmp_path: Path) -> None:
+    import laspy
+
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.add_extra_dim(laspy.ExtraBytesParams(name="instance", type=np.uint32))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = np.arange(3.0), np.zeros(3), np.zeros(3)
+    las["instance"] = np.array([0xFFFFFFFF, 0, 5], dtype=np.uint32)
+    las.write(str(tmp_path / "old.las"))
+    read = mio.read_point_cloud(tmp_path / "old.las")
+    np.testing.assert_array_equal(read.fields["instance"], [-1, 0, 5])
 
 
 def test_las_reader_decodes_in_chunks(tmp_path: Path) -> None:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from model.io.cloud import PathLike
-from model.io.errors import EmptyCloudError, PointCloudError
+from model.io.errors import CorruptFileError, EmptyCloudError, PointCloudError
 
 # Names under which files commonly store colour channels, lowercased.
 COLOR_NAMES: tuple[tuple[str, str, str], ...] = (
@@ -19,6 +21,39 @@ COLOR_NAMES: tuple[tuple[str, str, str], ...] = (
 
 
 _COLOR_BLOCK = 1 << 16
+_REASON_CHARS = 200
+# Time limits raised into running code (Celery's) are not the file's fault.
+_PASS_THROUGH = frozenset({"SoftTimeLimitExceeded", "TimeLimitExceeded"})
+
+
+def one_line(err: BaseException) -> str:
+    """Return the first non-blank line of `err`'s message (or its type name), at most 200 chars.
+
+    Library errors (C++ exceptions from libE57Format, Rust panics from lazrs) often span many
+    lines; a user gets one.
+    """
+    for line in str(err).splitlines():
+        if line.strip():
+            return line.strip()[:_REASON_CHARS]
+    return type(err).__name__
+
+
+@contextmanager
+def library_errors(path: PathLike, what: str) -> Iterator[None]:
+    """Turn any exception a decoding library raises inside the block into a CorruptFileError.
+
+    Rust panics (pyo3's PanicException derives from BaseException, not Exception) are caught
+    too; PointCloudError, KeyboardInterrupt, SystemExit, GeneratorExit and MemoryError pass.
+    The message is `{path}: {what} ({first line of the library's message})`.
+    """
+    try:
+        yield
+    except (PointCloudError, KeyboardInterrupt, SystemExit, GeneratorExit, MemoryError):
+        raise
+    except BaseException as err:  # a decoder panic must not escape as a traceback
+        if type(err).__name__ in _PASS_THROUGH:
+            raise
+        raise CorruptFileError(f"{path}: {what} ({one_line(err)})") from err
 
 
 def checked_file(path: PathLike) -> int:

@@ -1,4 +1,4 @@
-"""LAS and LAZ (laspy, with lazrs for LAZ): chunked reading, header validation, writing.
+"""LAS and LAZ (laspy; LAZ via lazrs, then the laszip package): chunked reads, checks, writing.
 
 Reading decodes `CHUNK_POINTS` points at a time into preallocated output arrays, so peak
 memory is the output plus one chunk. Colours are 16-bit in LAS and are scaled to 8 bits
@@ -8,22 +8,30 @@ and `withheld` when any point has that flag.
 
 Written files: LAS 1.4, point format 7 (with rgb) or 6, scale 0.001 (mm; coarser only when
 the extent does not fit 32-bit integers at mm), offset = floor of the finite minimum.
-Labels go into the uint32 extra dimension `instance`, where -1 (unprocessed point) is stored
-as 4294967295; reading back maps 4294967295 to -1 again. LAS cannot store NaN, so a point
-with non-finite coordinates is written at the offset corner with the `withheld` flag set
-and instance 4294967295, which keeps the output aligned point for point with the input.
+Labels go into the signed int32 extra dimension `instance`, -1 marking an unprocessed point
+(files written before used uint32 with -1 stored as 4294967295; reading maps that back to
+-1). LAS cannot store NaN, so a point with non-finite coordinates is written at the offset
+corner with the `withheld` flag set and instance -1, which keeps the output aligned point
+for point with the input.
+
+Reading accepts LAS 1.0-1.4 (1.5 where laspy reads it), point formats 0-10, COPC (a LAZ
+1.4 file to this reader). Before laspy sees a file, `read_layout` checks the header's counts
+(VLRs, EVLRs, points, offsets) against the file size, so a hostile header costs O(header).
+A LAZ body is decoded with lazrs and, where lazrs fails or panics, again with the laszip
+package; decoder errors and panics become a one-line CorruptFileError.
 """
 
 from __future__ import annotations
 
 import struct
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from model.io.cloud import CloudInfo, PathLike, PointCloud
-from model.io.common import checked_file, field_name, to_uint8_colors
+from model.io.common import checked_file, field_name, library_errors, to_uint8_colors
 from model.io.errors import CorruptFileError, EmptyCloudError
 
 CHUNK_POINTS = 500_000
@@ -31,44 +39,143 @@ UNPROCESSED = np.uint32(0xFFFFFFFF)
 _LASZIP_USER_ID = b"laszip encoded"
 _LASZIP_RECORD_ID = 22204
 _VARIABLE_CHUNKS = 0xFFFFFFFF
+_CHUNKED_COMPRESSORS = (2, 3)  # LASzip "pointwise chunked" and "layered chunked" (LAS 1.4)
 _STANDARD = ("intensity", "classification")
+_VLR_HEADER = 54
+_EVLR_HEADER = 60
+# Smallest record of each point format 0-10 (bytes); extra bytes may follow.
+_RECORD_MIN = (20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67)
 
 
-def _open(path: PathLike):
-    import laspy
+@dataclass
+class LasLayout:
+    """What the fixed LAS header and the VLRs say, read with struct before laspy sees the file."""
 
-    try:
-        return laspy.open(str(path))
-    except Exception as err:
-        raise CorruptFileError(f"{path}: not a valid LAS/LAZ file ({err})") from err
+    version: tuple[int, int]
+    point_format: int
+    record_length: int
+    points: int
+    offset: int  # offset to point data
+    compressed: bool
+    compressor: int | None  # LASzip VLR compressor (1 pointwise, 2/3 chunked), None if absent
+    chunk_size: int | None
 
 
-def _laz_chunk_problem(path: PathLike, size: int, count: int) -> str | None:
-    """Return why a LAZ file's point count cannot match its chunk table, or None if it can.
+def _vlr_walk(path: PathLike, f, start: int, stop: int, count: int) -> tuple[int | None, ...]:
+    """Walk `count` VLRs from `start`; return the LASzip (compressor, chunk_size) if present."""
+    if count * _VLR_HEADER > stop - start:
+        raise CorruptFileError(
+            f"{path}: the LAS header declares {count:,} VLRs but only {max(stop - start, 0):,} "
+            f"bytes lie between the header and the point data (each VLR needs {_VLR_HEADER}; "
+            "garbage VLR count)"
+        )
+    compressor = chunk_size = None
+    position = start
+    f.seek(start)
+    for _ in range(count):  # bounded: every VLR consumes at least 54 of the checked bytes
+        vlr = f.read(_VLR_HEADER)
+        if len(vlr) < _VLR_HEADER or position + _VLR_HEADER > stop:
+            raise CorruptFileError(f"{path}: the LAS VLR block is truncated")
+        record_id, length = struct.unpack_from("<HH", vlr, 18)
+        position += _VLR_HEADER + length
+        if position > stop:
+            raise CorruptFileError(
+                f"{path}: a LAS VLR runs past the start of the point data (corrupt VLR block)"
+            )
+        data = f.read(length)
+        if vlr[2:18].rstrip(b"\0") == _LASZIP_USER_ID and record_id == _LASZIP_RECORD_ID:
+            if length < 16:
+                raise CorruptFileError(f"{path}: the LASzip VLR is too short ({length} bytes)")
+            compressor = struct.unpack_from("<H", data, 0)[0]
+            chunk_size = struct.unpack_from("<I", data, 12)[0]
+    return compressor, chunk_size
 
-    LAZ bodies are split into chunks of `chunk_size` points (laszip VLR); the chunk table,
-    whose offset is the first 8 bytes of the point data, starts with the number of chunks.
-    Declared points must fit those chunks. Only headers and the table's 8-byte start are read.
+
+def read_layout(path: PathLike) -> LasLayout:
+    """Return the LAS header fields after checking every count in it against the file size.
+
+    Runs before laspy opens the file, so a garbage VLR/EVLR/point count or offset is refused
+    with a CorruptFileError in O(header) time instead of sending a reader into a long loop.
     """
+    size = checked_file(path)
     with open(path, "rb") as f:
         head = f.read(375)
-        if len(head) < 104:
-            return "the LAS header is truncated"
+        if len(head) < 227:
+            raise CorruptFileError(f"{path}: the LAS header is truncated ({len(head)} bytes)")
+        if head[:4] != b"LASF":
+            raise CorruptFileError(f"{path}: not a LAS/LAZ file (it does not start with 'LASF')")
+        major, minor = head[24], head[25]
+        if major != 1 or minor > 5:
+            raise CorruptFileError(f"{path}: unknown LAS version {major}.{minor}")
         header_size, offset, n_vlrs = struct.unpack_from("<HII", head, 94)
-        f.seek(header_size)
-        chunk_size = None
-        for _ in range(min(n_vlrs, 1000)):
-            vlr = f.read(54)
-            if len(vlr) < 54:
-                return "the VLR block is truncated"
-            user_id = vlr[2:18].rstrip(b"\0")
-            record_id, length = struct.unpack_from("<HH", vlr, 18)
-            data = f.read(length)
-            if user_id == _LASZIP_USER_ID and record_id == _LASZIP_RECORD_ID and length >= 16:
-                chunk_size = struct.unpack_from("<I", data, 12)[0]
-        if chunk_size is None or chunk_size in (0, _VARIABLE_CHUNKS):
-            return None
-        f.seek(offset)
+        format_id, record_length, legacy_count = struct.unpack_from("<BHI", head, 104)
+        if not 227 <= header_size <= size:
+            raise CorruptFileError(f"{path}: invalid LAS header size {header_size:,}")
+        if not header_size <= offset <= size:
+            raise CorruptFileError(
+                f"{path}: the LAS point data offset {offset:,} lies outside the file "
+                f"({size:,} bytes) or inside its header"
+            )
+        point_format = format_id & 0x3F
+        if point_format > 10:
+            raise CorruptFileError(f"{path}: unknown LAS point format {point_format}")
+        if record_length < _RECORD_MIN[point_format]:
+            raise CorruptFileError(
+                f"{path}: LAS point format {point_format} needs records of at least "
+                f"{_RECORD_MIN[point_format]} bytes, the header says {record_length}"
+            )
+        count = legacy_count
+        if minor >= 4 and len(head) >= 255 and header_size >= 255:
+            count = struct.unpack_from("<Q", head, 247)[0] or legacy_count
+            evlr_start, n_evlrs = struct.unpack_from("<QI", head, 235)
+            if n_evlrs and not (
+                offset <= evlr_start and n_evlrs * _EVLR_HEADER <= size - evlr_start
+            ):
+                raise CorruptFileError(
+                    f"{path}: the LAS header declares {n_evlrs:,} EVLRs at offset "
+                    f"{evlr_start:,}, which the file ({size:,} bytes) cannot hold"
+                )
+        compressor, chunk_size = _vlr_walk(path, f, header_size, offset, n_vlrs)
+    compressed = bool(format_id & 0x80) or compressor is not None
+    return LasLayout(
+        (major, minor), point_format, record_length, count, offset, compressed, compressor,
+        chunk_size,
+    )  # fmt: skip
+
+
+def _backends(compressed: bool) -> list:
+    """Return the laspy LAZ backends to try in order (lazrs first, then laszip); [None] for LAS."""
+    import laspy
+
+    if not compressed:
+        return [None]
+    available = laspy.LazBackend.detect_available()
+    order = [laspy.LazBackend.Lazrs, laspy.LazBackend.Laszip]
+    return [backend for backend in order if backend in available] or [None]
+
+
+def _open(path: PathLike, backend=None):
+    import laspy
+
+    with library_errors(path, "not a valid LAS/LAZ file"):
+        return laspy.open(str(path), laz_backend=backend)
+
+
+def _laz_chunk_problem(path: PathLike, size: int, layout: LasLayout) -> str | None:
+    """Return why a LAZ file's point count cannot match its chunk table, or None if it can.
+
+    Chunked LAZ bodies are split into chunks of `chunk_size` points (laszip VLR); the chunk
+    table, whose offset is the first 8 bytes of the point data, starts with the number of
+    chunks. Declared points must fit those chunks. Only the table's 8-byte start is read.
+    Pointwise (LASzip 1.x, non-chunked) files have no table and are not checked.
+    """
+    count, chunk_size = layout.points, layout.chunk_size
+    if layout.compressor not in _CHUNKED_COMPRESSORS:
+        return None
+    if chunk_size is None or chunk_size in (0, _VARIABLE_CHUNKS):
+        return None
+    with open(path, "rb") as f:
+        f.seek(layout.offset)
         prefix = f.read(8)
         if len(prefix) < 8:
             return "the point data is missing"
@@ -76,7 +183,7 @@ def _laz_chunk_problem(path: PathLike, size: int, count: int) -> str | None:
         if table == -1:  # writer could not seek back: the table offset is the file's last 8 bytes
             f.seek(size - 8)
             table = struct.unpack("<q", f.read(8))[0]
-        if not offset + 8 <= table <= size - 8:
+        if not layout.offset + 8 <= table <= size - 8:
             return f"its chunk table offset {table:,} lies outside the file ({size:,} bytes)"
         f.seek(table)
         _, chunks = struct.unpack("<II", f.read(8))
@@ -88,43 +195,57 @@ def _laz_chunk_problem(path: PathLike, size: int, count: int) -> str | None:
 def inspect(path: PathLike) -> CloudInfo:
     """Return the header summary of a LAS/LAZ file after checking the file size against it."""
     size = checked_file(path)
+    layout = read_layout(path)
     with _open(path) as reader:
         header = reader.header
         count = int(header.point_count)
-        offset = int(header.offset_to_point_data)
-        record = int(header.point_format.size)
-        compressed = bool(header.are_points_compressed)
         names = list(header.point_format.dimension_names)
         extra = list(header.point_format.extra_dimension_names)
     if count == 0:
         raise EmptyCloudError(f"{path}: the LAS header declares 0 points")
-    body = size - offset
-    if not compressed and body < count * record:
+    body = size - layout.offset
+    if not layout.compressed and body < count * layout.record_length:
         raise CorruptFileError(
             f"{path}: the LAS header declares {count:,} points but the file has only "
             f"{max(body, 0):,} bytes of point data (truncated or lying header)"
         )
-    problem = _laz_chunk_problem(path, size, count) if compressed else None
+    problem = _laz_chunk_problem(path, size, layout) if layout.compressed else None
     if problem is not None:
         raise CorruptFileError(
             f"{path}: the LAZ header declares {count:,} points but {problem} "
             "(truncated or lying header)"
         )
-    fmt = "laz" if compressed else "las"
+    fmt = "laz" if layout.compressed else "las"
     return CloudInfo(fmt, count, "red" in names, [*_STANDARD, *(field_name(n) for n in extra)])
 
 
-def _chunks(path: PathLike, chunk_points: int) -> Iterator[tuple[int, object]]:
-    with _open(path) as reader:
+def _chunks(path: PathLike, chunk_points: int, compressed: bool) -> Iterator[tuple[int, object]]:
+    """Yield (first point index, laspy points) chunk by chunk.
+
+    A LAZ body that one backend cannot decode (a lazrs panic on a LASzip 1.x pointwise file,
+    an item version it lacks) is decoded again with the next backend (the laszip package),
+    skipping the points already yielded. When every backend fails the first error is raised.
+    """
+    done = 0
+    first_error: CorruptFileError | None = None
+    for backend in _backends(compressed):
         start = 0
         try:
-            for points in reader.chunk_iterator(chunk_points):
-                yield start, points
-                start += len(points)
-        except CorruptFileError:
-            raise
-        except Exception as err:
-            raise CorruptFileError(f"{path}: LAS/LAZ point data is corrupt ({err})") from err
+            with (
+                _open(path, backend) as reader,
+                library_errors(path, "LAS/LAZ point data is corrupt"),
+            ):
+                for points in reader.chunk_iterator(chunk_points):
+                    stop = start + len(points)
+                    if stop > done:
+                        yield done, points[done - start :]
+                        done = stop
+                    start = stop
+            return
+        except CorruptFileError as err:
+            first_error = first_error or err
+    if first_error is not None:
+        raise first_error
 
 
 def _fields_of(points, extra: list[str]) -> dict[str, np.ndarray]:
@@ -137,6 +258,7 @@ def _fields_of(points, extra: list[str]) -> dict[str, np.ndarray]:
 
 
 def _finish_fields(fields: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Return `fields` with an old-style uint32 `instance` (-1 stored as 4294967295) as int64."""
     if "instance" in fields and fields["instance"].dtype == np.uint32:
         instance = fields["instance"].astype(np.int64)
         instance[fields["instance"] == UNPROCESSED] = -1
@@ -155,7 +277,7 @@ def read(path: PathLike, chunk_points: int = CHUNK_POINTS) -> PointCloud:
     with _open(path) as reader:
         extra = list(reader.header.point_format.extra_dimension_names)
     filled = 0
-    for start, points in _chunks(path, chunk_points):
+    for start, points in _chunks(path, chunk_points, info.format == "laz"):
         stop = start + len(points)
         if stop > n:
             raise CorruptFileError(f"{path}: more points than the header declares ({n:,})")
@@ -183,10 +305,10 @@ def read(path: PathLike, chunk_points: int = CHUNK_POINTS) -> PointCloud:
 
 def iter_chunks(path: PathLike, chunk_points: int) -> Iterator[PointCloud]:
     """Yield the points of a LAS/LAZ file as consecutive PointClouds of chunk_points each."""
-    inspect(path)
+    info = inspect(path)
     with _open(path) as reader:
         extra = list(reader.header.point_format.extra_dimension_names)
-    for _, points in _chunks(path, chunk_points):
+    for _, points in _chunks(path, chunk_points, info.format == "laz"):
         xyz = np.stack([points.x, points.y, points.z], axis=1).astype(np.float64)
         rgb = None
         if "red" in points.point_format.dimension_names:
@@ -215,8 +337,7 @@ def _extras(cloud: PointCloud, labels: np.ndarray | None) -> list[tuple[str, np.
     """Return the extra dimensions (name, values) written for `cloud` and `labels`."""
     extras: list[tuple[str, np.ndarray]] = []
     if labels is not None:
-        stored = np.asarray(labels, dtype=np.int64).astype(np.uint32)  # -1 wraps to 0xFFFFFFFF
-        extras.append(("instance", stored))
+        extras.append(("instance", np.asarray(labels, dtype=np.int64).astype(np.int32)))
     for name, values in cloud.fields.items():
         if name in _STANDARD or name == "withheld" or values.dtype.kind not in "iuf":
             continue
@@ -236,7 +357,7 @@ def make_header(
     header.scales = scales
     header.offsets = offsets
     for name, values in _extras(cloud, labels):
-        description = "-1 (unprocessed) = 4294967295" if name == "instance" else ""
+        description = "instance id, -1 = unprocessed" if name == "instance" else ""
         header.add_extra_dim(
             laspy.ExtraBytesParams(name=name, type=values.dtype, description=description)
         )
