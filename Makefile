@@ -4,8 +4,9 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.regiontx-installed
-# Debian packages the stack needs: open3d links libusb-1.0 and libgomp.
-APT_PACKAGES := libusb-1.0-0 libgomp1
+# Debian packages the stack needs: open3d links libusb-1.0 and libgomp; the tests open our
+# outputs in CloudCompare (headless).
+APT_PACKAGES := libusb-1.0-0 libgomp1 cloudcompare
 
 .PHONY: setup apt run test lint format clean
 
@@ -19,7 +20,7 @@ apt:
 	if [ -n "$$missing" ]; then \
 	  echo "installing Debian packages:$$missing"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
-	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
 
 # torch is installed first and pinned: an unpinned torch pulls a multi-GB CUDA build.
