@@ -1,12 +1,14 @@
-"""Text point files (.xyz .txt .csv .pts): one point per line, whitespace or comma separated.
+"""Text point files (.xyz .txt .csv .pts .asc): one point per line, separated by whitespace,
+tabs, commas or semicolons.
 
 Columns are x y z [r g b] [more]. An optional header line names the columns (e.g.
-`x,y,z,r,g,b,label` or CloudCompare's `//X,Y,Z,R,G,B`); with names, x/y/z and
-r/g/b|red/green/blue are found by name and every other column becomes a field. Without names:
-3 columns = xyz; 4 = xyz + `intensity` for .pts, else xyz + `label`; 6 = xyz rgb; 7 = xyz
-rgb + `label` (.pts: xyz intensity rgb, the Leica order); more columns are `field_<k>`. A
-first line holding a single integer is a point count (PTS); it is checked against the body.
-Lines starting with # or // are comments.
+`x,y,z,r,g,b,label`, CloudCompare's `//X,Y,Z,R,G,B`, PDAL's `"X","Y","Z"`); names are
+matched case-insensitively without quotes or unit suffixes (`X[m]`), a units row may follow
+the names, and every column other than x/y/z and r/g/b|red/green/blue becomes a field.
+Without names the layout is guessed from the first point lines, colours being 0-255
+integers (see `_default_names`): a .pts file's 7 columns are Leica's `x y z intensity r g b`
+or CloudCompare's `x y z r g b scalar`. A line holding a single integer before the points is
+a point count (PTS); it is checked against the body. Lines starting with # or // are comments.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from model.io.textfmt import format_rows
 CSV_DECIMALS = 6
 _SNIFF_BYTES = 1 << 16
 _COUNT_CHUNK = 1 << 24
+_SAMPLE_ROWS = 2000
+_UNIT_SUFFIX = re.compile(r"\s*[\[(][^\])]*[\])]$")
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$", re.I)
 
 
@@ -51,19 +55,80 @@ def _split(line: str, delimiter: str | None) -> list[str]:
     return [w.strip() for w in line.split(delimiter)] if delimiter else line.split()
 
 
-def _default_names(columns: int, is_pts: bool) -> list[str]:
-    if is_pts and columns in (4, 7):
-        return ["x", "y", "z", "intensity", "r", "g", "b"][:columns]
+def column_name(word: str) -> str:
+    """Return a header word as a column name: unquoted, lowercased, without a unit suffix.
+
+    `"X"` -> `x`, `//X` -> `x`, `Red` -> `red`, `X[m]` / `X (m)` -> `x`.
+    """
+    name = word.strip().strip("\"'").lstrip("/#").strip().strip("\"'").lower()
+    bare = _UNIT_SUFFIX.sub("", name).strip()
+    return bare or name
+
+
+def _header_names(text: str, delimiter: str | None, columns: int) -> list[str] | None:
+    """Return the column names of a header line with `columns` words, or None if it has not."""
+    for split in (delimiter, ",", ";", "\t", None):
+        words = _split(text.lstrip("/#").strip(), split)
+        if len(words) == columns and all(words):
+            return [column_name(w) for w in words]
+    return None
+
+
+def _is_color_column(values: np.ndarray) -> bool:
+    """Return True if every value is an integer 0..255 (how text files store colour)."""
+    return bool(
+        values.size
+        and np.all(np.isfinite(values))
+        and np.all(values == np.round(values))
+        and values.min() >= 0
+        and values.max() <= 255
+    )
+
+
+def _default_names(sample: np.ndarray, is_pts: bool) -> list[str]:
+    """Return column names for a header-less file, guessed from its first point lines.
+
+    Colours are 0-255 integers. 4 columns: xyz + `intensity` (.pts) or `label`. 6: xyz rgb
+    when columns 4-6 look like colours. 7: PTS files are `x y z intensity r g b` (Leica) or
+    `x y z r g b scalar` (CloudCompare): whichever triple looks like colours wins, Leica when
+    both do; other files `x y z r g b label`. Columns that do not look like colours are
+    `field_<k>`, never read as colours.
+    """
+    columns = sample.shape[1]
     names = ["x", "y", "z"]
-    if columns >= 6:
+    if columns == 4:
+        return [*names, "intensity" if is_pts else "label"]
+    leica = columns == 7 and _is_color_column(sample[:, 4:7])
+    cc = columns >= 6 and _is_color_column(sample[:, 3:6])
+    if leica and (is_pts or not cc):
+        return [*names, "intensity", "r", "g", "b"]
+    if cc:
         names += ["r", "g", "b"]
     extra = columns - len(names)
-    names += ["label"] if extra == 1 else [f"field_{k}" for k in range(extra)]
-    return names
+    if extra == 1 and columns == 7 and is_pts:
+        return [*names, "scalar"]
+    return names + (["label"] if extra == 1 else [f"field_{k}" for k in range(extra)])
+
+
+def _sample(lines: list[str], delimiter: str | None, columns: int) -> np.ndarray:
+    """Return the values of the point lines among `lines` that have `columns` numbers."""
+    rows = []
+    for line in lines:
+        words = _split(line.strip(), delimiter)
+        if len(words) == columns and all(_is_number(w) for w in words):
+            rows.append([float(w) for w in words])
+            if len(rows) >= _SAMPLE_ROWS:
+                break
+    return np.array(rows, dtype=np.float64).reshape(-1, columns)
 
 
 def sniff(path: PathLike) -> TextLayout:
-    """Return the layout of a text point file from its first lines; CorruptFileError if garbled."""
+    """Return the layout of a text point file from its first lines; CorruptFileError if garbled.
+
+    Before the first point line there may be comment lines (`#`, `//`), one header line
+    naming the columns (optionally followed by a units row with as many words), and one
+    point count line (PTS), in any order.
+    """
     checked_file(path)
     with open(path, "rb") as f:
         head = f.read(_SNIFF_BYTES)
@@ -75,6 +140,7 @@ def sniff(path: PathLike) -> TextLayout:
     is_pts = Path(path).suffix.lower() == ".pts"
     declared = None
     before: list[tuple[int, str]] = []  # non-numeric lines before the data
+    nonblank = 0
     for number, line in enumerate(lines):
         stripped = line.strip()
         if not stripped:
@@ -83,30 +149,21 @@ def sniff(path: PathLike) -> TextLayout:
         words = _split(stripped, delimiter)
         if not all(_is_number(w) for w in words):
             before.append((number, stripped))
+            nonblank += 1
             if len(before) > 16:
                 break
             continue
-        if len(words) == 1 and declared is None and not before:
+        if len(words) == 1 and declared is None:
             declared = int(float(words[0]))
+            nonblank += 1
             continue
         if len(words) < 3:
             raise CorruptFileError(
                 f"{path}: line {number + 1} has {len(words)} value(s); a point needs x y z"
             )
-        header = None
-        for _, text in reversed(before):
-            names = [w.lower() for w in _split(text.lstrip("/#").strip(), delimiter)]
-            if len(names) == len(words):
-                header = names
-                break
-        for where, text in before:
-            is_comment = text.startswith(("#", "//"))
-            if (not is_comment and header is None) or (not is_comment and where != before[-1][0]):
-                raise CorruptFileError(
-                    f"{path}: line {where + 1} is not a line of numbers: {text[:80]!r}"
-                )
-        names = header or _default_names(len(words), is_pts)
-        nonblank = len(before) + (declared is not None)
+        names = _header(path, before, delimiter, len(words))
+        if names is None:
+            names = _default_names(_sample(lines[number:], delimiter, len(words)), is_pts)
         return TextLayout(delimiter, number, names, declared, is_pts, nonblank)
     if not before and declared is None:
         raise EmptyCloudError(f"{path}: no point lines found")
@@ -114,6 +171,35 @@ def sniff(path: PathLike) -> TextLayout:
         where, text = before[0]
         raise CorruptFileError(f"{path}: line {where + 1} is not a line of numbers: {text[:80]!r}")
     raise EmptyCloudError(f"{path}: the file declares {declared} points but has no point lines")
+
+
+def _header(
+    path: PathLike, before: list[tuple[int, str]], delimiter: str | None, columns: int
+) -> list[str] | None:
+    """Return the names of the header among the non-numeric lines `before` the data, or None.
+
+    The header is the last line naming x, y and z (else the last line with `columns` words);
+    a units row may follow it. Any other line must be a comment, or the file is refused.
+    """
+    candidates = []
+    for k, (_, text) in enumerate(before):
+        names = _header_names(text, delimiter, columns)
+        comment = text.startswith(("#", "//"))
+        if names is not None and (not comment or {"x", "y", "z"} <= set(names)):
+            candidates.append((k, names))
+    named = [(k, names) for k, names in candidates if {"x", "y", "z"} <= set(names)]
+    chosen = named[-1] if named else (candidates[-1] if candidates else None)
+    allowed = set()
+    if chosen is not None:
+        allowed.add(chosen[0])
+        if any(k == chosen[0] + 1 for k, _ in candidates):
+            allowed.add(chosen[0] + 1)  # a units row under the names
+    for k, (where, text) in enumerate(before):
+        if k not in allowed and not text.startswith(("#", "//")):
+            raise CorruptFileError(
+                f"{path}: line {where + 1} is not a line of numbers: {text[:80]!r}"
+            )
+    return chosen[1] if chosen is not None else None
 
 
 def _count_lines(path: PathLike) -> int:
