@@ -1,5 +1,7 @@
 """PCD (Point Cloud Library): header parsing and validation, ascii/binary/binary_compressed.
 
+Field names are matched case-insensitively (`FIELDS X Y Z RGB` reads like `x y z rgb`).
+
 ascii and binary bodies are decoded with numpy (binary is memory-mapped). binary_compressed
 bodies are LZF-compressed; they are decoded by open3d's tensor reader (imported only here),
 which keeps extra fields such as mOSD's `label` (open3d's legacy reader drops them). The
@@ -22,6 +24,7 @@ from model.io.errors import CorruptFileError, EmptyCloudError, PointCloudError
 
 _MAX_HEADER = 1 << 16
 _COLOR_FIELDS = ("rgb", "rgba")
+_MAX_FIELDS = 4096
 
 
 @dataclass
@@ -68,7 +71,7 @@ def parse_header(path: PathLike) -> PcdHeader:
     if offset > len(head):
         raise CorruptFileError(f"{path}: PCD header is not terminated by a newline")
     try:
-        names = values["FIELDS"]
+        names = [name.lower() for name in values["FIELDS"]]  # PCL writes x; others X
         sizes = [int(s) for s in values["SIZE"]]
         kinds = values["TYPE"]
         counts = [int(c) for c in values.get("COUNT", ["1"] * len(names))]
@@ -88,7 +91,9 @@ def parse_header(path: PathLike) -> PcdHeader:
         types.append(f"<{code}{size}")
     if data not in ("ascii", "binary", "binary_compressed"):
         raise CorruptFileError(f"{path}: unknown PCD DATA encoding {data!r}")
-    if points < 0 or any(c < 1 for c in counts):
+    if len(names) > _MAX_FIELDS:
+        raise CorruptFileError(f"{path}: the PCD header declares {len(names):,} fields")
+    if points < 0 or width < 0 or height < 0 or any(c < 1 for c in counts):
         raise CorruptFileError(f"{path}: negative point count or field count in PCD header")
     return PcdHeader(names, types, counts, width, height, points, data, offset)
 

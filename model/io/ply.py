@@ -26,6 +26,10 @@ _TYPES = {
     "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
     "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    # Outside the PLY spec, but written by real tools:
+    "bool": "u1", "int64": "i8", "uint64": "u8", "long": "i8", "ulong": "u8",
+    "float16": "f2", "half": "f2", "int8_t": "i1", "uint8_t": "u1", "int16_t": "i2",
+    "uint16_t": "u2", "int32_t": "i4", "uint32_t": "u4", "int64_t": "i8", "uint64_t": "u8",
 }  # fmt: skip
 _NUMPY_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
                  "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}  # fmt: skip
@@ -39,6 +43,7 @@ class PlyElement:
     name: str
     count: int
     properties: list[tuple[str, str | None]] = field(default_factory=list)
+    min_row_bytes: int = 0  # binary: scalars plus list counts; what one row needs at least
 
     @property
     def has_lists(self) -> bool:
@@ -91,8 +96,13 @@ def parse_header(path: PathLike) -> PlyHeader:
                     raise CorruptFileError(f"{path}: PLY property before any element")
                 if words[1] == "list":
                     elements[-1].properties.append((words[4], None))
+                    count_type = np.dtype(_TYPES[words[2].lower()]).itemsize
+                    _TYPES[words[3].lower()]  # an unknown item type is a malformed header
+                    elements[-1].min_row_bytes += count_type
                 else:
-                    elements[-1].properties.append((words[2], _TYPES[words[1]]))
+                    kind = _TYPES[words[1].lower()]
+                    elements[-1].properties.append((words[2], kind))
+                    elements[-1].min_row_bytes += np.dtype(kind).itemsize
         except (IndexError, ValueError, KeyError) as err:
             raise CorruptFileError(f"{path}: malformed PLY header line {line!r}") from err
     if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
@@ -127,7 +137,7 @@ def inspect(path: PathLike) -> CloudInfo:
     if vertex.count == 0:
         raise EmptyCloudError(f"{path}: the PLY header declares 0 vertices")
     names = [name for name, _ in vertex.properties]
-    if not {"x", "y", "z"} <= set(names):
+    if _xyz_names(names) is None:
         raise CorruptFileError(f"{path}: PLY vertices have no x, y, z properties")
     body = size - header.header_bytes
     if header.encoding == "ascii":
@@ -148,9 +158,28 @@ def inspect(path: PathLike) -> CloudInfo:
                     f"({needed - offset:,} bytes) but the file has only {size - offset:,} bytes "
                     "of vertex data (truncated or lying header)"
                 )
+    # Every element's rows need at least this many bytes (ascii: a value and a separator
+    # per property), so no lying count anywhere in the header sends a reader into a long loop.
+    minimum = sum(
+        e.count * (2 * len(e.properties) if header.encoding == "ascii" else e.min_row_bytes)
+        for e in header.elements
+    )
+    if body < minimum:
+        raise CorruptFileError(
+            f"{path}: the PLY header declares elements needing at least {minimum:,} bytes but "
+            f"the file has only {body:,} bytes after the header (truncated or lying header)"
+        )
     scalars = [name for name, kind in vertex.properties if kind is not None]
     fields = list(_field_names(scalars).values())
     return CloudInfo("ply", vertex.count, find_color_names(names) is not None, fields)
+
+
+def _xyz_names(names: list[str]) -> tuple[str, str, str] | None:
+    """Return the property names (as spelled) holding x, y, z, matched case-insensitively."""
+    lower = {name.lower(): name for name in reversed(names)}
+    if not {"x", "y", "z"} <= set(lower):
+        return None
+    return (lower["x"], lower["y"], lower["z"])
 
 
 def _field_names(names: list[str]) -> dict[str, str]:
@@ -159,7 +188,7 @@ def _field_names(names: list[str]) -> dict[str, str]:
     Coordinates, colour channels and alpha are not fields.
     """
     colors = find_color_names(names)
-    skip = {"x", "y", "z", *(colors or ())}
+    skip = {*(_xyz_names(names) or ()), *(colors or ())}
     lowered = {n.lower() for n in names}
     return {
         name: field_name(name, lowered)
@@ -172,7 +201,7 @@ def _cloud_from_rows(rows: np.ndarray) -> PointCloud:
     """Build a PointCloud from a structured vertex array (memmap or in memory)."""
     names = list(rows.dtype.names or ())
     xyz = np.empty((len(rows), 3), dtype=np.float64)
-    for axis, name in enumerate("xyz"):
+    for axis, name in enumerate(_xyz_names(names) or "xyz"):
         xyz[:, axis] = rows[name]
     colors = find_color_names(names)
     rgb = None
