@@ -25,6 +25,7 @@ from model.io.errors import (
     EmptyCloudError,
     LabelLengthError,
     PointCloudError,
+    ReadWarning,
     UnsupportedFormatError,
 )
 from model.io.labels import read_labels, write_labels
@@ -40,6 +41,7 @@ __all__ = [
     "LabelLengthError",
     "PointCloud",
     "PointCloudError",
+    "ReadWarning",
     "UnsupportedFormatError",
     "detect_format",
     "detect_write_format",

@@ -21,3 +21,7 @@ class EmptyCloudError(PointCloudError):
 
 class LabelLengthError(PointCloudError):
     """A label array does not have exactly one entry per point."""
+
+
+class ReadWarning(UserWarning):
+    """A file was read, but part of it (such as a colour channel) could not be and was dropped."""

@@ -23,6 +23,7 @@ package; decoder errors and panics become a one-line CorruptFileError.
 
 from __future__ import annotations
 
+import io
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -41,6 +42,7 @@ _LASZIP_RECORD_ID = 22204
 _VARIABLE_CHUNKS = 0xFFFFFFFF
 _CHUNKED_COMPRESSORS = (2, 3)  # LASzip "pointwise chunked" and "layered chunked" (LAS 1.4)
 _STANDARD = ("intensity", "classification")
+_MINOR_OFFSET = 25  # the version minor byte of the LAS header
 _VLR_HEADER = 54
 _EVLR_HEADER = 60
 # Smallest record of each point format 0-10 (bytes); extra bytes may follow.
@@ -154,11 +156,46 @@ def _backends(compressed: bool) -> list:
     return [backend for backend in order if backend in available] or [None]
 
 
+class _AsVersion11(io.RawIOBase):
+    """A LAS 1.0 file read as LAS 1.1 (laspy has no 1.0): same layout, minor version patched."""
+
+    def __init__(self, path: PathLike) -> None:
+        self._file = open(path, "rb")  # noqa: SIM115 - closed with this object
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self._file.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._file.tell()
+
+    def readinto(self, buffer) -> int:
+        start = self._file.tell()
+        count = self._file.readinto(buffer)
+        if count and start <= _MINOR_OFFSET < start + count:
+            memoryview(buffer)[_MINOR_OFFSET - start] = 1
+        return count
+
+    def close(self) -> None:
+        self._file.close()
+        super().close()
+
+
 def _open(path: PathLike, backend=None):
     import laspy
 
+    with open(path, "rb") as f:
+        version = f.read(_MINOR_OFFSET + 1)[-2:]
+    source = _AsVersion11(path) if version == b"\x01\x00" else str(path)
     with library_errors(path, "not a valid LAS/LAZ file"):
-        return laspy.open(str(path), laz_backend=backend)
+        if isinstance(source, str):
+            return laspy.open(source, laz_backend=backend)
+        return laspy.open(io.BufferedReader(source), laz_backend=backend, closefd=True)
 
 
 def _laz_chunk_problem(path: PathLike, size: int, layout: LasLayout) -> str | None:
