@@ -19,13 +19,14 @@ WRITE_FORMATS: tuple[str, ...] = ("ply", "las", "laz", "npy", "npz", "csv")
 READ_EXTENSIONS: dict[str, str] = {
     ".ply": "ply", ".las": "las", ".laz": "laz", ".pcd": "pcd",
     ".xyz": "xyz", ".txt": "xyz", ".csv": "xyz", ".pts": "xyz", ".asc": "xyz",
+    ".xyzrgb": "xyz", ".xyzn": "xyz",
     ".npy": "npy", ".npz": "npz", ".e57": "e57",
 }  # fmt: skip
 WRITE_EXTENSIONS: dict[str, str] = {
     ".ply": "ply", ".las": "las", ".laz": "laz", ".npy": "npy", ".npz": "npz",
     ".csv": "csv", ".txt": "csv", ".xyz": "csv",
 }  # fmt: skip
-_ALIASES = {"txt": "xyz", "pts": "xyz", "csv": "xyz", "asc": "xyz"}
+_ALIASES = {"txt": "xyz", "pts": "xyz", "csv": "xyz", "asc": "xyz", "xyzrgb": "xyz", "xyzn": "xyz"}
 DEFAULT_CHUNK_POINTS = 1_000_000
 
 

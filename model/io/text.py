@@ -1,5 +1,5 @@
-"""Text point files (.xyz .txt .csv .pts .asc): one point per line, separated by whitespace,
-tabs, commas or semicolons.
+"""Text point files (.xyz .txt .csv .pts .asc .xyzrgb .xyzn): one point per line, separated
+by whitespace, tabs, commas or semicolons.
 
 Columns are x y z [r g b] [more]. An optional header line names the columns (e.g.
 `x,y,z,r,g,b,label`, CloudCompare's `//X,Y,Z,R,G,B`, PDAL's `"X","Y","Z"`); names are
@@ -31,6 +31,11 @@ CSV_DECIMALS = 6
 _SNIFF_BYTES = 1 << 16
 _COUNT_CHUNK = 1 << 24
 _SAMPLE_ROWS = 2000
+# Extensions that name their columns (open3d writes these; .xyzrgb colours are 0..1 floats).
+_NAMED_BY_SUFFIX = {
+    ".xyzrgb": ("x", "y", "z", "r", "g", "b"),
+    ".xyzn": ("x", "y", "z", "nx", "ny", "nz"),
+}
 _UNIT_SUFFIX = re.compile(r"\s*[\[(][^\])]*[\])]$")
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$", re.I)
 
@@ -85,7 +90,7 @@ def _is_color_column(values: np.ndarray) -> bool:
     )
 
 
-def _default_names(sample: np.ndarray, is_pts: bool) -> list[str]:
+def _default_names(sample: np.ndarray, is_pts: bool, suffix: str = "") -> list[str]:
     """Return column names for a header-less file, guessed from its first point lines.
 
     Colours are 0-255 integers. 4 columns: xyz + `intensity` (.pts) or `label`. 6: xyz rgb
@@ -96,6 +101,8 @@ def _default_names(sample: np.ndarray, is_pts: bool) -> list[str]:
     """
     columns = sample.shape[1]
     names = ["x", "y", "z"]
+    if suffix in _NAMED_BY_SUFFIX and columns == len(_NAMED_BY_SUFFIX[suffix]):
+        return list(_NAMED_BY_SUFFIX[suffix])
     if columns == 4:
         return [*names, "intensity" if is_pts else "label"]
     leica = columns == 7 and _is_color_column(sample[:, 4:7])
@@ -163,7 +170,8 @@ def sniff(path: PathLike) -> TextLayout:
             )
         names = _header(path, before, delimiter, len(words))
         if names is None:
-            names = _default_names(_sample(lines[number:], delimiter, len(words)), is_pts)
+            sample = _sample(lines[number:], delimiter, len(words))
+            names = _default_names(sample, is_pts, Path(path).suffix.lower())
         return TextLayout(delimiter, number, names, declared, is_pts, nonblank)
     if not before and declared is None:
         raise EmptyCloudError(f"{path}: no point lines found")
