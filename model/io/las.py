@@ -40,7 +40,11 @@ UNPROCESSED = np.uint32(0xFFFFFFFF)
 _LASZIP_USER_ID = b"laszip encoded"
 _LASZIP_RECORD_ID = 22204
 _VARIABLE_CHUNKS = 0xFFFFFFFF
-_CHUNKED_COMPRESSORS = (2, 3)  # LASzip "pointwise chunked" and "layered chunked" (LAS 1.4)
+_CHUNKED_COMPRESSORS = (2, 3)
+_COMPRESSORS = (0, 1, 2, 3)  # none, pointwise, pointwise chunked, layered chunked
+_LASZIP_FIXED = 34  # LASzip VLR bytes before its item list (6 bytes per item)
+_MAX_ITEM_TYPE = 14  # BYTE14, the last LASzip item type
+_MAX_ITEM_VERSION = 4  # LASzip "pointwise chunked" and "layered chunked" (LAS 1.4)
 _STANDARD = ("intensity", "classification")
 _MINOR_OFFSET = 25  # the version minor byte of the LAS header
 _VLR_HEADER = 54
@@ -86,10 +90,30 @@ def _vlr_walk(path: PathLike, f, start: int, stop: int, count: int) -> tuple[int
             )
         data = f.read(length)
         if vlr[2:18].rstrip(b"\0") == _LASZIP_USER_ID and record_id == _LASZIP_RECORD_ID:
-            if length < 16:
-                raise CorruptFileError(f"{path}: the LASzip VLR is too short ({length} bytes)")
-            compressor = struct.unpack_from("<H", data, 0)[0]
-            chunk_size = struct.unpack_from("<I", data, 12)[0]
+            compressor, chunk_size = _laszip_vlr(path, data)
+    return compressor, chunk_size
+
+
+def _laszip_vlr(path: PathLike, data: bytes) -> tuple[int, int]:
+    """Return (compressor, chunk_size) of a LASzip VLR payload; CorruptFileError if garbled."""
+    if len(data) < _LASZIP_FIXED:
+        raise CorruptFileError(f"{path}: the LAZ compression VLR is truncated ({len(data)} bytes)")
+    compressor = struct.unpack_from("<H", data, 0)[0]
+    chunk_size = struct.unpack_from("<I", data, 12)[0]
+    n_items = struct.unpack_from("<H", data, 32)[0]
+    if compressor not in _COMPRESSORS:
+        raise CorruptFileError(f"{path}: the LAZ compression VLR names compressor {compressor}")
+    if _LASZIP_FIXED + 6 * n_items > len(data) or n_items == 0:
+        raise CorruptFileError(
+            f"{path}: the LAZ compression VLR declares {n_items:,} items in {len(data)} bytes"
+        )
+    items = np.frombuffer(data, dtype="<u2", count=3 * n_items, offset=_LASZIP_FIXED)
+    kinds, versions = items[0::3], items[2::3]
+    if kinds.max() > _MAX_ITEM_TYPE or versions.max() > _MAX_ITEM_VERSION:
+        raise CorruptFileError(
+            f"{path}: the LAZ compression VLR lists an unknown item (type "
+            f"{int(kinds.max())}, version {int(versions.max())})"
+        )
     return compressor, chunk_size
 
 

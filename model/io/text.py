@@ -63,11 +63,11 @@ def _split(line: str, delimiter: str | None) -> list[str]:
 def column_name(word: str) -> str:
     """Return a header word as a column name: unquoted, lowercased, without a unit suffix.
 
-    `"X"` -> `x`, `//X` -> `x`, `Red` -> `red`, `X[m]` / `X (m)` -> `x`.
+    `"X"` -> `x`, `//X` -> `x`, `Red` -> `red`, `X[m]` / `X (m)` -> `x`, inner blanks -> `_`.
     """
     name = word.strip().strip("\"'").lstrip("/#").strip().strip("\"'").lower()
     bare = _UNIT_SUFFIX.sub("", name).strip()
-    return bare or name
+    return "_".join((bare or name).split())  # "Scalar field" -> scalar_field
 
 
 def _header_names(text: str, delimiter: str | None, columns: int) -> list[str] | None:

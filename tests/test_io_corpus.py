@@ -1,0 +1,63 @@
+"""Files written by real writers read back with the same points, colours and fields, and
+hand-made malformed files are refused quickly with a one-line message (tests/fixture_corpus)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import model.io as mio
+from tests import fixture_corpus as corpus
+
+
+def check_reads_back(fixture: corpus.Fixture) -> None:
+    """Assert `fixture.path` reads, inspects and chunks to what its writer was given."""
+    cloud = mio.read_point_cloud(fixture.path)
+    where = f"{fixture.path.name} ({fixture.writer})"
+    assert len(cloud) == len(fixture.xyz), where
+    np.testing.assert_allclose(cloud.xyz, fixture.xyz, rtol=0, atol=fixture.atol, err_msg=where)
+    if fixture.rgb is not None:
+        assert cloud.rgb is not None, f"{where}: colours lost"
+        np.testing.assert_array_equal(cloud.rgb, fixture.rgb, err_msg=where)
+    for name, values in fixture.fields.items():
+        assert name in cloud.fields, f"{where}: no field {name!r} in {list(cloud.fields)}"
+        np.testing.assert_allclose(cloud.fields[name], values, atol=1e-3, err_msg=where)
+    info = mio.inspect_point_cloud(fixture.path)
+    assert info.points >= len(cloud), where
+    assert info.has_rgb == (cloud.rgb is not None), where
+    chunks = list(mio.iter_point_chunks(fixture.path, chunk_points=128))
+    np.testing.assert_array_equal(np.concatenate([c.xyz for c in chunks]), cloud.xyz, where)
+
+
+@pytest.mark.parametrize(
+    "builder",
+    [corpus.las_files, corpus.ply_files, corpus.open3d_files, corpus.e57_files,
+     corpus.text_files, corpus.own_files],
+    ids=lambda builder: builder.__name__,
+)  # fmt: skip
+def test_files_from_real_writers_read_back(tmp_path: Path, builder) -> None:
+    fixtures = builder(tmp_path)
+    assert fixtures
+    for fixture in fixtures:
+        check_reads_back(fixture)
+
+
+@pytest.mark.skipif(corpus.CLOUDCOMPARE is None, reason="CloudCompare is not installed "
+                    "(make setup installs Debian's cloudcompare)")  # fmt: skip
+def test_cloudcompare_exports_read_back(tmp_path: Path) -> None:
+    for fixture in corpus.cloudcompare_files(tmp_path):
+        check_reads_back(fixture)
+
+
+@pytest.mark.timeout(60)
+def test_malformed_files_are_refused_with_one_line(tmp_path: Path) -> None:
+    for bad in corpus.malformed_files(tmp_path):
+        for action in (mio.inspect_point_cloud, mio.read_point_cloud):
+            with pytest.raises(mio.PointCloudError) as caught:
+                action(bad.path)
+            message = str(caught.value)
+            assert isinstance(caught.value, bad.error), f"{bad.path.name}: {message}"
+            assert bad.match in message, f"{bad.path.name}: {message}"
+            assert "\n" not in message, f"{bad.path.name}: {message}"
