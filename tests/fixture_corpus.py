@@ -107,6 +107,7 @@ def las_files(directory: Path) -> list[Fixture]:
             out.append(
                 _laspy_file(directory / name, version, point_format, laspy.LazBackend.Laszip)
             )
+    out.append(pointwise_laz(directory / "laszip12_pointwise.laz"))
     for ext in ("las", "laz"):  # LAS 1.0: laspy writes 1.1, whose layout 1.0 shares
         fixture = _laspy_file(directory / f"las10.{ext}", "1.1", 1)
         data = bytearray(fixture.path.read_bytes())
@@ -115,6 +116,25 @@ def las_files(directory: Path) -> list[Fixture]:
         fixture.writer = "LAS 1.0 (patched laspy 1.1)"
         out.append(fixture)
     return out
+
+
+def pointwise_laz(path: Path) -> Fixture:
+    """Write a LASzip 1.2 pointwise (non-chunked) LAZ, which lazrs cannot decode.
+
+    A one-chunk chunked LAZ holds the same arithmetic-coded stream; dropping the chunk table
+    offset before it and the table after it and setting the VLR's compressor to 1 gives the
+    layout LASzip 1.2 wrote.
+    """
+    fixture = _laspy_file(path, "1.2", 3)
+    data = bytearray(path.read_bytes())
+    offset = struct.unpack_from("<I", data, 96)[0]
+    vlr = _laszip_vlr_offset(path)
+    table = struct.unpack_from("<q", data, offset)[0]
+    struct.pack_into("<H", data, vlr, 1)
+    struct.pack_into("<I", data, vlr + 12, 0xFFFFFFFF)
+    path.write_bytes(bytes(data[:offset]) + bytes(data[offset + 8 : table]))
+    fixture.writer = "LASzip 1.2 pointwise (laszip backend)"
+    return fixture
 
 
 def _vertex_array(names: tuple[str, ...], kinds: tuple[str, ...]) -> np.ndarray:

@@ -61,3 +61,14 @@ def test_malformed_files_are_refused_with_one_line(tmp_path: Path) -> None:
             assert isinstance(caught.value, bad.error), f"{bad.path.name}: {message}"
             assert bad.match in message, f"{bad.path.name}: {message}"
             assert "\n" not in message, f"{bad.path.name}: {message}"
+
+
+def test_pointwise_laz_needs_the_laszip_fallback(tmp_path: Path) -> None:
+    import laspy
+
+    if laspy.LazBackend.Laszip not in laspy.LazBackend.detect_available():
+        pytest.skip("the laszip package (the second LAZ backend) is not installed")
+    fixture = corpus.pointwise_laz(tmp_path / "pointwise.laz")
+    with pytest.raises(BaseException, match="chunk"):  # lazrs panics on it
+        laspy.read(str(fixture.path), laz_backend=laspy.LazBackend.Lazrs)
+    check_reads_back(fixture)

@@ -40,6 +40,7 @@ UNPROCESSED = np.uint32(0xFFFFFFFF)
 _LASZIP_USER_ID = b"laszip encoded"
 _LASZIP_RECORD_ID = 22204
 _VARIABLE_CHUNKS = 0xFFFFFFFF
+_POINTWISE = 1  # LASzip 1.x sequential compression: no chunks, no chunk table
 _CHUNKED_COMPRESSORS = (2, 3)
 _COMPRESSORS = (0, 1, 2, 3)  # none, pointwise, pointwise chunked, layered chunked
 _LASZIP_FIXED = 34  # LASzip VLR bytes before its item list (6 bytes per item)
@@ -169,14 +170,20 @@ def read_layout(path: PathLike) -> LasLayout:
     )  # fmt: skip
 
 
-def _backends(compressed: bool) -> list:
-    """Return the laspy LAZ backends to try in order (lazrs first, then laszip); [None] for LAS."""
+def _backends(layout: LasLayout) -> list:
+    """Return the laspy LAZ backends to try in order; [None] for uncompressed LAS.
+
+    lazrs first, then the laszip package; laszip first for LASzip 1.x pointwise
+    (non-chunked) bodies, which lazrs cannot decode (it panics, printing to stderr).
+    """
     import laspy
 
-    if not compressed:
+    if not layout.compressed:
         return [None]
     available = laspy.LazBackend.detect_available()
     order = [laspy.LazBackend.Lazrs, laspy.LazBackend.Laszip]
+    if layout.compressor == _POINTWISE:
+        order.reverse()
     return [backend for backend in order if backend in available] or [None]
 
 
@@ -280,7 +287,7 @@ def inspect(path: PathLike) -> CloudInfo:
     return CloudInfo(fmt, count, "red" in names, [*_STANDARD, *(field_name(n) for n in extra)])
 
 
-def _chunks(path: PathLike, chunk_points: int, compressed: bool) -> Iterator[tuple[int, object]]:
+def _chunks(path: PathLike, chunk_points: int) -> Iterator[tuple[int, object]]:
     """Yield (first point index, laspy points) chunk by chunk.
 
     A LAZ body that one backend cannot decode (a lazrs panic on a LASzip 1.x pointwise file,
@@ -289,7 +296,7 @@ def _chunks(path: PathLike, chunk_points: int, compressed: bool) -> Iterator[tup
     """
     done = 0
     first_error: CorruptFileError | None = None
-    for backend in _backends(compressed):
+    for backend in _backends(read_layout(path)):
         start = 0
         try:
             with (
@@ -338,7 +345,7 @@ def read(path: PathLike, chunk_points: int = CHUNK_POINTS) -> PointCloud:
     with _open(path) as reader:
         extra = list(reader.header.point_format.extra_dimension_names)
     filled = 0
-    for start, points in _chunks(path, chunk_points, info.format == "laz"):
+    for start, points in _chunks(path, chunk_points):
         stop = start + len(points)
         if stop > n:
             raise CorruptFileError(f"{path}: more points than the header declares ({n:,})")
@@ -366,10 +373,10 @@ def read(path: PathLike, chunk_points: int = CHUNK_POINTS) -> PointCloud:
 
 def iter_chunks(path: PathLike, chunk_points: int) -> Iterator[PointCloud]:
     """Yield the points of a LAS/LAZ file as consecutive PointClouds of chunk_points each."""
-    info = inspect(path)
+    inspect(path)
     with _open(path) as reader:
         extra = list(reader.header.point_format.extra_dimension_names)
-    for _, points in _chunks(path, chunk_points, info.format == "laz"):
+    for _, points in _chunks(path, chunk_points):
         xyz = np.stack([points.x, points.y, points.z], axis=1).astype(np.float64)
         rgb = None
         if "red" in points.point_format.dimension_names:
