@@ -72,3 +72,39 @@ def test_pointwise_laz_needs_the_laszip_fallback(tmp_path: Path) -> None:
     with pytest.raises(BaseException, match="chunk"):  # lazrs panics on it
         laspy.read(str(fixture.path), laz_backend=laspy.LazBackend.Lazrs)
     check_reads_back(fixture)
+
+
+@pytest.mark.skipif(corpus.CLOUDCOMPARE is None, reason="CloudCompare is not installed "
+                    "(make setup installs Debian's cloudcompare)")  # fmt: skip
+def test_cloudcompare_shows_our_ply_instance_field_and_colours(tmp_path: Path) -> None:
+    xyz, rgb, _ = corpus.reference()
+    labels = np.arange(len(xyz)) % 5 - 1
+    ours = tmp_path / "segmented.ply"
+    mio.write_point_cloud(ours, mio.PointCloud(xyz=xyz, rgb=rgb), labels)
+    exported = corpus.cloudcompare_export(
+        ours, tmp_path / "cc", ["-C_EXPORT_FMT", "ASC", "-ADD_HEADER", "-EXT", "txt"]
+    )
+    lines = exported.read_text().splitlines()
+    assert lines[0].split() == ["//X", "Y", "Z", "R", "G", "B", "instance"]
+    table = np.loadtxt(lines[1:])
+    np.testing.assert_allclose(table[:, :3], xyz, atol=2e-3)
+    np.testing.assert_array_equal(table[:, 3:6], mio.instance_colors(labels))
+    np.testing.assert_array_equal(table[:, 6], labels)
+
+
+@pytest.mark.parametrize("ext", ["las", "laz"])
+def test_our_las_outputs_read_in_laspy_with_both_decoders(tmp_path: Path, ext: str) -> None:
+    import laspy
+
+    xyz, rgb, _ = corpus.reference()
+    labels = np.arange(len(xyz)) % 5 - 1
+    path = tmp_path / f"segmented.{ext}"
+    mio.write_point_cloud(path, mio.PointCloud(xyz=xyz, rgb=rgb), labels)
+    backends = [None] if ext == "las" else list(laspy.LazBackend.detect_available())
+    assert ext == "las" or laspy.LazBackend.Laszip in backends, "laszip backend missing"
+    for backend in backends:
+        las = laspy.read(str(path), laz_backend=backend)
+        assert las.header.point_format.dimension_by_name("instance").dtype == np.int32
+        np.testing.assert_array_equal(np.asarray(las["instance"]), labels)
+        np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z]), xyz, atol=1e-6)
+        np.testing.assert_array_equal(np.column_stack([las.red, las.green, las.blue]) // 257, rgb)
