@@ -49,6 +49,9 @@ class Settings(BaseSettings):
     max_attempts: int = Field(default=3, ge=1)
     task_soft_time_limit: int = Field(default=6 * 3600, gt=0, description="seconds")
     task_time_limit: int = Field(default=6 * 3600 + 600, gt=0, description="seconds")
+    read_time_limit: float = Field(
+        default=900, ge=0, description="seconds a worker may spend reading one input; 0 = none"
+    )
     visibility_timeout: int = Field(
         default=12 * 3600, gt=0, description="seconds; must exceed the hard time limit"
     )

@@ -128,7 +128,7 @@ def pointwise_laz(path: Path) -> Fixture:
     fixture = _laspy_file(path, "1.2", 3)
     data = bytearray(path.read_bytes())
     offset = struct.unpack_from("<I", data, 96)[0]
-    vlr = _laszip_vlr_offset(path)
+    vlr = laszip_vlr_offset(path)
     table = struct.unpack_from("<q", data, offset)[0]
     struct.pack_into("<H", data, vlr, 1)
     struct.pack_into("<I", data, vlr + 12, 0xFFFFFFFF)
@@ -383,7 +383,7 @@ def _patched(source: Path, target: Path, offset: int, packed: bytes) -> Path:
     return target
 
 
-def _laszip_vlr_offset(path: Path) -> int:
+def laszip_vlr_offset(path: Path) -> int:
     """Return the byte offset of the LASzip VLR's payload in a LAZ file."""
     data = path.read_bytes()
     header_size, _, n_vlrs = struct.unpack_from("<HII", data, 94)
@@ -420,10 +420,10 @@ def malformed_files(directory: Path) -> list[Malformed]:
         Malformed(_patched(good_las, directory / "format.las", 104, bytes([0x1F])), corrupt,
                   "point format"),
         Malformed(_patched(good_laz, directory / "compressor.laz",
-                           _laszip_vlr_offset(good_laz), struct.pack("<H", 99)), corrupt,
+                           laszip_vlr_offset(good_laz), struct.pack("<H", 99)), corrupt,
                   "LAZ"),
         Malformed(_patched(good_laz, directory / "items.laz",
-                           _laszip_vlr_offset(good_laz) + 34, b"\xff" * 6), corrupt, "LAZ"),
+                           laszip_vlr_offset(good_laz) + 34, b"\xff" * 6), corrupt, "LAZ"),
     ]  # fmt: skip
     data = good_las.read_bytes()
     (directory / "truncated.las").write_bytes(data[: len(data) - 1000])

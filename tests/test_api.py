@@ -242,6 +242,8 @@ BAD_SUBMISSIONS: dict[str, tuple[int, str]] = {
     "lying-header": (422, "unreadable-file"),
     "empty-file": (422, "empty-cloud"),
     "truncated-las": (422, "unreadable-file"),
+    "garbage-vlr-count-las": (422, "unreadable-file"),
+    "bad-compression-vlr-laz": (422, "unreadable-file"),
     "gt-length-mismatch": (422, "label-length-mismatch"),
     "gt-float": (422, "invalid-ground-truth"),
     "gt-not-npy": (422, "unreadable-ground-truth"),
@@ -291,6 +293,21 @@ def test_bad_submissions_are_4xx_before_queueing(
         cut = tmp_path / "cut.las"
         cut.write_bytes(files["las"].read_bytes()[:-5000])
         response = _submit(client, cut)
+    elif case == "garbage-vlr-count-las":
+        data = bytearray(files["las"].read_bytes())
+        data[100:104] = (0xFFFFFF00).to_bytes(4, "little")  # the header's VLR count
+        (tmp_path / "vlrs.las").write_bytes(bytes(data))
+        response = _submit(client, tmp_path / "vlrs.las")
+    elif case == "bad-compression-vlr-laz":
+        from fixture_corpus import laszip_vlr_offset
+
+        laz = tmp_path / "good.laz"
+        mio.write_point_cloud(laz, mio.read_point_cloud(files["las"]), None)
+        data = bytearray(laz.read_bytes())
+        vlr = laszip_vlr_offset(laz)
+        data[vlr : vlr + 2] = (99).to_bytes(2, "little")  # an unknown compressor
+        (tmp_path / "compressor.laz").write_bytes(bytes(data))
+        response = _submit(client, tmp_path / "compressor.laz")
     elif case == "gt-length-mismatch":
         short = tmp_path / "short.npy"
         np.save(short, np.ones(N_POINTS - 1, dtype=np.int64))

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import fixture_corpus as corpus
 import numpy as np
 import pytest
 
 import model.io as mio
-from tests import fixture_corpus as corpus
 
 
 def check_reads_back(fixture: corpus.Fixture) -> None:

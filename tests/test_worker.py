@@ -192,6 +192,38 @@ def test_unreadable_input_fails_as_invalid_input(worker_stack: Stack, tmp_path: 
     assert record["error"]["type"].endswith("invalid-input"), record["error"]
 
 
+def test_garbage_las_vlr_count_fails_as_invalid_input_at_once(
+    worker_stack: Stack, scene_files: dict[str, Any], tmp_path: Path
+) -> None:
+    source, path = tmp_path / "room.las", tmp_path / "vlrs.las"
+    write_point_cloud(source, PointCloud(scene_files["xyz"]), scene_files["instances"])
+    data = bytearray(source.read_bytes())
+    data[100:104] = (0xFFFFFF00).to_bytes(4, "little")  # the header's VLR count
+    path.write_bytes(bytes(data))
+    started = time.monotonic()
+    record = worker_stack.wait_for_job(submit_direct(worker_stack, path, "las"), timeout_s=30)
+    assert record["status"] == "failed"
+    assert record["error"]["type"].endswith("invalid-input"), record["error"]
+    assert "VLR" in record["error"]["detail"]
+    assert time.monotonic() - started < 30
+
+
+def test_read_time_limit_interrupts_a_slow_read() -> None:
+    from worker.pipeline import error_for_exception
+    from worker.read_limit import ReadTimeLimitError, read_time_limit
+
+    started = time.monotonic()
+    with pytest.raises(ReadTimeLimitError) as caught, read_time_limit(0.2) as armed:
+        assert armed
+        while time.monotonic() - started < 10:  # a reader looping in Python
+            pass
+    assert time.monotonic() - started < 5
+    assert error_for_exception(caught.value)["type"].endswith("invalid-input")
+    with read_time_limit(0.2):
+        pass
+    time.sleep(0.3)  # disarmed on exit: no stray alarm
+
+
 def test_canceled_queued_job_never_starts(worker_stack: Stack, scene_files: dict[str, Any]) -> None:
     store = worker_stack.store()
     canceled = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)

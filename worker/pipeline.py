@@ -26,6 +26,7 @@ import redis
 from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError, JobStore
 from service.settings import Settings
 from service.storage import Storage, get_storage
+from worker.read_limit import read_time_limit
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -338,7 +339,10 @@ def _run_started(
         from model.io import read_point_cloud
 
         summary = record.get("input") or {}
-        with ctx.storage.local_path(summary["key"]) as path:
+        with (
+            ctx.storage.local_path(summary["key"]) as path,
+            read_time_limit(ctx.settings.read_time_limit),
+        ):
             cloud = read_point_cloud(path, summary.get("format"))
         ground_truth = _read_ground_truth(ctx, record, cloud)
         if reporter.report(READ_END, "features", force=True):
