@@ -425,6 +425,10 @@ def malformed_files(directory: Path) -> list[Malformed]:
         Malformed(_patched(good_laz, directory / "items.laz",
                            laszip_vlr_offset(good_laz) + 34, b"\xff" * 6), corrupt, "LAZ"),
     ]  # fmt: skip
+    pointwise = pointwise_laz(directory / "pointwise.laz").path  # no chunk table to check
+    lying = _patched(pointwise, directory / "pointwise_count.laz", 107, b"\x00\x94\x35\x77")
+    bad.append(Malformed(lying, corrupt, "declares"))  # 2,000,000,000 points
+    pointwise.unlink()
     data = good_las.read_bytes()
     (directory / "truncated.las").write_bytes(data[: len(data) - 1000])
     bad.append(Malformed(directory / "truncated.las", corrupt, "truncated"))

@@ -108,3 +108,27 @@ def test_our_las_outputs_read_in_laspy_with_both_decoders(tmp_path: Path, ext: s
         np.testing.assert_array_equal(np.asarray(las["instance"]), labels)
         np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z]), xyz, atol=1e-6)
         np.testing.assert_array_equal(np.column_stack([las.red, las.green, las.blue]) // 257, rgb)
+
+
+def test_read_corpus_bench_counts_segmented_and_refused(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    folder = tmp_path / "corpus"
+    (folder / "valid").mkdir(parents=True)
+    (folder / "malformed").mkdir()
+    corpus.own_files(folder / "valid")[0].path.rename(folder / "valid" / "ours.ply")
+    for extra in (folder / "valid").glob("regiontx.*"):
+        extra.unlink()
+    (folder / "malformed" / "garbage.txt").write_text("not\na cloud\n")
+    (folder / "malformed" / "empty.ply").write_bytes(b"")
+    done = subprocess.run(
+        [sys.executable, str(root / "bench" / "read_corpus.py"), str(folder), "--timeout", "60"],
+        capture_output=True, text=True, check=True, cwd=root,
+    )  # fmt: skip
+    summary = json.loads(done.stdout)
+    assert summary["valid"] == {**dict.fromkeys(summary["valid"], 0), "files": 1, "segmented": 1}
+    assert summary["malformed"]["refused"] == 1 and summary["malformed"]["empty"] == 1
+    assert summary["all"]["traceback"] == 0 and summary["all"]["hang"] == 0

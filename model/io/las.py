@@ -40,6 +40,9 @@ UNPROCESSED = np.uint32(0xFFFFFFFF)
 _LASZIP_USER_ID = b"laszip encoded"
 _LASZIP_RECORD_ID = 22204
 _VARIABLE_CHUNKS = 0xFFFFFFFF
+# Constant points compress to about 150 per byte; far beyond that a count is a lie, and
+# decoding it would cost time out of proportion to the file.
+_MAX_LAZ_POINTS_PER_BYTE = 4096
 _POINTWISE = 1  # LASzip 1.x sequential compression: no chunks, no chunk table
 _CHUNKED_COMPRESSORS = (2, 3)
 _COMPRESSORS = (0, 1, 2, 3)  # none, pointwise, pointwise chunked, layered chunked
@@ -276,6 +279,11 @@ def inspect(path: PathLike) -> CloudInfo:
         raise CorruptFileError(
             f"{path}: the LAS header declares {count:,} points but the file has only "
             f"{max(body, 0):,} bytes of point data (truncated or lying header)"
+        )
+    if layout.compressed and count > body * _MAX_LAZ_POINTS_PER_BYTE:
+        raise CorruptFileError(
+            f"{path}: the LAZ header declares {count:,} points but the file has only "
+            f"{max(body, 0):,} bytes of compressed point data (truncated or lying header)"
         )
     problem = _laz_chunk_problem(path, size, layout) if layout.compressed else None
     if problem is not None:
