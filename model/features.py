@@ -84,9 +84,23 @@ def _check_voxel_size(voxel_size: float) -> float:
 
 
 class _VoxelCodes:
-    """Packs integer voxel keys into one sortable int64 code, with room for a +-1 offset."""
+    """Packs integer voxel keys into one sortable int64 code, with room for a +-1 offset.
+
+    Codes are linear: (x, y, z) -> x * sy * sz + y * sz + z over the keys' extent. When that
+    extent does not fit int64 (a cloud spanning +-2e9 m at mm voxels), each axis is first
+    compressed: its occupied key values keep their order and every gap wider than 2 shrinks
+    to 2, so codes still sort like the keys and key + 1 is a neighbour exactly when it was.
+    """
 
     def __init__(self, keys: np.ndarray) -> None:
+        self.axes: list[tuple[np.ndarray, np.ndarray]] | None = None
+        if self._too_wide(keys):
+            self.axes = []
+            for axis in range(3):
+                values = np.unique(keys[:, axis])
+                steps = np.minimum(np.diff(values), 2)
+                self.axes.append((values, np.concatenate(([0], np.cumsum(steps)))))
+            keys = self._compress(keys)
         self.origin = keys.min(axis=0) - 1
         extent = keys.max(axis=0) - self.origin + 2
         if float(np.prod(extent.astype(np.float64))) >= 2.0**62:
@@ -96,7 +110,22 @@ class _VoxelCodes:
             )
         self.stride = np.array([extent[1] * extent[2], extent[2], 1], dtype=np.int64)
 
+    @staticmethod
+    def _too_wide(keys: np.ndarray) -> bool:
+        extent = keys.max(axis=0).astype(np.float64) - keys.min(axis=0) + 3
+        return float(np.prod(extent)) >= 2.0**62
+
+    def _compress(self, keys: np.ndarray) -> np.ndarray:
+        assert self.axes is not None
+        columns = [
+            ranks[np.searchsorted(values, keys[:, axis])]
+            for axis, (values, ranks) in enumerate(self.axes)
+        ]
+        return np.stack(columns, axis=1)
+
     def encode(self, keys: np.ndarray) -> np.ndarray:
+        if self.axes is not None:
+            keys = self._compress(keys)
         return (keys - self.origin) @ self.stride
 
 
@@ -108,7 +137,13 @@ def voxelize(xyz: np.ndarray, voxel_size: float) -> Voxelization:
     """
     xyz = _check_xyz(xyz)
     voxel_size = _check_voxel_size(voxel_size)
-    point_keys = np.floor(xyz / voxel_size).astype(np.int64)
+    scaled = xyz / voxel_size
+    if np.abs(scaled).max() >= 2.0**62:
+        raise FeatureError(
+            f"the voxel size {voxel_size:g} is too small for the coordinates of this cloud "
+            "(voxel indices overflow 64 bits); use a larger voxel size"
+        )
+    point_keys = np.floor(scaled).astype(np.int64)
     point_codes = _VoxelCodes(point_keys).encode(point_keys)
     order = np.argsort(point_codes)  # ties inside a voxel are broken below, by index
     sorted_codes = point_codes[order]

@@ -12,6 +12,7 @@ from model.features import (
     compute_features,
     normalize_region,
     normals_and_curvature,
+    voxel_neighbour_pairs,
     voxelize,
 )
 
@@ -144,12 +145,26 @@ def test_normalize_region_subtracts_the_inlier_median() -> None:
         (np.array([[0.0, np.nan, 1.0]]), 0.1, "non-finite"),
         (np.zeros((4, 2)), 0.1, "shape"),
         (np.zeros((4, 3)), 0.0, "positive"),
-        (np.array([[0.0, 0, 0], [1e9, 1e9, 1e9]]), 1e-6, "too small"),
+        (np.array([[0.0, 0, 0], [1e9, 1e9, 1e9]]), 1e-12, "too small"),
     ],
 )
 def test_bad_input_gives_a_clear_error(xyz: np.ndarray, voxel: float, message: str) -> None:
     with pytest.raises(FeatureError, match=message):
         compute_features(xyz, None, voxel)
+
+
+def test_voxel_keys_work_at_any_extent() -> None:
+    far = 4 * 10**15  # a cloud spanning +-2e9 m at 1 um voxels: codes would overflow int64
+    keys = np.array([[0, 0, 0], [1, 1, 1], [3, 0, 0], [far, -far, far], [far + 1, -far, far - 1]])
+    i, j = voxel_neighbour_pairs(keys)
+    assert {tuple(sorted(p)) for p in zip(i.tolist(), j.tolist(), strict=True)} == {(0, 1), (3, 4)}
+    xyz = np.random.default_rng(0).uniform(-2e9, 2e9, (500, 3))
+    vox = voxelize(xyz, 1e-6)
+    assert len(vox) == 500
+    order = np.lexsort(vox.keys.T[::-1])
+    np.testing.assert_array_equal(order, np.arange(500))  # keys still sorted like x, y, z
+    features, _ = compute_features(xyz, None, 1e-6)
+    assert np.isfinite(features).all()
 
 
 def test_real_scan_features(scannet_dir) -> None:
