@@ -2,7 +2,8 @@
 
 Every builder writes small files into a folder and returns what each must read back as:
 `las_files` (laspy, LAS 1.0-1.4 x point formats 0-10, LAZ with the lazrs and the laszip
-backends), `ply_files` (plyfile ascii/binary, upper-case names, `bool`, faces),
+backends, LASzip 1.2 pointwise), `ply_files` (plyfile ascii/binary, upper-case names, `bool`,
+faces), `pcd_files` (upper-case FIELDS), `huge_extent_files` (+-2e9 m),
 `open3d_files` (ply, pcd, xyz, xyzrgb, pts), `e57_files` (pye57, 16-bit colour like
 las2e57), `text_files` (PDAL/CloudCompare-style headers), `cloudcompare_files` (CloudCompare
 run headless, only when installed), `own_files` (what regiontx writes), and
@@ -181,6 +182,33 @@ def ply_files(directory: Path) -> list[Fixture]:
     path.write_bytes(header.encode() + rows.tobytes())
     out.append(Fixture(path, "hand-made bool PLY", xyz, None, {"flag": flag}, atol=1e-3))
     return out
+
+
+def pcd_files(directory: Path) -> list[Fixture]:
+    """Write PCD with upper-case FIELDS (X Y Z RGB, as non-PCL tools write) in every encoding."""
+    xyz, rgb, intensity = reference()
+    cloud = mio.PointCloud(xyz=xyz, rgb=rgb, fields={"intensity": intensity})
+    out = []
+    for data in ("ascii", "binary"):
+        path = directory / f"upper_{data}.pcd"
+        pcd_module.write(path, cloud, data)
+        text = path.read_bytes()
+        path.write_bytes(text.replace(b"FIELDS x y z rgb intensity", b"FIELDS X Y Z RGB Intensity"))
+        fields = {"intensity": intensity}
+        out.append(Fixture(path, f"PCD {data}, upper-case FIELDS", xyz, rgb, fields, 1e-3))
+    return out
+
+
+def huge_extent_files(directory: Path) -> list[Fixture]:
+    """Write a random cloud over +-2e9 m (as test suites do) with plyfile."""
+    from plyfile import PlyData, PlyElement
+
+    xyz = np.random.default_rng(5).uniform(-2e9, 2e9, (2000, 3))
+    rows = np.empty(len(xyz), dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    rows["x"], rows["y"], rows["z"] = xyz.T
+    path = directory / "huge_extent.ply"
+    PlyData([PlyElement.describe(rows, "vertex")]).write(str(path))
+    return [Fixture(path, "plyfile, +-2e9 m random cloud", xyz)]
 
 
 def open3d_files(directory: Path) -> list[Fixture]:
@@ -492,7 +520,10 @@ def _write(path: Path, data: bytes) -> Path:
     return path
 
 
-VALID_BUILDERS = (las_files, ply_files, open3d_files, e57_files, text_files, own_files)
+VALID_BUILDERS = (
+    las_files, ply_files, pcd_files, huge_extent_files, open3d_files, e57_files, text_files,
+    own_files,
+)  # fmt: skip
 
 
 def build_corpus(directory: Path) -> tuple[list[Fixture], list[Malformed]]:

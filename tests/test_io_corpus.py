@@ -33,8 +33,7 @@ def check_reads_back(fixture: corpus.Fixture) -> None:
 
 @pytest.mark.parametrize(
     "builder",
-    [corpus.las_files, corpus.ply_files, corpus.open3d_files, corpus.e57_files,
-     corpus.text_files, corpus.own_files],
+    corpus.VALID_BUILDERS,
     ids=lambda builder: builder.__name__,
 )  # fmt: skip
 def test_files_from_real_writers_read_back(tmp_path: Path, builder) -> None:
