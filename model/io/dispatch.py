@@ -139,7 +139,7 @@ def write_point_cloud(
 
     Labels of points with non-finite coordinates are written as -1, whatever was passed.
     ply: binary, double x y z, per-instance colours, `property int scalar_instance`.
-    las/laz: see model.io.las (uint32 extra dimension `instance`, -1 = 4294967295).
+    las/laz: see model.io.las (int32 extra dimension `instance`, -1 = unprocessed).
     npy: float64 (N, 3|4|6|7) x y z [r g b] [label]. npz: xyz, rgb, labels (int32), fields.
     csv: header line `x,y,z[,r,g,b][,label][,fields]` (space separated for .txt/.xyz),
     coordinates with 6 decimals.
