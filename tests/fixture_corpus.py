@@ -238,8 +238,14 @@ def open3d_files(directory: Path) -> list[Fixture]:
     return out
 
 
-def write_e57_16bit_colour(path: Path, xyz: np.ndarray, rgb16: np.ndarray) -> None:
-    """Write an E57 whose colours are 16-bit integers 0..65535 (as las2e57 writes them)."""
+def write_e57_raw(
+    path: Path, fields: dict[str, np.ndarray], integers: dict[str, tuple[int, int]]
+) -> None:
+    """Write a one-scan E57 with libE57Format: `fields` in order, doubles unless in `integers`.
+
+    `integers` maps a field to its (minimum, maximum); colour fields among them also get a
+    `colorLimits` node (las2e57 writes 16-bit colour 0..65535 that way).
+    """
     import pye57
     from pye57 import libe57
 
@@ -247,25 +253,28 @@ def write_e57_16bit_colour(path: Path, xyz: np.ndarray, rgb16: np.ndarray) -> No
     imf = e57.image_file
     scan = libe57.StructureNode(imf)
     scan.set("guid", libe57.StringNode(imf, "{d2a4b6c8-0000-4000-8000-000000000001}"))
-    limits = libe57.StructureNode(imf)
-    for channel in ("Red", "Green", "Blue"):
-        limits.set(f"color{channel}Minimum", libe57.IntegerNode(imf, 0))
-        limits.set(f"color{channel}Maximum", libe57.IntegerNode(imf, 65535))
-    scan.set("colorLimits", limits)
+    colors = [name for name in integers if name.startswith("color")]
+    if colors:
+        limits = libe57.StructureNode(imf)
+        for name in colors:
+            low, high = integers[name]
+            limits.set(f"{name}Minimum", libe57.IntegerNode(imf, low))
+            limits.set(f"{name}Maximum", libe57.IntegerNode(imf, high))
+        scan.set("colorLimits", limits)
     prototype = libe57.StructureNode(imf)
-    names = ["cartesianX", "cartesianY", "cartesianZ", "colorRed", "colorGreen", "colorBlue"]
-    for name in names[:3]:
-        prototype.set(name, libe57.FloatNode(imf, 0.0, libe57.E57_DOUBLE))
-    for name in names[3:]:
-        prototype.set(name, libe57.IntegerNode(imf, 0, 0, 65535))
+    for name in fields:
+        if name in integers:
+            low, high = integers[name]
+            prototype.set(name, libe57.IntegerNode(imf, low, low, high))
+        else:
+            prototype.set(name, libe57.FloatNode(imf, 0.0, libe57.E57_DOUBLE))
     points = libe57.CompressedVectorNode(imf, prototype, libe57.VectorNode(imf, True))
     scan.set("points", points)
     e57.data3d.append(scan)
-    n = len(xyz)
-    arrays = [np.ascontiguousarray(xyz[:, k]) for k in range(3)]
-    arrays += [np.ascontiguousarray(rgb16[:, k]) for k in range(3)]
+    n = len(next(iter(fields.values())))
+    arrays = {name: np.ascontiguousarray(values) for name, values in fields.items()}
     buffers = libe57.VectorSourceDestBuffer()
-    for name, values in zip(names, arrays, strict=True):
+    for name, values in arrays.items():
         buffers.append(libe57.SourceDestBuffer(imf, name, values, n, True, True))
     writer = points.writer(buffers)
     writer.write(n)
@@ -301,8 +310,26 @@ def e57_files(directory: Path) -> list[Fixture]:
     e57.close()
     out.append(Fixture(path, "pye57 two scans, posed", xyz, rgb, atol=1e-4))
     path = directory / "colour16.e57"
-    write_e57_16bit_colour(path, xyz, rgb.astype(np.uint16) * 257)
+    rgb16 = rgb.astype(np.uint16) * 257
+    xyz_fields = {f"cartesian{a}": xyz[:, k] for k, a in enumerate("XYZ")}
+    colour16 = {f"color{c}": rgb16[:, k] for k, c in enumerate(("Red", "Green", "Blue"))}
+    write_e57_raw(path, {**xyz_fields, **colour16}, dict.fromkeys(colour16, (0, 65535)))
     out.append(Fixture(path, "libE57 16-bit colour (las2e57-like)", xyz, rgb))
+    path = directory / "spherical.e57"
+    r = np.linalg.norm(xyz, axis=1)
+    spherical = {
+        "sphericalRange": r,
+        "sphericalAzimuth": np.arctan2(xyz[:, 1], xyz[:, 0]),
+        "sphericalElevation": np.arcsin(xyz[:, 2] / r),
+    }
+    write_e57_raw(path, spherical, {})
+    out.append(Fixture(path, "libE57 spherical coordinates", xyz, atol=1e-6))
+    path = directory / "partial_invalid.e57"
+    invalid = (np.arange(N) % 10 == 0).astype(np.int8)  # buffer types pye57 binds: i1 u1 u2 f4 f8
+    partial = {**xyz_fields, "colorRed": rgb[:, 0]}
+    write_e57_raw(path, {**partial, "cartesianInvalidState": invalid},
+                  {"colorRed": (0, 255), "cartesianInvalidState": (0, 2)})  # fmt: skip
+    out.append(Fixture(path, "libE57 red only, invalid points", xyz[invalid == 0]))
     return out
 
 
