@@ -189,7 +189,7 @@ def pcd_files(directory: Path) -> list[Fixture]:
     xyz, rgb, intensity = reference()
     cloud = mio.PointCloud(xyz=xyz, rgb=rgb, fields={"intensity": intensity})
     out = []
-    for data in ("ascii", "binary"):
+    for data in ("ascii", "binary", "binary_compressed"):
         path = directory / f"upper_{data}.pcd"
         pcd_module.write(path, cloud, data)
         text = path.read_bytes()

@@ -12,14 +12,17 @@ against its size, so `inspect` never decodes a body.
 from __future__ import annotations
 
 import io
+import shutil
 import struct
+import tempfile
 from dataclasses import dataclass
 from itertools import islice
+from pathlib import Path
 
 import numpy as np
 
 from model.io.cloud import CloudInfo, PathLike, PointCloud
-from model.io.common import checked_file, field_name
+from model.io.common import checked_file, field_name, one_line
 from model.io.errors import CorruptFileError, EmptyCloudError, PointCloudError
 
 _MAX_HEADER = 1 << 16
@@ -206,6 +209,26 @@ def _read_ascii(path: PathLike, header: PcdHeader) -> PointCloud:
     return _cloud_from_columns(header, columns)
 
 
+def _with_lowercase_fields(path: PathLike, header: PcdHeader, tmp: Path) -> Path:
+    """Return `path`, or a copy in `tmp` whose FIELDS line is lowercased (open3d needs x y z)."""
+    with open(path, "rb") as f:
+        head = f.read(header.header_bytes)
+        lines = head.split(b"\n")
+        fixed = [
+            b"FIELDS " + line.strip()[6:].strip().lower()
+            if line.strip().upper().startswith(b"FIELDS")
+            else line
+            for line in lines
+        ]
+        if fixed == lines:
+            return Path(path)
+        copy = tmp / "lowercase.pcd"
+        with open(copy, "wb") as out:
+            out.write(b"\n".join(fixed))
+            shutil.copyfileobj(f, out, 1 << 20)
+    return copy
+
+
 def _read_compressed(path: PathLike, header: PcdHeader) -> PointCloud:
     try:
         import open3d as o3d
@@ -213,12 +236,16 @@ def _read_compressed(path: PathLike, header: PcdHeader) -> PointCloud:
         raise PointCloudError(
             f"{path}: reading binary_compressed PCD needs open3d (pip install open3d)"
         ) from err
-    try:
-        tcloud = o3d.t.io.read_point_cloud(
-            str(path), remove_nan_points=False, remove_infinite_points=False
-        )
-    except Exception as err:
-        raise CorruptFileError(f"{path}: cannot decode binary_compressed PCD: {err}") from err
+    with tempfile.TemporaryDirectory(prefix="pcd-") as tmp:
+        source = _with_lowercase_fields(path, header, Path(tmp))
+        try:
+            tcloud = o3d.t.io.read_point_cloud(
+                str(source), remove_nan_points=False, remove_infinite_points=False
+            )
+        except Exception as err:
+            raise CorruptFileError(
+                f"{path}: cannot decode binary_compressed PCD: {one_line(err)}"
+            ) from err
     attributes = {key: tcloud.point[key].numpy() for key in tcloud.point}
     if "positions" not in attributes or len(attributes["positions"]) != header.points:
         raise CorruptFileError(
