@@ -12,7 +12,9 @@ both targets at once:
     .venv/bin/python -m tests.fixture_corpus runs/corpus
     .venv/bin/python bench/read_corpus.py runs/corpus --timeout 10 --markdown
 
-`--json PATH` writes every file's outcome, seconds and message.
+`--json PATH` writes every file's outcome, seconds and message. `--in-process` instead times
+`model.io.read_point_cloud` on every file in this process (twice; the second pass, with the
+readers' libraries imported, is reported) and prints the slowest read and refusal.
 """
 
 from __future__ import annotations
@@ -113,6 +115,25 @@ def markdown(summary: dict[str, dict[str, int]], slowest: float) -> str:
     return "\n".join(lines)
 
 
+def time_in_process(files: list[Path]) -> dict[str, float]:
+    """Return the slowest in-process read and refusal (seconds) over `files`, second pass."""
+    sys.path.insert(0, str(ROOT))
+    from model.io import PointCloudError, read_point_cloud
+
+    slowest = {"read": 0.0, "refused": 0.0}
+    for _ in range(2):
+        slowest = {"read": 0.0, "refused": 0.0}
+        for path in files:
+            started = time.perf_counter()
+            kind = "read"
+            try:
+                read_point_cloud(path)
+            except PointCloudError:
+                kind = "refused"
+            slowest[kind] = max(slowest[kind], time.perf_counter() - started)
+    return {kind: round(seconds, 4) for kind, seconds in slowest.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Segment every file under the folder; print the counts; return 0."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -121,9 +142,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", default="region-growing")
     parser.add_argument("--json", type=Path, help="write every file's outcome here")
     parser.add_argument("--markdown", action="store_true", help="print a markdown table")
+    parser.add_argument("--in-process", action="store_true", help="time reads in this process")
     args = parser.parse_args(argv)
     root = args.folder.resolve()
     files = sorted(p for p in root.rglob("*") if p.is_file())
+    if args.in_process:
+        print(json.dumps({"files": len(files), "slowest_seconds": time_in_process(files)}))
+        return 0
     outcomes = []
     with tempfile.TemporaryDirectory(prefix="read-corpus-") as tmp:
         for path in files:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
+from typing import TextIO
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -38,6 +40,18 @@ def _top_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: TextIO | None = None,
+    line: str | None = None,
+) -> None:
+    """Print a warning (such as model.io's ReadWarning) as one `warning: ...` line on stderr."""
+    print(f"warning: {message}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command named in argv; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -53,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"regiontx {name}", description=help_)
     module.configure_parser(parser)
     args = parser.parse_args(rest)
+    warnings.showwarning = _one_line_warning
     try:
         return int(module.main(args) or 0)
     except KeyboardInterrupt:
