@@ -2,7 +2,7 @@
 
 Every builder writes small files into a folder and returns what each must read back as:
 `las_files` (laspy, LAS 1.0-1.4 x point formats 0-10, LAZ with the lazrs and the laszip
-backends, LASzip 1.2 pointwise), `ply_files` (plyfile ascii/binary, upper-case names, `bool`,
+backends, LASzip 1.2 pointwise, COPC), `ply_files` (plyfile ascii/binary, upper-case names, `bool`,
 faces), `pcd_files` (upper-case FIELDS), `huge_extent_files` (+-2e9 m),
 `open3d_files` (ply, pcd, xyz, xyzrgb, pts), `e57_files` (pye57, 16-bit colour like
 las2e57), `text_files` (PDAL/CloudCompare-style headers), `cloudcompare_files` (CloudCompare
@@ -17,6 +17,7 @@ writes the whole corpus for `bench/read_corpus.py`.
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import struct
@@ -109,6 +110,7 @@ def las_files(directory: Path) -> list[Fixture]:
                 _laspy_file(directory / name, version, point_format, laspy.LazBackend.Laszip)
             )
     out.append(pointwise_laz(directory / "laszip12_pointwise.laz"))
+    out.append(copc_laz(directory / "copc.copc.laz"))
     for ext in ("las", "laz"):  # LAS 1.0: laspy writes 1.1, whose layout 1.0 shares
         fixture = _laspy_file(directory / f"las10.{ext}", "1.1", 1)
         data = bytearray(fixture.path.read_bytes())
@@ -136,6 +138,59 @@ def pointwise_laz(path: Path) -> Fixture:
     path.write_bytes(bytes(data[:offset]) + bytes(data[offset + 8 : table]))
     fixture.writer = "LASzip 1.2 pointwise (laszip backend)"
     return fixture
+
+
+def copc_laz(path: Path) -> Fixture:
+    """Write a one-node COPC file (LAZ 1.4 format 7, variable-size chunks, hierarchy EVLR).
+
+    laspy writes the header, the `copc` info VLR (first, as COPC requires) and the LASzip VLR;
+    lazrs compresses the points as one variable-size chunk; the info VLR and the hierarchy
+    EVLR (root node 0-0-0-0 holding every point) are filled in by hand. laspy's CopcReader
+    accepts the result.
+    """
+    import laspy
+    import lazrs
+
+    xyz, rgb, intensity = reference()
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.scales = np.full(3, 0.001)
+    header.offsets = np.floor(xyz.min(axis=0))
+    header.vlrs.append(laspy.VLR(user_id="copc", record_id=1, record_data=bytes(160)))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    las.intensity = intensity
+    rgb16 = rgb.astype(np.uint16) * 257
+    las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
+    las.write(str(path))  # fixed-size chunks: the point data is replaced below
+    data = bytearray(path.read_bytes())
+    offset = struct.unpack_from("<I", data, 96)[0]
+    vlr = lazrs.LazVlr.new_for_compression(7, 0, use_variable_size_chunks=True)
+    payload = vlr.record_data()
+    laszip_at = laszip_vlr_offset(path)
+    data[laszip_at : laszip_at + len(payload)] = payload
+    stream = io.BytesIO()
+    compressor = lazrs.LasZipCompressor(stream, vlr)
+    compressor.compress_many(las.points.array.tobytes())
+    compressor.done()
+    body = bytearray(stream.getvalue())
+    table = struct.unpack_from("<q", body, 0)[0]  # relative to the start of the point data
+    struct.pack_into("<q", body, 0, offset + table)
+    evlr_start = offset + len(body)
+    entry = struct.pack("<4iQii", 0, 0, 0, 0, offset + 8, table - 8, len(xyz))
+    evlr = struct.pack("<H16sHQ32s", 0, b"copc", 1000, len(entry), b"hierarchy") + entry
+    low, high = xyz.min(axis=0), xyz.max(axis=0)
+    halfsize = float((high - low).max() / 2)
+    info = struct.pack(
+        "<3dddQQdd", *((low + high) / 2), halfsize, halfsize / 8, evlr_start + 60, len(entry),
+        0.0, 0.0,
+    ) + bytes(88)  # fmt: skip
+    first_vlr = struct.unpack_from("<H", data, 94)[0]
+    if data[first_vlr + 2 : first_vlr + 6] != b"copc":
+        raise RuntimeError("laspy did not write the copc VLR first")
+    data[first_vlr + 54 : first_vlr + 54 + len(info)] = info
+    struct.pack_into("<QI", data, 235, evlr_start, 1)
+    path.write_bytes(bytes(data[:offset]) + bytes(body) + evlr)
+    return Fixture(path, "COPC (laspy + lazrs)", xyz, rgb, {"intensity": intensity}, 1e-6)
 
 
 def _vertex_array(names: tuple[str, ...], kinds: tuple[str, ...]) -> np.ndarray:

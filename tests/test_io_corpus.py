@@ -131,3 +131,13 @@ def test_read_corpus_bench_counts_segmented_and_refused(tmp_path: Path) -> None:
     assert summary["valid"] == {**dict.fromkeys(summary["valid"], 0), "files": 1, "segmented": 1}
     assert summary["malformed"]["refused"] == 1 and summary["malformed"]["empty"] == 1
     assert summary["all"]["traceback"] == 0 and summary["all"]["hang"] == 0
+
+
+def test_copc_file_is_valid_copc_and_reads(tmp_path: Path) -> None:
+    import laspy
+
+    fixture = corpus.copc_laz(tmp_path / "scan.copc.laz")
+    with laspy.CopcReader.open(str(fixture.path)) as reader:
+        points = reader.query()
+    np.testing.assert_allclose(np.column_stack([points.x, points.y, points.z]), fixture.xyz)
+    check_reads_back(fixture)
