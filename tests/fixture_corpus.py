@@ -337,6 +337,37 @@ def write_e57_raw(
     e57.close()
 
 
+def write_e57_unreadable_colour(path: Path, xyz: np.ndarray) -> None:
+    """Write an E57 whose colour fields are structures (no reader can decode them as values)."""
+    import pye57
+    from pye57 import libe57
+
+    e57 = pye57.E57(str(path), mode="w")
+    imf = e57.image_file
+    scan = libe57.StructureNode(imf)
+    scan.set("guid", libe57.StringNode(imf, "{d2a4b6c8-0000-4000-8000-000000000002}"))
+    prototype = libe57.StructureNode(imf)
+    arrays: dict[str, np.ndarray] = {}
+    for axis, name in enumerate(("cartesianX", "cartesianY", "cartesianZ")):
+        prototype.set(name, libe57.FloatNode(imf, 0.0, libe57.E57_DOUBLE))
+        arrays[name] = np.ascontiguousarray(xyz[:, axis])
+    for name in ("colorRed", "colorGreen", "colorBlue"):
+        wrapped = libe57.StructureNode(imf)
+        wrapped.set("value", libe57.IntegerNode(imf, 0, 0, 255))
+        prototype.set(name, wrapped)
+        arrays[f"{name}/value"] = np.full(len(xyz), 7, dtype=np.uint8)
+    points = libe57.CompressedVectorNode(imf, prototype, libe57.VectorNode(imf, True))
+    scan.set("points", points)
+    e57.data3d.append(scan)
+    buffers = libe57.VectorSourceDestBuffer()
+    for name, values in arrays.items():
+        buffers.append(libe57.SourceDestBuffer(imf, name, values, len(xyz), True, True))
+    writer = points.writer(buffers)
+    writer.write(len(xyz))
+    writer.close()
+    e57.close()
+
+
 def e57_files(directory: Path) -> list[Fixture]:
     """Write E57 with pye57 (colour + intensity, two posed scans) and one with 16-bit colour."""
     import pye57
@@ -616,6 +647,8 @@ def build_corpus(directory: Path) -> tuple[list[Fixture], list[Malformed]]:
     valid = [f for builder in VALID_BUILDERS for f in builder(valid_dir)]
     if CLOUDCOMPARE:
         valid += cloudcompare_files(valid_dir)
+    # Read with its colour dropped (and a warning), so not a Fixture that must keep colour.
+    write_e57_unreadable_colour(valid_dir / "structured_colour.e57", reference()[0])
     return valid, malformed_files(bad_dir)
 
 

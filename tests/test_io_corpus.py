@@ -141,3 +141,28 @@ def test_copc_file_is_valid_copc_and_reads(tmp_path: Path) -> None:
         points = reader.query()
     np.testing.assert_allclose(np.column_stack([points.x, points.y, points.z]), fixture.xyz)
     check_reads_back(fixture)
+
+
+def test_e57_colour_no_reader_can_decode_is_dropped_with_a_warning(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    xyz = corpus.reference()[0]
+    path = tmp_path / "structured_colour.e57"
+    corpus.write_e57_unreadable_colour(path, xyz)
+    with pytest.warns(mio.ReadWarning, match="colour of E57 scan 0 cannot be read"):
+        cloud = mio.read_point_cloud(path)
+    assert cloud.rgb is None
+    np.testing.assert_array_equal(cloud.xyz, xyz)
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run(
+        [sys.executable, "-m", "service.cli", "segment", str(path), "-o",
+         str(tmp_path / "out.ply"), "--quiet"],
+        capture_output=True, text=True, cwd=root, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert (
+        [line for line in done.stderr.splitlines() if line.strip()]
+        == [line for line in done.stderr.splitlines() if line.startswith("warning: ")]
+        != []
+    )
