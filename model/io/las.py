@@ -28,6 +28,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -44,11 +45,11 @@ _VARIABLE_CHUNKS = 0xFFFFFFFF
 # decoding it would cost time out of proportion to the file.
 _MAX_LAZ_POINTS_PER_BYTE = 4096
 _POINTWISE = 1  # LASzip 1.x sequential compression: no chunks, no chunk table
-_CHUNKED_COMPRESSORS = (2, 3)
+_CHUNKED_COMPRESSORS = (2, 3)  # LASzip "pointwise chunked" and "layered chunked" (LAS 1.4)
 _COMPRESSORS = (0, 1, 2, 3)  # none, pointwise, pointwise chunked, layered chunked
 _LASZIP_FIXED = 34  # LASzip VLR bytes before its item list (6 bytes per item)
 _MAX_ITEM_TYPE = 14  # BYTE14, the last LASzip item type
-_MAX_ITEM_VERSION = 4  # LASzip "pointwise chunked" and "layered chunked" (LAS 1.4)
+_MAX_ITEM_VERSION = 4
 _STANDARD = ("intensity", "classification")
 _MINOR_OFFSET = 25  # the version minor byte of the LAS header
 _VLR_HEADER = 54
@@ -71,7 +72,9 @@ class LasLayout:
     chunk_size: int | None
 
 
-def _vlr_walk(path: PathLike, f, start: int, stop: int, count: int) -> tuple[int | None, ...]:
+def _vlr_walk(
+    path: PathLike, f: BinaryIO, start: int, stop: int, count: int
+) -> tuple[int | None, int | None]:
     """Walk `count` VLRs from `start`; return the LASzip (compressor, chunk_size) if present."""
     if count * _VLR_HEADER > stop - start:
         raise CorruptFileError(
@@ -208,7 +211,7 @@ class _AsVersion11(io.RawIOBase):
     def tell(self) -> int:
         return self._file.tell()
 
-    def readinto(self, buffer) -> int:
+    def readinto(self, buffer: bytearray | memoryview) -> int:
         start = self._file.tell()
         count = self._file.readinto(buffer)
         if count and start <= _MINOR_OFFSET < start + count:
