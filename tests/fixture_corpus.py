@@ -437,6 +437,7 @@ def text_files(directory: Path) -> list[Fixture]:
         ("tabs.txt", ["X\tY\tZ\tR\tG\tB"], table, "\t", None),
         ("units_row.csv", ["x,y,z,r,g,b", "m,m,m,-,-,-"], table, ",", None),
         ("semicolon.csv", ["X;Y;Z;R;G;B"], table, ";", None),
+        ("bom.csv", ["\ufeffX,Y,Z,R,G,B"], table, ",", None),  # spreadsheet exports
         ("leica.pts", [str(N)], pts, " ", {"intensity": intensity.astype(np.int64) - 2048}),
         ("cc_header.pts", ["//X Y Z R G B SF", str(N)], cc, " ", {"sf": intensity / 7.0}),
         ("cc_no_header.pts", [str(N)], cc, " ", {"scalar": intensity / 7.0}),

@@ -31,6 +31,7 @@ CSV_DECIMALS = 6
 _SNIFF_BYTES = 1 << 16
 _COUNT_CHUNK = 1 << 24
 _SAMPLE_ROWS = 2000
+_UTF8_BOM = "\xef\xbb\xbf"  # as latin-1 decodes it (spreadsheet CSV exports start with it)
 # Extensions that name their columns (open3d writes these; .xyzrgb colours are 0..1 floats).
 _NAMED_BY_SUFFIX = {
     ".xyzrgb": ("x", "y", "z", "r", "g", "b"),
@@ -65,7 +66,8 @@ def column_name(word: str) -> str:
 
     `"X"` -> `x`, `//X` -> `x`, `Red` -> `red`, `X[m]` / `X (m)` -> `x`, inner blanks -> `_`.
     """
-    name = word.strip().strip("\"'").lstrip("/#").strip().strip("\"'").lower()
+    name = word.strip().removeprefix(_UTF8_BOM).strip().strip("\"'").lstrip("/#").strip()
+    name = name.strip("\"'").lower()
     bare = _UNIT_SUFFIX.sub("", name).strip()
     return "_".join((bare or name).split())  # "Scalar field" -> scalar_field
 
