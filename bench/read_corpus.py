@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -118,7 +119,9 @@ def markdown(summary: dict[str, dict[str, int]], slowest: float) -> str:
 def time_in_process(files: list[Path]) -> dict[str, float]:
     """Return the slowest in-process read and refusal (seconds) over `files`, second pass."""
     sys.path.insert(0, str(ROOT))
-    from model.io import PointCloudError, read_point_cloud
+    from model.io import PointCloudError, ReadWarning, read_point_cloud
+
+    warnings.simplefilter("ignore", ReadWarning)  # a dropped E57 colour still counts as read
 
     slowest = {"read": 0.0, "refused": 0.0}
     for _ in range(2):
