@@ -2,8 +2,8 @@
 
 Every builder writes small files into a folder and returns what each must read back as:
 `las_files` (laspy, LAS 1.0-1.4 x point formats 0-10, LAZ with the lazrs and the laszip
-backends, LASzip 1.2 pointwise, COPC), `ply_files` (plyfile ascii/binary, upper-case names, `bool`,
-faces), `pcd_files` (upper-case FIELDS), `huge_extent_files` (+-2e9 m),
+backends, LASzip 1.2 pointwise, item version 4, COPC), `ply_files` (plyfile ascii/binary,
+upper-case names, `bool`, faces), `pcd_files` (upper-case FIELDS), `huge_extent_files` (+-2e9 m),
 `open3d_files` (ply, pcd, xyz, xyzrgb, pts), `e57_files` (pye57, 16-bit colour like
 las2e57), `text_files` (PDAL/CloudCompare-style headers), `cloudcompare_files` (CloudCompare
 run headless, only when installed), `own_files` (what regiontx writes), and
@@ -110,6 +110,9 @@ def las_files(directory: Path) -> list[Fixture]:
                 _laspy_file(directory / name, version, point_format, laspy.LazBackend.Laszip)
             )
     out.append(pointwise_laz(directory / "laszip12_pointwise.laz"))
+    for point_format in range(6, 11):
+        name = f"item_v4_fmt{point_format}.laz"
+        out.append(item_version4_laz(directory / name, point_format))
     out.append(copc_laz(directory / "copc.copc.laz"))
     for ext in ("las", "laz"):  # LAS 1.0: laspy writes 1.1, whose layout 1.0 shares
         fixture = _laspy_file(directory / f"las10.{ext}", "1.1", 1)
@@ -137,6 +140,24 @@ def pointwise_laz(path: Path) -> Fixture:
     struct.pack_into("<I", data, vlr + 12, 0xFFFFFFFF)
     path.write_bytes(bytes(data[:offset]) + bytes(data[offset + 8 : table]))
     fixture.writer = "LASzip 1.2 pointwise (laszip backend)"
+    return fixture
+
+
+def item_version4_laz(path: Path, point_format: int) -> Fixture:
+    """Write a LAS 1.4 LAZ whose LASzip items say version 4 (newer LASzip; lazrs refuses it).
+
+    The version-3 layered encoding laspy writes is what those items hold; only the version
+    numbers in the LASzip VLR's item list change.
+    """
+    fixture = _laspy_file(path, "1.4", point_format)
+    data = bytearray(path.read_bytes())
+    at = laszip_vlr_offset(path)
+    for item in range(struct.unpack_from("<H", data, at + 32)[0]):
+        version_at = at + 34 + 6 * item + 4
+        if struct.unpack_from("<H", data, version_at)[0] == 3:
+            struct.pack_into("<H", data, version_at, 4)
+    path.write_bytes(bytes(data))
+    fixture.writer = f"LAZ 1.4 fmt {point_format}, item version 4 (laszip backend)"
     return fixture
 
 
