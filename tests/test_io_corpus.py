@@ -3,6 +3,7 @@ hand-made malformed files are refused quickly with a one-line message (tests/fix
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import fixture_corpus as corpus
@@ -62,13 +63,23 @@ def test_malformed_files_are_refused_with_one_line(tmp_path: Path) -> None:
             assert "\n" not in message, f"{bad.path.name}: {message}"
 
 
-def test_pointwise_laz_needs_the_laszip_fallback(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("build", "lazrs_error"),
+    [
+        (corpus.pointwise_laz, "chunk"),  # lazrs panics
+        (partial(corpus.item_version4_laz, point_format=7), "version: 4"),
+    ],
+    ids=["laszip12-pointwise", "item-version-4"],
+)
+def test_laz_that_lazrs_cannot_decode_reads_through_laszip(
+    tmp_path: Path, build, lazrs_error: str
+) -> None:
     import laspy
 
     if laspy.LazBackend.Laszip not in laspy.LazBackend.detect_available():
         pytest.skip("the laszip package (the second LAZ backend) is not installed")
-    fixture = corpus.pointwise_laz(tmp_path / "pointwise.laz")
-    with pytest.raises(BaseException, match="chunk"):  # lazrs panics on it
+    fixture = build(tmp_path / "file.laz")
+    with pytest.raises(BaseException, match=lazrs_error):
         laspy.read(str(fixture.path), laz_backend=laspy.LazBackend.Lazrs)
     check_reads_back(fixture)
 
