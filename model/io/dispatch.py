@@ -18,14 +18,15 @@ WRITE_FORMATS: tuple[str, ...] = ("ply", "las", "laz", "npy", "npz", "csv")
 # File extension (lowercase) -> format name, for reading and for writing.
 READ_EXTENSIONS: dict[str, str] = {
     ".ply": "ply", ".las": "las", ".laz": "laz", ".pcd": "pcd",
-    ".xyz": "xyz", ".txt": "xyz", ".csv": "xyz", ".pts": "xyz",
+    ".xyz": "xyz", ".txt": "xyz", ".csv": "xyz", ".pts": "xyz", ".asc": "xyz",
+    ".xyzrgb": "xyz", ".xyzn": "xyz",
     ".npy": "npy", ".npz": "npz", ".e57": "e57",
 }  # fmt: skip
 WRITE_EXTENSIONS: dict[str, str] = {
     ".ply": "ply", ".las": "las", ".laz": "laz", ".npy": "npy", ".npz": "npz",
     ".csv": "csv", ".txt": "csv", ".xyz": "csv",
 }  # fmt: skip
-_ALIASES = {"txt": "xyz", "pts": "xyz", "csv": "xyz"}
+_ALIASES = {"txt": "xyz", "pts": "xyz", "csv": "xyz", "asc": "xyz", "xyzrgb": "xyz", "xyzn": "xyz"}
 DEFAULT_CHUNK_POINTS = 1_000_000
 
 
@@ -138,7 +139,7 @@ def write_point_cloud(
 
     Labels of points with non-finite coordinates are written as -1, whatever was passed.
     ply: binary, double x y z, per-instance colours, `property int scalar_instance`.
-    las/laz: see model.io.las (uint32 extra dimension `instance`, -1 = 4294967295).
+    las/laz: see model.io.las (int32 extra dimension `instance`, -1 = unprocessed).
     npy: float64 (N, 3|4|6|7) x y z [r g b] [label]. npz: xyz, rgb, labels (int32), fields.
     csv: header line `x,y,z[,r,g,b][,label][,fields]` (space separated for .txt/.xyz),
     coordinates with 6 decimals.
