@@ -30,6 +30,7 @@ from model.grow import (
     unit_source,
     wants_surfaces,
 )
+from model.methods import own_frame
 from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
 from model.units import majority_per_group, surface_units, unit_method_options
@@ -146,7 +147,8 @@ def onpolicy_scene(
     surfaces = wants_surfaces(config)
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
-        xyz = augment_xyz(scene.xyz, copy % 8, angle)
+        # In the frame inference grows it in (`methods.own_frame`), so the voxel grid is the same.
+        xyz = own_frame(augment_xyz(scene.xyz, copy % 8, angle))
         states: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         regions = 0
         for part_xyz, part_rgb, part_instances in _growth_parts(

@@ -36,7 +36,6 @@ from model.methods import (
     get_method,
     method_defaults,
     method_in_given_frame,
-    own_frame,
 )
 
 if TYPE_CHECKING:
@@ -384,15 +383,15 @@ def segment_tiled(
     min_overlap_iou: float = DEFAULT_MIN_OVERLAP_IOU,
     min_shared: int | None = DEFAULT_MIN_SHARED,
     min_contained: float = DEFAULT_MIN_CONTAINED,
-    in_given_frame: bool = False,
     **options: Any,
 ) -> SegmentResult:
     """Segment finite points `xyz` (N,3) tile by tile; returns int32 labels 0..K-1 for all N.
 
-    The cloud is first put in its own frame (`methods.own_frame`) and every tile is cut from
-    it, so all tiles share one voxel grid and a translated copy gets the same labels;
-    `in_given_frame=True` keeps `xyz` where it is (segment_large's working set, already in
-    the frame of the whole cloud).
+    Every tile is segmented where it lies (`methods.method_in_given_frame`), so all tiles
+    share the voxel grid of the whole cloud: the grid `model.streaming` builds for files too
+    large to load, anchored at the coordinate origin. The tiled paths therefore give the same
+    labels in memory, streamed and through the service's tile tasks; unlike a whole-cloud
+    run, a translated copy can get other labels (the grid falls elsewhere on the points).
 
     `method` is a registered name (or a method function); `options` go to it unchanged.
     workers=1 runs the tiles one after another in this process; more runs them in that
@@ -403,8 +402,6 @@ def segment_tiled(
     """
     started = time.perf_counter()
     xyz = np.asarray(xyz, dtype=np.float64)
-    if not in_given_frame:
-        xyz = own_frame(xyz)
     if rgb is not None and len(rgb) != len(xyz):
         raise TilingError(f"{len(rgb)} colours for {len(xyz)} points")
     if not isinstance(workers, int) or workers < 1:
@@ -485,7 +482,7 @@ def segment_large(
     from model.features import auto_voxel_size, voxelize
 
     started = time.perf_counter()
-    xyz = own_frame(np.asarray(xyz, dtype=np.float64))
+    xyz = np.asarray(xyz, dtype=np.float64)
     if voxel_size is None and isinstance(method, str):
         voxel_size = method_defaults(method).get("voxel_size")
     if voxel_size is None or voxel_size == "auto":
@@ -501,7 +498,6 @@ def segment_large(
         workers=workers,
         progress=progress,
         voxel_size=float(voxel_size),
-        in_given_frame=True,
         **options,
     )
     labels = result.labels[vox.inverse]

@@ -38,3 +38,13 @@ class ColourOracle:
         same_in = np.abs(inl[..., 6:9]).max(axis=-1) < 0.01
         same_nb = np.abs(nb[..., 6:9]).max(axis=-1) < 0.01
         return (~same_in).astype(np.float32), same_nb.astype(np.float32)
+
+
+def framed(scene):
+    """Return `scene` moved into its own frame (`model.methods.own_frame`: minimum at 0), the
+    frame every method works in, so that what a test builds by hand from the scene's points
+    (oracles over the working set, units, tiles on the origin-anchored grid) matches it."""
+    from model.methods import own_frame
+    from model.scene import Scene
+
+    return Scene(scene.name, own_frame(scene.xyz), scene.rgb, scene.instances)

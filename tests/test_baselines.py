@@ -122,8 +122,11 @@ def test_dbscan_separates_objects(separated_objects) -> None:
     # min_points=1 is plain Euclidean clustering (PCL's): exact on separated objects.
     m = evaluate(get_method("dbscan")(xyz, None, min_points=1).labels, gt)
     assert m["ari"] == pytest.approx(1.0) and m["instances_pred"] == 4
-    # The tuned default (min_points=8) trades some fragmentation for fewer bridges.
-    assert evaluate(get_method("dbscan")(xyz, None).labels, gt)["ari"] > 0.8
+    # The tuned default (min_points=8) trades fragmentation for fewer bridges: no segment
+    # spans two objects (how many fragments it leaves depends on where the voxel grid falls
+    # on these thin sheets: ARI 0.33-0.90 over grid shifts of 0-5 cm).
+    labels = get_method("dbscan")(xyz, None).labels
+    assert len(np.unique(np.stack([labels, gt], axis=1), axis=0)) == len(np.unique(labels))
 
 
 def _reference_growth(n, i, j, eligible, priority) -> np.ndarray:

@@ -109,8 +109,8 @@ def test_compute_features_columns_dtype_and_colour() -> None:
     assert features.dtype == np.float32 and features.shape == (len(vox.keys), 13)
     assert len(FEATURE_NAMES) == 13
     work = xyz[vox.representative]
-    np.testing.assert_allclose(features[:, 0:2], work[:, 0:2] - work[:, 0:2].min(0), atol=1e-6)
-    np.testing.assert_allclose(features[:, 2], work[:, 2], rtol=1e-6)
+    # Coordinates relative to the working set's minimum: z is a height, not an elevation.
+    np.testing.assert_allclose(features[:, 0:3], work - work.min(0), atol=1e-6)
     room = features[:, 3:6]
     assert room.min() == 0.0 and room.max() == pytest.approx(1.0)
     np.testing.assert_allclose(features[:, 6:9], rgb[vox.representative] / 255.0 - 0.5, atol=1e-6)

@@ -98,6 +98,7 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_opt
     # units on (the default) the recorded trajectory is the unit-voting one.
     from model.features import compute_features
     from model.grow import arch_options, grow, growth_config
+    from model.methods import own_frame
     from model.simulate import augment_xyz
     from model.units import surface_units
 
@@ -109,7 +110,7 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_opt
             options={"units": units, **{f"unit.{k}": v for k, v in unit_options.items()}},
         )
     )  # fmt: skip
-    xyz = augment_xyz(scene.xyz, 0, 0.0)
+    xyz = own_frame(augment_xyz(scene.xyz, 0, 0.0))  # the frame inference grows it in
     features, vox = compute_features(xyz, scene.rgb, 0.1)
     unit_ids = surfaces = None
     if units == "auto":
