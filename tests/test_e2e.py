@@ -135,7 +135,10 @@ def test_streamed_upload_with_every_download_and_metrics(
 
 
 def test_metrics_from_a_ground_truth_field(alice: RegionTxClient, files: dict[str, Path]) -> None:
-    job = alice.submit(files["labelled_ply"], method="dbscan", ground_truth_field="instance")
+    # region-growing: dbscan finds one cluster in a room this small (ARI 0, nothing to check)
+    job = alice.submit(
+        files["labelled_ply"], method="region-growing", ground_truth_field="instance"
+    )
     job = alice.wait(job["id"], timeout_s=120)
     assert job["status"] == "succeeded", job["error"]
     metrics = alice.metrics(job["id"])
