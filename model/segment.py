@@ -190,7 +190,7 @@ def run_summary(args: argparse.Namespace, stats: dict[str, Any]) -> dict[str, An
 
 def rounded_metrics(labels: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
     """Return model.metrics.evaluate(labels, gt) with counts as ints and scores rounded."""
-    from model.metrics import evaluate  # scikit-learn: only when there is ground truth
+    from model.metrics import evaluate  # scipy: only when there is ground truth
 
     metrics = evaluate(labels, gt)
     return {k: int(v) if k.startswith("instances_") else round(v, 4) for k, v in metrics.items()}
