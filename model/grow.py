@@ -883,6 +883,7 @@ KNOWN_OPTIONS = frozenset(
         "single_seed_inliers",
         "skip_declined",
         "tile_extent",
+        "tile_workers",
         "unit_seeds",
         "unit_seed_radius",
         "stall_on_best",
@@ -1079,8 +1080,9 @@ def _grow_in_tiles(
     progress: ProgressFn | None,
     **kwargs: Any,
 ) -> SegmentResult:
-    """Return the labels of `segment_with_network` run on xy tiles of `tile` metres (one
-    after another, stitched by model/tiling.py); stats sum the tiles' counters.
+    """Return the labels of `segment_with_network` run on xy tiles of `tile` metres
+    (`tile_workers` processes at once, stitched by model/tiling.py); stats sum the tiles'
+    counters.
 
     The cloud is reduced to its working set once (`segment_large`), so every tile sees the
     voxel representatives the untiled growth would, and overlaps agree point for point.
@@ -1092,6 +1094,7 @@ def _grow_in_tiles(
     started = time.perf_counter()
     vs = _working_voxel(xyz, voxel_size)  # one working voxel for all tiles
     kwargs["tile_extent"] = 0.0  # the tiles themselves are not tiled again
+    workers = _tile_workers(kwargs)
     result = segment_large(
         xyz,
         rgb,
@@ -1099,7 +1102,7 @@ def _grow_in_tiles(
         voxel_size=vs,
         tile_size=tile,
         overlap=TILE_OVERLAP,
-        workers=1,  # a worker process per core: tiles run in turn
+        workers=workers,
         progress=progress,
         **kwargs,
     )
@@ -1116,11 +1119,36 @@ def _grow_in_tiles(
         "instances": int(result.labels.max()) + 1 if len(result.labels) else 0,
         "batch_regions": per_tile[0].get("batch_regions") if per_tile else None,
         "tiles": result.stats["tiles"],
+        "tile_workers": result.stats["workers"],
         "tile_size": tile,
         "joined_instances": result.stats["joined_instances"],
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=result.labels, stats=stats)
+
+
+def _tile_workers(options: dict) -> int:
+    """Return how many tile processes `_grow_in_tiles` runs: option tile_workers, or (None)
+    the local cores for a network and 1 for a given `policy` (an oracle is cheaper than a
+    process start); 1 for a policy that cannot be sent to another process."""
+    from model.tiling import local_workers
+
+    value = options.get("tile_workers")
+    if value is not None and (
+        isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1
+    ):
+        raise GrowthError(f"option tile_workers must be a positive integer, got {value!r}")
+    if value is None and options.get("policy") is not None:
+        return 1
+    workers = local_workers(None if value is None else int(value))
+    if workers > 1 and options.get("policy") is not None:
+        import pickle
+
+        try:
+            pickle.dumps(options["policy"])
+        except Exception:  # a closure, a lambda, an open handle...
+            return 1
+    return workers
 
 
 def _flag(options: dict, name: str) -> bool:
@@ -1180,6 +1208,9 @@ _DEFAULTS = {
     "skip_declined": True,  # batched growth with units
     # xy tiles of this many metres for clouds wider than TILE_ABOVE_FACTOR tiles; 0 = never
     "tile_extent": 0.0,
+    # tiles grown at once, each in its own process; None: the local cores (model.tiling.
+    # local_workers), 1 with a given policy. Labels do not depend on it (tests/test_grow.py).
+    "tile_workers": None,
     "unit_seeds": False,  # batched growth with units; on for the region-transformer
     "unit_seed_radius": UNIT_SEED_RADIUS,
     "seed_fragments": 0,  # batched growth with unit seeds; SEED_FRAGMENT_POINTS for the RT

@@ -49,7 +49,8 @@ class Tiling:
 
     Clouds with more than `above_points` finite points (None: never) are voxel-equalized
     once and their working set is segmented tile by tile (`model.tiling.segment_large`),
-    `workers` tiles at a time; per-tile instances are joined by agreement in the overlaps.
+    `workers` tiles at a time (also the learned methods' own tiles, any size, when given to
+    `segment_cloud`); per-tile instances are joined by agreement in the overlaps.
     Tile size and overlap defaults come from bench/large.py (docs/benchmarks.md).
     """
 
@@ -130,8 +131,12 @@ def segment_cloud(
     Points with non-finite coordinates are left out of processing, counted in
     `stats["invalid_points"]`, and get label -1, so the labels stay aligned with the input.
     Clouds larger than `tiling.above_points` (default `Tiling()`) are segmented in tiles.
+    A `tiling` given also sets `tile_workers` of methods that tile by themselves (the
+    learned methods' `tile_extent` tiles) unless the options set it.
     """
     fn = get_method(method)
+    if tiling is not None and "tile_workers" in _DEFAULTS.get(method, {}):
+        options.setdefault("tile_workers", tiling.workers)  # methods that tile by themselves
     tiling = Tiling() if tiling is None else tiling
     started = time.perf_counter()
     valid = cloud.finite_mask()

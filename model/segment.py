@@ -32,7 +32,13 @@ from model.io import (
     write_labels,
     write_point_cloud,
 )
-from model.methods import SegmentationCancelled, Tiling, get_method, segment_cloud
+from model.methods import (
+    SegmentationCancelled,
+    Tiling,
+    get_method,
+    method_defaults,
+    segment_cloud,
+)
 
 DEFAULT_METHOD = "region-growing"
 DEFAULT_CHUNK_POINTS = 500_000
@@ -82,7 +88,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=os.cpu_count() or 1,
-        help="tiles segmented in parallel (default: the number of cores)",
+        help="tiles segmented in parallel, also the learned methods' own tiles of wide "
+        "clouds at any size (default: the number of cores)",
     )
 
 
@@ -151,6 +158,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
     tiling = tiling_policy(args)
+    if "tile_workers" in method_defaults(args.method):  # the learned methods' own tiles
+        kwargs.setdefault("tile_workers", tiling.workers)
     if tiling.above_points is not None:
         points = inspect_point_cloud(args.input, format=args.format).points
         if points > tiling.above_points:

@@ -354,8 +354,26 @@ def merge_tile_labels(
 # ----------------------------------------------------------------------------- running
 
 
+_TILE_PROCESS_ENV = "REGIONTX_TILE_PROCESS"  # set in tile pool processes: no pools inside
+
+
+def local_workers(requested: int | None = None) -> int:
+    """Return how many tile processes to run here: `requested`, or (None) the usable cores;
+    1 inside a daemonic process (a Celery prefork child may not start processes) and inside
+    a tile process (its pool already holds the cores)."""
+    if current_process().daemon or os.environ.get(_TILE_PROCESS_ENV):
+        return 1
+    if requested is not None:
+        return requested
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _limit_threads(threads: int) -> None:
     """Pool initializer: keep each tile process to its share of the cores."""
+    os.environ[_TILE_PROCESS_ENV] = "1"
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(threads)
     if "torch" in sys.modules:
@@ -387,7 +405,8 @@ def segment_tiled(
 
     `method` is a registered name (or a method function); `options` go to it unchanged.
     workers=1 runs the tiles one after another in this process; more runs them in that
-    many processes (spawned, each limited to its share of the CPU threads). `progress`
+    many processes (spawned, each limited to its share of the CPU threads), except inside
+    a daemonic or tile process (`local_workers`), where they run in turn. `progress`
     receives the fraction of all tile points done (the sum over tiles); returning True
     cancels (SegmentationCancelled). stats: tiles, tile_points, joined_instances, seconds,
     and `per_tile` (each tile's own stats).
@@ -412,8 +431,7 @@ def segment_tiled(
         return (xyz[t.points], None if rgb is None else rgb[t.points])
 
     results: list[SegmentResult | None] = [None] * len(tiles)
-    if current_process().daemon:
-        workers = 1  # a Celery prefork child may not start processes: tiles run in turn
+    workers = local_workers(workers)  # 1 in a daemon or a tile process: tiles run in turn
     if workers == 1 or len(tiles) <= 1:
         done = 0.0
         for t in tiles:

@@ -361,3 +361,14 @@ def test_a_daemonic_process_runs_its_tiles_in_turn() -> None:
     workers, same = queue.get(timeout=60)
     child.join(timeout=30)
     assert workers == 1 and same
+
+
+def test_local_workers_are_the_cores_except_inside_a_tile_process(monkeypatch) -> None:
+    import os
+
+    from model.tiling import local_workers
+
+    assert local_workers(None) == len(os.sched_getaffinity(0))
+    assert local_workers(3) == 3
+    monkeypatch.setenv("REGIONTX_TILE_PROCESS", "1")  # what the tile pool's initializer sets
+    assert local_workers(None) == 1 and local_workers(3) == 1
