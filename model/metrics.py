@@ -27,7 +27,8 @@ COUNT_KEYS = ("instances_true", "instances_pred")
 IOU_THRESHOLD = 0.5
 EMI_TAIL_NATS = 1e-17  # bound on the total of the expected-MI terms left out
 _EPS = float(np.finfo(np.float64).eps)
-_PAIRS_PER_CHUNK = 1 << 20  # margin pairs evaluated at once (memory ~ 100 bytes each)
+_PAIRS_PER_CHUNK = 1 << 18  # margin pairs evaluated at once (about 400 bytes each)
+_DENSE_CELLS = 1 << 23  # largest table counted densely (64 MiB of int64)
 _FIRST_BLOCK = 8  # terms per pair in the first block (most pairs need about 10)
 _MAX_BLOCK = 1024  # most hypergeometric terms per pair and walk step
 
@@ -73,7 +74,7 @@ def contingency(pred: np.ndarray, gt: np.ndarray) -> Contingency:
     pred_ids, p = _dense_ids(np.asarray(pred).reshape(-1))
     n_g, n_p = len(gt_ids), len(pred_ids)
     key = g.astype(np.int64) * n_p + p
-    if n_g * n_p <= 4 * len(key) + 1024:  # a dense count is cheaper than a sort
+    if n_g * n_p <= min(4 * len(key), _DENSE_CELLS):  # a dense count is cheaper than a sort
         dense = np.bincount(key, minlength=n_g * n_p)
         cells = np.flatnonzero(dense)
         counts = dense[cells]
