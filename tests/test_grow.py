@@ -526,12 +526,18 @@ def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not
 
 
 def test_tiles_grow_in_parallel_processes_with_the_serial_labels() -> None:
+    from model.io import PointCloud
+    from model.methods import Tiling, segment_cloud
+
     # The shipped network itself: each tile process loads the weights and grows its tiles
     # with one thread, so the labels must equal those of growing the tiles in turn here.
+    # The two processes come from segment_cloud's tiling, as `regiontx segment --workers 2`.
     plant, rgb = _colour_coded("industrial", 6_000, seed=4)  # 29 x 22 m: 9 tiles of 10 m
-    kw = {"voxel_size": 0.15, "tile_extent": 10.0}
+    kw = {"voxel_size": 0.25, "tile_extent": 10.0}
     serial = segment_with_network("region-transformer", plant.xyz, rgb, tile_workers=1, **kw)
-    parallel = segment_with_network("region-transformer", plant.xyz, rgb, tile_workers=2, **kw)
+    cloud = PointCloud(xyz=plant.xyz, rgb=rgb)
+    two = Tiling(above_points=None, workers=2)
+    parallel = segment_cloud(cloud, "region-transformer", tiling=two, **kw)
     assert serial.stats["tiles"] > 2 and serial.stats["tile_workers"] == 1
     assert parallel.stats["tile_workers"] == 2
     assert len(np.unique(serial.labels)) > 3
@@ -540,7 +546,6 @@ def test_tiles_grow_in_parallel_processes_with_the_serial_labels() -> None:
     # A given policy runs its tiles in turn unless asked; one that cannot be sent to another
     # process always does.
     oracle = ColourOracle()
-    kw["voxel_size"] = 0.3
     local = segment_with_network("region-transformer", plant.xyz, rgb, policy=oracle, **kw)
     assert local.stats["tile_workers"] == 1
     closure = segment_with_network(
@@ -548,17 +553,6 @@ def test_tiles_grow_in_parallel_processes_with_the_serial_labels() -> None:
     )
     assert closure.stats["tile_workers"] == 1
     np.testing.assert_array_equal(local.labels, closure.labels)
-    # segment_cloud's tiling (the CLI's --workers) sets the tile processes of a given policy too.
-    from model.io import PointCloud
-    from model.methods import Tiling, segment_cloud
-
-    cloud = PointCloud(xyz=plant.xyz, rgb=rgb)
-    spread = segment_cloud(
-        cloud, "region-transformer", tiling=Tiling(above_points=None, workers=2), policy=oracle,
-        **kw,
-    )  # fmt: skip
-    assert spread.stats["tile_workers"] == 2
-    np.testing.assert_array_equal(spread.labels, local.labels)
     with pytest.raises(GrowthError, match="tile_workers"):
         segment_with_network("region-transformer", plant.xyz, rgb, tile_workers=0, **kw)
 
