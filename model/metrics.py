@@ -180,16 +180,15 @@ def _pair_emi(a: np.ndarray, b: np.ndarray, n: int, tolerance: float) -> np.ndar
     low = np.maximum(0, a + b - n)
     high = np.minimum(a, b)
     mode = np.clip((a + 1) * (b + 1) // (n + 2), low, high)
-    log_p = (
-        gammaln(af + 1)
-        + gammaln(bf + 1)
-        + gammaln(n - af + 1)
-        + gammaln(n - bf + 1)
-        - gammaln(n + 1.0)
-        - gammaln(mode + 1.0)
-        - gammaln(af - mode + 1)
-        - gammaln(bf - mode + 1)
-        - gammaln(n - af - bf + mode + 1)
+    # log p(mode) = lnC(a, m) + lnC(n-a, b-m) - lnC(n, b), close large terms paired first;
+    # at m = 0 (most pairs) lnC(a, 0) = 0 exactly, so only (n-a)! (n-b)! / (n! (n-a-b)!) is left
+    log_p = (gammaln(n - af + 1) - gammaln(n + 1.0)) + (
+        gammaln(n - bf + 1) - gammaln(n - af - bf + mode + 1)
+    )
+    inside = np.flatnonzero(mode > 0)
+    m, ai, bi = mode[inside].astype(np.float64), af[inside], bf[inside]
+    log_p[inside] += (gammaln(ai + 1) - gammaln(ai - m + 1)) + (
+        gammaln(bi + 1) - gammaln(bi - m + 1) - gammaln(m + 1)
     )
     p_mode = np.exp(log_p)
     log_scale = np.log(n) - np.log(af) - np.log(bf)  # f(k) = k/n (log k + log_scale)
