@@ -76,6 +76,18 @@ def test_segment_writes_a_labelled_ply_and_a_json_summary(room, tmp_path) -> Non
     assert len(written) == len(gt)
     assert np.all(labels[:50] == -1) and np.all(labels[50:] >= 0)
     assert len(np.unique(labels[50:])) == summary["instances"]
+    # The summary's scores are scikit-learn's on the annotated finite points (4 decimals).
+    from sklearn.metrics import (
+        adjusted_mutual_info_score,
+        adjusted_rand_score,
+        normalized_mutual_info_score,
+    )
+
+    scored = (gt > 0) & (np.arange(len(gt)) >= 50)
+    truth, pred = gt[scored], labels[scored]
+    assert summary["ari"] == pytest.approx(adjusted_rand_score(truth, pred), abs=6e-5)
+    assert summary["ami"] == pytest.approx(adjusted_mutual_info_score(truth, pred), abs=6e-5)
+    assert summary["nmi"] == pytest.approx(normalized_mutual_info_score(truth, pred), abs=6e-5)
 
 
 @pytest.mark.parametrize(("method", "suffix"), [("dbscan", ".npy"), ("smoothness", ".csv")])
