@@ -17,6 +17,9 @@ and tiled (threshold below it), and reports the ARI between the two labellings:
 
     nice -n 10 .venv/bin/python bench/large.py --api --sizes 2000000 8000000 \\
         --serve-workers 1 2 --ari-points 2000000 --json runs/bench-large-api.json
+
+`--method` picks the method of the jobs (default region-growing) and `--tile-above` the
+stack's REGIONTX_TILE_ABOVE_POINTS (default: the service's own).
 """
 
 from __future__ import annotations

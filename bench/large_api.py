@@ -125,7 +125,7 @@ class PeakWatcher(threading.Thread):
 
 
 def start_serve(
-    data_dir: Path, workers: int, tile_above: int | None
+    data_dir: Path, workers: int, tile_above: int | None, method: str = "region-growing"
 ) -> tuple[subprocess.Popen, str]:
     """Start `regiontx serve` with its own data dir; returns (process, API URL)."""
     import httpx
@@ -136,7 +136,7 @@ def start_serve(
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("REGIONTX_")}
     env.pop("REDIS_URL", None)
-    env.update({"REGIONTX_DATA_DIR": str(data_dir), "REGIONTX_DEFAULT_METHOD": "region-growing"})
+    env.update({"REGIONTX_DATA_DIR": str(data_dir), "REGIONTX_DEFAULT_METHOD": method})
     if tile_above is not None:
         env["REGIONTX_TILE_ABOVE_POINTS"] = str(tile_above)
     argv = [sys.executable, "-m", "service.cli", "serve", "--port", str(port)]
@@ -172,16 +172,21 @@ def stop_serve(process: subprocess.Popen) -> None:
 
 
 def run_job(
-    path: Path, workers: int, work: Path, tile_above: int | None, labels_out: Path | None
+    path: Path,
+    workers: int,
+    work: Path,
+    tile_above: int | None,
+    labels_out: Path | None,
+    method: str = "region-growing",
 ) -> dict[str, Any]:
     """Submit `path` to a fresh stack, wait for the job; returns the row of measurements."""
-    process, url = start_serve(work / f"serve-{workers}w", workers, tile_above)
+    process, url = start_serve(work / f"serve-{workers}w", workers, tile_above, method)
     watcher = PeakWatcher(process.pid)
     watcher.start()
     try:
         client = RegionTxClient(url)
         started = time.perf_counter()
-        job = client.submit(path, method="region-growing", ground_truth_field="gt", stream=True)
+        job = client.submit(path, method=method, ground_truth_field="gt", stream=True)
         job = client.wait(job["id"], max_interval_s=1.0)
         seconds = time.perf_counter() - started
         if labels_out is not None and job["status"] == "succeeded":
@@ -194,6 +199,7 @@ def run_job(
     points = int(record.get("points") or record["input"]["points"])
     row = {
         "file": path.name,
+        "method": method,
         "points": points,
         "workers": workers,
         "status": record["status"],
@@ -237,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ari-points", type=int, default=None, help="size to run untiled too")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--work", type=Path, default=Path("/tmp/regiontx-bench-large"))
+    parser.add_argument("--method", default="region-growing")
+    parser.add_argument(
+        "--tile-above", type=int, default=None, help="REGIONTX_TILE_ABOVE_POINTS of the stack"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
@@ -244,16 +254,18 @@ def main(argv: list[str] | None = None) -> int:
     agreement: dict[str, Any] = {}
     for size in args.sizes:
         paths = write_scene(size, args.seed, args.work, args.formats)
-        tile_above = size // 2 if size == args.ari_points else None
+        tile_above = size // 2 if size == args.ari_points else args.tile_above
         for fmt in args.formats:
             for workers in args.serve_workers:
                 labels = args.work / f"labels-{size}-{fmt}-{workers}.npy"
-                rows.append(run_job(paths[fmt], workers, args.work, tile_above, labels))
+                rows.append(
+                    run_job(paths[fmt], workers, args.work, tile_above, labels, args.method)
+                )
         if size == args.ari_points:
             from sklearn.metrics import adjusted_rand_score
 
             untiled_labels = args.work / f"labels-{size}-untiled.npy"
-            row = run_job(paths[args.formats[0]], 1, args.work, 0, untiled_labels)
+            row = run_job(paths[args.formats[0]], 1, args.work, 0, untiled_labels, args.method)
             row["file"] += " (untiled)"
             rows.append(row)
             tiled = np.load(args.work / f"labels-{size}-{args.formats[0]}-1.npy")
@@ -267,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(agreement), flush=True)
     keys = [
         "file",
+        "method",
         "points",
         "workers",
         "status",
