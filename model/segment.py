@@ -44,7 +44,13 @@ from model.io import (
     write_labels,
     write_point_cloud,
 )
-from model.methods import SegmentationCancelled, Tiling, get_method, segment_cloud
+from model.methods import (
+    SegmentationCancelled,
+    Tiling,
+    get_method,
+    method_defaults,
+    segment_cloud,
+)
 
 DEFAULT_METHOD = "region-growing"
 DEFAULT_CHUNK_POINTS = 500_000
@@ -110,7 +116,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=os.cpu_count() or 1,
-        help="tiles segmented in parallel (default: the number of cores)",
+        help="tiles segmented in parallel, also the learned methods' own tiles of wide "
+        "clouds at any size (default: the number of cores)",
     )
 
 
@@ -204,6 +211,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
     tiling = tiling_policy(args)
+    if "tile_workers" in method_defaults(args.method):  # the learned methods' own tiles
+        kwargs.setdefault("tile_workers", tiling.workers)
     if tiling.above_points is not None:
         points = inspect_point_cloud(args.input, format=args.format).points
         if points > tiling.above_points:
@@ -258,7 +267,7 @@ def instances_written(path: str, table: InstanceTable) -> dict[str, Any]:
 
 def rounded_metrics(labels: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
     """Return model.metrics.evaluate(labels, gt) with counts as ints and scores rounded."""
-    from model.metrics import evaluate  # scikit-learn: only when there is ground truth
+    from model.metrics import evaluate  # scipy: only when there is ground truth
 
     metrics = evaluate(labels, gt)
     return {k: int(v) if k.startswith("instances_") else round(v, 4) for k, v in metrics.items()}
