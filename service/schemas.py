@@ -10,6 +10,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.jobs import FINAL_STATUSES, parse_time, utcnow
+from service.webhook_guard import redact_url
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 JobStage = Literal["queued", "reading", "features", "segmenting", "writing", "done"]
@@ -213,6 +214,14 @@ def has_ground_truth(record: dict[str, Any]) -> bool:
     return bool(summary.get("ground_truth_key") or summary.get("ground_truth_field"))
 
 
+def public_params(params: dict[str, Any]) -> dict[str, Any]:
+    """Return the job params as shown to clients: credentials in the webhook URL redacted."""
+    url = params.get("webhook_url")
+    if not url:
+        return params
+    return {**params, "webhook_url": redact_url(str(url))}
+
+
 def job_view(record: dict[str, Any]) -> dict[str, Any]:
     """Return the public JSON of a job record (no owner key material, no storage keys)."""
     summary = record.get("input") or {}
@@ -227,7 +236,7 @@ def job_view(record: dict[str, Any]) -> dict[str, Any]:
         "status": record["status"],
         "progress": float(record.get("progress") or 0.0),
         "stage": record.get("stage") or "queued",
-        "params": record.get("params") or {},
+        "params": public_params(record.get("params") or {}),
         "input": {
             "filename": summary.get("filename", ""),
             "format": summary.get("format", ""),

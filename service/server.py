@@ -30,8 +30,10 @@ from pydantic import ValidationError
 
 from service.embedded_redis import EmbeddedRedis, EmbeddedRedisError
 from service.settings import Settings, get_settings
+from worker.queues import WEBHOOK_QUEUE
 
 _PR_SET_PDEATHSIG = 1
+WEBHOOK_THREADS = 8
 
 
 class ServeError(RuntimeError):
@@ -232,6 +234,17 @@ def worker_argv(
     return argv
 
 
+def webhook_worker_argv(log_level: str) -> list[str]:
+    """Return the command line of the webhook worker: the `webhooks` queue only, in threads.
+
+    Deliveries wait on other people's servers (up to the timeout, with retries), so they run
+    in a process of their own with WEBHOOK_THREADS threads, never in a segmentation worker.
+    """
+    argv = [sys.executable, "-m", "service.cli", "worker", "--queues", WEBHOOK_QUEUE]
+    argv += ["--pool", "threads", "--concurrency", str(WEBHOOK_THREADS)]
+    return [*argv, "--name", "regiontx-webhooks@%h", "--loglevel", log_level.upper()]
+
+
 def api_argv(host: str, port: int, log_level: str) -> list[str]:
     """Return the uvicorn command line of the API."""
     return [
@@ -277,7 +290,8 @@ def banner(settings: Settings, url: str, redis_note: str, workers: int, beat: bo
         f"  storage: {storage}",
         f"  redis:   {redis_note}",
         f"  workers: {workers} (queues segment,maintenance"
-        + ("; expiry sweep in worker 0)" if beat else ")"),
+        + ("; expiry sweep in worker 0)" if beat else ")")
+        + (f" + 1 webhook worker ({WEBHOOK_THREADS} threads)" if workers else ""),
         "Press Ctrl-C to stop.",
     ]
     return "\n".join(lines)
@@ -309,6 +323,9 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
         for index in range(workers):
             argv = worker_argv(index, settings, beat and index == 0, workers, args.log_level)
             supervisor.workers.append(supervisor.spawn(f"worker {index}", argv, worker_env))
+        if workers > 0:
+            hooks = supervisor.spawn("webhook worker", webhook_worker_argv(args.log_level), env)
+            supervisor.workers.append(hooks)
         supervisor.api = supervisor.spawn(
             "api", api_argv(args.host, args.port, args.log_level), env
         )

@@ -46,6 +46,11 @@ class Settings(BaseSettings):
     webhook_secret: str | None = Field(
         default=None, description="HMAC key for webhooks; unset = generated in the data dir"
     )
+    webhook_allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="comma-separated host names, IP addresses or CIDR networks webhooks may "
+        "reach although they are loopback, private or otherwise not public",
+    )
     max_attempts: int = Field(default=3, ge=1)
     task_soft_time_limit: int = Field(default=6 * 3600, gt=0, description="seconds")
     task_time_limit: int = Field(default=6 * 3600 + 600, gt=0, description="seconds")
@@ -71,7 +76,7 @@ class Settings(BaseSettings):
     tile_size: float = Field(default=20.0, gt=0, description="tile core width in metres")
     tile_overlap: float = Field(default=1.0, ge=0, description="metres added around each core")
 
-    @field_validator("api_keys", "extra_methods", mode="before")
+    @field_validator("api_keys", "extra_methods", "webhook_allowed_hosts", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
         if isinstance(value, str):

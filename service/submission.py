@@ -17,6 +17,7 @@ from pydantic import ValidationError
 from service.problems import Problem
 from service.schemas import JobParams
 from service.settings import Settings
+from service.webhook_guard import WebhookAllowList, WebhookUrlError, check_webhook_url
 
 
 def _io() -> Any:
@@ -183,7 +184,8 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
     Method names are checked against `model.methods.method_names()` (which imports no
     provider module, so no torch) plus REGIONTX_EXTRA_METHODS (plugin methods). Option names
     are checked by the worker, which fails the job with a readable error for an option the
-    method does not take.
+    method does not take. A webhook URL must pass the SSRF guard (`service.webhook_guard`):
+    a 422 invalid-params problem naming the field otherwise.
     """
     from model.methods import method_names
 
@@ -198,12 +200,13 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
             methods=known,
         )
     if params.webhook_url is not None:
-        from worker.webhooks import WebhookUrlError, validate_webhook_url
-
+        allow = WebhookAllowList.parse(settings.webhook_allowed_hosts)
         try:
-            validate_webhook_url(params.webhook_url)
+            check_webhook_url(params.webhook_url, allow)
         except WebhookUrlError as exc:
-            raise Problem(422, "invalid-params", "Invalid parameters", str(exc)) from exc
+            raise Problem(
+                422, "invalid-params", "Invalid parameters", str(exc), field="webhook_url"
+            ) from exc
     return {
         "method": method,
         "voxel_size": params.voxel_size,

@@ -63,10 +63,11 @@ def s3dis_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def worker_stack(tmp_path_factory: pytest.TempPathFactory):
-    """A session-wide embedded Redis plus one `regiontx worker` process (no API yet)."""
+    """A session-wide embedded Redis, one `regiontx worker` process and the webhook worker
+    (no API yet)."""
     from stack import start_stack
 
-    stack = start_stack(tmp_path_factory.mktemp("stack"), workers=1, api=False)
+    stack = start_stack(tmp_path_factory.mktemp("stack"), workers=1, api=False, webhooks=True)
     yield stack
     stack.stop()
 

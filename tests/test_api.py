@@ -255,6 +255,11 @@ BAD_SUBMISSIONS: dict[str, tuple[int, str]] = {
     "params-reserved-option": (422, "invalid-params"),
     "params-bad-option-name": (422, "invalid-params"),
     "params-bad-webhook": (422, "invalid-params"),
+    "webhook-metadata": (422, "invalid-params"),
+    "webhook-loopback": (422, "invalid-params"),
+    "webhook-hex-ip": (422, "invalid-params"),
+    "webhook-mapped-ipv6": (422, "invalid-params"),
+    "webhook-unresolvable": (422, "invalid-params"),
     "params-nan": (422, "invalid-params"),
     "params-nan-option": (422, "invalid-params"),
     "params-deep-nesting": (422, "invalid-params"),
@@ -325,6 +330,15 @@ def test_bad_submissions_are_4xx_before_queueing(
         response = _submit(client, ply, params={"options": {"unit..k": 8}})
     elif case == "params-bad-webhook":
         response = _submit(client, ply, params={"webhook_url": "ftp://example.org/hook"})
+    elif case.startswith("webhook-"):
+        url = {
+            "webhook-metadata": "http://169.254.169.254/latest/meta-data/",
+            "webhook-loopback": "http://localhost:6379/",
+            "webhook-hex-ip": "http://0xa9fea9fe/",
+            "webhook-mapped-ipv6": "http://[::ffff:10.0.0.1]/",
+            "webhook-unresolvable": "http://user:pw@no-such-host.invalid/hook",
+        }[case]
+        response = _submit(client, ply, params={"webhook_url": url})
     elif case == "params-nan":
         response = _submit(client, ply, data={"params": '{"voxel_size": NaN}'})
     elif case == "params-nan-option":
@@ -347,6 +361,8 @@ def test_bad_submissions_are_4xx_before_queueing(
         assert "dbscan" in body["methods"] and "region-transformer" in body["methods"]
     if case == "gt-length-mismatch":
         assert str(N_POINTS - 1) in body["detail"] and str(N_POINTS) in body["detail"]
+    if case.startswith("webhook-"):
+        assert body["field"] == "webhook_url" and "pw" not in body["detail"]
     # nothing was queued, recorded or left on disk
     assert api.queued_task_ids() == before_tasks
     assert api.ctx.jobs.count_by_status() == before_jobs

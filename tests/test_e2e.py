@@ -404,7 +404,9 @@ def test_serve_stops_the_stack_when_a_worker_dies(tmp_path: Path) -> None:
     try:
         wait_until(lambda: _ready(port), 90, "regiontx serve to be ready", interval_s=0.3)
         children = _children(process.pid)
-        worker = next(pid for pid in children if b"service.cli\x00worker" in _cmdline(pid))
+        workers = [pid for pid in children if b"service.cli\x00worker" in _cmdline(pid)]
+        assert any(b"webhooks" in _cmdline(pid) for pid in workers)  # the webhook worker
+        worker = next(pid for pid in workers if b"webhooks" not in _cmdline(pid))
         os.kill(worker, signal.SIGKILL)  # like the OOM killer
         output, _ = process.communicate(timeout=60)
     finally:

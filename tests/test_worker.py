@@ -7,10 +7,12 @@ progress, cancellation, the attempt counter, time limits, webhooks and the expir
 
 from __future__ import annotations
 
+import contextlib
 import http.server
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -325,6 +327,54 @@ def test_webhook_is_signed_and_retried_until_delivered(
     assert "owner" not in payload and "results" not in payload  # the public job view
 
 
+class _SilentReceiver:
+    """A TCP listener that accepts webhook connections and never answers them."""
+
+    def __init__(self) -> None:
+        self.listener = socket.create_server(("127.0.0.1", 0), backlog=16)
+        self.port = int(self.listener.getsockname()[1])
+        self.accepted: list[tuple[float, socket.socket]] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                conn, _ = self.listener.accept()
+                self.accepted.append((time.monotonic(), conn))
+
+    def close(self) -> None:
+        self.listener.close()
+        for _, conn in self.accepted:
+            conn.close()
+
+
+def test_hanging_webhooks_never_delay_a_segmentation(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    """Three hooks to a receiver that never answers are in flight (each waits up to the 10 s
+    delivery timeout) while a job submitted behind them runs: it finishes promptly, since
+    deliveries run in the webhook worker, not in the segmentation worker's pool process."""
+    receiver = _SilentReceiver()
+    url = f"http://127.0.0.1:{receiver.port}/hook"
+    try:
+        hooked = [
+            submit_direct(worker_stack, scene_files["ply"], "ply", webhook_url=url)
+            for _ in range(3)
+        ]
+        for job_id in hooked:
+            assert worker_stack.wait_for_job(job_id)["status"] == "succeeded"
+        wait_until(lambda: len(receiver.accepted) >= 3, 8, "three hanging webhook deliveries")
+        started = time.monotonic()
+        behind = submit_direct(worker_stack, scene_files["ply"], "ply")
+        assert worker_stack.wait_for_job(behind, timeout_s=30)["status"] == "succeeded"
+        finished = time.monotonic()
+        assert finished - started < 8.0, f"the job took {finished - started:.1f} s"
+        first_accept = receiver.accepted[0][0]
+        assert finished - first_accept < 10.0  # worker.tasks.WEBHOOK_TIMEOUT_S: still hanging
+    finally:
+        receiver.close()
+
+
 def test_expiry_sweep_removes_expired_jobs_and_uploads(
     worker_stack: Stack, scene_files: dict[str, Any]
 ) -> None:
@@ -497,7 +547,7 @@ def test_webhook_backoff_and_instance_statistics() -> None:
     assert stats["instances"] == 2 and stats["unlabelled_points"] == 1
     assert stats["instance_size"] == {"min": 2, "median": 2.5, "mean": 2.5, "max": 3}
     with pytest.raises(webhooks.WebhookUrlError):
-        webhooks.validate_webhook_url("ftp://example.org/hook")
+        webhooks.post_once("ftp://example.org/hook", {}, "job.succeeded", None, "d")
 
 
 def test_celery_app_is_configured_not_to_lose_jobs() -> None:

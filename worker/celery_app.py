@@ -29,6 +29,7 @@ from worker.queues import (
     SWEEP_TASK,
     TILE_TASK,
     TILES_FAILED_TASK,
+    WEBHOOK_QUEUE,
     WEBHOOK_TASK,
 )
 
@@ -72,7 +73,7 @@ def make_celery(settings: Settings | None = None) -> Celery:
             MERGE_TASK: {"queue": SEGMENT_QUEUE},
             TILES_FAILED_TASK: {"queue": SEGMENT_QUEUE},
             SWEEP_TASK: {"queue": MAINTENANCE_QUEUE},
-            WEBHOOK_TASK: {"queue": MAINTENANCE_QUEUE},
+            WEBHOOK_TASK: {"queue": WEBHOOK_QUEUE},
         },
         task_track_started=True,
         task_send_sent_event=True,

@@ -6,6 +6,10 @@ settings).
 
 SEGMENT_QUEUE = "segment"
 MAINTENANCE_QUEUE = "maintenance"
+# Webhook deliveries wait on other people's servers: their own queue, consumed by a worker
+# process of its own (`regiontx worker --queues webhooks --pool threads`), never by the
+# processes that segment.
+WEBHOOK_QUEUE = "webhooks"
 DEFAULT_QUEUES = (SEGMENT_QUEUE, MAINTENANCE_QUEUE)
 SEGMENT_TASK = "regiontx.segment"
 SWEEP_TASK = "regiontx.sweep_expired"

@@ -17,6 +17,7 @@ from celery.signals import worker_process_init
 from service.jobs import utcnow
 from service.schemas import job_view
 from service.settings import get_settings
+from service.webhook_guard import WebhookAllowList
 from worker import tiled, webhooks
 from worker.celery_app import app
 from worker.pipeline import WorkerContext, error_for_exception, fail_job, run_job
@@ -28,6 +29,7 @@ from worker.queues import (
     SWEEP_TASK,
     TILE_TASK,
     TILES_FAILED_TASK,
+    WEBHOOK_QUEUE,
     WEBHOOK_TASK,
 )
 
@@ -68,7 +70,7 @@ def send_final_webhook(record: dict[str, Any]) -> None:
     app.send_task(
         WEBHOOK_TASK,
         args=[record["id"], url, _event_name(record), job_view(record)],
-        queue=MAINTENANCE_QUEUE,
+        queue=WEBHOOK_QUEUE,
     )
 
 
@@ -186,17 +188,34 @@ def tiles_failed(job_id: str) -> str:
     return "skipped" if record is None else str(record["status"])
 
 
-@app.task(name=WEBHOOK_TASK, bind=True, max_retries=WEBHOOK_MAX_RETRIES, acks_late=True)
+@app.task(
+    name=WEBHOOK_TASK,
+    bind=True,
+    max_retries=WEBHOOK_MAX_RETRIES,
+    acks_late=True,
+    queue=WEBHOOK_QUEUE,
+)
 def deliver_webhook(self: Task, job_id: str, url: str, event: str, payload: dict[str, Any]) -> int:
     """POST the job body to its webhook, retrying with exponential backoff; returns HTTP status.
+
+    Returns 0 without retrying when the SSRF guard refuses the URL at delivery time. Runs on
+    the `webhooks` queue, in its own worker process, so no delivery delays a segmentation.
 
     Each attempt is signed afresh (new timestamp); the delivery id stays the same, so a
     receiver can drop duplicates.
     """
-    secret = get_settings().resolved_webhook_secret()
+    settings = get_settings()
+    secret = settings.resolved_webhook_secret()
+    allow = WebhookAllowList.parse(settings.webhook_allowed_hosts)
     delivery_id = self.request.id or job_id
     try:
-        return webhooks.post_once(url, payload, event, secret, delivery_id, WEBHOOK_TIMEOUT_S)
+        return webhooks.post_once(
+            url, payload, event, secret, delivery_id, WEBHOOK_TIMEOUT_S, allow=allow
+        )
+    except webhooks.WebhookUrlError as exc:
+        # refused by the SSRF guard at delivery time (e.g. DNS now points inside): final
+        logger.error("webhook of job %s refused, not delivered: %s", job_id, exc)
+        return 0
     except webhooks.WebhookError as exc:
         attempt = self.request.retries
         if attempt >= WEBHOOK_MAX_RETRIES:

@@ -5,6 +5,11 @@ The signature is HMAC-SHA256 over `<timestamp>.<body>` with `REGIONTX_WEBHOOK_SE
 recomputes it with `verify_signature` and rejects stale timestamps, which stops replays.
 Retrying with backoff is the Celery task's job (`worker.tasks.deliver_webhook`); this module
 makes one attempt and says whether it worked.
+
+Every attempt first passes the SSRF guard (`service.webhook_guard`) and then connects to the
+address the guard checked (the URL's host goes in the Host header and, for https, in SNI and
+certificate verification), so DNS that changes between the check and the connection cannot
+redirect it. Redirects are not followed and proxy variables are ignored, for the same reason.
 """
 
 from __future__ import annotations
@@ -14,9 +19,16 @@ import hmac
 import json
 import time
 from typing import Any
-from urllib.parse import urlsplit
 
 import httpx
+
+from service.webhook_guard import (
+    CheckedUrl,
+    WebhookAllowList,
+    WebhookUrlError,
+    check_webhook_url,
+    redact_url,
+)
 
 SIGNATURE_HEADER = "X-Regiontx-Signature"
 TIMESTAMP_HEADER = "X-Regiontx-Timestamp"
@@ -29,18 +41,13 @@ class WebhookError(Exception):
     """One delivery attempt failed (connection error, timeout or a non-2xx answer)."""
 
 
-class WebhookUrlError(ValueError):
-    """The webhook URL cannot be delivered to (not http/https, or no host)."""
+__all__ = ["WebhookError", "WebhookUrlError", "post_once", "sign", "verify_signature"]
 
 
-def validate_webhook_url(url: str) -> str:
-    """Return `url` unchanged when it is an absolute http(s) URL; raises WebhookUrlError."""
-    parts = urlsplit(url)
-    if parts.scheme not in ("http", "https") or not parts.hostname:
-        raise WebhookUrlError(
-            f"webhook_url must be an absolute http:// or https:// URL, got {url!r}"
-        )
-    return url
+def pinned_request_url(checked: CheckedUrl) -> httpx.URL:
+    """Return the URL to request: the checked one with its host replaced by a checked address."""
+    address = checked.addresses[0]
+    return httpx.URL(checked.url).copy_with(host=address)
 
 
 def sign(secret: str, timestamp: str, body: bytes) -> str:
@@ -98,16 +105,28 @@ def post_once(
     secret: str | None,
     delivery_id: str,
     timeout_s: float = 10.0,
+    allow: WebhookAllowList | None = None,
 ) -> int:
-    """POST `payload` to `url` once; returns the HTTP status, raises WebhookError unless 2xx."""
+    """POST `payload` to `url` once; returns the HTTP status.
+
+    Raises WebhookUrlError (before any connection) when the guard refuses the URL now, and
+    WebhookError when the attempt fails or the answer is not 2xx.
+    """
+    checked = check_webhook_url(url, allow)
     body = encode_body(payload)
     headers = build_headers(body, event, secret, delivery_id)
+    headers["Host"] = checked.host_header
+    extensions = {"sni_hostname": checked.host} if checked.scheme == "https" else {}
+    shown = redact_url(url)
     try:
-        response = httpx.post(url, content=body, headers=headers, timeout=timeout_s)
+        with httpx.Client(timeout=timeout_s, trust_env=False, follow_redirects=False) as client:
+            response = client.post(
+                pinned_request_url(checked), content=body, headers=headers, extensions=extensions
+            )
     except httpx.HTTPError as exc:
-        raise WebhookError(f"webhook POST to {url} failed: {exc}") from exc
+        raise WebhookError(f"webhook POST to {shown} failed: {exc}") from exc
     if not 200 <= response.status_code < 300:
-        raise WebhookError(f"webhook POST to {url} answered HTTP {response.status_code}")
+        raise WebhookError(f"webhook POST to {shown} answered HTTP {response.status_code}")
     return response.status_code
 
 
