@@ -15,6 +15,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from service.problems import Problem
+from service.redact import scrub_paths
 from service.schemas import JobParams
 from service.settings import Settings
 from service.webhook_guard import WebhookAllowList, WebhookUrlError, check_webhook_url
@@ -26,31 +27,39 @@ def _io() -> Any:
     return model.io
 
 
-def point_cloud_problem(exc: Exception, filename: str) -> Problem:
-    """Return the problem for a model.io error raised while looking at `filename`."""
+def client_message(exc: BaseException, filename: str, path: Path | None = None) -> str:
+    """Return `exc`'s message for the client: server paths replaced by `filename`, prefixed
+    with `filename` unless it already names it."""
+    message = scrub_paths(str(exc), {path: filename} if path is not None else None)
+    return message if message.startswith(filename) else f"{filename}: {message}"
+
+
+def point_cloud_problem(exc: Exception, filename: str, path: Path | None = None) -> Problem:
+    """Return the problem for a model.io error raised while reading `path` (the client's
+    `filename`); the detail names the file by `filename` and holds no server path."""
     io = _io()
+    detail = client_message(exc, filename, path)
     if isinstance(exc, io.UnsupportedFormatError):
         return Problem(
             415,
             "unsupported-format",
             "Unsupported point cloud format",
-            f"{filename}: {exc}",
+            detail,
             supported=list(io.READ_FORMATS),
         )
     if isinstance(exc, io.EmptyCloudError):
-        return Problem(422, "empty-cloud", "The point cloud has no points", f"{filename}: {exc}")
+        return Problem(422, "empty-cloud", "The point cloud has no points", detail)
     if isinstance(exc, io.LabelLengthError):
-        return Problem(
-            422, "label-length-mismatch", "Ground truth does not match", f"{filename}: {exc}"
-        )
+        return Problem(422, "label-length-mismatch", "Ground truth does not match", detail)
     if isinstance(exc, io.PointCloudError):
-        return Problem(422, "unreadable-file", "The file cannot be read", f"{filename}: {exc}")
+        return Problem(422, "unreadable-file", "The file cannot be read", detail)
     # A reader tripping over garbage (struct/unicode errors...) is still the file's fault.
+    reason = scrub_paths(f"{type(exc).__name__}: {exc}", {path: filename} if path else None)
     return Problem(
         422,
         "unreadable-file",
         "The file cannot be read",
-        f"{filename}: not a valid point cloud file ({type(exc).__name__}: {exc})",
+        f"{filename}: not a valid point cloud file ({reason})",
     )
 
 
@@ -75,7 +84,7 @@ def inspect_input(path: Path, filename: str, format: str | None) -> dict[str, An
         detected = io.detect_format(path, format)
         info = io.inspect_point_cloud(path, detected)
     except Exception as exc:
-        raise point_cloud_problem(exc, filename) from exc
+        raise point_cloud_problem(exc, filename, path) from exc
     if info.points <= 0:
         raise Problem(
             422, "empty-cloud", "The point cloud has no points", f"{filename} holds no points"
@@ -105,7 +114,7 @@ def check_ground_truth_file(path: Path, filename: str, n_points: int) -> None:
                 422,
                 "unreadable-ground-truth",
                 "The ground truth file cannot be read",
-                f"{filename}: not a valid .npy array ({exc})",
+                f"{filename}: not a valid .npy array ({scrub_paths(str(exc), {path: filename})})",
             ) from exc
         if ids.ndim != 1 and not (ids.ndim == 2 and 1 in ids.shape):
             raise Problem(
@@ -132,7 +141,7 @@ def check_ground_truth_file(path: Path, filename: str, n_points: int) -> None:
     try:
         _io().read_labels(path, n_points)
     except Exception as exc:
-        problem = point_cloud_problem(exc, filename)
+        problem = point_cloud_problem(exc, filename, path)
         if problem.slug == "unreadable-file":
             problem.slug, problem.title = "unreadable-ground-truth", "Invalid ground truth"
         raise problem from exc

@@ -369,6 +369,28 @@ def test_bad_submissions_are_4xx_before_queueing(
     assert not api.spool_files()
 
 
+def test_problem_details_never_hold_server_paths(
+    api: Api, files: dict[str, Path], tmp_path: Path
+) -> None:
+    """A corrupt file, sent in a form or as an upload, is named by the client's file name."""
+    client = api.client()
+    corrupt = tmp_path / "random.laz"
+    corrupt.write_bytes(np.random.default_rng(0).bytes(4096))
+    cut = tmp_path / "scan.npy"
+    cut.write_bytes(files["npy"].read_bytes()[:-100])
+    server_dirs = [str(api.settings.data_dir), str(Path(api.settings.data_dir).resolve())]
+    details = []
+    for path in (corrupt, cut):
+        details.append(_assert_problem(_submit(client, path), 422, "unreadable-file")["detail"])
+        upload = client.post(f"/v1/uploads?filename={path.name}", content=path.read_bytes()).json()
+        response = client.post("/v1/jobs", json={"upload_id": upload["id"]})
+        details.append(_assert_problem(response, 422, "unreadable-file")["detail"])
+    for detail, name in zip(details, ["random.laz"] * 2 + ["scan.npy"] * 2, strict=True):
+        assert detail.startswith(f"{name}: "), detail
+        for marker in (*server_dirs, "/tmp", "form-", "part-", "uploads/", "storage"):
+            assert marker not in detail, detail
+
+
 def test_wrong_media_type_and_broken_forms(api: Api) -> None:
     client = api.client()
     _assert_problem(

@@ -192,6 +192,10 @@ def test_unreadable_input_fails_as_invalid_input(worker_stack: Stack, tmp_path: 
     record = worker_stack.wait_for_job(submit_direct(worker_stack, path, "ply"))
     assert record["status"] == "failed"
     assert record["error"]["type"].endswith("invalid-input"), record["error"]
+    detail = record["error"]["detail"]
+    assert detail.startswith("lying.ply"), detail  # the client's name, not the stored file
+    data_dir = str(Path(worker_stack.env["REGIONTX_DATA_DIR"]).resolve())
+    assert data_dir not in detail and "jobs/" not in detail and "input.ply" not in detail
 
 
 def test_canceled_queued_job_never_starts(worker_stack: Stack, scene_files: dict[str, Any]) -> None:

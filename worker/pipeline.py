@@ -24,6 +24,7 @@ import numpy as np
 import redis
 
 from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError, JobStore
+from service.redact import scrub_paths
 from service.settings import Settings
 from service.storage import Storage, get_storage
 
@@ -191,11 +192,27 @@ def _announce(ctx: WorkerContext, record: JobRecord, on_final: FinalHook | None)
 def fail_job(
     ctx: WorkerContext, job_id: str, error: dict[str, str], on_final: FinalHook | None = None
 ) -> JobRecord | None:
-    """Mark a job failed with `error` unless it is already final; returns the record."""
+    """Mark a job failed with `error` unless it is already final; returns the record.
+
+    The error's detail is stored without server paths: the input's storage path reads as the
+    client's file name (`service.redact.scrub_paths`).
+    """
     record = ctx.store.get(job_id)
     if record is None or record["status"] in FINAL_STATUSES:
         return record
+    error = {**error, "detail": client_detail(record, str(error.get("detail", "")))}
     return _finish(ctx, job_id, on_final, status="failed", stage="done", error=error)
+
+
+def client_detail(record: JobRecord, detail: str) -> str:
+    """Return `detail` with the job's storage paths named as the client named its files."""
+    summary = record.get("input") or {}
+    keys = {}
+    if summary.get("key"):
+        keys[str(summary["key"])] = str(summary.get("filename") or "the input")
+    if summary.get("ground_truth_key"):
+        keys[str(summary["ground_truth_key"])] = "the ground truth file"
+    return scrub_paths(detail, keys=keys)
 
 
 def _read_ground_truth(ctx: WorkerContext, record: JobRecord, cloud: Any) -> np.ndarray | None:
