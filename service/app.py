@@ -25,6 +25,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import Authenticator
+from service.idempotency import check_replay, form_fingerprint, upload_fingerprint
 from service.jobs import (
     FINAL_STATUSES,
     CursorError,
@@ -255,8 +256,13 @@ def _register_job(
     summary: dict[str, Any],
     params: dict[str, Any],
     idempotency_key: str | None,
+    request_hash: str | None = None,
 ) -> tuple[dict[str, Any], bool]:
-    """Record and enqueue a job whose files are stored; returns (record, replayed)."""
+    """Record and enqueue a job whose files are stored; returns (record, replayed).
+
+    A concurrent request that won the Idempotency-Key race with a different body makes this
+    a 422 problem (`service.idempotency.check_replay`).
+    """
     try:
         record = ctx.jobs.create(
             {
@@ -265,6 +271,7 @@ def _register_job(
                 "params": params,
                 "input": summary,
                 "points": summary["points"],
+                "request_hash": request_hash,
             }
         )
     except BaseException:
@@ -276,6 +283,7 @@ def _register_job(
             _remove_job(ctx, job_id)
             winner = ctx.jobs.get(holder)
             if winner is not None:
+                check_replay(winner, request_hash or "", idempotency_key)
                 return winner, True
     try:
         ctx.queue.enqueue_segment(job_id)
@@ -301,7 +309,11 @@ def _register_job(
 
 
 def _submit_form(
-    ctx: ApiContext, owner: str, form: ParsedForm, idempotency_key: str | None
+    ctx: ApiContext,
+    owner: str,
+    form: ParsedForm,
+    idempotency_key: str | None,
+    request_hash: str | None = None,
 ) -> tuple[dict[str, Any], bool]:
     unknown = sorted((set(form.fields) | set(form.files)) - FORM_FIELDS)
     if unknown:
@@ -353,7 +365,7 @@ def _submit_form(
     except BaseException:
         ctx.storage.delete_prefix(f"jobs/{job_id}")
         raise
-    return _register_job(ctx, owner, job_id, summary, params, idempotency_key)
+    return _register_job(ctx, owner, job_id, summary, params, idempotency_key, request_hash)
 
 
 def _owned_upload(ctx: ApiContext, owner: str, upload_id: str) -> dict[str, Any]:
@@ -364,7 +376,11 @@ def _owned_upload(ctx: ApiContext, owner: str, upload_id: str) -> dict[str, Any]
 
 
 def _submit_upload(
-    ctx: ApiContext, owner: str, body: JobFromUpload, idempotency_key: str | None
+    ctx: ApiContext,
+    owner: str,
+    body: JobFromUpload,
+    idempotency_key: str | None,
+    request_hash: str | None = None,
 ) -> tuple[dict[str, Any], bool]:
     upload = _owned_upload(ctx, owner, body.upload_id)
     gt_upload = None
@@ -419,7 +435,7 @@ def _submit_upload(
     except BaseException:
         ctx.storage.delete_prefix(f"jobs/{job_id}")
         raise
-    return _register_job(ctx, owner, job_id, summary, params, idempotency_key)
+    return _register_job(ctx, owner, job_id, summary, params, idempotency_key, request_hash)
 
 
 async def _read_json(request: Request) -> Any:
@@ -643,10 +659,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def create_job(request: Request, owner: Owner, ctx: Ctx) -> JSONResponse:
         """Submit a segmentation job: multipart with the file, or JSON naming an upload."""
         idempotency_key = _check_idempotency_key(request.headers.get("idempotency-key"))
+        existing = None
         if idempotency_key:
             existing = await run_in_threadpool(ctx.jobs.find_idempotent, owner, idempotency_key)
-            if existing is not None:
-                return _replayed(existing)
         content_type = request.headers.get("content-type", "")
         media = content_type.split(";")[0].strip().lower()
         limit = ctx.settings.max_upload_bytes
@@ -655,15 +670,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             _check_content_length(request, limit, 2 * limit + MAX_JSON_BYTES)
             try:
                 form = await parse_multipart(
-                    content_type, request.stream(), ctx.settings.tmp_dir, limit
+                    content_type,
+                    request.stream(),
+                    ctx.settings.tmp_dir,
+                    limit,
+                    hash_files=idempotency_key is not None,
                 )
             except UploadTooLargeError as exc:
                 raise _too_large(limit) from exc
             except MalformedFormError as exc:
                 raise Problem(400, "malformed-form", "Malformed form", str(exc)) from exc
             try:
+                request_hash = form_fingerprint(form) if idempotency_key else None
+                if existing is not None and idempotency_key and request_hash:
+                    check_replay(existing, request_hash, idempotency_key)
+                    return _replayed(existing)
                 record, replayed = await run_in_threadpool(
-                    _submit_form, ctx, owner, form, idempotency_key
+                    _submit_form, ctx, owner, form, idempotency_key, request_hash
                 )
             finally:
                 form.close()
@@ -675,8 +698,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 body = JobFromUpload.model_validate(data)
             except ValidationError as exc:
                 raise params_problem(exc) from exc
+            request_hash = upload_fingerprint(body) if idempotency_key else None
+            if existing is not None and idempotency_key and request_hash:
+                check_replay(existing, request_hash, idempotency_key)
+                return _replayed(existing)
             record, replayed = await run_in_threadpool(
-                _submit_upload, ctx, owner, body, idempotency_key
+                _submit_upload, ctx, owner, body, idempotency_key, request_hash
             )
         else:
             raise Problem(

@@ -9,12 +9,13 @@ its limit, so a 20 GB upload never sits in memory and an oversized one is refuse
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import shutil
 import tempfile
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -37,6 +38,7 @@ class SavedFile:
     filename: str
     path: Path
     size: int
+    sha256: str | None = None  # hex digest of the content, when the parse was asked for it
 
 
 @dataclass
@@ -55,9 +57,11 @@ class ParsedForm:
 class _Collector:
     """python-multipart callbacks that route field bytes to memory and file bytes to disk."""
 
-    def __init__(self, form: ParsedForm, max_file_bytes: int) -> None:
+    def __init__(self, form: ParsedForm, max_file_bytes: int, hash_files: bool = False) -> None:
         self.form = form
         self.max_file_bytes = max_file_bytes
+        self.hash_files = hash_files
+        self._hash: Any = None
         self.parts = 0
         self._header_name = b""
         self._header_value = b""
@@ -101,6 +105,7 @@ class _Collector:
             part_dir = Path(tempfile.mkdtemp(prefix="part-", dir=self.form.directory))
             path = part_dir / safe_filename(self._filename, fallback=self._name)
             self._handle = open(path, "wb")  # noqa: SIM115 - closed in on_part_end/close
+            self._hash = hashlib.sha256() if self.hash_files else None
         else:
             self._filename = None
             self._handle = None
@@ -118,6 +123,8 @@ class _Collector:
         if self._size > self.max_file_bytes:
             raise UploadTooLargeError(self.max_file_bytes)
         self._handle.write(data[start:end])
+        if self._hash is not None:
+            self._hash.update(data[start:end])
 
     def on_part_end(self) -> None:
         if self._handle is None:
@@ -126,8 +133,9 @@ class _Collector:
         self._handle.close()
         path = Path(self._handle.name)
         self._handle = None
+        digest = self._hash.hexdigest() if self._hash is not None else None
         self.form.files[self._name] = SavedFile(
-            self._name, self._filename or path.name, path, self._size
+            self._name, self._filename or path.name, path, self._size, digest
         )
 
     def close(self) -> None:
@@ -141,8 +149,12 @@ async def parse_multipart(
     stream: AsyncIterator[bytes],
     directory: Path,
     max_file_bytes: int,
+    hash_files: bool = False,
 ) -> ParsedForm:
     """Read a multipart body into a ParsedForm whose files lie under a new dir in `directory`.
+
+    With `hash_files`, every saved file carries the SHA-256 of its content (computed while
+    it streams in, for Idempotency-Key checks).
 
     Raises MalformedFormError for a broken body and UploadTooLargeError as soon as one file
     part passes `max_file_bytes`; in both cases nothing is left on disk.
@@ -153,7 +165,7 @@ async def parse_multipart(
         raise MalformedFormError("multipart/form-data request without a boundary")
     directory.mkdir(parents=True, exist_ok=True)
     form = ParsedForm(Path(tempfile.mkdtemp(prefix="form-", dir=directory)))
-    collector = _Collector(form, max_file_bytes)
+    collector = _Collector(form, max_file_bytes, hash_files)
     callbacks = {
         name: getattr(collector, name)
         for name in (

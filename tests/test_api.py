@@ -484,6 +484,40 @@ def test_idempotency_key_gives_the_same_job(api: Api, files: dict[str, Path]) ->
     assert other.status_code == 202 and other.json()["id"] != first.json()["id"]
 
 
+def test_idempotency_key_with_a_different_request_is_422(api: Api, files: dict[str, Path]) -> None:
+    alice = api.client("alice")
+    key = {"Idempotency-Key": f"changed-{time.time_ns()}"}
+    first = _submit(alice, files["ply"], params={"method": "dbscan"}, headers=key)
+    assert first.status_code == 202
+    before = api.queued_task_ids()
+    for changed in (
+        _submit(alice, files["ply"], params={"method": "dbscan", "seed": 1}, headers=key),
+        _submit(alice, files["npy"], params={"method": "dbscan"}, headers=key),
+        _submit(
+            alice, files["ply"], params={"method": "dbscan"}, headers=key, ground_truth=files["gt"]
+        ),
+    ):
+        body = _assert_problem(changed, 422, "idempotency-key-reused")
+        assert body["job_id"] == first.json()["id"]
+    assert api.queued_task_ids() == before and not api.spool_files()
+    # the same request (same bytes, same params written differently) still replays
+    again = _submit(alice, files["ply"], data={"params": '{ "method" : "dbscan" }'}, headers=key)
+    assert again.status_code == 202 and again.json()["id"] == first.json()["id"]
+    assert again.headers["idempotent-replayed"] == "true"
+    # a JSON submission naming an upload: another upload id under the same key is refused
+    uploads = [
+        alice.post("/v1/uploads?filename=scene.las", content=files["las"].read_bytes()).json()
+        for _ in range(2)
+    ]
+    json_key = {"Idempotency-Key": f"changed-json-{time.time_ns()}"}
+    made = alice.post("/v1/jobs", json={"upload_id": uploads[0]["id"]}, headers=json_key)
+    assert made.status_code == 202
+    other = alice.post("/v1/jobs", json={"upload_id": uploads[1]["id"]}, headers=json_key)
+    _assert_problem(other, 422, "idempotency-key-reused")
+    same = alice.post("/v1/jobs", json={"upload_id": uploads[0]["id"]}, headers=json_key)
+    assert same.status_code == 202 and same.json()["id"] == made.json()["id"]
+
+
 def test_concurrent_submits_with_one_key_make_one_job(api: Api, files: dict[str, Path]) -> None:
     key = {"Idempotency-Key": f"race-{time.time_ns()}"}
     answers: list[httpx.Response] = []
