@@ -25,6 +25,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.auth import Authenticator
+from service.cloud_checks import check_voxel_size
 from service.idempotency import check_replay, form_fingerprint, upload_fingerprint
 from service.jobs import (
     FINAL_STATUSES,
@@ -351,6 +352,7 @@ def _submit_form(
     if gt_field:
         check_ground_truth_field(summary, gt_field)
     params = resolve_params(parse_params(form.fields.get("params")), ctx.settings)
+    check_voxel_size(summary, params["voxel_size"])
 
     job_id = new_job_id()
     summary["key"] = f"jobs/{job_id}/input.{summary['format']}"
@@ -409,6 +411,7 @@ def _submit_upload(
     if body.ground_truth_field:
         check_ground_truth_field(summary, body.ground_truth_field)
     params = resolve_params(body.params, ctx.settings)
+    check_voxel_size(summary, params["voxel_size"])
 
     claimed = [ctx.uploads.claim(upload["id"])]
     if gt_upload is not None:

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from service.cloud_checks import cloud_bounds
 from service.problems import Problem
 from service.redact import scrub_paths
 from service.schemas import JobParams
@@ -67,7 +68,9 @@ def inspect_input(path: Path, filename: str, format: str | None) -> dict[str, An
     """Return the input summary of the cloud at `path` (format, points, fields, ...).
 
     Raises a 415 problem for an unknown format and a 422 problem for a file that is
-    unreadable, lies in its header, or holds no points.
+    unreadable, lies in its header, or holds no points (none finite, where the header or a
+    decode of a small file shows it). `bounds` is the finite points' [min xyz, max xyz] when
+    known cheaply (`service.cloud_checks.cloud_bounds`), else None.
     """
     io = _io()
     if format is not None:
@@ -89,13 +92,16 @@ def inspect_input(path: Path, filename: str, format: str | None) -> dict[str, An
         raise Problem(
             422, "empty-cloud", "The point cloud has no points", f"{filename} holds no points"
         )
+    fmt = info.format or detected
+    bounds = cloud_bounds(path, fmt, getattr(info, "bounds", None), filename)
     return {
         "filename": filename,
-        "format": info.format or detected,
+        "format": fmt,
         "points": int(info.points),
         "bytes": path.stat().st_size,
         "has_rgb": bool(info.has_rgb),
         "fields": [str(name) for name in info.fields],
+        "bounds": None if bounds is None else [list(bounds[0]), list(bounds[1])],
     }
 
 

@@ -255,6 +255,10 @@ BAD_SUBMISSIONS: dict[str, tuple[int, str]] = {
     "params-reserved-option": (422, "invalid-params"),
     "params-bad-option-name": (422, "invalid-params"),
     "params-bad-webhook": (422, "invalid-params"),
+    "voxel-too-small": (422, "voxel-size-too-small"),
+    "voxel-tiny-las": (422, "voxel-size-too-small"),
+    "voxel-too-large": (422, "voxel-size-too-large"),
+    "all-nan-cloud": (422, "empty-cloud"),
     "webhook-metadata": (422, "invalid-params"),
     "webhook-loopback": (422, "invalid-params"),
     "webhook-hex-ip": (422, "invalid-params"),
@@ -330,6 +334,16 @@ def test_bad_submissions_are_4xx_before_queueing(
         response = _submit(client, ply, params={"options": {"unit..k": 8}})
     elif case == "params-bad-webhook":
         response = _submit(client, ply, params={"webhook_url": "ftp://example.org/hook"})
+    elif case == "voxel-too-small":
+        response = _submit(client, ply, params={"voxel_size": 1e-5})
+    elif case == "voxel-tiny-las":  # extent from the LAS header
+        response = _submit(client, files["las"], params={"voxel_size": 1e-9})
+    elif case == "voxel-too-large":
+        response = _submit(client, files["npy"], params={"voxel_size": 50})
+    elif case == "all-nan-cloud":
+        nan = tmp_path / "nan.npy"
+        np.save(nan, np.full((N_POINTS, 3), np.nan))
+        response = _submit(client, nan)
     elif case.startswith("webhook-"):
         url = {
             "webhook-metadata": "http://169.254.169.254/latest/meta-data/",
@@ -363,10 +377,27 @@ def test_bad_submissions_are_4xx_before_queueing(
         assert str(N_POINTS - 1) in body["detail"] and str(N_POINTS) in body["detail"]
     if case.startswith("webhook-"):
         assert body["field"] == "webhook_url" and "pw" not in body["detail"]
+    if case.startswith("voxel-"):
+        assert body["field"] == "voxel_size"
+        limit = body.get("smallest_voxel_size", body.get("largest_voxel_size"))
+        assert f"{limit:g} m" in body["detail"]
     # nothing was queued, recorded or left on disk
     assert api.queued_task_ids() == before_tasks
     assert api.ctx.jobs.count_by_status() == before_jobs
     assert not api.spool_files()
+
+
+def test_suggested_voxel_limits_are_accepted(api: Api, files: dict[str, Path]) -> None:
+    """The limits a 422 names are themselves accepted, for the decoded and the header path."""
+    client = api.client()
+    for path in (files["ply"], files["las"]):
+        small = _submit(client, path, params={"voxel_size": 1e-4}).json()
+        accepted = _submit(client, path, params={"voxel_size": small["smallest_voxel_size"]})
+        assert accepted.status_code == 202, accepted.text
+        large = _submit(client, path, params={"voxel_size": 99}).json()
+        accepted = _submit(client, path, params={"voxel_size": large["largest_voxel_size"]})
+        assert accepted.status_code == 202, accepted.text
+        assert 0.005 < small["smallest_voxel_size"] < 0.05 < large["largest_voxel_size"] < 2
 
 
 def test_problem_details_never_hold_server_paths(

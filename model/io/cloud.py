@@ -77,3 +77,5 @@ class CloudInfo:
     points: int
     has_rgb: bool
     fields: list[str] = field(default_factory=list)
+    # (min xyz, max xyz) when the header records a bounding box (LAS/LAZ), else None
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None

@@ -96,6 +96,8 @@ def inspect(path: PathLike) -> CloudInfo:
         compressed = bool(header.are_points_compressed)
         names = list(header.point_format.dimension_names)
         extra = list(header.point_format.extra_dimension_names)
+        low = tuple(float(v) for v in header.mins)
+        high = tuple(float(v) for v in header.maxs)
     if count == 0:
         raise EmptyCloudError(f"{path}: the LAS header declares 0 points")
     body = size - offset
@@ -111,7 +113,9 @@ def inspect(path: PathLike) -> CloudInfo:
             "(truncated or lying header)"
         )
     fmt = "laz" if compressed else "las"
-    return CloudInfo(fmt, count, "red" in names, [*_STANDARD, *(field_name(n) for n in extra)])
+    fields = [*_STANDARD, *(field_name(n) for n in extra)]
+    bounds = (low, high) if len(low) == 3 and len(high) == 3 else None
+    return CloudInfo(fmt, count, "red" in names, fields, bounds)  # type: ignore[arg-type]
 
 
 def _chunks(path: PathLike, chunk_points: int) -> Iterator[tuple[int, object]]:
