@@ -39,7 +39,8 @@ from service.jobs import (
 )
 from service.metrics_prom import CONTENT_TYPE, ApiMetrics, RequestMetricsMiddleware
 from service.multipart import MalformedFormError, ParsedForm, parse_multipart
-from service.problems import PROBLEM_MEDIA_TYPE, Problem, install_problem_handlers, not_found
+from service.openapi_docs import BINARY, binary_response, finish_openapi, operation_id, problems
+from service.problems import Problem, install_problem_handlers, not_found
 from service.queue import QueueUnavailableError, TaskQueue
 from service.schemas import (
     Job,
@@ -47,7 +48,6 @@ from service.schemas import (
     JobList,
     JobStatus,
     LabelFormat,
-    ProblemDetails,
     ResultFormat,
     Upload,
     has_ground_truth,
@@ -85,10 +85,6 @@ _RESULT_MEDIA = {
     "ply": "application/octet-stream",
     "las": "application/vnd.las",
     "laz": "application/vnd.laszip",
-}
-PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
-    code: {"model": ProblemDetails, "content": {PROBLEM_MEDIA_TYPE: {}}}
-    for code in (400, 401, 404, 409, 413, 415, 422, 503)
 }
 
 
@@ -481,6 +477,7 @@ def _job_request_body_docs() -> dict[str, Any]:
     form_schema = {
         "type": "object",
         "required": ["file"],
+        "additionalProperties": False,
         "properties": {
             "file": {"type": "string", "format": "binary", "description": "the point cloud"},
             "format": {"type": "string", "description": "override the format from the name"},
@@ -551,7 +548,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="regiontx",
         version="0.1.0",
         description="Class-agnostic point cloud instance segmentation (Region-Transformer).",
-        responses=PROBLEM_RESPONSES,
+        generate_unique_id_function=operation_id,
     )
     app.state.ctx = ctx
     install_problem_handlers(app)
@@ -564,7 +561,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             extra = JobFromUpload.model_json_schema(ref_template="#/components/schemas/{model}")
             components.update(extra.pop("$defs", {}))
             components["JobFromUpload"] = extra
-            app.openapi_schema = schema
+            app.openapi_schema = finish_openapi(schema)
         return app.openapi_schema
 
     app.openapi = custom_openapi  # type: ignore[method-assign]
@@ -574,7 +571,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         """Return ok while the process is up."""
         return {"status": "ok"}
 
-    @app.get("/readyz", tags=["ops"])
+    @app.get("/readyz", tags=["ops"], responses=problems(503))
     def readyz(ctx: Ctx) -> dict[str, Any]:
         """Return ready when Redis answers and at least one worker answers a ping."""
         try:
@@ -597,7 +594,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         """Return the Prometheus text exposition."""
         return Response(ctx.metrics.render(), media_type=CONTENT_TYPE)
 
-    @app.post("/v1/uploads", status_code=201, response_model=Upload, tags=["uploads"])
+    @app.post(
+        "/v1/uploads",
+        status_code=201,
+        response_model=Upload,
+        tags=["uploads"],
+        responses=problems(401, 413, 422),
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "description": "the file's bytes, streamed",
+                "content": {"application/octet-stream": BINARY},
+            }
+        },
+    )
     async def create_upload(
         request: Request,
         owner: Owner,
@@ -638,13 +648,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         }
         return JSONResponse(body, status_code=201, headers={"Location": location})
 
-    @app.get("/v1/uploads/{upload_id}", response_model=Upload, tags=["uploads"])
+    @app.get(
+        "/v1/uploads/{upload_id}",
+        response_model=Upload,
+        tags=["uploads"],
+        responses=problems(401, 404),
+    )
     def get_upload(upload_id: str, owner: Owner, ctx: Ctx) -> dict[str, Any]:
         """Return an upload that no job has used yet."""
         record = _owned_upload(ctx, owner, upload_id)
         return {**record, "links": {"self": f"/v1/uploads/{upload_id}"}}
 
-    @app.delete("/v1/uploads/{upload_id}", status_code=204, tags=["uploads"])
+    @app.delete(
+        "/v1/uploads/{upload_id}", status_code=204, tags=["uploads"], responses=problems(401, 404)
+    )
     def delete_upload(upload_id: str, owner: Owner, ctx: Ctx) -> Response:
         """Remove an unused upload and its file."""
         record = _owned_upload(ctx, owner, upload_id)
@@ -657,6 +674,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         status_code=202,
         response_model=Job,
         tags=["jobs"],
+        responses=problems(400, 401, 404, 409, 413, 415, 422, 503),
         openapi_extra=_job_request_body_docs(),
     )
     async def create_job(request: Request, owner: Owner, ctx: Ctx) -> JSONResponse:
@@ -725,7 +743,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             record, 202, Location=f"/v1/jobs/{record['id']}", **{"Idempotent-Replayed": "true"}
         )
 
-    @app.get("/v1/jobs", response_model=JobList, tags=["jobs"])
+    @app.get("/v1/jobs", response_model=JobList, tags=["jobs"], responses=problems(401, 422))
     def list_jobs(
         owner: Owner,
         ctx: Ctx,
@@ -744,12 +762,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             links["next"] = f"/v1/jobs?{query}"
         return {"items": [job_view(r) for r in items], "next_cursor": next_cursor, "links": links}
 
-    @app.get("/v1/jobs/{job_id}", response_model=Job, tags=["jobs"])
+    @app.get("/v1/jobs/{job_id}", response_model=Job, tags=["jobs"], responses=problems(401, 404))
     def get_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
         """Return a job's status, progress, stage, times, ETA, error and result links."""
         return _job_response(_load_job(ctx, job_id, owner))
 
-    @app.get("/v1/jobs/{job_id}/labels", tags=["results"], response_class=Response)
+    @app.get(
+        "/v1/jobs/{job_id}/labels",
+        tags=["results"],
+        response_class=Response,
+        responses={
+            **binary_response(*_LABEL_MEDIA.values(), description="one label per point"),
+            **problems(401, 404, 409, 422),
+        },
+    )
     def get_labels(job_id: str, owner: Owner, ctx: Ctx, format: LabelFormat = "npy") -> Response:
         """Return one int32 label per input point, in input order (-1 = not processed)."""
         record = _finished_job(ctx, job_id, owner)
@@ -763,14 +789,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             _labels_text_stream(ctx, key, format), media_type=_LABEL_MEDIA[format], headers=headers
         )
 
-    @app.get("/v1/jobs/{job_id}/result", tags=["results"], response_class=Response)
+    @app.get(
+        "/v1/jobs/{job_id}/result",
+        tags=["results"],
+        response_class=Response,
+        responses={
+            **binary_response(*sorted(set(_RESULT_MEDIA.values())), description="the cloud"),
+            **problems(401, 404, 409, 422),
+        },
+    )
     def get_result(job_id: str, owner: Owner, ctx: Ctx, format: ResultFormat = "ply") -> Response:
         """Return the input cloud with an instance field and per-instance colours."""
         record = _finished_job(ctx, job_id, owner)
         key = _result_key(record, f"result_{format}", f"{format} result")
         return _file_download(ctx, key, _RESULT_MEDIA[format], f"{job_id}-instances.{format}")
 
-    @app.get("/v1/jobs/{job_id}/metrics", tags=["results"])
+    @app.get("/v1/jobs/{job_id}/metrics", tags=["results"], responses=problems(401, 404, 409))
     def get_metrics(job_id: str, owner: Owner, ctx: Ctx) -> dict[str, Any]:
         """Return ARI, AMI, NMI, precision, recall, mIoU and instance statistics."""
         record = _load_job(ctx, job_id, owner)
@@ -788,7 +822,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise Problem(404, "result-missing", "Result not available", "no metrics recorded")
         return json_safe({"job_id": job_id, "instances": record.get("instances"), **metrics})
 
-    @app.post("/v1/jobs/{job_id}/cancel", response_model=Job, tags=["jobs"])
+    @app.post(
+        "/v1/jobs/{job_id}/cancel",
+        response_model=Job,
+        tags=["jobs"],
+        responses={
+            202: {"model": Job, "description": "cancel requested; the running job stops soon"},
+            **problems(401, 404, 409),
+        },
+    )
     def cancel_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
         """Cancel a job: a queued one never starts, a running one stops at its next step."""
         record = _load_job(ctx, job_id, owner)
@@ -806,7 +848,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise not_found("Job", job_id) from exc
         return _job_response(record, 202 if record["status"] == "running" else 200)
 
-    @app.delete("/v1/jobs/{job_id}", status_code=204, tags=["jobs"])
+    @app.delete("/v1/jobs/{job_id}", status_code=204, tags=["jobs"], responses=problems(401, 404))
     def delete_job(job_id: str, owner: Owner, ctx: Ctx) -> Response:
         """Remove a job and all its files (a running job is asked to stop first)."""
         record = _load_job(ctx, job_id, owner)

@@ -97,6 +97,17 @@ def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
     ]
 
 
+def allowed_methods(request: Request) -> list[str]:
+    """Return every method some route of the app serves on the request's path, sorted."""
+    path = request.scope.get("path", request.url.path)
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        regex = getattr(route, "path_regex", None)
+        if regex is not None and regex.match(path):
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
+
+
 def install_problem_handlers(app: FastAPI) -> None:
     """Register the exception handlers that answer every error as a problem document."""
 
@@ -107,12 +118,17 @@ def install_problem_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         detail = exc.detail if isinstance(exc.detail, str) else _title_for_status(exc.status_code)
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            allowed = allowed_methods(request)
+            headers["Allow"] = ", ".join(allowed)
+            detail = f"{request.method} is not allowed here; allowed: {', '.join(allowed)}"
         problem = Problem(
             exc.status_code,
             _slug_for_status(exc.status_code),
             _title_for_status(exc.status_code),
             detail,
-            headers=dict(exc.headers or {}),
+            headers=headers,
         )
         return problem.response(request.url.path)
 

@@ -107,6 +107,18 @@ class InputSummary(BaseModel):
     )
 
 
+class ResolvedParams(BaseModel):
+    """The parameters a job runs with: what was submitted, defaults filled in."""
+
+    method: str | None = None
+    voxel_size: float | None = None
+    min_region_points: int | None = None
+    device: str | None = None
+    seed: int | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+    webhook_url: str | None = Field(default=None, description="credentials shown as ***")
+
+
 class Job(BaseModel):
     """A segmentation job as the API shows it."""
 
@@ -114,7 +126,7 @@ class Job(BaseModel):
     status: JobStatus
     progress: float = Field(ge=0, le=1)
     stage: JobStage
-    params: dict[str, Any]
+    params: ResolvedParams
     input: InputSummary
     points: int | None
     instances: int | None
@@ -149,13 +161,18 @@ class Upload(BaseModel):
 
 
 class ProblemDetails(BaseModel):
-    """RFC 9457 problem document (media type application/problem+json)."""
+    """RFC 9457 problem document (media type application/problem+json).
 
-    type: str
+    Problems may carry more members (e.g. `errors`, `field`, `smallest_voxel_size`).
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str = Field(description="urn:regiontx:problem:<slug>")
     title: str
     status: int
     detail: str
-    instance: str | None = None
+    instance: str | None = Field(default=None, description="the request path")
 
 
 def json_safe(value: Any) -> Any:
