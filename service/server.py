@@ -7,7 +7,10 @@ the beat scheduler that sweeps expired results), and the API under uvicorn. It p
 URL and whether auth is on, then watches the children. Ctrl-C or SIGTERM stops them in
 order: the API first (no new jobs), then the workers (warm shutdown: a running job gets
 `--shutdown-timeout` seconds to finish, then it is put back on the queue), then Redis.
-If any child dies on its own, the rest are stopped and the command exits non-zero.
+If a worker, the API or the embedded Redis dies on its own, it is restarted after a backoff
+(1 s, 2 s, 4 s, ... at most 30 s) while the rest keep serving; a child that dies more than
+`--max-restarts` times within RESTART_WINDOW_S is a crash loop, which stops the stack with
+exit code 1. Temp leftovers of a killed stack are removed at start (embedded Redis only).
 """
 
 from __future__ import annotations
@@ -31,8 +34,12 @@ from pydantic import ValidationError
 from service.embedded_redis import EmbeddedRedis, EmbeddedRedisError
 from service.settings import Settings, get_settings
 from worker.queues import WEBHOOK_QUEUE
+from worker.tmp_cleanup import clear_tmp
 
 _PR_SET_PDEATHSIG = 1
+RESTART_BACKOFF_S = 1.0
+RESTART_BACKOFF_CAP_S = 30.0
+RESTART_WINDOW_S = 300.0
 WEBHOOK_THREADS = 8
 
 
@@ -60,6 +67,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         default=10.0,
         help="seconds a running job gets to finish on Ctrl-C before it is requeued",
     )
+    parser.add_argument(
+        "--max-restarts",
+        type=int,
+        default=5,
+        help=f"restarts of one child within {RESTART_WINDOW_S:.0f} s before the stack stops "
+        "as a crash loop (default %(default)s; 0 = never restart)",
+    )
     parser.add_argument("--log-level", default="info", help="uvicorn/Celery log level")
 
 
@@ -82,10 +96,19 @@ def port_is_free(host: str, port: int) -> bool:
 
 @dataclass
 class Child:
-    """One supervised child process."""
+    """One supervised child process, with what it takes to start it again."""
 
     name: str
     process: subprocess.Popen[bytes]
+    argv: list[str] = field(default_factory=list)
+    env: dict[str, str] = field(default_factory=dict)
+    deaths: list[float] = field(default_factory=list)  # monotonic times, within the window
+    restart_at: float | None = None  # when a dead child is due to be started again
+
+
+def restart_delay(deaths: int, base_s: float = RESTART_BACKOFF_S) -> float:
+    """Return the wait before restarting a child that died `deaths` times in the window."""
+    return float(min(RESTART_BACKOFF_CAP_S, base_s * 2.0 ** max(0, deaths - 1)))
 
 
 @dataclass
@@ -99,6 +122,8 @@ class Supervisor:
     api: Child | None = None
     stopping: bool = False
     signals_seen: int = 0
+    max_restarts: int = 5
+    redis_deaths: list[float] = field(default_factory=list)
 
     def on_signal(self, signum: int, frame: FrameType | None) -> None:
         """Signal handler: the first Ctrl-C/SIGTERM stops the stack, a second hurries it."""
@@ -114,7 +139,63 @@ class Supervisor:
             start_new_session=True,
             preexec_fn=_die_with_parent,  # only a prctl call: safe before exec
         )
-        return Child(name, process)
+        return Child(name, process, list(argv), dict(env))
+
+    def respawn(self, child: Child) -> None:
+        """Start a dead child again with its first command line and environment."""
+        child.process = self.spawn(child.name, child.argv, child.env).process
+        child.restart_at = None
+        print(f"regiontx: {child.name} restarted (pid {child.process.pid})", flush=True)
+
+    def _died(self, deaths: list[float], now: float) -> int:
+        deaths[:] = [t for t in deaths if now - t < RESTART_WINDOW_S]
+        deaths.append(now)
+        return len(deaths)
+
+    def watch(self, now: float | None = None) -> str | None:
+        """Restart what died (after its backoff); returns a reason to stop on a crash loop."""
+        now = time.monotonic() if now is None else now
+        for child in [*self.workers, *([self.api] if self.api else [])]:
+            if child.restart_at is not None:
+                if now >= child.restart_at and not self.stopping:
+                    self.respawn(child)
+                continue
+            code = child.process.poll()
+            if code is None:
+                continue
+            # The child led its own process group: take down pool processes it left behind.
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(child.process.pid, signal.SIGKILL)
+            deaths = self._died(child.deaths, now)
+            if deaths > self.max_restarts:
+                return (
+                    f"{child.name} exited with code {code}, {deaths} times within "
+                    f"{RESTART_WINDOW_S:.0f} s (crash loop); stopping the stack"
+                )
+            delay = restart_delay(deaths)
+            print(
+                f"regiontx: {child.name} exited with code {code}; restarting it in {delay:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+            child.restart_at = now + delay
+        return self._watch_redis(now)
+
+    def _watch_redis(self, now: float) -> str | None:
+        process = self.redis.process if self.redis is not None else None
+        if self.redis is None or process is None or process.poll() is None:
+            return None
+        code = process.returncode
+        deaths = self._died(self.redis_deaths, now)
+        if deaths > self.max_restarts:
+            return f"redis-server exited with code {code}, {deaths} times (crash loop)"
+        print(f"regiontx: redis-server exited with code {code}; restarting it", file=sys.stderr)
+        self.redis.process = None
+        try:
+            self.redis.start()
+        except EmbeddedRedisError as exc:
+            return f"redis-server could not be restarted: {exc}"
+        return None
 
     def start_redis(self) -> str:
         """Start the embedded Redis unless REDIS_URL is set; returns the redis-py URL."""
@@ -306,7 +387,9 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
         raise ServeError(f"port {args.port} on {args.host} is in use; pick another with --port")
     settings.all_api_keys()  # a missing keys file is a start-up error, not a request error
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
-    supervisor = Supervisor(settings, shutdown_timeout_s=args.shutdown_timeout)
+    supervisor = Supervisor(
+        settings, shutdown_timeout_s=args.shutdown_timeout, max_restarts=max(0, args.max_restarts)
+    )
     previous = {
         sig: signal.signal(sig, supervisor.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)
     }
@@ -317,6 +400,9 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
             requeued = requeue_interrupted_tasks(redis_url)
             if requeued:
                 print(f"regiontx: requeued {requeued} job(s) interrupted by the last stop")
+            cleared = clear_tmp(settings.tmp_dir)
+            if cleared:
+                print(f"regiontx: removed {cleared} temp leftover(s) of the last stop")
         env = child_env(settings, redis_url)
         beat = not args.no_beat and workers > 0
         worker_env = {**env, **cpu_thread_env(settings, workers, env)}
@@ -340,14 +426,9 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
         if not supervisor.stopping:
             print(banner(settings, url, redis_note, workers, beat), flush=True)
         while not supervisor.stopping:
-            child = supervisor.exited_child()
-            if child is not None:
-                print(
-                    f"regiontx: {child.name} exited with code {child.process.returncode}; "
-                    "stopping the stack",
-                    file=sys.stderr,
-                    flush=True,
-                )
+            reason = supervisor.watch()
+            if reason is not None:
+                print(f"regiontx: {reason}", file=sys.stderr, flush=True)
                 code = 1
                 break
             time.sleep(0.5)

@@ -391,29 +391,68 @@ def test_serve_stops_every_child_on_sigterm(tmp_path: Path) -> None:
     assert alive == [], f"children still running: {alive}"
 
 
-def test_serve_stops_the_stack_when_a_worker_dies(tmp_path: Path) -> None:
+def test_serve_restarts_dead_children_and_stops_on_a_crash_loop(tmp_path: Path) -> None:
+    """A SIGKILLed worker and API come back (the API keeps answering while the worker is
+    down); a temp leftover of a killed run is gone at start; a second death of the same
+    worker within the window is a crash loop (--max-restarts 1): exit 1, no child left."""
     port = _free_port()
-    process = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "1"],
-        cwd=REPO,
-        env=_clean_env(REGIONTX_DATA_DIR=str(tmp_path / "data")),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    data = tmp_path / "data"
+    (data / "tmp" / f"job-{'a' * 32}-killed").mkdir(parents=True)  # left by a killed worker
+    log = tmp_path / "serve.log"
+
+    def logged(text: str) -> bool:
+        return text in log.read_text()
+
+    argv = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "1"]
+    with open(log, "w") as out:
+        process = subprocess.Popen(
+            [*argv, "--max-restarts", "1"],
+            cwd=REPO,
+            env=_clean_env(REGIONTX_DATA_DIR=str(data)),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+    base = f"http://127.0.0.1:{port}"
+    children: list[int] = []
     try:
         wait_until(lambda: _ready(port), 90, "regiontx serve to be ready", interval_s=0.3)
+        assert not (data / "tmp" / f"job-{'a' * 32}-killed").exists()
+        assert logged("removed 1 temp leftover(s)")
+
+        def worker_pid() -> int | None:
+            for pid in _children(process.pid):
+                line = _cmdline(pid)
+                if b"service.cli\x00worker" in line and b"webhooks" not in line:
+                    return pid
+            return None
+
+        first = worker_pid()
+        assert first is not None
+        os.kill(first, signal.SIGKILL)  # like the OOM killer
+        assert httpx.get(f"{base}/healthz", timeout=5).status_code == 200  # still serving
+        wait_until(lambda: logged("worker 0 restarted"), 60, "worker 0 to be restarted")
+        assert logged("worker 0 exited with code -9; restarting it in 1 s")
+        with RegionTxClient(base) as client:
+            job = client.submit(files_ply(tmp_path), method="region-growing")
+            assert client.wait(job["id"], timeout_s=90)["status"] == "succeeded"
+
+        api = next(p for p in _children(process.pid) if b"uvicorn" in _cmdline(p))
+        os.kill(api, signal.SIGKILL)
+        wait_until(lambda: logged("api restarted"), 60, "the API to be restarted")
+        wait_until(lambda: _ready(port), 60, "the restarted API", interval_s=0.3)
+
         children = _children(process.pid)
-        workers = [pid for pid in children if b"service.cli\x00worker" in _cmdline(pid)]
-        assert any(b"webhooks" in _cmdline(pid) for pid in workers)  # the webhook worker
-        worker = next(pid for pid in workers if b"webhooks" not in _cmdline(pid))
-        os.kill(worker, signal.SIGKILL)  # like the OOM killer
-        output, _ = process.communicate(timeout=60)
+        second = worker_pid()
+        assert second is not None and second != first
+        os.kill(second, signal.SIGKILL)
+        process.wait(timeout=90)
     finally:
         if process.poll() is None:
             process.kill()
+    output = log.read_text()
     assert process.returncode == 1, output
-    assert "worker 0 exited with code -9; stopping the stack" in output
+    assert "worker 0 exited with code -9, 2 times within 300 s (crash loop)" in output
     alive = [pid for pid in children if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
     assert alive == [], f"children still running: {alive}"
 

@@ -398,6 +398,39 @@ def test_expiry_sweep_removes_expired_jobs_and_uploads(
     assert store.get(kept) is not None and storage.exists(f"jobs/{kept}/input.ply")
 
 
+def test_leftovers_of_killed_processes_are_removed_from_tmp(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    """What a worker SIGKILLed while writing leaves (`tmp/job-<id>-*`) goes when the job
+    reruns; the sweep removes those of final or deleted jobs and spools older than a day."""
+    tmp = Path(worker_stack.env["REGIONTX_DATA_DIR"]) / "tmp"
+    tmp.mkdir(parents=True, exist_ok=True)
+    rerun = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
+    interrupted = tmp / f"job-{rerun}-killed"
+    (interrupted / "half").mkdir(parents=True)
+    (interrupted / "half" / "result.laz").write_bytes(b"")  # empty: killed mid-write
+    enqueue(worker_stack, rerun)
+    assert worker_stack.wait_for_job(rerun)["status"] == "succeeded"
+    assert not interrupted.exists()
+
+    gone_job = tmp / f"job-{'f' * 32}-left"  # its job no longer exists
+    waiting = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
+    live_job = tmp / f"job-{waiting}-running"  # a queued job: kept
+    old_spool, new_spool = tmp / "form-old", tmp / "upload-new"
+    for path in (gone_job, live_job, old_spool, new_spool):
+        path.mkdir()
+    day_ago = time.time() - 25 * 3600
+    os.utime(old_spool, (day_ago, day_ago))
+    removed = worker_stack.celery.send_task(SWEEP_TASK).get(timeout=30)
+    assert removed["tmp"] >= 2
+    assert not gone_job.exists() and not old_spool.exists()
+    assert live_job.exists() and new_spool.exists()
+    worker_stack.store().request_cancel(waiting)
+    worker_stack.celery.send_task(SWEEP_TASK).get(timeout=30)
+    assert not live_job.exists()  # final now
+    new_spool.rmdir()
+
+
 def test_worker_modules_do_not_import_torch() -> None:
     code = (
         "import sys, worker.celery_app, worker.tasks, worker.main; "

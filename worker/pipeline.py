@@ -321,7 +321,10 @@ def run_job(
     still "running" when this returns, and the chord's tasks finish it.
     """
     from worker import tiled
+    from worker.tmp_cleanup import remove_job_tmp
 
+    if remove_job_tmp(ctx.settings.tmp_dir, job_id):  # an earlier attempt was killed mid-way
+        logger.info("job %s: removed the temp files of an interrupted attempt", job_id)
     current = ctx.store.get(job_id)
     if (
         current is not None

@@ -14,7 +14,7 @@ from celery import Task, chord, group
 from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 from celery.signals import worker_process_init
 
-from service.jobs import utcnow
+from service.jobs import FINAL_STATUSES, utcnow
 from service.schemas import job_view
 from service.settings import get_settings
 from service.webhook_guard import WebhookAllowList
@@ -32,6 +32,7 @@ from worker.queues import (
     WEBHOOK_QUEUE,
     WEBHOOK_TASK,
 )
+from worker.tmp_cleanup import sweep_tmp
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -227,7 +228,8 @@ def deliver_webhook(self: Task, job_id: str, url: str, event: str, payload: dict
 
 
 def sweep_expired_now(ctx: WorkerContext) -> dict[str, int]:
-    """Delete expired jobs (record and files) and expired unused uploads; returns counts."""
+    """Delete expired jobs (record and files), expired unused uploads and temp leftovers of
+    killed processes (`worker.tmp_cleanup.sweep_tmp`); returns the counts."""
     from service.jobs import UploadStore
 
     now = utcnow()
@@ -242,12 +244,20 @@ def sweep_expired_now(ctx: WorkerContext) -> dict[str, int]:
         ctx.storage.delete_prefix(f"uploads/{upload_id}")
         uploads_store.delete(upload_id)
         uploads += 1
-    if jobs or uploads:
-        logger.info("expiry sweep removed %d jobs and %d uploads", jobs, uploads)
-    return {"jobs": jobs, "uploads": uploads}
+    tmp = sweep_tmp(ctx.settings.tmp_dir, lambda job_id: _job_is_live(ctx, job_id))
+    if jobs or uploads or tmp:
+        logger.info(
+            "expiry sweep removed %d jobs, %d uploads, %d temp leftovers", jobs, uploads, tmp
+        )
+    return {"jobs": jobs, "uploads": uploads, "tmp": tmp}
+
+
+def _job_is_live(ctx: WorkerContext, job_id: str) -> bool:
+    record = ctx.store.get(job_id)
+    return record is not None and record["status"] not in FINAL_STATUSES
 
 
 @app.task(name=SWEEP_TASK, queue=MAINTENANCE_QUEUE)
 def sweep_expired() -> dict[str, int]:
-    """Celery beat task: remove expired results; returns how many jobs and uploads went."""
+    """Celery beat task: remove expired results; returns how many jobs, uploads, temp went."""
     return sweep_expired_now(worker_context())
