@@ -24,7 +24,7 @@ from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from service.auth import Authenticator
+from service.auth import Authenticator, OpsAuthMiddleware
 from service.cloud_checks import check_voxel_size
 from service.idempotency import check_replay, form_fingerprint, upload_fingerprint
 from service.jobs import (
@@ -553,6 +553,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.ctx = ctx
     install_problem_handlers(app)
     app.add_middleware(RequestMetricsMiddleware, metrics=ctx.metrics)
+    if settings.require_key_for_ops:
+        app.add_middleware(OpsAuthMiddleware, auth=ctx.auth)
 
     def custom_openapi() -> dict[str, Any]:
         if app.openapi_schema is None:

@@ -8,6 +8,7 @@ is off and every request belongs to the owner `anonymous`.
 from __future__ import annotations
 
 import hashlib
+from typing import Any
 
 from service.problems import Problem
 
@@ -55,3 +56,27 @@ class Authenticator:
                 headers=challenge,
             )
         return owner
+
+
+# What REGIONTX_REQUIRE_KEY_FOR_OPS protects besides /v1 (the probes /healthz, /readyz stay open).
+OPS_PATHS = frozenset({"/metrics", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"})
+
+
+class OpsAuthMiddleware:
+    """ASGI middleware: requests for OPS_PATHS need a valid API key (401 problem otherwise)."""
+
+    def __init__(self, app: Any, auth: Authenticator) -> None:
+        self.app = app
+        self.auth = auth
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        """Answer 401 for an OPS_PATHS request without a valid key; pass the rest on."""
+        if scope["type"] == "http" and scope.get("path") in OPS_PATHS:
+            headers = dict(scope.get("headers") or [])
+            raw = headers.get(b"authorization")
+            try:
+                self.auth.owner_for(raw.decode("latin-1") if raw is not None else None)
+            except Problem as problem:
+                await problem.response(scope["path"])(scope, receive, send)
+                return
+        await self.app(scope, receive, send)

@@ -41,6 +41,10 @@ class Settings(BaseSettings):
         default_factory=list, description="comma-separated API keys; none = auth off"
     )
     api_keys_file: Path | None = Field(default=None, description="file with one API key a line")
+    require_key_for_ops: bool = Field(
+        default=False,
+        description="with API keys set, /metrics, /openapi.json, /docs and /redoc need one too",
+    )
     max_upload_bytes: int = Field(default=20 * GIB, gt=0)
     result_ttl: int = Field(default=7 * 24 * 3600, gt=0, description="seconds results are kept")
     webhook_secret: str | None = Field(

@@ -501,6 +501,27 @@ def test_auth_off_without_keys(
         assert job["params"]["method"] == "region-transformer"  # the shipped default
 
 
+def test_ops_endpoints_can_require_a_key(redis_server: EmbeddedRedis, tmp_path: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    settings = Settings(
+        redis_url=redis_server.url,
+        data_dir=tmp_path,
+        api_keys=[KEYS["alice"]],
+        require_key_for_ops=True,
+    )
+    with TestClient(create_app(settings)) as client:
+        good = {"Authorization": f"Bearer {KEYS['alice']}"}
+        bad = {"Authorization": "Bearer guessed"}
+        for path in ("/metrics", "/openapi.json", "/docs", "/redoc"):
+            _assert_problem(client.get(path), 401, "unauthorized")  # type: ignore[arg-type]
+            _assert_problem(client.get(path, headers=bad), 401, "unauthorized")  # type: ignore[arg-type]
+            assert client.get(path, headers=good).status_code == 200, path
+        assert client.get("/healthz").status_code == 200  # probes stay open
+    with TestClient(create_app(settings.model_copy(update={"require_key_for_ops": False}))) as c:
+        assert c.get("/metrics").status_code == 200 and c.get("/openapi.json").status_code == 200
+
+
 def test_idempotency_key_gives_the_same_job(api: Api, files: dict[str, Path]) -> None:
     alice, bob = api.client("alice"), api.client("bob")
     key = {"Idempotency-Key": f"scan-{time.time_ns()}"}
