@@ -12,6 +12,7 @@ import logging
 from http import HTTPStatus
 from typing import Any
 
+import redis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -137,6 +138,19 @@ def install_problem_handlers(app: FastAPI) -> None:
         errors = _validation_errors(exc)
         detail = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors) or "invalid"
         problem = Problem(422, "invalid-request", "Invalid request", detail, errors=errors)
+        return problem.response(request.url.path)
+
+    @app.exception_handler(redis.ConnectionError)
+    @app.exception_handler(redis.TimeoutError)
+    async def _redis_down(request: Request, exc: Exception) -> JSONResponse:
+        logger.error("Redis unavailable on %s %s: %s", request.method, request.url.path, exc)
+        problem = Problem(
+            503,
+            "redis-unavailable",
+            "Service unavailable",
+            "the job store is unavailable; try again shortly",
+            headers={"Retry-After": "2"},
+        )
         return problem.response(request.url.path)
 
     @app.exception_handler(Exception)

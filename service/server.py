@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import json
 import os
 import signal
 import socket
@@ -74,6 +75,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help=f"restarts of one child within {RESTART_WINDOW_S:.0f} s before the stack stops "
         "as a crash loop (default %(default)s; 0 = never restart)",
     )
+    parser.add_argument(
+        "--restart-backoff",
+        type=float,
+        default=RESTART_BACKOFF_S,
+        help="seconds before the first restart of a dead child, doubling with each death "
+        f"in the window up to {RESTART_BACKOFF_CAP_S:.0f} s (default %(default)s)",
+    )
     parser.add_argument("--log-level", default="info", help="uvicorn/Celery log level")
 
 
@@ -123,6 +131,8 @@ class Supervisor:
     stopping: bool = False
     signals_seen: int = 0
     max_restarts: int = 5
+    restart_backoff_s: float = RESTART_BACKOFF_S
+    redis_url: str | None = None
     redis_deaths: list[float] = field(default_factory=list)
 
     def on_signal(self, signum: int, frame: FrameType | None) -> None:
@@ -166,13 +176,15 @@ class Supervisor:
             # The child led its own process group: take down pool processes it left behind.
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(child.process.pid, signal.SIGKILL)
+            if child is not self.api and self.redis_url:
+                self._requeue_orphans(child)
             deaths = self._died(child.deaths, now)
             if deaths > self.max_restarts:
                 return (
                     f"{child.name} exited with code {code}, {deaths} times within "
                     f"{RESTART_WINDOW_S:.0f} s (crash loop); stopping the stack"
                 )
-            delay = restart_delay(deaths)
+            delay = restart_delay(deaths, self.restart_backoff_s)
             print(
                 f"regiontx: {child.name} exited with code {code}; restarting it in {delay:.0f} s",
                 file=sys.stderr,
@@ -180,6 +192,15 @@ class Supervisor:
             )
             child.restart_at = now + delay
         return self._watch_redis(now)
+
+    def _requeue_orphans(self, child: Child) -> None:
+        try:
+            requeued = requeue_orphaned_tasks(self.redis_url or "", self.settings, time.time())
+        except Exception as exc:  # Redis down too: the visibility timeout still applies
+            print(f"regiontx: could not requeue the tasks of {child.name}: {exc}", flush=True)
+            return
+        if requeued:
+            print(f"regiontx: requeued {requeued} task(s) {child.name} held", flush=True)
 
     def _watch_redis(self, now: float) -> str | None:
         process = self.redis.process if self.redis is not None else None
@@ -277,6 +298,49 @@ def requeue_interrupted_tasks(redis_url: str) -> int:
         for tag in tags:
             channel.qos.restore_by_tag(tag, client)
     return len(tags)
+
+
+def requeue_orphaned_tasks(redis_url: str, settings: Settings, died_at: float) -> int:
+    """Put back on their queues the tasks a dead worker held; returns how many.
+
+    A worker main process killed outright (SIGKILL, OOM) cannot reject its running or
+    prefetched tasks, and Redis would redeliver them only after the visibility timeout
+    (hours). Every unacknowledged task delivered before `died_at` (unix time) that no living
+    worker reports as active, reserved or scheduled belonged to the dead one.
+    """
+    from kombu import Connection
+
+    from service.settings import celery_url
+    from worker.celery_app import make_celery
+
+    inspect = make_celery(settings.model_copy(update={"redis_url": redis_url})).control.inspect(
+        timeout=1.0
+    )
+    held: set[str] = set()
+    for listing in (inspect.active(), inspect.reserved(), inspect.scheduled()):
+        for tasks in (listing or {}).values():
+            for task in tasks:
+                request = task.get("request", task)
+                if request.get("id"):
+                    held.add(str(request["id"]))
+    requeued = 0
+    with Connection(celery_url(redis_url)) as connection:
+        channel = connection.default_channel
+        client = channel.client
+        for tag, delivered in client.zrange(channel.unacked_index_key, 0, -1, withscores=True):
+            if delivered >= died_at:
+                continue
+            raw = client.hget(channel.unacked_key, tag)
+            if raw is None:
+                continue
+            try:
+                task_id = str(json.loads(raw)[0]["headers"]["id"])
+            except (ValueError, KeyError, IndexError, TypeError):
+                continue
+            if task_id not in held:
+                channel.qos.restore_by_tag(tag, client)
+                requeued += 1
+    return requeued
 
 
 def child_env(settings: Settings, redis_url: str) -> dict[str, str]:
@@ -388,7 +452,10 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
     settings.all_api_keys()  # a missing keys file is a start-up error, not a request error
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
     supervisor = Supervisor(
-        settings, shutdown_timeout_s=args.shutdown_timeout, max_restarts=max(0, args.max_restarts)
+        settings,
+        shutdown_timeout_s=args.shutdown_timeout,
+        max_restarts=max(0, args.max_restarts),
+        restart_backoff_s=max(0.0, args.restart_backoff),
     )
     previous = {
         sig: signal.signal(sig, supervisor.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)
@@ -396,6 +463,7 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
     code = 0
     try:
         redis_url = supervisor.start_redis()
+        supervisor.redis_url = redis_url
         if supervisor.redis is not None:
             requeued = requeue_interrupted_tasks(redis_url)
             if requeued:

@@ -522,6 +522,17 @@ def test_ops_endpoints_can_require_a_key(redis_server: EmbeddedRedis, tmp_path: 
         assert c.get("/metrics").status_code == 200 and c.get("/openapi.json").status_code == 200
 
 
+def test_redis_down_is_a_503_problem(tmp_path: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    app = create_app(Settings(redis_url="redis://127.0.0.1:1/0", data_dir=tmp_path))
+    with TestClient(app, raise_server_exceptions=False) as client:
+        for path in ("/v1/jobs", "/v1/jobs/abc"):
+            response = client.get(path)
+            body = _assert_problem(response, 503, "redis-unavailable")  # type: ignore[arg-type]
+            assert response.headers["retry-after"] == "2" and "Traceback" not in body["detail"]
+
+
 def test_idempotency_key_gives_the_same_job(api: Api, files: dict[str, Path]) -> None:
     alice, bob = api.client("alice"), api.client("bob")
     key = {"Idempotency-Key": f"scan-{time.time_ns()}"}

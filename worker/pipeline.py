@@ -189,6 +189,24 @@ def _announce(ctx: WorkerContext, record: JobRecord, on_final: FinalHook | None)
     return record
 
 
+# Losing Redis mid-job is the deployment's fault, not the job's (worker.tasks reruns it).
+REDIS_ERRORS = (redis.ConnectionError, redis.TimeoutError)
+
+
+def wait_for_redis(ctx: WorkerContext, timeout_s: float, interval_s: float = 0.5) -> bool:
+    """Return True once the job store's Redis answers PING, False after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if ctx.store.redis.ping():
+                return True
+        except redis.RedisError:
+            pass
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(interval_s)
+
+
 def fail_job(
     ctx: WorkerContext, job_id: str, error: dict[str, str], on_final: FinalHook | None = None
 ) -> JobRecord | None:
@@ -380,6 +398,8 @@ def _run_started(
         logger.info("job %s canceled while running", job_id)
         final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
         return "canceled" if final is None else str(final["status"])
+    except REDIS_ERRORS:
+        raise  # Redis is down, not the job: the task waits for it and runs the job again
     except Exception as exc:
         logger.exception("job %s failed", job_id)
         final = fail_job(ctx, job_id, error_for_exception(exc), on_final)

@@ -20,7 +20,14 @@ from service.settings import get_settings
 from service.webhook_guard import WebhookAllowList
 from worker import tiled, webhooks
 from worker.celery_app import app
-from worker.pipeline import WorkerContext, error_for_exception, fail_job, run_job
+from worker.pipeline import (
+    REDIS_ERRORS,
+    WorkerContext,
+    error_for_exception,
+    fail_job,
+    run_job,
+    wait_for_redis,
+)
 from worker.queues import (
     MAINTENANCE_QUEUE,
     MERGE_TASK,
@@ -40,6 +47,7 @@ WEBHOOK_MAX_RETRIES = 6
 WEBHOOK_BACKOFF_BASE_S = 1.0
 WEBHOOK_BACKOFF_CAP_S = 300.0
 WEBHOOK_TIMEOUT_S = 10.0
+REDIS_WAIT_S = 120.0
 
 _context: WorkerContext | None = None
 
@@ -113,10 +121,22 @@ def dispatch_tiles(job_id: str, n_tiles: int) -> None:
 
 @app.task(name=SEGMENT_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
 def segment(self: Task, job_id: str) -> str:
-    """Run segmentation job `job_id` (a large input: split into tile tasks); returns its status."""
-    status = run_job(
-        worker_context(), job_id, on_final=send_final_webhook, dispatch_tiles=dispatch_tiles
-    )
+    """Run segmentation job `job_id` (a large input: split into tile tasks); returns its status.
+
+    When Redis goes away mid-job (killed, restarting), the job is not failed: the task waits
+    up to REDIS_WAIT_S for Redis and runs the job again (counting an attempt).
+    """
+    ctx = worker_context()
+    while True:
+        try:
+            status = run_job(
+                ctx, job_id, on_final=send_final_webhook, dispatch_tiles=dispatch_tiles
+            )
+            break
+        except REDIS_ERRORS as exc:
+            logger.warning("job %s: lost Redis (%s); waiting to run it again", job_id, exc)
+            if not wait_for_redis(ctx, REDIS_WAIT_S):
+                raise
     logger.info("job %s: %s", job_id, status)
     return status
 

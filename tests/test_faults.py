@@ -1,0 +1,29 @@
+"""The fault bench (bench/faults.py) in small: one SIGKILL of each part of a real
+`regiontx serve` (worker pool process, worker main, API, Redis, the whole stack) with jobs
+queued and running; every job must succeed, be announced once, and leave nothing in tmp.
+The full run (20 rounds each) is `python bench/faults.py`, results in docs/reliability.md.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+
+import faults  # noqa: E402
+
+
+def test_every_job_survives_one_kill_of_each_part(tmp_path: Path) -> None:
+    results = faults.run_bench(
+        1, faults.FAULTS, n_jobs=2, timeout_s=90, root=tmp_path, progress=False, job_seconds=1.0
+    )
+    assert [r.fault for r in results] == list(faults.FAULTS)
+    failed = [r.__dict__ for r in results if not r.ok]
+    assert not failed, (
+        f"{faults.summary(results)}\n{failed}\n" + ((tmp_path / "serve.log").read_text()[-3000:])
+    )
+    for result in results:
+        assert result.killed and result.recovered_s is not None
+        assert len(result.jobs) == 2 and set(result.statuses.values()) == {"succeeded"}
