@@ -39,7 +39,14 @@ from service.jobs import (
 )
 from service.metrics_prom import CONTENT_TYPE, ApiMetrics, RequestMetricsMiddleware
 from service.multipart import MalformedFormError, ParsedForm, parse_multipart
-from service.openapi_docs import BINARY, binary_response, finish_openapi, operation_id, problems
+from service.openapi_docs import (
+    BINARY,
+    LABELS_JSON,
+    binary_response,
+    finish_openapi,
+    operation_id,
+    problems,
+)
 from service.problems import Problem, install_problem_handlers, not_found
 from service.queue import QueueUnavailableError, TaskQueue
 from service.schemas import (
@@ -774,7 +781,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         tags=["results"],
         response_class=Response,
         responses={
-            **binary_response(*_LABEL_MEDIA.values(), description="one label per point"),
+            200: {
+                "description": "one int32 label per point (npy, json or csv)",
+                "content": {
+                    "application/octet-stream": BINARY,
+                    "application/json": {"schema": LABELS_JSON},
+                    "text/csv": {"schema": {"type": "string"}},
+                },
+            },
             **problems(401, 404, 409, 422),
         },
     )

@@ -24,6 +24,11 @@ PROBLEM_REF = "#/components/schemas/ProblemDetails"
 BEARER_SCHEME = "bearerAuth"
 SECURED_PREFIX = "/v1/"
 BINARY = {"schema": {"type": "string", "format": "binary"}}
+LABELS_JSON = {
+    "type": "object",
+    "required": ["labels"],
+    "properties": {"labels": {"type": "array", "items": {"type": "integer"}}},
+}
 
 
 def operation_id(route: APIRoute) -> str:
