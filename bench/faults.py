@@ -119,6 +119,7 @@ class Serve:
     log: Path
     process: subprocess.Popen[bytes] | None = None
     starts: int = 0
+    extra_args: list[str] = field(default_factory=list)
 
     @property
     def url(self) -> str:
@@ -146,7 +147,7 @@ class Serve:
         """Start the stack and wait until /readyz answers 200."""
         argv = [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port)]
         argv += ["--workers", "1", "--no-beat", "--restart-backoff", "0"]
-        argv += ["--max-restarts", "100000", "--log-level", "warning"]
+        argv += ["--max-restarts", "100000", "--log-level", "warning", *self.extra_args]
         with open(self.log, "a") as out:
             self.process = subprocess.Popen(
                 argv, cwd=REPO, env=self.env(), stdout=out, stderr=subprocess.STDOUT

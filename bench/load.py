@@ -1,11 +1,13 @@
 """Load bench: status polls and /healthz from concurrent clients while a job runs.
 
 Starts `regiontx serve --workers 1` (fresh data directory, embedded Redis, auth off),
-submits one region-growing job on a generated room of `--points` points (it keeps the worker
-busy), and while it runs `--clients` clients on loopback alternate `GET /v1/jobs/{id}` and
+submits one job (`--method`, default region-transformer) on a generated room of `--points`
+points, which keeps the worker busy (the result says whether it still ran at the end), and
+while it runs `--clients` clients on loopback alternate `GET /v1/jobs/{id}` and
 `GET /healthz` for `--seconds`. Prints requests per second and latency percentiles.
 
-    python bench/load.py --clients 20 --seconds 20 --points 1000000
+    python bench/load.py --clients 20 --seconds 15 --points 1000000
+    python bench/load.py --clients 20 --seconds 15 --points 1000000 --worker-nice 0
 """
 
 from __future__ import annotations
@@ -51,7 +53,14 @@ def _client_loop(url: str, job_id: str, stop_at: float, latencies: list[float], 
         latencies.extend(mine)
 
 
-def run_load(clients: int, seconds: float, points: int, root: Path) -> dict[str, float]:
+def run_load(
+    clients: int,
+    seconds: float,
+    points: int,
+    root: Path,
+    worker_nice: int | None = None,
+    method: str = "region-transformer",
+) -> dict[str, float]:
     """Run the load against a fresh stack; returns rps and latency percentiles (ms)."""
     from model.io import PointCloud, write_point_cloud
     from model.synthetic import generate_scene
@@ -60,13 +69,15 @@ def run_load(clients: int, seconds: float, points: int, root: Path) -> dict[str,
     cloud = root / "room.ply"
     write_point_cloud(cloud, PointCloud(scene.xyz, scene.rgb), None)
     serve = Serve(root / "data", free_port(), root / "serve.log")
+    if worker_nice is not None:
+        serve.extra_args = ["--worker-nice", str(worker_nice)]
     serve.start()
     try:
         with open(cloud, "rb") as handle:
             job = httpx.post(
                 f"{serve.url}/v1/jobs",
                 files={"file": (cloud.name, handle)},
-                data={"params": json.dumps({"method": "region-growing"})},
+                data={"params": json.dumps({"method": method})},
                 timeout=120,
             ).json()
         deadline = time.monotonic() + 60
@@ -104,6 +115,9 @@ def run_load(clients: int, seconds: float, points: int, root: Path) -> dict[str,
         "p99_ms": round(float(np.percentile(values, 99)), 1),
         "max_ms": round(float(values.max()), 1),
         "job_status_after": status,
+        "worker_nice": "default" if worker_nice is None else worker_nice,
+        "method": method,
+        "points": points,
     }
 
 
@@ -113,10 +127,14 @@ def main() -> int:
     parser.add_argument("--clients", type=int, default=20)
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--points", type=int, default=1_000_000)
+    parser.add_argument("--worker-nice", type=int, default=None, help="regiontx serve option")
+    parser.add_argument("--method", default="region-transformer", help="the busy job's method")
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="regiontx-load-"))
     try:
-        result = run_load(args.clients, args.seconds, args.points, root)
+        result = run_load(
+            args.clients, args.seconds, args.points, root, args.worker_nice, args.method
+        )
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(json.dumps({**result, "machine": f"{platform.node()}, {os.cpu_count()} cores"}))

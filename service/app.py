@@ -109,13 +109,14 @@ class ApiContext:
     metrics: ApiMetrics
 
 
-def _context(request: Request) -> ApiContext:
+# The dependencies do no I/O: async, so FastAPI calls them inline instead of in a thread.
+async def _context(request: Request) -> ApiContext:
     return request.app.state.ctx
 
 
-def current_owner(request: Request) -> str:
+async def current_owner(request: Request) -> str:
     """Return the owner id of the request's API key (a 401 problem when it has none)."""
-    return _context(request).auth.owner_for(request.headers.get("authorization"))
+    return request.app.state.ctx.auth.owner_for(request.headers.get("authorization"))
 
 
 Owner = Annotated[str, Depends(current_owner)]
@@ -576,7 +577,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.openapi = custom_openapi  # type: ignore[method-assign]
 
     @app.get("/healthz", tags=["ops"])
-    def healthz() -> dict[str, str]:
+    async def healthz() -> dict[str, str]:
         """Return ok while the process is up."""
         return {"status": "ok"}
 
@@ -772,8 +773,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return {"items": [job_view(r) for r in items], "next_cursor": next_cursor, "links": links}
 
     @app.get("/v1/jobs/{job_id}", response_model=Job, tags=["jobs"], responses=problems(401, 404))
-    def get_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
-        """Return a job's status, progress, stage, times, ETA, error and result links."""
+    async def get_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
+        """Return a job's status, progress, stage, times, ETA, error and result links.
+
+        The hot polling path: one Redis GET, run inline (a thread hop per poll costs more
+        than the GET on the local socket).
+        """
         return _job_response(_load_job(ctx, job_id, owner))
 
     @app.get(

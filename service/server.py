@@ -41,6 +41,7 @@ _PR_SET_PDEATHSIG = 1
 RESTART_BACKOFF_S = 1.0
 RESTART_BACKOFF_CAP_S = 30.0
 RESTART_WINDOW_S = 300.0
+WORKER_NICE = 10
 WEBHOOK_THREADS = 8
 
 
@@ -82,6 +83,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="seconds before the first restart of a dead child, doubling with each death "
         f"in the window up to {RESTART_BACKOFF_CAP_S:.0f} s (default %(default)s)",
     )
+    parser.add_argument(
+        "--worker-nice",
+        type=int,
+        default=WORKER_NICE,
+        help="run segmentation workers this many nice steps below the API, so status polls "
+        "stay fast while jobs use every core (default %(default)s; 0 = same priority)",
+    )
     parser.add_argument("--log-level", default="info", help="uvicorn/Celery log level")
 
 
@@ -110,6 +118,7 @@ class Child:
     process: subprocess.Popen[bytes]
     argv: list[str] = field(default_factory=list)
     env: dict[str, str] = field(default_factory=dict)
+    nice: int = 0
     deaths: list[float] = field(default_factory=list)  # monotonic times, within the window
     restart_at: float | None = None  # when a dead child is due to be started again
 
@@ -140,20 +149,28 @@ class Supervisor:
         self.signals_seen += 1
         self.stopping = True
 
-    def spawn(self, name: str, argv: list[str], env: dict[str, str]) -> Child:
-        """Start child `name` in its own session (Ctrl-C reaches only the supervisor)."""
+    def spawn(self, name: str, argv: list[str], env: dict[str, str], nice: int = 0) -> Child:
+        """Start child `name` in its own session (Ctrl-C reaches only the supervisor), `nice`
+        steps below the supervisor's priority."""
+
+        def before_exec() -> None:  # only a prctl and a nice call: safe before exec
+            _die_with_parent()
+            if nice:
+                with contextlib.suppress(OSError):
+                    os.nice(nice)
+
         process = subprocess.Popen(
             argv,
             env=env,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
-            preexec_fn=_die_with_parent,  # only a prctl call: safe before exec
+            preexec_fn=before_exec,
         )
-        return Child(name, process, list(argv), dict(env))
+        return Child(name, process, list(argv), dict(env), nice=nice)
 
     def respawn(self, child: Child) -> None:
         """Start a dead child again with its first command line and environment."""
-        child.process = self.spawn(child.name, child.argv, child.env).process
+        child.process = self.spawn(child.name, child.argv, child.env, child.nice).process
         child.restart_at = None
         print(f"regiontx: {child.name} restarted (pid {child.process.pid})", flush=True)
 
@@ -476,7 +493,8 @@ def serve(args: argparse.Namespace, settings: Settings) -> int:
         worker_env = {**env, **cpu_thread_env(settings, workers, env)}
         for index in range(workers):
             argv = worker_argv(index, settings, beat and index == 0, workers, args.log_level)
-            supervisor.workers.append(supervisor.spawn(f"worker {index}", argv, worker_env))
+            worker = supervisor.spawn(f"worker {index}", argv, worker_env, args.worker_nice)
+            supervisor.workers.append(worker)
         if workers > 0:
             hooks = supervisor.spawn("webhook worker", webhook_worker_argv(args.log_level), env)
             supervisor.workers.append(hooks)
