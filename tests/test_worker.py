@@ -672,7 +672,10 @@ def test_cold_shutdown_puts_the_running_job_back_on_its_queue(
     cold.send_signal(signal.SIGQUIT)  # what `docker stop` sends with REMAP_SIGTERM=SIGQUIT
     assert cold.wait(timeout=30) == 0
     redis_client = worker_stack.redis()
-    assert redis_client.llen("cold") == 1 and redis_client.hlen("unacked") == 0
+    assert redis_client.llen("cold") == 1
+    # (the webhook worker may hold retries of other tests' webhooks unacknowledged)
+    held = [json.loads(raw)[0]["headers"]["id"] for raw in redis_client.hvals("unacked")]
+    assert job_id not in held
     store = worker_stack.store()  # make the rerun quick
     store.update(job_id, params={**store.get(job_id)["params"], "options": {"seconds": 0.5}})
     worker_stack.start_worker("cold-b", queues="cold")
