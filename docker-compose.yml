@@ -1,5 +1,5 @@
-# regiontx on one GPU host: Redis, the API, a GPU worker, the expiry-sweep scheduler, and
-# Flower (optional: `docker compose --profile flower up`).
+# regiontx on one GPU host: Redis, the API, a GPU worker, the webhook worker, the expiry-sweep
+# scheduler, and Flower (optional: `docker compose --profile flower up`).
 #   docker compose up -d --build
 #   curl http://localhost:8000/healthz
 # Settings come from the environment (or an .env file next to this one); see the README.
@@ -14,6 +14,7 @@ x-regiontx-env: &regiontx-env
   REGIONTX_S3_ENDPOINT_URL: ${REGIONTX_S3_ENDPOINT_URL:-}
   REGIONTX_RESULT_TTL: ${REGIONTX_RESULT_TTL:-604800}
   REGIONTX_MAX_ATTEMPTS: ${REGIONTX_MAX_ATTEMPTS:-3}
+  REGIONTX_WEBHOOK_ALLOWED_HOSTS: ${REGIONTX_WEBHOOK_ALLOWED_HOSTS:-}
 
 services:
   redis:
@@ -70,6 +71,25 @@ services:
             - driver: nvidia
               count: 1
               capabilities: [gpu]
+    restart: unless-stopped
+
+  # Webhook deliveries wait on other people's servers: their own queue and process, so a
+  # receiver that never answers delays no segmentation. Light image (no torch).
+  webhooks:
+    build:
+      context: .
+      target: api
+    image: regiontx-api:latest
+    command: ["regiontx", "worker", "--queues", "webhooks", "--pool", "threads", "--concurrency", "8"]
+    environment:
+      <<: *regiontx-env
+    volumes:
+      - regiontx-data:/data
+    depends_on:
+      redis:
+        condition: service_healthy
+    healthcheck:
+      disable: true
     restart: unless-stopped
 
   # Celery beat sends the expiry sweep on schedule; exactly one per deployment.

@@ -89,7 +89,9 @@ def test_dockerfile_copies_only_what_exists(stages: dict[str, dict[str, Any]]) -
 
 def test_compose_names_every_service_and_volume_it_uses(compose: dict[str, Any]) -> None:
     services = compose["services"]
-    assert {"redis", "api", "worker", "flower"} <= set(services)
+    assert {"redis", "api", "worker", "webhooks", "flower"} <= set(services)
+    hooks = services["webhooks"]["command"]
+    assert hooks[hooks.index("--queues") + 1] == "webhooks"  # never a segmentation worker
     declared_volumes = set(compose.get("volumes") or {})
     used_volumes: set[str] = set()
     for name, service in services.items():
