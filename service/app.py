@@ -24,8 +24,10 @@ from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from service.auth import Authenticator
+from service.auth import Authenticator, OpsAuthMiddleware
+from service.cloud_checks import check_voxel_size
 from service.console import router as console_router
+from service.idempotency import check_replay, form_fingerprint, upload_fingerprint
 from service.instances_api import (
     DEFAULT_LIMIT,
     MAX_LIMIT,
@@ -46,7 +48,15 @@ from service.jobs import (
 )
 from service.metrics_prom import CONTENT_TYPE, ApiMetrics, RequestMetricsMiddleware
 from service.multipart import MalformedFormError, ParsedForm, parse_multipart
-from service.problems import PROBLEM_MEDIA_TYPE, Problem, install_problem_handlers, not_found
+from service.openapi_docs import (
+    BINARY,
+    LABELS_JSON,
+    binary_response,
+    finish_openapi,
+    operation_id,
+    problems,
+)
+from service.problems import Problem, install_problem_handlers, not_found
 from service.queue import QueueUnavailableError, TaskQueue
 from service.schemas import (
     Job,
@@ -54,7 +64,6 @@ from service.schemas import (
     JobList,
     JobStatus,
     LabelFormat,
-    ProblemDetails,
     ResultFormat,
     Upload,
     has_ground_truth,
@@ -96,10 +105,6 @@ _RESULT_MEDIA = {
     "geojson": "application/geo+json",
     "csv": "text/csv",
 }
-PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
-    code: {"model": ProblemDetails, "content": {PROBLEM_MEDIA_TYPE: {}}}
-    for code in (400, 401, 404, 409, 413, 415, 422, 503)
-}
 
 
 @dataclass
@@ -116,13 +121,14 @@ class ApiContext:
     metrics: ApiMetrics
 
 
-def _context(request: Request) -> ApiContext:
+# The dependencies do no I/O: async, so FastAPI calls them inline instead of in a thread.
+async def _context(request: Request) -> ApiContext:
     return request.app.state.ctx
 
 
-def current_owner(request: Request) -> str:
+async def current_owner(request: Request) -> str:
     """Return the owner id of the request's API key (a 401 problem when it has none)."""
-    return _context(request).auth.owner_for(request.headers.get("authorization"))
+    return request.app.state.ctx.auth.owner_for(request.headers.get("authorization"))
 
 
 Owner = Annotated[str, Depends(current_owner)]
@@ -267,8 +273,13 @@ def _register_job(
     summary: dict[str, Any],
     params: dict[str, Any],
     idempotency_key: str | None,
+    request_hash: str | None = None,
 ) -> tuple[dict[str, Any], bool]:
-    """Record and enqueue a job whose files are stored; returns (record, replayed)."""
+    """Record and enqueue a job whose files are stored; returns (record, replayed).
+
+    A concurrent request that won the Idempotency-Key race with a different body makes this
+    a 422 problem (`service.idempotency.check_replay`).
+    """
     try:
         record = ctx.jobs.create(
             {
@@ -277,6 +288,7 @@ def _register_job(
                 "params": params,
                 "input": summary,
                 "points": summary["points"],
+                "request_hash": request_hash,
             }
         )
     except BaseException:
@@ -288,6 +300,7 @@ def _register_job(
             _remove_job(ctx, job_id)
             winner = ctx.jobs.get(holder)
             if winner is not None:
+                check_replay(winner, request_hash or "", idempotency_key)
                 return winner, True
     try:
         ctx.queue.enqueue_segment(job_id)
@@ -313,7 +326,11 @@ def _register_job(
 
 
 def _submit_form(
-    ctx: ApiContext, owner: str, form: ParsedForm, idempotency_key: str | None
+    ctx: ApiContext,
+    owner: str,
+    form: ParsedForm,
+    idempotency_key: str | None,
+    request_hash: str | None = None,
 ) -> tuple[dict[str, Any], bool]:
     unknown = sorted((set(form.fields) | set(form.files)) - FORM_FIELDS)
     if unknown:
@@ -351,6 +368,7 @@ def _submit_form(
     if gt_field:
         check_ground_truth_field(summary, gt_field)
     params = resolve_params(parse_params(form.fields.get("params")), ctx.settings)
+    check_voxel_size(summary, params["voxel_size"])
 
     job_id = new_job_id()
     summary["key"] = f"jobs/{job_id}/input.{summary['format']}"
@@ -365,7 +383,7 @@ def _submit_form(
     except BaseException:
         ctx.storage.delete_prefix(f"jobs/{job_id}")
         raise
-    return _register_job(ctx, owner, job_id, summary, params, idempotency_key)
+    return _register_job(ctx, owner, job_id, summary, params, idempotency_key, request_hash)
 
 
 def _owned_upload(ctx: ApiContext, owner: str, upload_id: str) -> dict[str, Any]:
@@ -376,7 +394,11 @@ def _owned_upload(ctx: ApiContext, owner: str, upload_id: str) -> dict[str, Any]
 
 
 def _submit_upload(
-    ctx: ApiContext, owner: str, body: JobFromUpload, idempotency_key: str | None
+    ctx: ApiContext,
+    owner: str,
+    body: JobFromUpload,
+    idempotency_key: str | None,
+    request_hash: str | None = None,
 ) -> tuple[dict[str, Any], bool]:
     upload = _owned_upload(ctx, owner, body.upload_id)
     gt_upload = None
@@ -405,6 +427,7 @@ def _submit_upload(
     if body.ground_truth_field:
         check_ground_truth_field(summary, body.ground_truth_field)
     params = resolve_params(body.params, ctx.settings)
+    check_voxel_size(summary, params["voxel_size"])
 
     claimed = [ctx.uploads.claim(upload["id"])]
     if gt_upload is not None:
@@ -431,7 +454,7 @@ def _submit_upload(
     except BaseException:
         ctx.storage.delete_prefix(f"jobs/{job_id}")
         raise
-    return _register_job(ctx, owner, job_id, summary, params, idempotency_key)
+    return _register_job(ctx, owner, job_id, summary, params, idempotency_key, request_hash)
 
 
 async def _read_json(request: Request) -> Any:
@@ -474,6 +497,7 @@ def _job_request_body_docs() -> dict[str, Any]:
     form_schema = {
         "type": "object",
         "required": ["file"],
+        "additionalProperties": False,
         "properties": {
             "file": {"type": "string", "format": "binary", "description": "the point cloud"},
             "format": {"type": "string", "description": "override the format from the name"},
@@ -544,11 +568,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="regiontx",
         version="0.1.0",
         description="Class-agnostic point cloud instance segmentation (Region-Transformer).",
-        responses=PROBLEM_RESPONSES,
+        generate_unique_id_function=operation_id,
     )
     app.state.ctx = ctx
     install_problem_handlers(app)
     app.add_middleware(RequestMetricsMiddleware, metrics=ctx.metrics)
+    if settings.require_key_for_ops:
+        app.add_middleware(OpsAuthMiddleware, auth=ctx.auth)
 
     def custom_openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
@@ -557,18 +583,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             extra = JobFromUpload.model_json_schema(ref_template="#/components/schemas/{model}")
             components.update(extra.pop("$defs", {}))
             components["JobFromUpload"] = extra
-            app.openapi_schema = schema
+            app.openapi_schema = finish_openapi(schema)
         return app.openapi_schema
 
     app.openapi = custom_openapi  # type: ignore[method-assign]
     app.include_router(console_router)  # web console at /, preview and display-point routes
 
     @app.get("/healthz", tags=["ops"])
-    def healthz() -> dict[str, str]:
+    async def healthz() -> dict[str, str]:
         """Return ok while the process is up."""
         return {"status": "ok"}
 
-    @app.get("/readyz", tags=["ops"])
+    @app.get("/readyz", tags=["ops"], responses=problems(503))
     def readyz(ctx: Ctx) -> dict[str, Any]:
         """Return ready when Redis answers and at least one worker answers a ping."""
         try:
@@ -591,7 +617,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         """Return the Prometheus text exposition."""
         return Response(ctx.metrics.render(), media_type=CONTENT_TYPE)
 
-    @app.post("/v1/uploads", status_code=201, response_model=Upload, tags=["uploads"])
+    @app.post(
+        "/v1/uploads",
+        status_code=201,
+        response_model=Upload,
+        tags=["uploads"],
+        responses=problems(401, 413, 422),
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "description": "the file's bytes, streamed",
+                "content": {"application/octet-stream": BINARY},
+            }
+        },
+    )
     async def create_upload(
         request: Request,
         owner: Owner,
@@ -632,13 +671,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         }
         return JSONResponse(body, status_code=201, headers={"Location": location})
 
-    @app.get("/v1/uploads/{upload_id}", response_model=Upload, tags=["uploads"])
+    @app.get(
+        "/v1/uploads/{upload_id}",
+        response_model=Upload,
+        tags=["uploads"],
+        responses=problems(401, 404),
+    )
     def get_upload(upload_id: str, owner: Owner, ctx: Ctx) -> dict[str, Any]:
         """Return an upload that no job has used yet."""
         record = _owned_upload(ctx, owner, upload_id)
         return {**record, "links": {"self": f"/v1/uploads/{upload_id}"}}
 
-    @app.delete("/v1/uploads/{upload_id}", status_code=204, tags=["uploads"])
+    @app.delete(
+        "/v1/uploads/{upload_id}", status_code=204, tags=["uploads"], responses=problems(401, 404)
+    )
     def delete_upload(upload_id: str, owner: Owner, ctx: Ctx) -> Response:
         """Remove an unused upload and its file."""
         record = _owned_upload(ctx, owner, upload_id)
@@ -651,15 +697,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         status_code=202,
         response_model=Job,
         tags=["jobs"],
+        responses=problems(400, 401, 404, 409, 413, 415, 422, 503),
         openapi_extra=_job_request_body_docs(),
     )
     async def create_job(request: Request, owner: Owner, ctx: Ctx) -> JSONResponse:
         """Submit a segmentation job: multipart with the file, or JSON naming an upload."""
         idempotency_key = _check_idempotency_key(request.headers.get("idempotency-key"))
+        existing = None
         if idempotency_key:
             existing = await run_in_threadpool(ctx.jobs.find_idempotent, owner, idempotency_key)
-            if existing is not None:
-                return _replayed(existing)
         content_type = request.headers.get("content-type", "")
         media = content_type.split(";")[0].strip().lower()
         limit = ctx.settings.max_upload_bytes
@@ -668,15 +714,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             _check_content_length(request, limit, 2 * limit + MAX_JSON_BYTES)
             try:
                 form = await parse_multipart(
-                    content_type, request.stream(), ctx.settings.tmp_dir, limit
+                    content_type,
+                    request.stream(),
+                    ctx.settings.tmp_dir,
+                    limit,
+                    hash_files=idempotency_key is not None,
                 )
             except UploadTooLargeError as exc:
                 raise _too_large(limit) from exc
             except MalformedFormError as exc:
                 raise Problem(400, "malformed-form", "Malformed form", str(exc)) from exc
             try:
+                request_hash = form_fingerprint(form) if idempotency_key else None
+                if existing is not None and idempotency_key and request_hash:
+                    check_replay(existing, request_hash, idempotency_key)
+                    return _replayed(existing)
                 record, replayed = await run_in_threadpool(
-                    _submit_form, ctx, owner, form, idempotency_key
+                    _submit_form, ctx, owner, form, idempotency_key, request_hash
                 )
             finally:
                 form.close()
@@ -688,8 +742,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 body = JobFromUpload.model_validate(data)
             except ValidationError as exc:
                 raise params_problem(exc) from exc
+            request_hash = upload_fingerprint(body) if idempotency_key else None
+            if existing is not None and idempotency_key and request_hash:
+                check_replay(existing, request_hash, idempotency_key)
+                return _replayed(existing)
             record, replayed = await run_in_threadpool(
-                _submit_upload, ctx, owner, body, idempotency_key
+                _submit_upload, ctx, owner, body, idempotency_key, request_hash
             )
         else:
             raise Problem(
@@ -708,7 +766,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             record, 202, Location=f"/v1/jobs/{record['id']}", **{"Idempotent-Replayed": "true"}
         )
 
-    @app.get("/v1/jobs", response_model=JobList, tags=["jobs"])
+    @app.get("/v1/jobs", response_model=JobList, tags=["jobs"], responses=problems(401, 422))
     def list_jobs(
         owner: Owner,
         ctx: Ctx,
@@ -727,12 +785,31 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             links["next"] = f"/v1/jobs?{query}"
         return {"items": [job_view(r) for r in items], "next_cursor": next_cursor, "links": links}
 
-    @app.get("/v1/jobs/{job_id}", response_model=Job, tags=["jobs"])
-    def get_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
-        """Return a job's status, progress, stage, times, ETA, error and result links."""
+    @app.get("/v1/jobs/{job_id}", response_model=Job, tags=["jobs"], responses=problems(401, 404))
+    async def get_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
+        """Return a job's status, progress, stage, times, ETA, error and result links.
+
+        The hot polling path: one Redis GET, run inline (a thread hop per poll costs more
+        than the GET on the local socket).
+        """
         return _job_response(_load_job(ctx, job_id, owner))
 
-    @app.get("/v1/jobs/{job_id}/labels", tags=["results"], response_class=Response)
+    @app.get(
+        "/v1/jobs/{job_id}/labels",
+        tags=["results"],
+        response_class=Response,
+        responses={
+            200: {
+                "description": "one int32 label per point (npy, json or csv)",
+                "content": {
+                    "application/octet-stream": BINARY,
+                    "application/json": {"schema": LABELS_JSON},
+                    "text/csv": {"schema": {"type": "string"}},
+                },
+            },
+            **problems(401, 404, 409, 422),
+        },
+    )
     def get_labels(job_id: str, owner: Owner, ctx: Ctx, format: LabelFormat = "npy") -> Response:
         """Return one int32 label per input point, in input order (-1 = not processed)."""
         record = _finished_job(ctx, job_id, owner)
@@ -746,7 +823,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             _labels_text_stream(ctx, key, format), media_type=_LABEL_MEDIA[format], headers=headers
         )
 
-    @app.get("/v1/jobs/{job_id}/result", tags=["results"], response_class=Response)
+    @app.get(
+        "/v1/jobs/{job_id}/result",
+        tags=["results"],
+        response_class=Response,
+        responses={
+            **binary_response(*sorted(set(_RESULT_MEDIA.values())), description="the cloud"),
+            **problems(401, 404, 409, 422),
+        },
+    )
     def get_result(job_id: str, owner: Owner, ctx: Ctx, format: ResultFormat = "ply") -> Response:
         """Return the input cloud with an instance field and per-instance colours (ply, las,
         laz), or the per-instance geometry (json, geojson footprints, csv table)."""
@@ -754,7 +839,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         key = _result_key(record, f"result_{format}", f"{format} result")
         return _file_download(ctx, key, _RESULT_MEDIA[format], f"{job_id}-instances.{format}")
 
-    @app.get("/v1/jobs/{job_id}/instances", response_model=InstancePage, tags=["results"])
+    @app.get(
+        "/v1/jobs/{job_id}/instances",
+        response_model=InstancePage,
+        tags=["results"],
+        responses=problems(401, 404, 409, 422),
+    )
     def get_instances(
         job_id: str,
         owner: Owner,
@@ -775,7 +865,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         return JSONResponse(page)
 
-    @app.get("/v1/jobs/{job_id}/metrics", tags=["results"])
+    @app.get("/v1/jobs/{job_id}/metrics", tags=["results"], responses=problems(401, 404, 409))
     def get_metrics(job_id: str, owner: Owner, ctx: Ctx) -> dict[str, Any]:
         """Return ARI, AMI, NMI, precision, recall, mIoU and instance statistics."""
         record = _load_job(ctx, job_id, owner)
@@ -793,7 +883,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise Problem(404, "result-missing", "Result not available", "no metrics recorded")
         return json_safe({"job_id": job_id, "instances": record.get("instances"), **metrics})
 
-    @app.post("/v1/jobs/{job_id}/cancel", response_model=Job, tags=["jobs"])
+    @app.post(
+        "/v1/jobs/{job_id}/cancel",
+        response_model=Job,
+        tags=["jobs"],
+        responses={
+            202: {"model": Job, "description": "cancel requested; the running job stops soon"},
+            **problems(401, 404, 409),
+        },
+    )
     def cancel_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
         """Cancel a job: a queued one never starts, a running one stops at its next step."""
         record = _load_job(ctx, job_id, owner)
@@ -811,7 +909,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise not_found("Job", job_id) from exc
         return _job_response(record, 202 if record["status"] == "running" else 200)
 
-    @app.delete("/v1/jobs/{job_id}", status_code=204, tags=["jobs"])
+    @app.delete("/v1/jobs/{job_id}", status_code=204, tags=["jobs"], responses=problems(401, 404))
     def delete_job(job_id: str, owner: Owner, ctx: Ctx) -> Response:
         """Remove a job and all its files (a running job is asked to stop first)."""
         record = _load_job(ctx, job_id, owner)

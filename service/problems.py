@@ -12,6 +12,7 @@ import logging
 from http import HTTPStatus
 from typing import Any
 
+import redis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -97,6 +98,17 @@ def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
     ]
 
 
+def allowed_methods(request: Request) -> list[str]:
+    """Return every method some route of the app serves on the request's path, sorted."""
+    path = request.scope.get("path", request.url.path)
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        regex = getattr(route, "path_regex", None)
+        if regex is not None and regex.match(path):
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
+
+
 def install_problem_handlers(app: FastAPI) -> None:
     """Register the exception handlers that answer every error as a problem document."""
 
@@ -107,12 +119,17 @@ def install_problem_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         detail = exc.detail if isinstance(exc.detail, str) else _title_for_status(exc.status_code)
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            allowed = allowed_methods(request)
+            headers["Allow"] = ", ".join(allowed)
+            detail = f"{request.method} is not allowed here; allowed: {', '.join(allowed)}"
         problem = Problem(
             exc.status_code,
             _slug_for_status(exc.status_code),
             _title_for_status(exc.status_code),
             detail,
-            headers=dict(exc.headers or {}),
+            headers=headers,
         )
         return problem.response(request.url.path)
 
@@ -121,6 +138,19 @@ def install_problem_handlers(app: FastAPI) -> None:
         errors = _validation_errors(exc)
         detail = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors) or "invalid"
         problem = Problem(422, "invalid-request", "Invalid request", detail, errors=errors)
+        return problem.response(request.url.path)
+
+    @app.exception_handler(redis.ConnectionError)
+    @app.exception_handler(redis.TimeoutError)
+    async def _redis_down(request: Request, exc: Exception) -> JSONResponse:
+        logger.error("Redis unavailable on %s %s: %s", request.method, request.url.path, exc)
+        problem = Problem(
+            503,
+            "redis-unavailable",
+            "Service unavailable",
+            "the job store is unavailable; try again shortly",
+            headers={"Retry-After": "2"},
+        )
         return problem.response(request.url.path)
 
     @app.exception_handler(Exception)

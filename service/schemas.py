@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.instances_api import InstancesSummary
 from service.jobs import FINAL_STATUSES, parse_time, utcnow
+from service.webhook_guard import redact_url
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 JobStage = Literal["queued", "reading", "features", "segmenting", "writing", "done"]
@@ -108,6 +109,18 @@ class InputSummary(BaseModel):
     )
 
 
+class ResolvedParams(BaseModel):
+    """The parameters a job runs with: what was submitted, defaults filled in."""
+
+    method: str | None = None
+    voxel_size: float | None = None
+    min_region_points: int | None = None
+    device: str | None = None
+    seed: int | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+    webhook_url: str | None = Field(default=None, description="credentials shown as ***")
+
+
 class Job(BaseModel):
     """A segmentation job as the API shows it."""
 
@@ -115,7 +128,7 @@ class Job(BaseModel):
     status: JobStatus
     progress: float = Field(ge=0, le=1)
     stage: JobStage
-    params: dict[str, Any]
+    params: ResolvedParams
     input: InputSummary
     points: int | None
     instances: int | None
@@ -153,13 +166,18 @@ class Upload(BaseModel):
 
 
 class ProblemDetails(BaseModel):
-    """RFC 9457 problem document (media type application/problem+json)."""
+    """RFC 9457 problem document (media type application/problem+json).
 
-    type: str
+    Problems may carry more members (e.g. `errors`, `field`, `smallest_voxel_size`).
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str = Field(description="urn:regiontx:problem:<slug>")
     title: str
     status: int
     detail: str
-    instance: str | None = None
+    instance: str | None = Field(default=None, description="the request path")
 
 
 def json_safe(value: Any) -> Any:
@@ -225,6 +243,14 @@ def has_ground_truth(record: dict[str, Any]) -> bool:
     return bool(summary.get("ground_truth_key") or summary.get("ground_truth_field"))
 
 
+def public_params(params: dict[str, Any]) -> dict[str, Any]:
+    """Return the job params as shown to clients: credentials in the webhook URL redacted."""
+    url = params.get("webhook_url")
+    if not url:
+        return params
+    return {**params, "webhook_url": redact_url(str(url))}
+
+
 def job_view(record: dict[str, Any]) -> dict[str, Any]:
     """Return the public JSON of a job record (no owner key material, no storage keys)."""
     summary = record.get("input") or {}
@@ -239,7 +265,7 @@ def job_view(record: dict[str, Any]) -> dict[str, Any]:
         "status": record["status"],
         "progress": float(record.get("progress") or 0.0),
         "stage": record.get("stage") or "queued",
-        "params": record.get("params") or {},
+        "params": public_params(record.get("params") or {}),
         "input": {
             "filename": summary.get("filename", ""),
             "format": summary.get("format", ""),

@@ -14,9 +14,12 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from service.cloud_checks import cloud_bounds
 from service.problems import Problem
+from service.redact import scrub_paths
 from service.schemas import JobParams
 from service.settings import Settings
+from service.webhook_guard import WebhookAllowList, WebhookUrlError, check_webhook_url
 
 
 def _io() -> Any:
@@ -25,31 +28,39 @@ def _io() -> Any:
     return model.io
 
 
-def point_cloud_problem(exc: Exception, filename: str) -> Problem:
-    """Return the problem for a model.io error raised while looking at `filename`."""
+def client_message(exc: BaseException, filename: str, path: Path | None = None) -> str:
+    """Return `exc`'s message for the client: server paths replaced by `filename`, prefixed
+    with `filename` unless it already names it."""
+    message = scrub_paths(str(exc), {path: filename} if path is not None else None)
+    return message if message.startswith(filename) else f"{filename}: {message}"
+
+
+def point_cloud_problem(exc: Exception, filename: str, path: Path | None = None) -> Problem:
+    """Return the problem for a model.io error raised while reading `path` (the client's
+    `filename`); the detail names the file by `filename` and holds no server path."""
     io = _io()
+    detail = client_message(exc, filename, path)
     if isinstance(exc, io.UnsupportedFormatError):
         return Problem(
             415,
             "unsupported-format",
             "Unsupported point cloud format",
-            f"{filename}: {exc}",
+            detail,
             supported=list(io.READ_FORMATS),
         )
     if isinstance(exc, io.EmptyCloudError):
-        return Problem(422, "empty-cloud", "The point cloud has no points", f"{filename}: {exc}")
+        return Problem(422, "empty-cloud", "The point cloud has no points", detail)
     if isinstance(exc, io.LabelLengthError):
-        return Problem(
-            422, "label-length-mismatch", "Ground truth does not match", f"{filename}: {exc}"
-        )
+        return Problem(422, "label-length-mismatch", "Ground truth does not match", detail)
     if isinstance(exc, io.PointCloudError):
-        return Problem(422, "unreadable-file", "The file cannot be read", f"{filename}: {exc}")
+        return Problem(422, "unreadable-file", "The file cannot be read", detail)
     # A reader tripping over garbage (struct/unicode errors...) is still the file's fault.
+    reason = scrub_paths(f"{type(exc).__name__}: {exc}", {path: filename} if path else None)
     return Problem(
         422,
         "unreadable-file",
         "The file cannot be read",
-        f"{filename}: not a valid point cloud file ({type(exc).__name__}: {exc})",
+        f"{filename}: not a valid point cloud file ({reason})",
     )
 
 
@@ -57,7 +68,9 @@ def inspect_input(path: Path, filename: str, format: str | None) -> dict[str, An
     """Return the input summary of the cloud at `path` (format, points, fields, ...).
 
     Raises a 415 problem for an unknown format and a 422 problem for a file that is
-    unreadable, lies in its header, or holds no points.
+    unreadable, lies in its header, or holds no points (none finite, where the header or a
+    decode of a small file shows it). `bounds` is the finite points' [min xyz, max xyz] when
+    known cheaply (`service.cloud_checks.cloud_bounds`), else None.
     """
     io = _io()
     if format is not None:
@@ -74,18 +87,21 @@ def inspect_input(path: Path, filename: str, format: str | None) -> dict[str, An
         detected = io.detect_format(path, format)
         info = io.inspect_point_cloud(path, detected)
     except Exception as exc:
-        raise point_cloud_problem(exc, filename) from exc
+        raise point_cloud_problem(exc, filename, path) from exc
     if info.points <= 0:
         raise Problem(
             422, "empty-cloud", "The point cloud has no points", f"{filename} holds no points"
         )
+    fmt = info.format or detected
+    bounds = cloud_bounds(path, fmt, getattr(info, "bounds", None), filename)
     return {
         "filename": filename,
-        "format": info.format or detected,
+        "format": fmt,
         "points": int(info.points),
         "bytes": path.stat().st_size,
         "has_rgb": bool(info.has_rgb),
         "fields": [str(name) for name in info.fields],
+        "bounds": None if bounds is None else [list(bounds[0]), list(bounds[1])],
     }
 
 
@@ -104,7 +120,7 @@ def check_ground_truth_file(path: Path, filename: str, n_points: int) -> None:
                 422,
                 "unreadable-ground-truth",
                 "The ground truth file cannot be read",
-                f"{filename}: not a valid .npy array ({exc})",
+                f"{filename}: not a valid .npy array ({scrub_paths(str(exc), {path: filename})})",
             ) from exc
         if ids.ndim != 1 and not (ids.ndim == 2 and 1 in ids.shape):
             raise Problem(
@@ -131,7 +147,7 @@ def check_ground_truth_file(path: Path, filename: str, n_points: int) -> None:
     try:
         _io().read_labels(path, n_points)
     except Exception as exc:
-        problem = point_cloud_problem(exc, filename)
+        problem = point_cloud_problem(exc, filename, path)
         if problem.slug == "unreadable-file":
             problem.slug, problem.title = "unreadable-ground-truth", "Invalid ground truth"
         raise problem from exc
@@ -183,7 +199,8 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
     Method names are checked against `model.methods.method_names()` (which imports no
     provider module, so no torch) plus REGIONTX_EXTRA_METHODS (plugin methods). Option names
     are checked by the worker, which fails the job with a readable error for an option the
-    method does not take.
+    method does not take. A webhook URL must pass the SSRF guard (`service.webhook_guard`):
+    a 422 invalid-params problem naming the field otherwise.
     """
     from model.methods import method_names
 
@@ -198,12 +215,13 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
             methods=known,
         )
     if params.webhook_url is not None:
-        from worker.webhooks import WebhookUrlError, validate_webhook_url
-
+        allow = WebhookAllowList.parse(settings.webhook_allowed_hosts)
         try:
-            validate_webhook_url(params.webhook_url)
+            check_webhook_url(params.webhook_url, allow)
         except WebhookUrlError as exc:
-            raise Problem(422, "invalid-params", "Invalid parameters", str(exc)) from exc
+            raise Problem(
+                422, "invalid-params", "Invalid parameters", str(exc), field="webhook_url"
+            ) from exc
     return {
         "method": method,
         "voxel_size": params.voxel_size,

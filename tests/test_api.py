@@ -257,6 +257,15 @@ BAD_SUBMISSIONS: dict[str, tuple[int, str]] = {
     "params-reserved-option": (422, "invalid-params"),
     "params-bad-option-name": (422, "invalid-params"),
     "params-bad-webhook": (422, "invalid-params"),
+    "voxel-too-small": (422, "voxel-size-too-small"),
+    "voxel-tiny-las": (422, "voxel-size-too-small"),
+    "voxel-too-large": (422, "voxel-size-too-large"),
+    "all-nan-cloud": (422, "empty-cloud"),
+    "webhook-metadata": (422, "invalid-params"),
+    "webhook-loopback": (422, "invalid-params"),
+    "webhook-hex-ip": (422, "invalid-params"),
+    "webhook-mapped-ipv6": (422, "invalid-params"),
+    "webhook-unresolvable": (422, "invalid-params"),
     "params-nan": (422, "invalid-params"),
     "params-nan-option": (422, "invalid-params"),
     "params-deep-nesting": (422, "invalid-params"),
@@ -342,6 +351,25 @@ def test_bad_submissions_are_4xx_before_queueing(
         response = _submit(client, ply, params={"options": {"unit..k": 8}})
     elif case == "params-bad-webhook":
         response = _submit(client, ply, params={"webhook_url": "ftp://example.org/hook"})
+    elif case == "voxel-too-small":
+        response = _submit(client, ply, params={"voxel_size": 1e-5})
+    elif case == "voxel-tiny-las":  # extent from the LAS header
+        response = _submit(client, files["las"], params={"voxel_size": 1e-9})
+    elif case == "voxel-too-large":
+        response = _submit(client, files["npy"], params={"voxel_size": 50})
+    elif case == "all-nan-cloud":
+        nan = tmp_path / "nan.npy"
+        np.save(nan, np.full((N_POINTS, 3), np.nan))
+        response = _submit(client, nan)
+    elif case.startswith("webhook-"):
+        url = {
+            "webhook-metadata": "http://169.254.169.254/latest/meta-data/",
+            "webhook-loopback": "http://localhost:6379/",
+            "webhook-hex-ip": "http://0xa9fea9fe/",
+            "webhook-mapped-ipv6": "http://[::ffff:10.0.0.1]/",
+            "webhook-unresolvable": "http://user:pw@no-such-host.invalid/hook",
+        }[case]
+        response = _submit(client, ply, params={"webhook_url": url})
     elif case == "params-nan":
         response = _submit(client, ply, data={"params": '{"voxel_size": NaN}'})
     elif case == "params-nan-option":
@@ -364,10 +392,51 @@ def test_bad_submissions_are_4xx_before_queueing(
         assert "dbscan" in body["methods"] and "region-transformer" in body["methods"]
     if case == "gt-length-mismatch":
         assert str(N_POINTS - 1) in body["detail"] and str(N_POINTS) in body["detail"]
+    if case.startswith("webhook-"):
+        assert body["field"] == "webhook_url" and "pw" not in body["detail"]
+    if case.startswith("voxel-"):
+        assert body["field"] == "voxel_size"
+        limit = body.get("smallest_voxel_size", body.get("largest_voxel_size"))
+        assert f"{limit:g} m" in body["detail"]
     # nothing was queued, recorded or left on disk
     assert api.queued_task_ids() == before_tasks
     assert api.ctx.jobs.count_by_status() == before_jobs
     assert not api.spool_files()
+
+
+def test_suggested_voxel_limits_are_accepted(api: Api, files: dict[str, Path]) -> None:
+    """The limits a 422 names are themselves accepted, for the decoded and the header path."""
+    client = api.client()
+    for path in (files["ply"], files["las"]):
+        small = _submit(client, path, params={"voxel_size": 1e-4}).json()
+        accepted = _submit(client, path, params={"voxel_size": small["smallest_voxel_size"]})
+        assert accepted.status_code == 202, accepted.text
+        large = _submit(client, path, params={"voxel_size": 99}).json()
+        accepted = _submit(client, path, params={"voxel_size": large["largest_voxel_size"]})
+        assert accepted.status_code == 202, accepted.text
+        assert 0.005 < small["smallest_voxel_size"] < 0.05 < large["largest_voxel_size"] < 2
+
+
+def test_problem_details_never_hold_server_paths(
+    api: Api, files: dict[str, Path], tmp_path: Path
+) -> None:
+    """A corrupt file, sent in a form or as an upload, is named by the client's file name."""
+    client = api.client()
+    corrupt = tmp_path / "random.laz"
+    corrupt.write_bytes(np.random.default_rng(0).bytes(4096))
+    cut = tmp_path / "scan.npy"
+    cut.write_bytes(files["npy"].read_bytes()[:-100])
+    server_dirs = [str(api.settings.data_dir), str(Path(api.settings.data_dir).resolve())]
+    details = []
+    for path in (corrupt, cut):
+        details.append(_assert_problem(_submit(client, path), 422, "unreadable-file")["detail"])
+        upload = client.post(f"/v1/uploads?filename={path.name}", content=path.read_bytes()).json()
+        response = client.post("/v1/jobs", json={"upload_id": upload["id"]})
+        details.append(_assert_problem(response, 422, "unreadable-file")["detail"])
+    for detail, name in zip(details, ["random.laz"] * 2 + ["scan.npy"] * 2, strict=True):
+        assert detail.startswith(f"{name}: "), detail
+        for marker in (*server_dirs, "/tmp", "form-", "part-", "uploads/", "storage"):
+            assert marker not in detail, detail
 
 
 def test_wrong_media_type_and_broken_forms(api: Api) -> None:
@@ -449,6 +518,38 @@ def test_auth_off_without_keys(
         assert job["params"]["method"] == "region-transformer"  # the shipped default
 
 
+def test_ops_endpoints_can_require_a_key(redis_server: EmbeddedRedis, tmp_path: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    settings = Settings(
+        redis_url=redis_server.url,
+        data_dir=tmp_path,
+        api_keys=[KEYS["alice"]],
+        require_key_for_ops=True,
+    )
+    with TestClient(create_app(settings)) as client:
+        good = {"Authorization": f"Bearer {KEYS['alice']}"}
+        bad = {"Authorization": "Bearer guessed"}
+        for path in ("/metrics", "/openapi.json", "/docs", "/redoc"):
+            _assert_problem(client.get(path), 401, "unauthorized")  # type: ignore[arg-type]
+            _assert_problem(client.get(path, headers=bad), 401, "unauthorized")  # type: ignore[arg-type]
+            assert client.get(path, headers=good).status_code == 200, path
+        assert client.get("/healthz").status_code == 200  # probes stay open
+    with TestClient(create_app(settings.model_copy(update={"require_key_for_ops": False}))) as c:
+        assert c.get("/metrics").status_code == 200 and c.get("/openapi.json").status_code == 200
+
+
+def test_redis_down_is_a_503_problem(tmp_path: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    app = create_app(Settings(redis_url="redis://127.0.0.1:1/0", data_dir=tmp_path))
+    with TestClient(app, raise_server_exceptions=False) as client:
+        for path in ("/v1/jobs", "/v1/jobs/abc"):
+            response = client.get(path)
+            body = _assert_problem(response, 503, "redis-unavailable")  # type: ignore[arg-type]
+            assert response.headers["retry-after"] == "2" and "Traceback" not in body["detail"]
+
+
 def test_idempotency_key_gives_the_same_job(api: Api, files: dict[str, Path]) -> None:
     alice, bob = api.client("alice"), api.client("bob")
     key = {"Idempotency-Key": f"scan-{time.time_ns()}"}
@@ -461,6 +562,40 @@ def test_idempotency_key_gives_the_same_job(api: Api, files: dict[str, Path]) ->
     assert api.queued_task_ids().count(first.json()["id"]) == 1
     other = _submit(bob, files["las"], headers=key)
     assert other.status_code == 202 and other.json()["id"] != first.json()["id"]
+
+
+def test_idempotency_key_with_a_different_request_is_422(api: Api, files: dict[str, Path]) -> None:
+    alice = api.client("alice")
+    key = {"Idempotency-Key": f"changed-{time.time_ns()}"}
+    first = _submit(alice, files["ply"], params={"method": "dbscan"}, headers=key)
+    assert first.status_code == 202
+    before = api.queued_task_ids()
+    for changed in (
+        _submit(alice, files["ply"], params={"method": "dbscan", "seed": 1}, headers=key),
+        _submit(alice, files["npy"], params={"method": "dbscan"}, headers=key),
+        _submit(
+            alice, files["ply"], params={"method": "dbscan"}, headers=key, ground_truth=files["gt"]
+        ),
+    ):
+        body = _assert_problem(changed, 422, "idempotency-key-reused")
+        assert body["job_id"] == first.json()["id"]
+    assert api.queued_task_ids() == before and not api.spool_files()
+    # the same request (same bytes, same params written differently) still replays
+    again = _submit(alice, files["ply"], data={"params": '{ "method" : "dbscan" }'}, headers=key)
+    assert again.status_code == 202 and again.json()["id"] == first.json()["id"]
+    assert again.headers["idempotent-replayed"] == "true"
+    # a JSON submission naming an upload: another upload id under the same key is refused
+    uploads = [
+        alice.post("/v1/uploads?filename=scene.las", content=files["las"].read_bytes()).json()
+        for _ in range(2)
+    ]
+    json_key = {"Idempotency-Key": f"changed-json-{time.time_ns()}"}
+    made = alice.post("/v1/jobs", json={"upload_id": uploads[0]["id"]}, headers=json_key)
+    assert made.status_code == 202
+    other = alice.post("/v1/jobs", json={"upload_id": uploads[1]["id"]}, headers=json_key)
+    _assert_problem(other, 422, "idempotency-key-reused")
+    same = alice.post("/v1/jobs", json={"upload_id": uploads[0]["id"]}, headers=json_key)
+    assert same.status_code == 202 and same.json()["id"] == made.json()["id"]
 
 
 def test_concurrent_submits_with_one_key_make_one_job(api: Api, files: dict[str, Path]) -> None:

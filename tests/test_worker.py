@@ -7,10 +7,12 @@ progress, cancellation, the attempt counter, time limits, webhooks and the expir
 
 from __future__ import annotations
 
+import contextlib
 import http.server
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -200,6 +202,10 @@ def test_unreadable_input_fails_as_invalid_input(worker_stack: Stack, tmp_path: 
     record = worker_stack.wait_for_job(submit_direct(worker_stack, path, "ply"))
     assert record["status"] == "failed"
     assert record["error"]["type"].endswith("invalid-input"), record["error"]
+    detail = record["error"]["detail"]
+    assert detail.startswith("lying.ply"), detail  # the client's name, not the stored file
+    data_dir = str(Path(worker_stack.env["REGIONTX_DATA_DIR"]).resolve())
+    assert data_dir not in detail and "jobs/" not in detail and "input.ply" not in detail
 
 
 def test_garbage_las_vlr_count_fails_as_invalid_input_at_once(
@@ -367,6 +373,54 @@ def test_webhook_is_signed_and_retried_until_delivered(
     assert "owner" not in payload and "results" not in payload  # the public job view
 
 
+class _SilentReceiver:
+    """A TCP listener that accepts webhook connections and never answers them."""
+
+    def __init__(self) -> None:
+        self.listener = socket.create_server(("127.0.0.1", 0), backlog=16)
+        self.port = int(self.listener.getsockname()[1])
+        self.accepted: list[tuple[float, socket.socket]] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                conn, _ = self.listener.accept()
+                self.accepted.append((time.monotonic(), conn))
+
+    def close(self) -> None:
+        self.listener.close()
+        for _, conn in self.accepted:
+            conn.close()
+
+
+def test_hanging_webhooks_never_delay_a_segmentation(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    """Three hooks to a receiver that never answers are in flight (each waits up to the 10 s
+    delivery timeout) while a job submitted behind them runs: it finishes promptly, since
+    deliveries run in the webhook worker, not in the segmentation worker's pool process."""
+    receiver = _SilentReceiver()
+    url = f"http://127.0.0.1:{receiver.port}/hook"
+    try:
+        hooked = [
+            submit_direct(worker_stack, scene_files["ply"], "ply", webhook_url=url)
+            for _ in range(3)
+        ]
+        for job_id in hooked:
+            assert worker_stack.wait_for_job(job_id)["status"] == "succeeded"
+        wait_until(lambda: len(receiver.accepted) >= 3, 8, "three hanging webhook deliveries")
+        started = time.monotonic()
+        behind = submit_direct(worker_stack, scene_files["ply"], "ply")
+        assert worker_stack.wait_for_job(behind, timeout_s=30)["status"] == "succeeded"
+        finished = time.monotonic()
+        assert finished - started < 8.0, f"the job took {finished - started:.1f} s"
+        first_accept = receiver.accepted[0][0]
+        assert finished - first_accept < 10.0  # worker.tasks.WEBHOOK_TIMEOUT_S: still hanging
+    finally:
+        receiver.close()
+
+
 def test_expiry_sweep_removes_expired_jobs_and_uploads(
     worker_stack: Stack, scene_files: dict[str, Any]
 ) -> None:
@@ -384,6 +438,39 @@ def test_expiry_sweep_removes_expired_jobs_and_uploads(
     assert store.get(expired) is None and storage.list_keys(f"jobs/{expired}") == []
     assert uploads.get("u1") is None and storage.list_keys("uploads/u1") == []
     assert store.get(kept) is not None and storage.exists(f"jobs/{kept}/input.ply")
+
+
+def test_leftovers_of_killed_processes_are_removed_from_tmp(
+    worker_stack: Stack, scene_files: dict[str, Any]
+) -> None:
+    """What a worker SIGKILLed while writing leaves (`tmp/job-<id>-*`) goes when the job
+    reruns; the sweep removes those of final or deleted jobs and spools older than a day."""
+    tmp = Path(worker_stack.env["REGIONTX_DATA_DIR"]) / "tmp"
+    tmp.mkdir(parents=True, exist_ok=True)
+    rerun = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
+    interrupted = tmp / f"job-{rerun}-killed"
+    (interrupted / "half").mkdir(parents=True)
+    (interrupted / "half" / "result.laz").write_bytes(b"")  # empty: killed mid-write
+    enqueue(worker_stack, rerun)
+    assert worker_stack.wait_for_job(rerun)["status"] == "succeeded"
+    assert not interrupted.exists()
+
+    gone_job = tmp / f"job-{'f' * 32}-left"  # its job no longer exists
+    waiting = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
+    live_job = tmp / f"job-{waiting}-running"  # a queued job: kept
+    old_spool, new_spool = tmp / "form-old", tmp / "upload-new"
+    for path in (gone_job, live_job, old_spool, new_spool):
+        path.mkdir()
+    day_ago = time.time() - 25 * 3600
+    os.utime(old_spool, (day_ago, day_ago))
+    removed = worker_stack.celery.send_task(SWEEP_TASK).get(timeout=30)
+    assert removed["tmp"] >= 2
+    assert not gone_job.exists() and not old_spool.exists()
+    assert live_job.exists() and new_spool.exists()
+    worker_stack.store().request_cancel(waiting)
+    worker_stack.celery.send_task(SWEEP_TASK).get(timeout=30)
+    assert not live_job.exists()  # final now
+    new_spool.rmdir()
 
 
 def test_worker_modules_do_not_import_torch() -> None:
@@ -539,7 +626,7 @@ def test_webhook_backoff_and_instance_statistics() -> None:
     assert stats["instances"] == 2 and stats["unlabelled_points"] == 1
     assert stats["instance_size"] == {"min": 2, "median": 2.5, "mean": 2.5, "max": 3}
     with pytest.raises(webhooks.WebhookUrlError):
-        webhooks.validate_webhook_url("ftp://example.org/hook")
+        webhooks.post_once("ftp://example.org/hook", {}, "job.succeeded", None, "d")
 
 
 def test_celery_app_is_configured_not_to_lose_jobs() -> None:
@@ -627,7 +714,10 @@ def test_cold_shutdown_puts_the_running_job_back_on_its_queue(
     cold.send_signal(signal.SIGQUIT)  # what `docker stop` sends with REMAP_SIGTERM=SIGQUIT
     assert cold.wait(timeout=30) == 0
     redis_client = worker_stack.redis()
-    assert redis_client.llen("cold") == 1 and redis_client.hlen("unacked") == 0
+    assert redis_client.llen("cold") == 1
+    # (the webhook worker may hold retries of other tests' webhooks unacknowledged)
+    held = [json.loads(raw)[0]["headers"]["id"] for raw in redis_client.hvals("unacked")]
+    assert job_id not in held
     store = worker_stack.store()  # make the rerun quick
     store.update(job_id, params={**store.get(job_id)["params"], "options": {"seconds": 0.5}})
     worker_stack.start_worker("cold-b", queues="cold")

@@ -25,6 +25,7 @@ import numpy as np
 import redis
 
 from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError, JobStore
+from service.redact import scrub_paths
 from service.settings import Settings
 from service.storage import Storage, get_storage
 from worker.previews import store_previews
@@ -193,14 +194,48 @@ def _announce(ctx: WorkerContext, record: JobRecord, on_final: FinalHook | None)
     return record
 
 
+# Losing Redis mid-job is the deployment's fault, not the job's (worker.tasks reruns it).
+REDIS_ERRORS = (redis.ConnectionError, redis.TimeoutError)
+
+
+def wait_for_redis(ctx: WorkerContext, timeout_s: float, interval_s: float = 0.5) -> bool:
+    """Return True once the job store's Redis answers PING, False after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if ctx.store.redis.ping():
+                return True
+        except redis.RedisError:
+            pass
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(interval_s)
+
+
 def fail_job(
     ctx: WorkerContext, job_id: str, error: dict[str, str], on_final: FinalHook | None = None
 ) -> JobRecord | None:
-    """Mark a job failed with `error` unless it is already final; returns the record."""
+    """Mark a job failed with `error` unless it is already final; returns the record.
+
+    The error's detail is stored without server paths: the input's storage path reads as the
+    client's file name (`service.redact.scrub_paths`).
+    """
     record = ctx.store.get(job_id)
     if record is None or record["status"] in FINAL_STATUSES:
         return record
+    error = {**error, "detail": client_detail(record, str(error.get("detail", "")))}
     return _finish(ctx, job_id, on_final, status="failed", stage="done", error=error)
+
+
+def client_detail(record: JobRecord, detail: str) -> str:
+    """Return `detail` with the job's storage paths named as the client named its files."""
+    summary = record.get("input") or {}
+    keys = {}
+    if summary.get("key"):
+        keys[str(summary["key"])] = str(summary.get("filename") or "the input")
+    if summary.get("ground_truth_key"):
+        keys[str(summary["ground_truth_key"])] = "the ground truth file"
+    return scrub_paths(detail, keys=keys)
 
 
 def _read_ground_truth(ctx: WorkerContext, record: JobRecord, cloud: Any) -> np.ndarray | None:
@@ -326,7 +361,10 @@ def run_job(
     still "running" when this returns, and the chord's tasks finish it.
     """
     from worker import tiled
+    from worker.tmp_cleanup import remove_job_tmp
 
+    if remove_job_tmp(ctx.settings.tmp_dir, job_id):  # an earlier attempt was killed mid-way
+        logger.info("job %s: removed the temp files of an interrupted attempt", job_id)
     current = ctx.store.get(job_id)
     if (
         current is not None
@@ -398,6 +436,8 @@ def _run_started(
         logger.info("job %s canceled while running", job_id)
         final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
         return "canceled" if final is None else str(final["status"])
+    except REDIS_ERRORS:
+        raise  # Redis is down, not the job: the task waits for it and runs the job again
     except Exception as exc:
         logger.exception("job %s failed", job_id)
         final = fail_job(ctx, job_id, error_for_exception(exc), on_final)

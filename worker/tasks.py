@@ -14,12 +14,20 @@ from celery import Task, chord, group
 from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 from celery.signals import worker_process_init
 
-from service.jobs import utcnow
+from service.jobs import FINAL_STATUSES, utcnow
 from service.schemas import job_view
 from service.settings import get_settings
+from service.webhook_guard import WebhookAllowList
 from worker import tiled, webhooks
 from worker.celery_app import app
-from worker.pipeline import WorkerContext, error_for_exception, fail_job, run_job
+from worker.pipeline import (
+    REDIS_ERRORS,
+    WorkerContext,
+    error_for_exception,
+    fail_job,
+    run_job,
+    wait_for_redis,
+)
 from worker.queues import (
     MAINTENANCE_QUEUE,
     MERGE_TASK,
@@ -28,8 +36,10 @@ from worker.queues import (
     SWEEP_TASK,
     TILE_TASK,
     TILES_FAILED_TASK,
+    WEBHOOK_QUEUE,
     WEBHOOK_TASK,
 )
+from worker.tmp_cleanup import sweep_tmp
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -37,6 +47,7 @@ WEBHOOK_MAX_RETRIES = 6
 WEBHOOK_BACKOFF_BASE_S = 1.0
 WEBHOOK_BACKOFF_CAP_S = 300.0
 WEBHOOK_TIMEOUT_S = 10.0
+REDIS_WAIT_S = 120.0
 
 _context: WorkerContext | None = None
 
@@ -68,7 +79,7 @@ def send_final_webhook(record: dict[str, Any]) -> None:
     app.send_task(
         WEBHOOK_TASK,
         args=[record["id"], url, _event_name(record), job_view(record)],
-        queue=MAINTENANCE_QUEUE,
+        queue=WEBHOOK_QUEUE,
     )
 
 
@@ -110,10 +121,22 @@ def dispatch_tiles(job_id: str, n_tiles: int) -> None:
 
 @app.task(name=SEGMENT_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
 def segment(self: Task, job_id: str) -> str:
-    """Run segmentation job `job_id` (a large input: split into tile tasks); returns its status."""
-    status = run_job(
-        worker_context(), job_id, on_final=send_final_webhook, dispatch_tiles=dispatch_tiles
-    )
+    """Run segmentation job `job_id` (a large input: split into tile tasks); returns its status.
+
+    When Redis goes away mid-job (killed, restarting), the job is not failed: the task waits
+    up to REDIS_WAIT_S for Redis and runs the job again (counting an attempt).
+    """
+    ctx = worker_context()
+    while True:
+        try:
+            status = run_job(
+                ctx, job_id, on_final=send_final_webhook, dispatch_tiles=dispatch_tiles
+            )
+            break
+        except REDIS_ERRORS as exc:
+            logger.warning("job %s: lost Redis (%s); waiting to run it again", job_id, exc)
+            if not wait_for_redis(ctx, REDIS_WAIT_S):
+                raise
     logger.info("job %s: %s", job_id, status)
     return status
 
@@ -186,17 +209,34 @@ def tiles_failed(job_id: str) -> str:
     return "skipped" if record is None else str(record["status"])
 
 
-@app.task(name=WEBHOOK_TASK, bind=True, max_retries=WEBHOOK_MAX_RETRIES, acks_late=True)
+@app.task(
+    name=WEBHOOK_TASK,
+    bind=True,
+    max_retries=WEBHOOK_MAX_RETRIES,
+    acks_late=True,
+    queue=WEBHOOK_QUEUE,
+)
 def deliver_webhook(self: Task, job_id: str, url: str, event: str, payload: dict[str, Any]) -> int:
     """POST the job body to its webhook, retrying with exponential backoff; returns HTTP status.
+
+    Returns 0 without retrying when the SSRF guard refuses the URL at delivery time. Runs on
+    the `webhooks` queue, in its own worker process, so no delivery delays a segmentation.
 
     Each attempt is signed afresh (new timestamp); the delivery id stays the same, so a
     receiver can drop duplicates.
     """
-    secret = get_settings().resolved_webhook_secret()
+    settings = get_settings()
+    secret = settings.resolved_webhook_secret()
+    allow = WebhookAllowList.parse(settings.webhook_allowed_hosts)
     delivery_id = self.request.id or job_id
     try:
-        return webhooks.post_once(url, payload, event, secret, delivery_id, WEBHOOK_TIMEOUT_S)
+        return webhooks.post_once(
+            url, payload, event, secret, delivery_id, WEBHOOK_TIMEOUT_S, allow=allow
+        )
+    except webhooks.WebhookUrlError as exc:
+        # refused by the SSRF guard at delivery time (e.g. DNS now points inside): final
+        logger.error("webhook of job %s refused, not delivered: %s", job_id, exc)
+        return 0
     except webhooks.WebhookError as exc:
         attempt = self.request.retries
         if attempt >= WEBHOOK_MAX_RETRIES:
@@ -208,7 +248,8 @@ def deliver_webhook(self: Task, job_id: str, url: str, event: str, payload: dict
 
 
 def sweep_expired_now(ctx: WorkerContext) -> dict[str, int]:
-    """Delete expired jobs (record and files) and expired unused uploads; returns counts."""
+    """Delete expired jobs (record and files), expired unused uploads and temp leftovers of
+    killed processes (`worker.tmp_cleanup.sweep_tmp`); returns the counts."""
     from service.jobs import UploadStore
 
     now = utcnow()
@@ -223,12 +264,20 @@ def sweep_expired_now(ctx: WorkerContext) -> dict[str, int]:
         ctx.storage.delete_prefix(f"uploads/{upload_id}")
         uploads_store.delete(upload_id)
         uploads += 1
-    if jobs or uploads:
-        logger.info("expiry sweep removed %d jobs and %d uploads", jobs, uploads)
-    return {"jobs": jobs, "uploads": uploads}
+    tmp = sweep_tmp(ctx.settings.tmp_dir, lambda job_id: _job_is_live(ctx, job_id))
+    if jobs or uploads or tmp:
+        logger.info(
+            "expiry sweep removed %d jobs, %d uploads, %d temp leftovers", jobs, uploads, tmp
+        )
+    return {"jobs": jobs, "uploads": uploads, "tmp": tmp}
+
+
+def _job_is_live(ctx: WorkerContext, job_id: str) -> bool:
+    record = ctx.store.get(job_id)
+    return record is not None and record["status"] not in FINAL_STATUSES
 
 
 @app.task(name=SWEEP_TASK, queue=MAINTENANCE_QUEUE)
 def sweep_expired() -> dict[str, int]:
-    """Celery beat task: remove expired results; returns how many jobs and uploads went."""
+    """Celery beat task: remove expired results; returns how many jobs, uploads, temp went."""
     return sweep_expired_now(worker_context())
