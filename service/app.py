@@ -51,7 +51,6 @@ from service.multipart import MalformedFormError, ParsedForm, parse_multipart
 from service.openapi_docs import (
     BINARY,
     LABELS_JSON,
-    binary_response,
     finish_openapi,
     operation_id,
     problems,
@@ -828,7 +827,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         tags=["results"],
         response_class=Response,
         responses={
-            **binary_response(*sorted(set(_RESULT_MEDIA.values())), description="the cloud"),
+            200: {
+                "description": "the labelled cloud (ply, las, laz) or the instance records "
+                "(json, geojson, csv)",
+                "content": {
+                    **{
+                        m: BINARY for m in sorted({_RESULT_MEDIA[f] for f in ("ply", "las", "laz")})
+                    },
+                    "application/json": {"schema": {"type": "object"}},
+                    "application/geo+json": {"schema": {"type": "object"}},
+                    "text/csv": {"schema": {"type": "string"}},
+                },
+            },
             **problems(401, 404, 409, 422),
         },
     )

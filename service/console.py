@@ -23,7 +23,7 @@ from fastapi.responses import HTMLResponse, Response, StreamingResponse
 
 from model.display import DISPLAY_POINTS, HEADER_BYTES, DisplayError, decode_sample, read_header
 from model.preview import DEFAULT_HEIGHT, DEFAULT_WIDTH, MAX_SIZE, MIN_SIZE, PREVIEW_POINTS
-from service.openapi_docs import problems
+from service.openapi_docs import BINARY, problems
 from service.problems import Problem
 from service.storage import CHUNK_BYTES, ObjectNotFoundError
 
@@ -151,7 +151,10 @@ def _render_stored(
     "/v1/jobs/{job_id}/preview.png",
     tags=["results"],
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}}, **problems(401, 404, 409, 422)},
+    responses={
+        200: {"content": {"application/octet-stream": BINARY, "image/png": BINARY}},
+        **problems(401, 404, 409, 422),
+    },
 )
 def get_preview(
     job_id: str,
@@ -185,7 +188,10 @@ def get_preview(
     "/v1/jobs/{job_id}/points",
     tags=["results"],
     response_class=Response,
-    responses={200: {"content": {"application/octet-stream": {}}}, **problems(401, 404, 409, 422)},
+    responses={
+        200: {"content": {"application/octet-stream": BINARY}},
+        **problems(401, 404, 409, 422),
+    },
 )
 def get_points(
     job_id: str,

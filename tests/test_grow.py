@@ -536,7 +536,7 @@ def test_tiles_grow_in_parallel_processes_with_the_serial_labels() -> None:
     # with one thread, so the labels must equal those of growing the tiles in turn here.
     # The two processes come from segment_cloud's tiling, as `regiontx segment --workers 2`.
     plant, rgb = _colour_coded("industrial", 6_000, seed=4)  # 29 x 22 m: 9 tiles of 10 m
-    kw = {"voxel_size": 0.25, "tile_extent": 10.0}
+    kw = {"voxel_size": 0.2, "tile_extent": 10.0}  # 8 instances, not one swallowing all
     serial = segment_with_network("region-transformer", plant.xyz, rgb, tile_workers=1, **kw)
     cloud = PointCloud(xyz=plant.xyz, rgb=rgb)
     two = Tiling(above_points=None, workers=2)

@@ -46,7 +46,8 @@ def store_previews(
     try:
         sample = make_sample()
         tmp_dir.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(prefix=f"preview-{job_id}-", dir=tmp_dir) as tmp:
+        # A job-<id>- name, so worker/tmp_cleanup.py removes what a killed render leaves.
+        with tempfile.TemporaryDirectory(prefix=f"job-{job_id}-preview-", dir=tmp_dir) as tmp:
             path = Path(tmp) / "display.bin"
             path.write_bytes(encode_sample(sample))
             key = f"jobs/{job_id}/display.bin"
