@@ -898,28 +898,17 @@ KNOWN_OPTIONS = frozenset(
 
 
 def segment_with_network(
-    arch: str,
-    xyz: np.ndarray,
-    rgb: np.ndarray | None,
-    *,
-    voxel_size: float | str | None = None,
-    min_region_points: int = 8,
-    device: str = "auto",
-    progress: ProgressFn | None = None,
-    seed: int = 0,
-    policy: Policy | None = None,
-    **options: Any,
+    arch: str, xyz: np.ndarray, rgb: np.ndarray | None, **options: Any
 ) -> SegmentResult:
     """Return labels for every point of `xyz` grown with the `arch` network (or `policy`).
 
     Features on the voxel working set, growth (batched unless `reference=True`), merging of
     regions under `min_region_points`, propagation to every input point. Everything runs in
-    the cloud's own frame (`methods.own_frame`), as the registered methods do.
+    the cloud's own frame (`methods.own_frame`), as the registered methods do; the keyword
+    arguments are those of `_segment_in_frame` (voxel_size, min_region_points, device,
+    progress, seed, policy and the method options).
     """
-    return _segment_in_frame(
-        arch, own_frame(xyz), rgb, voxel_size=voxel_size, min_region_points=min_region_points,
-        device=device, progress=progress, seed=seed, policy=policy, **options,
-    )  # fmt: skip
+    return _segment_in_frame(arch, own_frame(xyz), rgb, **options)
 
 
 def _segment_in_frame(
