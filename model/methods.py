@@ -77,7 +77,7 @@ _AUTO_VOXEL: dict[str, AutoVoxel] = {}
 
 
 def own_frame(xyz: np.ndarray) -> np.ndarray:
-    """Return float64 `xyz` minus its per-axis minimum (a copy), or `xyz` unchanged when it is
+    """Return float64 `xyz` minus its per-axis minimum, or `xyz` unchanged when it is
     not a non-empty finite (N, 3) array (the method then refuses it with its own message).
 
     Every registered method works in this frame, so the same scan moved by any offset (UTM,
@@ -90,7 +90,9 @@ def own_frame(xyz: np.ndarray) -> np.ndarray:
     array = array.astype(np.float64, copy=False)
     if not np.isfinite(array).all():
         return xyz
-    return array - array.min(axis=0)
+    low = array.min(axis=0)
+    # Already in its own frame (a tile, a cloud framed by a caller): no second copy.
+    return array if not low.any() else array - low
 
 
 def _in_own_frame(fn: MethodFn) -> MethodFn:
