@@ -137,14 +137,20 @@ def test_points_are_a_subsample_with_the_true_labels(
     assert np.array_equal(head.xyz, sample.xyz[:500])
 
 
-def test_pictures_are_private_and_go_with_the_job(
-    service_stack: Stack, http: httpx.Client, scene: Any, tmp_path: Path
-) -> None:
+def _finished_room_job(service_stack: Stack, scene: Any, tmp_path: Path) -> dict[str, Any]:
+    """Return alice's succeeded dbscan job of the room, submitted as a PLY without colour."""
     path = tmp_path / "room.ply"
     mio.write_point_cloud(path, mio.PointCloud(xyz=scene.xyz), None)
     with RegionTxClient(service_stack.api_url or "", api_key=API_KEYS["alice"]) as client:
         job = client.wait(client.submit(path, method="dbscan")["id"], timeout_s=120)
     assert job["status"] == "succeeded", job["error"]
+    return job
+
+
+def test_pictures_are_private_and_go_with_the_job(
+    service_stack: Stack, http: httpx.Client, scene: Any, tmp_path: Path
+) -> None:
+    job = _finished_room_job(service_stack, scene, tmp_path)
     bob = {"Authorization": f"Bearer {API_KEYS['bob']}"}
     for route in ("preview.png", "points"):
         assert http.get(f"/v1/jobs/{job['id']}/{route}", headers=bob).status_code == 404
@@ -180,11 +186,7 @@ def test_pictures_expire_with_the_results(
     from service.jobs import isoformat, utcnow
     from worker.queues import SWEEP_TASK
 
-    path = tmp_path / "room.ply"
-    mio.write_point_cloud(path, mio.PointCloud(xyz=scene.xyz), None)
-    with RegionTxClient(service_stack.api_url or "", api_key=API_KEYS["alice"]) as client:
-        job = client.wait(client.submit(path, method="dbscan")["id"], timeout_s=120)
-    assert job["status"] == "succeeded", job["error"]
+    job = _finished_room_job(service_stack, scene, tmp_path)
     sized = http.get(f"/v1/jobs/{job['id']}/preview.png", params={"height": 100})
     assert sized.status_code == 200
     storage = service_stack.storage()
