@@ -6,9 +6,9 @@ in one vectorized pass (see `grow_regions`). Segments under `min_region_points` 
 points take the label of their nearest kept neighbour; labels are then propagated to
 every input point through the voxel map.
 
-Defaults of every method are in its `*_DEFAULTS` dict (registered with the method, so the
-service and the CLI show them); they were tuned on the ScanNet and mOSD validation scans
-(docs/accuracy.md).
+Every method's options (type, default, range) are in its options model (`model.options`);
+the `*_DEFAULTS` dicts here are registered with the methods so the service and the CLI show
+them. The defaults were tuned on the ScanNet and mOSD validation scans (docs/accuracy.md).
 """
 
 from __future__ import annotations
@@ -32,38 +32,26 @@ from model.features import (
     voxelize,
 )
 from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_frame, register
+from model.options import OptionError, method_options, parse_options
 from model.postprocess import merge_small_segments
 
 DEFAULT_VOXEL_SIZE = "auto"  # 1% of the cloud's largest extent, 5 mm..10 cm (features)
 
 REGION_GROWING_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
-    "graph": "knn",  # "knn": k nearest working points (PCL); "voxel": 26-neighbourhood (LRGNet)
-    "k": 16,  # neighbours per point when graph="knn"
-    "normal_threshold": 0.98,  # join neighbours with |n_i . n_j| above this (LRGNet: 0.99)
-    # Only points with raw curvature l_min/(l0+l1+l2) below this keep growing (PCL); None:
-    # every point grows (LRGNet's baseline: graph="voxel", normal_threshold=0.99, None).
-    "curvature_threshold": 0.07,
-    # Neighbours also need mean voxel colours (RGB in 0..1) closer than this (PCL's
-    # RegionGrowingRGB); None: colour is not used. Clouds without colour skip the test.
-    "color_threshold": None,
+    **method_options("region-growing").defaults(),
 }
 SMOOTHNESS_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
-    "k": 16,  # k-NN neighbourhood (Rabbani et al.)
-    "angle_threshold": 12.0,  # degrees between the current point's and a neighbour's normal
-    "residual_percentile": 65.0,  # seed eligibility: plane-fit residual below this percentile
+    **method_options("smoothness").defaults(),
 }
 FPFH_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
-    "radius": 3.0,  # FPFH support radius, in voxel sizes
-    "max_nn": 100,  # at most this many neighbours per FPFH support
-    "distance_threshold": 0.2,  # join neighbours whose normalized FPFH L1 distance is below
+    **method_options("fpfh").defaults(),
 }
 DBSCAN_DEFAULTS: dict[str, Any] = {
     "voxel_size": DEFAULT_VOXEL_SIZE,
-    "eps": 1.5,  # neighbourhood radius, in voxel sizes
-    "min_points": 8,  # working points within eps (itself included) to be a core point
+    **method_options("dbscan").defaults(),
 }
 
 _GRAPHS = ("voxel", "knn")
@@ -80,36 +68,22 @@ def _resolve_options(
     options: Mapping[str, Any],
     xyz: np.ndarray,
 ) -> dict[str, Any]:
-    """Return the defaults updated with `options`, coerced to the defaults' types.
+    """Return the method's options resolved from `options` (model.options) with the working
+    voxel in metres.
 
     voxel_size None means the method default; "auto" means `auto_voxel_size(xyz)`.
     """
-    unknown = sorted(set(options) - set(defaults) - {"voxel_size"})
-    if unknown:
-        known = ", ".join(k for k in defaults if k != "voxel_size")
-        raise BaselineOptionError(
-            f"unknown option(s) for method {method!r}: {', '.join(unknown)} (known: {known})"
-        )
-    resolved = dict(defaults)
-    if voxel_size is not None:
-        resolved["voxel_size"] = voxel_size
-    for key, value in options.items():
-        default = defaults[key]
-        try:
-            if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-                resolved[key] = None
-            elif isinstance(default, bool):
-                resolved[key] = str(value).lower() in ("1", "true", "yes")
-            elif isinstance(default, int):
-                resolved[key] = int(value)
-            elif isinstance(default, float) or default is None:
-                resolved[key] = float(value)
-            else:
-                resolved[key] = str(value)
-        except (TypeError, ValueError):
-            raise BaselineOptionError(
-                f"option {key!r} of method {method!r} must be like {default!r}, got {value!r}"
-            ) from None
+    options = dict(options)
+    given_voxel = options.pop("voxel_size", None)
+    try:
+        resolved: dict[str, Any] = {
+            "voxel_size": defaults["voxel_size"],
+            **parse_options(method, options),
+        }
+    except OptionError as e:
+        raise BaselineOptionError(str(e)) from None
+    if voxel_size is not None or given_voxel is not None:
+        resolved["voxel_size"] = voxel_size if voxel_size is not None else given_voxel
     size = resolved["voxel_size"]
     if isinstance(size, str) and size.lower() == "auto":
         size = auto_voxel_size(xyz)

@@ -10,6 +10,7 @@ from typing import Any
 from tqdm import tqdm
 
 from model.methods import ProgressFn, method_names
+from model.options import COMMON_PARAMETERS, OptionError, method_options, option_methods
 
 
 class CommandError(ValueError):
@@ -38,6 +39,29 @@ def add_method_arguments(parser: argparse.ArgumentParser, default_method: str) -
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--weights", default=None, help="weights file for learned methods")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--help-options",
+        metavar="METHOD",
+        action=_HelpOptions,
+        help="print the options of METHOD (type, default, range, stage, prerequisites) and exit",
+    )
+
+
+class _HelpOptions(argparse.Action):
+    """--help-options METHOD: print the method's options model and exit, like --help."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        try:
+            print(method_options(str(values)).describe())
+        except OptionError as e:
+            parser.error(str(e))
+        parser.exit()
 
 
 def parse_voxel(value: str | None) -> float | str | None:
@@ -78,7 +102,21 @@ def method_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         kwargs["weights"] = args.weights
     kwargs["device"] = args.device
     kwargs["seed"] = args.seed
+    check_options(getattr(args, "method", None), kwargs)
     return kwargs
+
+
+def check_options(method: str | None, kwargs: dict[str, Any]) -> None:
+    """Raise CommandError when the options in `kwargs` do not parse for `method` (unknown
+    option, bad value, an option that would do nothing); methods without an options model
+    (plugins) check their own."""
+    if method not in option_methods():
+        return
+    own = {k: v for k, v in kwargs.items() if k not in COMMON_PARAMETERS}
+    try:
+        method_options(str(method)).parse(own)
+    except OptionError as e:
+        raise CommandError(str(e)) from None
 
 
 def progress_bar(description: str, enabled: bool) -> tuple[ProgressFn | None, tqdm | None]:

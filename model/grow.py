@@ -27,10 +27,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.features import AutoVoxel, auto_voxel_size, compute_features
+from model.features import AutoVoxel, Voxelization, auto_voxel_size, compute_features
 from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_frame, register
+from model.options import (
+    DEFAULT_BATCH_CPU,
+    DEFAULT_BATCH_GPU,
+    LEARNED_METHODS,
+    OptionError,
+    method_options,
+    parse_options,
+)
 from model.region import (
-    FAST_RULE,
     FREE,
     REFERENCE_RULE,
     StepRule,
@@ -41,17 +48,14 @@ from model.region import (
     sample_fixed,
     spread_decisions,
 )
-from model.regionmerge import MergeConfig, merge_touching_regions
 from model.units import (
     SMALL_GUEST_RATIO,
-    UNIT_METHODS,
-    UNIT_OPTION_PREFIX,
+    SurfaceUnits,
     follow_surfaces,
     join_detached_pieces,
     majority_per_group,
     snap_to_units,
     surface_units,
-    unit_method_options,
     unit_vote,
 )
 
@@ -60,10 +64,6 @@ from model.units import (
 Policy = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 SAMPLING_MODES = ("threshold", "bernoulli")
-# With surface units K=8 is the fastest CPU setting and at least as accurate as 16 (K sweep
-# of 2026-12-14 12:45 UTC, docs/benchmarks.md "Surface units, and K=8").
-DEFAULT_BATCH_CPU = 8
-DEFAULT_BATCH_GPU = 128  # not measured: no GPU was available (docs/benchmarks.md)
 # Measured on the shared 2-core machine: 2 intra-op threads made batched growth 3.7-11x
 # slower than 1 (docs/benchmarks.md), so CPU growth uses one thread unless told otherwise.
 DEFAULT_CPU_THREADS = 1
@@ -71,30 +71,6 @@ DEFAULT_CPU_THREADS = 1
 # at 0.1 m and tabletops of ~1 m at 0.025 m, both about 40 voxels across the largest
 # extent; the rule keeps that ratio inside the trained range (model/weights/README.md).
 LEARNED_AUTO_VOXEL = AutoVoxel(fraction=1 / 40, low=0.025, high=0.1)
-# Spreading decisions in (xyz, 2 voxels x |normal|) rather than xyz: with ground-truth
-# decisions (oracle) batched growth went from ARI 0.853 to 0.887 on the ScanNet validation
-# scans, 0.800 to 0.816 on the ScanNet training scans, 0.966 to 0.971 on mOSD training
-# scans; 1 and 4 voxels were worse on ScanNet (docs/benchmarks.md "Growth").
-DEFAULT_SPREAD_NORMAL = 2.0
-# Unit seeds (`unit_seeds`) keep their unit's points within this many voxels of the seed
-# (FAST_RULE's largest margin): a table seeded whole reaches every object on it (mOSD train
-# 0.855 with whole units against 0.938 with 8 voxels, seed 0, before join_shared_units).
-UNIT_SEED_RADIUS = 8
-# `seed_fragments` (working points): a unit seed also takes the colour units of at most this
-# many working points that lie on its smooth surface (region-growing without the colour
-# test). Colour edges cut a smooth object into small colour units, and the network declines
-# to join them one by one (test51's largest object: adds of 0.15-0.20 for its other units); a
-# door or a board flush with a wall is a large unit and stays out. Over seeds 0-2, 100 and
-# 200 tied for best of 32-200 (docs/accuracy.md, "Defaults from 2026-12-15 00:45 UTC to
-# 02:10 UTC").
-SEED_FRAGMENT_POINTS = 100
-# `tile_extent` (metres): learned growth on clouds much wider than the rooms the shipped
-# weights were trained on (4.5-10 m) runs in xy tiles with 1 m overlap, stitched by
-# model/tiling.py. The region-transformer's file merges columns and pipes into the floor of
-# a 38 x 30 m generated plant when it grows it whole; 10 m tiles lift it from ARI 0.559 to
-# 0.903 (200k points) and 0.676 to 0.918 (1M), so they are its default (ARCH_DEFAULTS;
-# docs/benchmarks.md, "Tiles for wide scenes"). No real scan here is wide enough to be tiled.
-DEFAULT_TILE_EXTENT = 10.0
 TILE_ABOVE_FACTOR = 1.5  # clouds wider than this many tiles in x or y are tiled
 TILE_OVERLAP = 1.0
 _ACTIVE = -2
@@ -758,83 +734,77 @@ def merge_small_regions(xyz: np.ndarray, labels: np.ndarray, min_points: int) ->
     return merge_small_segments(xyz, labels, min_points=min_points).astype(np.int64)
 
 
-# ---- the registered methods -------------------------------------------------------------
+# ---- the learned methods' pipeline ------------------------------------------------------
+
+# What a learned method does, in order (`_segment_in_frame` runs these steps; on-policy
+# recording, `model.onpolicy`, runs the first two with a recording policy):
+PIPELINE = (
+    ("options", "resolve the options (model.options) and the GrowthConfig"),
+    ("prepare", "working voxels, per-voxel features, surface units (and smooth surfaces)"),
+    ("grow", "seed and grow regions with the network (seeds are taken as slots free up)"),
+    ("post", "merge small regions, label every point, unit snap, surface snap, detached snap"),
+)
+
+
+def learned_options(arch: str, options: dict) -> dict[str, Any]:
+    """Return every option of the learned method `arch` resolved from `options` (defaults
+    filled; model.options); GrowthError for an unknown option, a bad value, or an option
+    whose prerequisite is off."""
+    try:
+        return parse_options(arch if arch in LEARNED_METHODS else "lrgnet", options)
+    except OptionError as e:
+        raise GrowthError(str(e)) from None
 
 
 def growth_config(
     meta: dict,
     net_cfg: Any,
-    options: dict,
+    opts: dict,
     on_gpu: bool,
     min_region_points: int,
     voxel_size: float = 0.1,
 ) -> GrowthConfig:
-    """Return the GrowthConfig the learned methods' `options` ask for, with set sizes from
-    the weights' `meta` (or the network config `net_cfg`) and spread in metres."""
-    reference = bool(options.get("reference", False))
-    default_rule = REFERENCE_RULE if reference else FAST_RULE
-    rule = StepRule(
-        margin=_int_option(options, "margin", default_rule.margin),
-        margin_ratio=float(options.get("margin_ratio", default_rule.margin_ratio)),
-        max_margin=_int_option(options, "max_margin", default_rule.max_margin),
-    )
-    batch = _int_option(
-        options, "batch_regions", DEFAULT_BATCH_GPU if on_gpu else DEFAULT_BATCH_CPU
-    )
+    """Return the GrowthConfig of the resolved learned-method options `opts`
+    (`learned_options`), with set sizes from the weights' `meta` (or the network config
+    `net_cfg`) when the options leave them to the weights, and spread in metres."""
+    reference = bool(opts["reference"])
     trained_inliers = int(meta.get("inlier_points") or getattr(net_cfg, "inlier_points", 128))
     trained_neighbours = int(
         meta.get("neighbour_points") or getattr(net_cfg, "neighbour_points", 128)
     )
+    batch = opts["batch_regions"]
+    if batch is None:
+        batch = DEFAULT_BATCH_GPU if on_gpu else DEFAULT_BATCH_CPU
     return GrowthConfig(
-        inlier_points=_int_option(options, "inlier_points", trained_inliers),
-        neighbour_points=_int_option(options, "neighbour_points", trained_neighbours),
-        rule=rule,
-        threshold=float(options.get("threshold", 0.5)),
-        sampling=str(options.get("sampling", "threshold")),
-        patience=_int_option(options, "patience", 2),
-        step_cap=_int_option(options, "step_cap", 500),
+        inlier_points=opts["inlier_points"] or trained_inliers,
+        neighbour_points=opts["neighbour_points"] or trained_neighbours,
+        rule=StepRule(
+            margin=opts["margin"], margin_ratio=opts["margin_ratio"], max_margin=opts["max_margin"]
+        ),
+        threshold=opts["threshold"],
+        sampling=opts["sampling"],
+        patience=opts["patience"],
+        step_cap=opts["step_cap"],
         batch_regions=batch,
-        local_search=_int_option(options, "local_search", 0),
-        fragment_points=(min_region_points if options.get("skip_fragments", not reference) else 0),
-        tail_fraction=0.0 if reference else float(options.get("tail_fraction", 0.0)),
-        spread_normal=float(options.get("spread_normal", DEFAULT_SPREAD_NORMAL)) * voxel_size,
-        unit_settle=_flag(options, "unit_settle"),
+        local_search=opts["local_search"],
+        fragment_points=min_region_points if opts["skip_fragments"] else 0,
+        tail_fraction=0.0 if reference else opts["tail_fraction"],
+        spread_normal=opts["spread_normal"] * voxel_size,
+        unit_settle=opts["unit_settle"],
         small_region=min_region_points,
-        single_seed_inliers=_flag(options, "single_seed_inliers") and not on_gpu,
-        skip_declined=_flag(options, "skip_declined"),
-        unit_seeds=_flag(options, "unit_seeds"),
-        unit_seed_radius=_int_option(options, "unit_seed_radius", UNIT_SEED_RADIUS),
-        seed_fragments=_int_option(options, "seed_fragments", 0),
-        stall_on_best=_follows_unit_seeds(options, "stall_on_best"),
-        join_shared_units=_follows_unit_seeds(options, "join_shared_units"),
+        single_seed_inliers=opts["single_seed_inliers"] and not on_gpu,
+        skip_declined=opts["skip_declined"],
+        unit_seeds=opts["unit_seeds"],
+        unit_seed_radius=opts["unit_seed_radius"],
+        seed_fragments=opts["seed_fragments"],
+        stall_on_best=opts["stall_on_best"],
+        join_shared_units=opts["join_shared_units"],
     )
 
 
 def wants_surfaces(config: GrowthConfig) -> bool:
     """Return whether growth under `config` uses the units' smooth surfaces."""
     return config.unit_seeds and config.seed_fragments > 0
-
-
-def _follows_unit_seeds(options: dict, name: str) -> bool:
-    """Return the boolean option `name`; unset (None), it is on exactly when unit_seeds is."""
-    if options.get(name) is None:
-        return _flag(options, "unit_seeds")
-    return _flag(options, name)
-
-
-def _int_option(options: dict, name: str, default: int) -> int:
-    """Return the whole-number option `name` (`default` when absent or None); GrowthError
-    for anything that is not a whole number, such as "abc" or 2.5."""
-    value = options.get(name)
-    if value is None:
-        return default
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = float("nan")
-    if not np.isfinite(number) or number != int(number) or isinstance(value, bool):
-        raise GrowthError(f"option {name} must be a whole number, got {value!r}")
-    return int(number)
 
 
 def _working_voxel(xyz: np.ndarray, voxel_size: float | str | None) -> float:
@@ -853,48 +823,92 @@ def _working_voxel(xyz: np.ndarray, voxel_size: float | str | None) -> float:
     return size
 
 
-# Every option the learned methods accept (besides unit.NAME for the unit method); also what
-# `regiontx simulate --grow-option` validates against.
-KNOWN_OPTIONS = frozenset(
-    {
-        "weights",
-        "batch_regions",
-        "threshold",
-        "sampling",
-        "local_search",
-        "reference",
-        "margin",
-        "margin_ratio",
-        "max_margin",
-        "patience",
-        "step_cap",
-        "threads",
-        "skip_fragments",
-        "tail_fraction",
-        "spread_normal",
-        "merge",
-        "merge_threshold",
-        "units",
-        "unit_votes",
-        "unit_snap",
-        "unit_settle",
-        "inlier_points",
-        "neighbour_points",
-        "single_seed_inliers",
-        "skip_declined",
-        "tile_extent",
-        "tile_workers",
-        "unit_seeds",
-        "unit_seed_radius",
-        "stall_on_best",
-        "join_shared_units",
-        "seed_fragments",
-        "surface_snap",
-        "detached_snap",
-        "guest_surfaces",
-        "small_guests",
-    }
-)
+@dataclass
+class Prepared:
+    """The `prepare` step's output: features and voxels of the working set, surface units."""
+
+    features: np.ndarray  # (M,13) float32
+    vox: Voxelization
+    units: SurfaceUnits | None
+    feature_seconds: float
+    unit_seconds: float
+
+
+def prepare(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    voxel_size: float,
+    opts: dict,
+    config: GrowthConfig,
+    *,
+    for_labels: bool = True,
+) -> Prepared:
+    """Return the working set of `xyz` at `voxel_size` with its features and, when the
+    options use them, its surface units; the smooth surfaces come along when growth or (with
+    `for_labels`) the post rules need them."""
+    t0 = time.perf_counter()
+    features, vox = compute_features(xyz, rgb, voxel_size)
+    t1 = time.perf_counter()
+    units = None
+    source = opts["unit_source"]
+    if source is not None:
+        snaps = for_labels and (opts["surface_snap"] or opts["detached_snap"])
+        surfaces = wants_surfaces(config) or snaps
+        units = surface_units(xyz, rgb, vox, source, opts["unit_options"], surfaces=surfaces)
+    return Prepared(features, vox, units, t1 - t0, time.perf_counter() - t1)
+
+
+def grow_prepared(
+    prepared: Prepared,
+    policy: Policy,
+    config: GrowthConfig,
+    opts: dict,
+    *,
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> GrowthResult:
+    """Return the `grow` step on a prepared working set: regions seeded and grown by
+    `policy` (decisions voted over the surface units when `unit_votes` is on)."""
+    units = prepared.units
+    return grow(
+        prepared.features,
+        prepared.vox.keys,
+        policy,
+        config,
+        reference=bool(opts["reference"]),
+        seed=seed,
+        progress=progress,
+        units=units.working if units is not None and opts["unit_votes"] else None,
+        surfaces=None if units is None else units.surfaces,
+    )
+
+
+def post_rules(
+    xyz: np.ndarray, prepared: Prepared, grown: np.ndarray, opts: dict, min_region_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (working labels, point labels int32) of the `post` step: regions under
+    `min_region_points` merged into their nearest neighbour, labels carried to every point,
+    then the unit snap, the surface snap and the detached snap where the options ask."""
+    features, units = prepared.features, prepared.units
+    working = merge_small_regions(features[:, :3].astype(np.float64), grown, min_region_points)
+    labels = working[prepared.vox.inverse].astype(np.int32)
+    if units is None:
+        return working, labels
+    if opts["unit_snap"]:
+        labels = snap_to_units(units.points, labels).astype(np.int32)
+    if opts["surface_snap"]:
+        labels = follow_surfaces(
+            labels, units.point_surfaces, guests_to_smallest=opts["guest_surfaces"]
+        ).astype(np.int32)
+    if opts["detached_snap"]:
+        labels = join_detached_pieces(
+            labels,
+            units.point_surfaces,
+            xyz,
+            auto_voxel_size(xyz),
+            small_guest_ratio=SMALL_GUEST_RATIO if opts["small_guests"] else None,
+        ).astype(np.int32)
+    return working, labels
 
 
 def segment_with_network(
@@ -902,13 +916,32 @@ def segment_with_network(
 ) -> SegmentResult:
     """Return labels for every point of `xyz` grown with the `arch` network (or `policy`).
 
-    Features on the voxel working set, growth (batched unless `reference=True`), merging of
-    regions under `min_region_points`, propagation to every input point. Everything runs in
-    the cloud's own frame (`methods.own_frame`), as the registered methods do; the keyword
-    arguments are those of `_segment_in_frame` (voxel_size, min_region_points, device,
-    progress, seed, policy and the method options).
+    Runs PIPELINE in the cloud's own frame (`methods.own_frame`), as the registered methods
+    do; the keyword arguments are those of `_segment_in_frame` (voxel_size,
+    min_region_points, device, progress, seed, policy and the method options).
     """
     return _segment_in_frame(arch, own_frame(xyz), rgb, **options)
+
+
+def _network_policy(arch: str, opts: dict, device: str) -> tuple[Policy, dict, Any, bool]:
+    """Return (policy, weights metadata, network config, on_gpu) of the `arch` network (the
+    `weights` option or the shipped file; loaded once per process) with its CPU threads set."""
+    from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
+
+    path = Path(opts["weights"] or DEFAULT_WEIGHTS[arch])
+    dev = resolve_device(device)
+    net, meta = load_weights_cached(path, device=dev, arch=arch)
+    on_gpu = dev.type == "cuda"
+    _set_threads(opts, on_gpu)
+    return NetworkPolicy(net, dev), meta, getattr(net, "cfg", None), on_gpu
+
+
+def _set_threads(opts: dict, on_gpu: bool) -> None:
+    threads = opts["threads"]
+    if threads is None and not on_gpu:
+        threads = DEFAULT_CPU_THREADS
+    if threads:
+        torch.set_num_threads(int(threads))
 
 
 def _segment_in_frame(
@@ -925,34 +958,10 @@ def _segment_in_frame(
     **options: Any,
 ) -> SegmentResult:
     """`segment_with_network` on `xyz` where it lies (tiles of one cloud share its frame)."""
-    from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
-
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise GrowthError(f"seed must be a non-negative integer, got {seed!r}")
-    options = arch_options(arch, options)
-    unit_options = unit_method_options(options)
-    unknown = {
-        key
-        for key in options
-        if key not in KNOWN_OPTIONS and not key.startswith(UNIT_OPTION_PREFIX)
-    }
-    if unknown:
-        raise GrowthError(
-            f"unknown option(s) for {arch}: {', '.join(sorted(unknown))}; "
-            f"known: {', '.join(sorted(KNOWN_OPTIONS))}, and {UNIT_OPTION_PREFIX}NAME for "
-            "an option of the unit method"
-        )
-    source = unit_source(options)
-    if unit_options and source is None:
-        raise GrowthError(
-            f"{', '.join(sorted(UNIT_OPTION_PREFIX + k for k in unit_options))} given, but "
-            "this run uses no surface units"
-        )
-    surface_snap = _flag(options, "surface_snap")
-    detached_snap = _flag(options, "detached_snap")
-    guest_surfaces = _flag(options, "guest_surfaces")
-    small_guests = _flag(options, "small_guests")
-    tile = growth_tile_extent(options, xyz)
+    opts = learned_options(arch, options)
+    tile = growth_tile_extent(opts, xyz)
     if tile > 0:
         return _grow_in_tiles(
             arch, xyz, rgb, tile, voxel_size=voxel_size, min_region_points=min_region_points,
@@ -963,115 +972,42 @@ def _segment_in_frame(
     net_cfg = None
     on_gpu = False
     if policy is None:
-        path = Path(options.get("weights") or DEFAULT_WEIGHTS[arch])
-        dev = resolve_device(device)
-        net, meta = load_weights_cached(path, device=dev, arch=arch)  # once per process
-        net_cfg = getattr(net, "cfg", None)
-        policy = NetworkPolicy(net, dev)
-        on_gpu = dev.type == "cuda"
-    threads = options.get("threads")
-    if threads is None and not on_gpu:
-        threads = DEFAULT_CPU_THREADS
-    if threads:
-        torch.set_num_threads(int(threads))
+        policy, meta, net_cfg, on_gpu = _network_policy(arch, opts, device)
+    else:
+        _set_threads(opts, on_gpu)
     vs = _working_voxel(xyz, voxel_size)
-    config = growth_config(meta, net_cfg, options, on_gpu, min_region_points, vs)
-    t0 = time.perf_counter()
-    features, vox = compute_features(xyz, rgb, vs)
-    t_units = time.perf_counter()
-    units = None
-    if source is not None:
-        surfaces = wants_surfaces(config) or surface_snap or detached_snap
-        units = surface_units(xyz, rgb, vox, source, unit_options, surfaces=surfaces)
+    config = growth_config(meta, net_cfg, opts, on_gpu, min_region_points, vs)
+    prepared = prepare(xyz, rgb, vs, opts, config)
     t1 = time.perf_counter()
-    result = grow(
-        features,
-        vox.keys,
-        policy,
-        config,
-        reference=bool(options.get("reference", False)),
-        seed=seed,
-        progress=progress,
-        units=units.working if units is not None and _flag(options, "unit_votes") else None,
-        surfaces=None if units is None else units.surfaces,
-    )
+    result = grow_prepared(prepared, policy, config, opts, seed=seed, progress=progress)
     t2 = time.perf_counter()
-    grown = result.labels
-    merge_stats: dict = {}
-    if options.get("merge", _DEFAULTS["merge"]):
-        grown, merge_stats = merge_touching_regions(
-            features,
-            vox.keys,
-            grown,
-            policy,
-            MergeConfig(
-                inlier_points=config.inlier_points,
-                neighbour_points=config.neighbour_points,
-                rule=config.rule,
-                threshold=float(options.get("merge_threshold", _DEFAULTS["merge_threshold"])),
-                batch=config.batch_regions,
-            ),
-            np.random.default_rng([seed, 1]),
-        )
-    t3 = time.perf_counter()
-    working = merge_small_regions(features[:, :3].astype(np.float64), grown, min_region_points)
-    labels = working[vox.inverse].astype(np.int32)
-    if units is not None and _flag(options, "unit_snap"):
-        labels = snap_to_units(units.points, labels).astype(np.int32)
-    if units is not None and surface_snap:
-        labels = follow_surfaces(
-            labels, units.point_surfaces, guests_to_smallest=guest_surfaces
-        ).astype(np.int32)
-    if units is not None and detached_snap:
-        labels = join_detached_pieces(
-            labels,
-            units.point_surfaces,
-            xyz,
-            auto_voxel_size(xyz),
-            small_guest_ratio=SMALL_GUEST_RATIO if small_guests else None,
-        ).astype(np.int32)
+    working, labels = post_rules(xyz, prepared, result.labels, opts, min_region_points)
     if progress is not None:
         progress(1.0, {"regions": int(working.max()) + 1, "network_calls": result.network_calls})
+    units = prepared.units
     stats = {
-        "working_points": len(features),
+        "working_points": len(prepared.features),
         "voxel_size": vs,
         "regions": result.regions,
         "instances": int(labels.max()) + 1,
         "network_calls": result.network_calls,
         "steps": result.steps,
         "evaluations": result.evaluations,
-        "batch_regions": 1 if options.get("reference") else config.batch_regions,
-        "feature_seconds": t_units - t0,
-        "unit_seconds": t1 - t_units,
+        "batch_regions": 1 if opts["reference"] else config.batch_regions,
+        "feature_seconds": prepared.feature_seconds,
+        "unit_seconds": prepared.unit_seconds,
         "units": 0 if units is None else int(units.points.max()) + 1,
         "growth_seconds": t2 - t1,
-        "merge_seconds": t3 - t2,
-        **merge_stats,
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=labels, stats=stats)
 
 
-def _float_option(options: dict, name: str) -> float:
-    """Return the option `name` as a number >= 0 (_DEFAULTS[name] when absent or None);
-    GrowthError for anything else."""
-    value = options.get(name)
-    if value is None:
-        value = _DEFAULTS[name]
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = float("nan")
-    if not np.isfinite(number) or number < 0 or isinstance(value, bool):
-        raise GrowthError(f"option {name} must be a number of metres >= 0, got {value!r}")
-    return number
-
-
-def growth_tile_extent(options: dict, xyz: np.ndarray) -> float:
-    """Return the xy tile size in metres that learned growth of `xyz` uses under `options`
-    (`tile_extent`, for clouds wider than TILE_ABOVE_FACTOR tiles), or 0 when it grows the
-    cloud whole; GrowthError for a bad `tile_extent`."""
-    tile = _float_option(options, "tile_extent")
+def growth_tile_extent(opts: dict, xyz: np.ndarray) -> float:
+    """Return the xy tile size in metres that learned growth of `xyz` uses under the resolved
+    options `opts` (`tile_extent`, for clouds wider than TILE_ABOVE_FACTOR tiles), or 0 when
+    it grows the cloud whole."""
+    tile = float(opts["tile_extent"])
     return tile if tile > 0 and _xy_extent(xyz) > TILE_ABOVE_FACTOR * tile else 0.0
 
 
@@ -1103,8 +1039,9 @@ def _grow_in_tiles(
 
     started = time.perf_counter()
     vs = _working_voxel(xyz, voxel_size)  # one working voxel for all tiles
-    kwargs["tile_extent"] = 0.0  # the tiles themselves are not tiled again
     workers = _tile_workers(kwargs)
+    kwargs["tile_extent"] = 0.0  # the tiles themselves are not tiled again
+    kwargs.pop("tile_workers", None)
     result = segment_large(
         xyz,
         rgb,
@@ -1122,7 +1059,7 @@ def _grow_in_tiles(
     stats["working_points"] = result.stats["working_points"]  # each counted once
     stats |= {
         key: float(sum(t.get(key, 0.0) for t in per_tile))
-        for key in ("feature_seconds", "unit_seconds", "growth_seconds", "merge_seconds")
+        for key in ("feature_seconds", "unit_seconds", "growth_seconds")
     }
     stats |= {
         "voxel_size": vs,
@@ -1144,10 +1081,6 @@ def _tile_workers(options: dict) -> int:
     from model.tiling import local_workers
 
     value = options.get("tile_workers")
-    if value is not None and (
-        isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1
-    ):
-        raise GrowthError(f"option tile_workers must be a positive integer, got {value!r}")
     if value is None and options.get("policy") is not None:
         return 1
     workers = local_workers(None if value is None else int(value))
@@ -1161,116 +1094,15 @@ def _tile_workers(options: dict) -> int:
     return workers
 
 
-def _flag(options: dict, name: str) -> bool:
-    """Return the boolean option `name` (default from _DEFAULTS); strings like "false" work."""
-    value = options.get(name, _DEFAULTS[name])
-    if isinstance(value, str):
-        if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
-            raise GrowthError(f"option {name} must be true or false, got {value!r}")
-        return value.lower() in ("1", "true", "yes")
-    return bool(value)
-
-
-def unit_source(options: dict) -> str | None:
-    """Return the classic method whose segments are the surface units, or None for none:
-    "auto" is region-growing for batched growth and none for the faithful reference loop."""
-    source = options.get("units", _DEFAULTS["units"])
-    source = "none" if source is None else str(source)
-    if source == "auto":
-        return None if _flag(options, "reference") else "region-growing"
-    if source == "none":
-        return None
-    if source not in UNIT_METHODS:
-        raise GrowthError(
-            f"units must be auto, none or one of {', '.join(UNIT_METHODS)}, got {source!r}"
-        )
-    return source
-
-
-_DEFAULTS = {
-    "voxel_size": "auto",  # LEARNED_AUTO_VOXEL: 1/40 of the largest extent, 0.025..0.1 m
-    "weights": None,
-    "batch_regions": None,  # None: DEFAULT_BATCH_CPU on CPU, DEFAULT_BATCH_GPU on CUDA
-    "threshold": 0.5,
-    "sampling": "threshold",
-    "local_search": 0,
-    "reference": False,
-    "margin": FAST_RULE.margin,  # batched loop; reference=true uses REFERENCE_RULE
-    "margin_ratio": FAST_RULE.margin_ratio,
-    "max_margin": FAST_RULE.max_margin,
-    "patience": 2,
-    "step_cap": 500,
-    "skip_fragments": True,  # batched loop only
-    "tail_fraction": 0.0,  # batched loop only
-    "spread_normal": DEFAULT_SPREAD_NORMAL,  # voxels per unit |normal| difference (0: xyz)
-    "threads": None,  # None: 1 on CPU (measured), torch's default on CUDA
-    "merge": False,  # learned merge pass over touching regions (model/regionmerge.py)
-    "merge_threshold": MergeConfig.threshold,
-    # Surface units (model/units.py): "auto" = region-growing segments, none in the reference
-    # loop; growth averages decisions over units and labels are snapped to them at the end.
-    "units": "auto",
-    "unit_votes": True,
-    "unit_snap": True,
-    "unit_settle": True,
-    "inlier_points": None,  # None: the set sizes the weights were trained with
-    "neighbour_points": None,
-    "single_seed_inliers": True,  # CPU only (see GrowthConfig)
-    "skip_declined": True,  # batched growth with units
-    # xy tiles of this many metres for clouds wider than TILE_ABOVE_FACTOR tiles; 0 = never
-    "tile_extent": 0.0,
-    # tiles grown at once, each in its own process; None: the local cores (model.tiling.
-    # local_workers), 1 with a given policy. Labels do not depend on it (tests/test_grow.py).
-    "tile_workers": None,
-    "unit_seeds": False,  # batched growth with units; on for the region-transformer
-    "unit_seed_radius": UNIT_SEED_RADIUS,
-    "seed_fragments": 0,  # batched growth with unit seeds; SEED_FRAGMENT_POINTS for the RT
-    # After growth, stray pieces of a smooth surface join the region holding most of it
-    # (units.follow_surfaces; needs units). Both networks gain on all four real sets
-    # (docs/accuracy.md, "Defaults from 2026-12-15 02:10 UTC to 03:40 UTC").
-    "surface_snap": True,
-    # In that snap, a surface that no region is built on goes to the smallest region holding
-    # a share of it, not the one holding most (units.follow_surfaces). Measured in
-    # docs/accuracy.md, "Defaults from 2026-12-15 05:00 UTC to 05:50 UTC".
-    "guest_surfaces": True,
-    # Then a piece of another surface that touches nothing else of its region joins the
-    # smaller region it touches most (units.join_detached_pieces; needs units). Measured in
-    # docs/accuracy.md, "Defaults from 2026-12-15 03:40 UTC to 05:00 UTC".
-    "detached_snap": True,
-    # In that step, a guest piece whose region is at least SMALL_GUEST_RATIO times its size
-    # goes the same way, attached or not. Measured in docs/accuracy.md, "Defaults since
-    # 2026-12-15 05:50 UTC".
-    "small_guests": True,
-    "stall_on_best": None,  # batched loop only; None: on with unit_seeds, else off
-    "join_shared_units": None,  # batched growth with units; None: on with unit_seeds
-}
-
-
-# Per-network defaults over _DEFAULTS. The region-transformer grows from unit seeds (with
-# stall_on_best and join_shared_units): on the ScanNet val scans 10.2x faster than the reference
-# loop, at ARI 0.819 / 0.964 / 0.625 / 0.941 (ScanNet val, mOSD val, ScanNet train, mOSD train)
-# against 0.816 / 0.966 / 0.624 / 0.956 with one-point seeds. lrgnet keeps one-point seeds:
-# unit seeds cost it 0.018 on ScanNet val and 0.026 on ScanNet train (docs/accuracy.md).
-# The region-transformer also grows clouds wider than TILE_ABOVE_FACTOR x 10 m in 10 m tiles
-# (see DEFAULT_TILE_EXTENT); lrgnet's file grows the plants whole (200k plant 0.960).
-# Since 2026-12-15 its unit seeds also take the small colour units of their smooth surface
-# (SEED_FRAGMENT_POINTS): 0.828 / 0.971 / 0.627 / 0.944 on the same four sets, 10.0x.
-ARCH_DEFAULTS: dict[str, dict[str, Any]] = {
-    "region-transformer": {
-        "unit_seeds": True,
-        "seed_fragments": SEED_FRAGMENT_POINTS,
-        "tile_extent": DEFAULT_TILE_EXTENT,
-    }
-}
-
-
-def arch_options(arch: str, options: dict) -> dict:
-    """Return `options` over the per-network defaults of `arch` (ARCH_DEFAULTS)."""
-    return {**ARCH_DEFAULTS.get(arch, {}), **options}
+def method_defaults_of(arch: str) -> dict[str, Any]:
+    """Return the documented defaults of the learned method `arch` (voxel_size and every
+    option of model.options) as the method registry shows them."""
+    return {"voxel_size": "auto", **method_options(arch).defaults()}
 
 
 @register(
     "region-transformer",
-    defaults={**_DEFAULTS, **ARCH_DEFAULTS["region-transformer"]},
+    defaults=method_defaults_of("region-transformer"),
     auto_voxel=LEARNED_AUTO_VOXEL,
 )
 def region_transformer(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
@@ -1278,18 +1110,23 @@ def region_transformer(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -
     return _segment_in_frame("region-transformer", xyz, rgb, **kwargs)
 
 
-@register("lrgnet", defaults=_DEFAULTS, auto_voxel=LEARNED_AUTO_VOXEL)
+@register("lrgnet", defaults=method_defaults_of("lrgnet"), auto_voxel=LEARNED_AUTO_VOXEL)
 def lrgnet(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return LRGNet labels for `xyz` (see `segment_with_network`)."""
     return _segment_in_frame("lrgnet", xyz, rgb, **kwargs)
 
 
 __all__ = [
+    "PIPELINE",
     "GrowthConfig",
     "GrowthResult",
     "NetworkPolicy",
     "Policy",
     "grow",
+    "grow_prepared",
     "growth_config",
+    "learned_options",
+    "post_rules",
+    "prepare",
     "segment_with_network",
 ]

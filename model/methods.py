@@ -176,8 +176,10 @@ def segment_cloud(
     A `tiling` given also sets `tile_workers` of methods that tile by themselves (the
     learned methods' `tile_extent` tiles) unless the options set it.
     """
+    from model.options import tiles_by_itself
+
     fn = get_method(method)
-    if tiling is not None and "tile_workers" in _DEFAULTS.get(method, {}):
+    if tiling is not None and tiles_by_itself(method, options):
         options.setdefault("tile_workers", tiling.workers)  # methods that tile by themselves
     tiling = Tiling() if tiling is None else tiling
     started = time.perf_counter()

@@ -19,21 +19,20 @@ from typing import Any
 
 import numpy as np
 
-from model.features import compute_features, voxelize
+from model.features import voxelize
 from model.grow import (
     TILE_OVERLAP,
     Policy,
-    arch_options,
-    grow,
+    grow_prepared,
     growth_config,
     growth_tile_extent,
-    unit_source,
-    wants_surfaces,
+    learned_options,
+    prepare,
 )
 from model.methods import own_frame
 from model.scene import Scene
 from model.simulate import augment_xyz, empty_samples
-from model.units import majority_per_group, surface_units, unit_method_options
+from model.units import majority_per_group
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")
 MIN_REGION_POINTS = 8  # the learned methods' default: smaller seeds finish without a call
@@ -137,14 +136,12 @@ def onpolicy_scene(
     cloud wider than the network's tiles is grown tile by tile as inference grows it
     (`tile_extent`), so the states are those the shipped inference visits.
     """
-    options = arch_options(str(meta.get("arch", "")), dict(options or {}))
+    opts = learned_options(str(meta.get("arch", "")), dict(options or {}))
     config = growth_config(
-        meta, meta.get("network_config"), options, False, MIN_REGION_POINTS, voxel_size
+        meta, meta.get("network_config"), opts, False, MIN_REGION_POINTS, voxel_size
     )
     # Shards hold sets of the trained sizes, so seeds are recorded as inlier_points copies.
     config = replace(config, single_seed_inliers=False)
-    source = unit_source(options)
-    surfaces = wants_surfaces(config)
     for copy in range(copies):
         angle = float(rng.uniform(0, 2 * np.pi)) if rotate else 0.0
         # In the frame inference grows it in (`methods.own_frame`), so the voxel grid is the same.
@@ -152,28 +149,14 @@ def onpolicy_scene(
         states: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         regions = 0
         for part_xyz, part_rgb, part_instances in _growth_parts(
-            xyz, scene, voxel_size, growth_tile_extent(options, xyz)
+            xyz, scene, voxel_size, growth_tile_extent(opts, xyz)
         ):
-            features, vox = compute_features(part_xyz, part_rgb, voxel_size)
-            truth = voxel_majority(vox.inverse, part_instances, len(features))
+            # The pipeline's prepare and grow steps (model.grow.PIPELINE), with a recorder.
+            prepared = prepare(part_xyz, part_rgb, voxel_size, opts, config, for_labels=False)
+            truth = voxel_majority(prepared.vox.inverse, part_instances, len(prepared.features))
             recorder = RecordingPolicy(policy, truth)
-            units = (
-                None
-                if source is None
-                else surface_units(
-                    part_xyz, part_rgb, vox, source, unit_method_options(options), surfaces=surfaces
-                )
-            )
             seed = int(rng.integers(2**31))
-            result = grow(
-                features,
-                vox.keys,
-                recorder,
-                config,
-                seed=seed,
-                units=None if units is None else units.working,
-                surfaces=None if units is None else units.surfaces,
-            )
+            result = grow_prepared(prepared, recorder, config, opts, seed=seed)
             regions += result.regions
             if recorder.inliers:
                 states.append(recorder.samples())

@@ -48,9 +48,9 @@ from model.methods import (
     SegmentationCancelled,
     Tiling,
     get_method,
-    method_defaults,
     segment_cloud,
 )
+from model.options import tiles_by_itself
 
 DEFAULT_METHOD = "region-growing"
 DEFAULT_CHUNK_POINTS = 500_000
@@ -211,7 +211,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
     tiling = tiling_policy(args)
-    if "tile_workers" in method_defaults(args.method):  # the learned methods' own tiles
+    if tiles_by_itself(args.method, kwargs):  # the learned methods' own tiles
         kwargs.setdefault("tile_workers", tiling.workers)
     if tiling.above_points is not None:
         points = inspect_point_cloud(args.input, format=args.format).points

@@ -445,17 +445,21 @@ def _pair_options(flag: str, pairs: list[str]) -> dict[str, str]:
 def _grow_options(pairs: list[str]) -> dict[str, str]:
     """Return the --grow-option pairs as a dict; SimulationError for a malformed pair or a
     name that is not a growth option (or that simulate sets itself)."""
-    from model.grow import KNOWN_OPTIONS
+    from model.options import method_options
 
     options = _pair_options("--grow-option", pairs)
-    # Recording runs the batched loop (in tiles where inference would): options simulate sets
-    # itself, and those applied around the loop at inference (threads, the merge pass, unit
-    # voting and snapping), would be accepted and then do nothing.
-    allowed = KNOWN_OPTIONS - {
-        "weights", "step_cap", "units", "reference", "local_search",
-        "threads", "merge", "merge_threshold", "unit_votes", "unit_snap", "surface_snap",
-        "detached_snap", "guest_surfaces", "small_guests",
-    }  # fmt: skip
+    # Recording runs the prepare and grow steps of the batched loop (in tiles where inference
+    # would): options simulate sets itself, and those of the post rules or of a run (threads),
+    # would be accepted and then do nothing.
+    learned = method_options("region-transformer")
+    allowed = {o.name for o in learned.options if o.stage in ("prepare", "seed", "grow")} - {
+        "units",
+        "reference",
+        "local_search",
+        "step_cap",
+        "unit_votes",
+    }
+    allowed.add("tile_extent")
     unknown = sorted(set(options) - allowed)
     if unknown:
         raise SimulationError(
@@ -576,7 +580,7 @@ def run(args: argparse.Namespace) -> dict:
 def _network_policy(args: argparse.Namespace, arch: str) -> tuple[object, dict, str]:
     """Return (policy, weights metadata, weights path) of the `--policy` network; a
     SimulationError when its set sizes differ from `--points`."""
-    from model.grow import DEFAULT_CPU_THREADS, growth_config
+    from model.grow import DEFAULT_CPU_THREADS, growth_config, learned_options
     from model.network import DEFAULT_WEIGHTS
     from model.onpolicy import MIN_REGION_POINTS, load_network_policy
 
@@ -586,7 +590,8 @@ def _network_policy(args: argparse.Namespace, arch: str) -> tuple[object, dict, 
         import torch
 
         torch.set_num_threads(DEFAULT_CPU_THREADS)  # as the learned methods run on CPU
-    config = growth_config(meta, meta["network_config"], {}, False, MIN_REGION_POINTS)
+    opts = learned_options(arch, {})
+    config = growth_config(meta, meta["network_config"], opts, False, MIN_REGION_POINTS)
     sizes = {config.inlier_points, config.neighbour_points}
     if sizes != {args.points}:
         raise SimulationError(

@@ -23,11 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.features import Voxelization, symmetric_eig3, voxel_neighbour_pairs, voxelize
+from model.options import UNIT_METHODS, UNIT_OPTION_PREFIX
 
 # Methods whose segments may serve as units (classic, fast, torch-free).
-UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
-# Learned-method options named "unit.NAME" go to the unit method as its option NAME.
-UNIT_OPTION_PREFIX = "unit."
 # Options the units start from, before "unit.NAME" options: region-growing units also need
 # similar colours, so a door or a board flush with its wall is a unit of its own. With them
 # the best possible labelling of the units (every unit its ground-truth majority) rises from

@@ -80,8 +80,10 @@ def console_page() -> HTMLResponse:
 
 @router.get("/console/config.json", include_in_schema=False)
 def console_config(ctx: Ctx) -> dict[str, Any]:
-    """Return what the console's form needs: method names, the params schema, limits."""
+    """Return what the console's form needs: method names, the params schema, every method's
+    options model, limits."""
     from model.methods import method_names
+    from model.options import method_options, option_methods
     from model.preview import VIEWS
     from service.schemas import JobParams
 
@@ -91,6 +93,8 @@ def console_config(ctx: Ctx) -> dict[str, Any]:
         "methods": methods,
         "default_method": ctx.settings.default_method,
         "params_schema": JobParams.model_json_schema(),
+        # each method's options model (model.options): the console builds its fields from it
+        "method_options": {m: method_options(m).schema() for m in option_methods()},
         "auth_required": ctx.auth.enabled,
         "max_upload_bytes": ctx.settings.max_upload_bytes,
         "display_points": DISPLAY_POINTS,

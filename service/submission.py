@@ -193,13 +193,31 @@ def params_problem(exc: ValidationError) -> Problem:
     return Problem(422, "invalid-params", "Invalid parameters", detail, errors=errors)
 
 
+def check_method_options(method: str, options: dict[str, Any]) -> None:
+    """Raise a 422 invalid-params Problem when `options` do not parse for `method`'s options
+    model; methods without one (plugins) pass."""
+    from model.options import OptionError, option_methods, parse_options
+
+    if method not in option_methods():
+        return
+    try:
+        parse_options(method, options)
+    except OptionError as exc:
+        field = "options" if exc.option is None else f"options.{exc.option}"
+        raise Problem(
+            422, "invalid-params", "Invalid parameters", str(exc), field=field, option=exc.option
+        ) from None
+
+
 def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
     """Return the job's stored params with defaults filled; raises a 422 unknown-method.
 
     Method names are checked against `model.methods.method_names()` (which imports no
-    provider module, so no torch) plus REGIONTX_EXTRA_METHODS (plugin methods). Option names
-    are checked by the worker, which fails the job with a readable error for an option the
-    method does not take. A webhook URL must pass the SSRF guard (`service.webhook_guard`):
+    provider module, so no torch) plus REGIONTX_EXTRA_METHODS (plugin methods). Options are
+    parsed with the method's options model (`model.options`, torch-free): an unknown option,
+    a bad value or an option that would do nothing is a 422 invalid-params problem naming the
+    option (`field` "options.NAME"), before anything is queued; plugin methods check their
+    own options in the worker. A webhook URL must pass the SSRF guard (`service.webhook_guard`):
     a 422 invalid-params problem naming the field otherwise.
     """
     from model.methods import method_names
@@ -214,6 +232,7 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
             f"unknown method {method!r}; choose one of: {', '.join(known)}",
             methods=known,
         )
+    check_method_options(method, dict(params.options))
     if params.webhook_url is not None:
         allow = WebhookAllowList.parse(settings.webhook_allowed_hosts)
         try:

@@ -268,6 +268,10 @@ BAD_SUBMISSIONS: dict[str, tuple[int, str]] = {
     "webhook-unresolvable": (422, "invalid-params"),
     "params-nan": (422, "invalid-params"),
     "params-nan-option": (422, "invalid-params"),
+    "option-unknown": (422, "invalid-params"),
+    "option-bad-value": (422, "invalid-params"),
+    "option-without-effect": (422, "invalid-params"),
+    "option-bad-unit-option": (422, "invalid-params"),
     "params-deep-nesting": (422, "invalid-params"),
     "unknown-method": (422, "unknown-method"),
     "missing-file": (422, "missing-file"),
@@ -374,6 +378,14 @@ def test_bad_submissions_are_4xx_before_queueing(
         response = _submit(client, ply, data={"params": '{"voxel_size": NaN}'})
     elif case == "params-nan-option":
         response = _submit(client, ply, data={"params": '{"options": {"eps": Infinity}}'})
+    elif case.startswith("option-"):
+        method, options = {
+            "option-unknown": ("dbscan", {"epz": 1.0}),
+            "option-bad-value": ("region-growing", {"k": "many"}),
+            "option-without-effect": ("lrgnet", {"seed_fragments": 50}),
+            "option-bad-unit-option": ("region-transformer", {"unit.k": 0}),
+        }[case]
+        response = _submit(client, ply, params={"method": method, "options": options})
     elif case == "params-deep-nesting":
         response = _submit(client, ply, data={"params": "[" * 30000 + "]" * 30000})
     elif case == "unknown-method":
@@ -394,6 +406,11 @@ def test_bad_submissions_are_4xx_before_queueing(
         assert str(N_POINTS - 1) in body["detail"] and str(N_POINTS) in body["detail"]
     if case.startswith("webhook-"):
         assert body["field"] == "webhook_url" and "pw" not in body["detail"]
+    if case.startswith("option-"):  # the options model names the option
+        name = {"option-unknown": "epz", "option-bad-value": "k"}.get(case)
+        name = name or {"option-without-effect": "seed_fragments"}.get(case, "unit.k")
+        assert body["field"] == f"options.{name}" and body["option"] == name
+        assert name in body["detail"]
     if case.startswith("voxel-"):
         assert body["field"] == "voxel_size"
         limit = body.get("smallest_voxel_size", body.get("largest_voxel_size"))

@@ -418,7 +418,7 @@ def test_set_size_options_change_what_the_policy_sees(room) -> None:
     [
         ({"inlier_points": "abc"}, "option inlier_points must be a whole number, got 'abc'"),
         ({"neighbour_points": 2.5}, "option neighbour_points must be a whole number"),
-        ({"inlier_points": 0}, "inlier_points must be at least 1"),
+        ({"inlier_points": 0}, "inlier_points must be >= 1"),
         ({"batch_regions": "many"}, "option batch_regions must be a whole number"),
         ({"margin": "nan"}, "option margin must be a whole number"),
         ({"patience": True}, "option patience must be a whole number"),
@@ -474,7 +474,8 @@ def _colour_coded(kind: str, points: int, seed: int):
 def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     from functools import partial
 
-    from model.grow import DEFAULT_TILE_EXTENT, TILE_ABOVE_FACTOR
+    from model.grow import TILE_ABOVE_FACTOR
+    from model.options import DEFAULT_TILE_EXTENT
     from model.tiling import segment_large
 
     plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 45 m
@@ -509,7 +510,7 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
 
 
 def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not() -> None:
-    from model.grow import DEFAULT_TILE_EXTENT
+    from model.options import DEFAULT_TILE_EXTENT
 
     plant, rgb = _colour_coded("industrial", 30_000, seed=4)
     xyz, truth, policy = plant.xyz, plant.instances, ColourOracle()

@@ -97,7 +97,7 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_opt
     # One recorded state per evaluation of the batched loop run with the same units: with
     # units on (the default) the recorded trajectory is the unit-voting one.
     from model.features import compute_features
-    from model.grow import arch_options, grow, growth_config
+    from model.grow import grow, growth_config, learned_options
     from model.methods import own_frame
     from model.simulate import augment_xyz
     from model.units import surface_units
@@ -117,7 +117,7 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_opt
         found = surface_units(xyz, scene.rgb, vox, "region-growing", unit_options, surfaces=True)
         unit_ids, surfaces = found.working, found.surfaces
     # the network's defaults: unit seeds, with the small units of the seed's smooth surface
-    options = arch_options("region-transformer", {})
+    options = learned_options("region-transformer", {})
     config = growth_config(meta, meta["network_config"], options, False, 8, 0.1)
     seed = int(np.random.default_rng(0).integers(2**31))
     direct = grow(features, vox.keys, policy, config, seed=seed, units=unit_ids, surfaces=surfaces)
@@ -189,7 +189,7 @@ def test_cli_on_policy_grow_options_reach_the_growth(tmp_path: Path) -> None:
         (["--grow-option", "unit_seeds"], "NAME=VALUE"),
         (["--grow-option", "no_such_option=1"], "no_such_option"),
         (["--grow-option", "step_cap=3"], "step_cap"),  # simulate's own --step-cap
-        (["--grow-option", "merge=true"], "merge"),  # the merge pass runs after growth
+        (["--grow-option", "unit_snap=true"], "unit_snap"),  # a post rule, after growth
         (["--grow-option", "unit_seeds=maybe"], "unit_seeds"),
     ):
         done = _cli(*common, *bad, "--out", str(tmp_path / "bad"))

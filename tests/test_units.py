@@ -148,10 +148,10 @@ def test_unit_votes_overrule_a_minority_of_point_decisions() -> None:
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"units": "dbscan"}, "units must be auto, none or one of"),
+        ({"units": "dbscan"}, "units must be one of auto, none"),
         ({"unit_snap": "maybe"}, "unit_snap must be true or false"),
         ({"unit.foo": 1}, r"surface units \(region-growing.*unknown option.*foo"),
-        ({"unit.normal_threshold": "abc"}, "normal_threshold.*must be like"),
+        ({"unit.normal_threshold": "abc"}, "normal_threshold must be a number"),
         ({"unit.k": 8, "units": "none"}, "unit.k given, but this run uses no surface units"),
         ({"unitk": 8}, "unknown option"),
     ],
@@ -396,17 +396,19 @@ def test_stall_on_best_ends_a_region_that_grows_and_shrinks_in_turn() -> None:
 
 
 def test_unit_seed_options_reach_learned_growth() -> None:
-    from model.grow import arch_options, growth_config
+    from model.grow import growth_config, learned_options
 
-    config = growth_config({}, None, {"unit_seeds": "true"}, False, 8)
+    config = growth_config({}, None, learned_options("lrgnet", {"unit_seeds": "true"}), False, 8)
     assert config.unit_seeds and config.stall_on_best and config.join_shared_units
     assert config.unit_seed_radius == 8
-    config = growth_config({}, None, {"unit_seeds": True, "stall_on_best": False}, False, 8)
+    config = growth_config(
+        {}, None, learned_options("lrgnet", {"unit_seeds": True, "stall_on_best": False}), False, 8
+    )
     assert config.unit_seeds and not config.stall_on_best
-    default = growth_config({}, None, {}, False, 8)
+    default = growth_config({}, None, learned_options("lrgnet", {}), False, 8)
     assert not default.unit_seeds and not default.stall_on_best  # off unless a network's
-    assert arch_options("region-transformer", {})["unit_seeds"]  # defaults turn them on
-    assert "unit_seeds" not in arch_options("lrgnet", {})
+    assert learned_options("region-transformer", {})["unit_seeds"]  # defaults turn them on
+    assert not learned_options("lrgnet", {})["unit_seeds"]
     # A room whose every instance has its own colour, grown with colour decisions.
     scene = generate_scene("room", 20_000, seed=4)
     palette = np.random.default_rng(4).permutation(256**3 - 1)[: scene.instances.max() + 1]
@@ -441,14 +443,16 @@ def test_join_shared_units_merges_growing_regions_only_within_a_unit() -> None:
 
 
 def test_join_shared_units_follows_unit_seeds_unless_set() -> None:
-    from model.grow import growth_config
+    from model.grow import growth_config, learned_options
 
-    assert growth_config({}, None, {"unit_seeds": True}, False, 8).join_shared_units
-    assert not growth_config({}, None, {}, False, 8).join_shared_units
+    assert growth_config(
+        {}, None, learned_options("lrgnet", {"unit_seeds": True}), False, 8
+    ).join_shared_units
+    assert not growth_config({}, None, learned_options("lrgnet", {}), False, 8).join_shared_units
     both = {"unit_seeds": False, "join_shared_units": "true"}
-    assert growth_config({}, None, both, False, 8).join_shared_units
+    assert growth_config({}, None, learned_options("lrgnet", both), False, 8).join_shared_units
     with pytest.raises(GrowthError, match="join_shared_units"):
-        growth_config({}, None, {"join_shared_units": "often"}, False, 8)
+        growth_config({}, None, learned_options("lrgnet", {"join_shared_units": "often"}), False, 8)
 
 
 def test_region_growing_with_surfaces_equals_two_region_growing_runs(room) -> None:
@@ -518,15 +522,20 @@ def test_seed_fragments_join_the_small_units_of_the_seed_surface() -> None:
 
 
 def test_seed_fragments_are_the_region_transformers_default() -> None:
-    from model.grow import SEED_FRAGMENT_POINTS, arch_options, growth_config
+    from model.grow import growth_config, learned_options
+    from model.options import SEED_FRAGMENT_POINTS
 
-    assert arch_options("region-transformer", {})["seed_fragments"] == SEED_FRAGMENT_POINTS
-    assert "seed_fragments" not in arch_options("lrgnet", {})
-    assert growth_config({}, None, {}, False, 8).seed_fragments == 0
-    assert growth_config({}, None, {"seed_fragments": "50"}, False, 8).seed_fragments == 50
+    assert learned_options("region-transformer", {})["seed_fragments"] == SEED_FRAGMENT_POINTS
+    assert learned_options("lrgnet", {})["seed_fragments"] == 0
+    assert growth_config({}, None, learned_options("lrgnet", {}), False, 8).seed_fragments == 0
+    given = {"unit_seeds": True, "seed_fragments": "50"}
+    assert growth_config({}, None, learned_options("lrgnet", given), False, 8).seed_fragments == 50
+    # Without unit seeds the option would do nothing, so it is an error.
+    with pytest.raises(GrowthError, match="seed_fragments has no effect here.*unit_seeds"):
+        learned_options("lrgnet", {"seed_fragments": 50})
     for bad in (-1, 2.5, "many"):
         with pytest.raises(GrowthError, match="seed_fragments"):
-            growth_config({}, None, {"seed_fragments": bad}, False, 8)
+            growth_config({}, None, learned_options("lrgnet", {"seed_fragments": bad}), False, 8)
 
 
 def test_a_stray_piece_of_a_surface_joins_the_region_holding_most_of_it() -> None:

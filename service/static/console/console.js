@@ -57,6 +57,50 @@ function upload(file, label) {
 
 // -- the form -----------------------------------------------------------------------------
 
+const shown = (value) => (value === null || value === undefined ? "none" : String(value));
+
+function optionField(option) {
+  // One field of a method's options model (model.options); empty means the method's default.
+  const label = document.createElement("label");
+  label.textContent = option.name.replaceAll("_", " ");
+  const needs = option.requires.length ? ` (needs ${option.requires.join("; ")})` : "";
+  label.title = `${option.doc}${needs}`;
+  let field;
+  if (option.kind === "bool" || option.kind === "choice") {
+    field = document.createElement("select");
+    const values = option.kind === "bool" ? ["true", "false"] : option.choices;
+    field.append(new Option(`default (${shown(option.default)})`, ""), ...values.map((v) => new Option(v, v)));
+  } else {
+    field = document.createElement("input");
+    field.type = option.kind === "text" ? "text" : "number";
+    if (option.kind === "int") field.step = "1"; else if (option.kind === "number") field.step = "any";
+    if (option.minimum !== null) field.min = option.minimum;
+    if (option.maximum !== null) field.max = option.maximum;
+    field.placeholder = `default ${shown(option.default)}`;
+  }
+  field.id = `opt-${option.name}`;
+  field.dataset.option = option.name;
+  field.dataset.kind = option.kind;
+  label.append(field);
+  return label;
+}
+
+function buildOptionFields(config) {
+  // The chosen method's options, grouped by pipeline stage; plugins without a model get none.
+  const fields = $("option-fields");
+  fields.replaceChildren();
+  const options = (config.method_options || {})[$("method").value] || [];
+  const stages = [...new Set(options.map((o) => o.stage))];
+  for (const stage of stages) {
+    const group = document.createElement("fieldset");
+    group.dataset.stage = stage;
+    const legend = document.createElement("legend");
+    legend.textContent = stage;
+    group.append(legend, ...options.filter((o) => o.stage === stage).map(optionField));
+    fields.append(group);
+  }
+}
+
 function buildForm(config) {
   const select = $("method");
   select.replaceChildren(...config.methods.map((name) => new Option(name, name, false, name === config.default_method)));
@@ -84,6 +128,8 @@ function buildForm(config) {
     label.append(input);
     fields.append(label);
   }
+  buildOptionFields(config);
+  select.addEventListener("change", () => buildOptionFields(config));
   const budget = $("budget");
   const start = softwareWebGL() ? BUDGETS[0] : config.default_point_limit;
   budget.replaceChildren(...BUDGETS.filter((n) => n <= config.display_points)
@@ -106,13 +152,24 @@ function params() {
     const kind = input.dataset.kind;
     out[input.dataset.param] = kind === "integer" ? parseInt(input.value, 10) : kind === "number" ? parseFloat(input.value) : input.value;
   }
+  const options = {};
+  for (const field of document.querySelectorAll("#option-fields [data-option]")) {
+    if (field.value === "") continue; // left at the method's default
+    const kind = field.dataset.kind;
+    const name = field.dataset.option;
+    if (kind === "bool") options[name] = field.value === "true";
+    else if (kind === "int") options[name] = parseInt(field.value, 10);
+    else if (kind === "number") options[name] = parseFloat(field.value);
+    else options[name] = field.value;
+  }
   const text = $("options").value.trim();
   if (text) {
-    let options;
-    try { options = JSON.parse(text); } catch { throw new Error("method options must be a JSON object"); }
-    if (typeof options !== "object" || Array.isArray(options) || options === null) throw new Error("method options must be a JSON object");
-    out.options = options;
+    let extra;
+    try { extra = JSON.parse(text); } catch { throw new Error("method options must be a JSON object"); }
+    if (typeof extra !== "object" || Array.isArray(extra) || extra === null) throw new Error("method options must be a JSON object");
+    Object.assign(options, extra);
   }
+  if (Object.keys(options).length) out.options = options;
   return out;
 }
 
