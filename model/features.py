@@ -1,8 +1,9 @@
-"""Working set (voxel equalization) and the 13-D per-point features of the method spec.
+"""Working set (voxel equalization) and the 13-D per-point features of the networks.
 
-Spec: docs ALGORITHM.md section 1. Everything here is vectorized over points and voxels:
-per-voxel sums are accumulated with `np.bincount`, the 3x3x3 neighbourhood of every voxel
-is found by binary search in the sorted voxel codes, and the PCA is one batched `eigh`.
+The features are listed in model/weights/README.md, "Architecture". Everything here is
+vectorized over points and voxels: per-voxel sums are accumulated with `np.bincount`, the
+3x3x3 neighbourhood of every voxel is found by binary search in the sorted voxel codes, and
+the PCA is one batched `eigh`.
 """
 
 from __future__ import annotations

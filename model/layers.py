@@ -109,7 +109,7 @@ class PointTransformerLayer(nn.Module):
           linear in the 3-channel hidden h_j and the weights sum to 1 over j, so delta never
           has to be added to the values.
         On the 2-core CPU a batch of 16 regions takes 15-20% less time than with the
-        autograd arithmetic (docs/benchmarks.md).
+        autograd arithmetic (docs/benchmarks.md, "Folded attention").
         """
         b, n, _ = x.shape
         k = idx.shape[-1]

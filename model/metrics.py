@@ -1,4 +1,4 @@
-"""Class-agnostic instance segmentation metrics (method spec section 6). No torch here.
+"""Class-agnostic instance segmentation metrics (docs/accuracy.md). No torch here.
 
 Only points with a ground-truth instance (gt != 0) are scored. Predicted label -1 (a point
 the method did not process) counts as one "unassigned" group for ARI/AMI/NMI and can never

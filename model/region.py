@@ -1,6 +1,6 @@
 """Growth-step geometry shared by training-data simulation and growth inference.
 
-One growth step of a region (docs ALGORITHM.md section 2) needs the same four things in
+One growth step of a region (docs/ARCHITECTURE.md) needs the same four things in
 both places, so that the network sees at inference what it saw in training:
 
 - the neighbour set: free working points inside the region's voxel bounding box, expanded

@@ -34,7 +34,7 @@ class MergeConfig:
     inlier_points: int = 128
     neighbour_points: int = 128
     rule: StepRule = FAST_RULE
-    # Chosen on ScanNet/mOSD training scans (docs/benchmarks.md): the shipped network's votes
+    # Chosen on ScanNet/mOSD training scans (docs/accuracy.md, "Tried and not kept"): the votes
     # are only reliable for regions of some size and high votes.
     threshold: float = 0.7
     min_points: int = 20  # smaller regions are left to growth and merge_small_regions

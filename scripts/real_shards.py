@@ -1,6 +1,6 @@
 """Link the real-scan shards of a simulated shard directory into a new directory.
 
-The fine-tuning runs of 2026-12-14 (model/weights/README.md) trained on the ScanNet and
+The fine-tuning runs of model/weights/README.md ("Lineage") trained on the ScanNet and
 mOSD shards only, with the mOSD ones linked `--repeat` times to balance ScanNet's 10x more
 samples. `regiontx simulate --append` starts every source on a new shard file, so the
 shards of each source are found by walking the files in order against the per-source sample
