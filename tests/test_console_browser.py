@@ -86,6 +86,10 @@ def test_console_end_to_end(
     assert "room.ply" in page.inner_text("#file-name")
     page.set_input_files("#gt-file", str(scene_files["gt"]))
     page.select_option("#method", "region-growing")
+    # the option fields come from the method's options model, grouped by pipeline stage
+    page.wait_for_selector("#option-fields fieldset[data-stage=grow] #opt-normal_threshold")
+    assert page.get_attribute("#opt-k", "placeholder") == "default 16"
+    page.fill("#opt-k", "12")
     page.click("#submit")
     page.wait_for_selector("#job-state[data-status=succeeded]", timeout=120_000)
     assert page.eval_on_selector("#upload-bar", "e => e.style.width") == "100%"
@@ -99,6 +103,7 @@ def test_console_end_to_end(
     seen = _colours(shot)
     record = service_stack.store().get(job_id)
     assert record is not None and record["status"] == "succeeded"
+    assert record["params"]["options"] == {"k": 12}  # only the fields changed from default
     labels = np.load(service_stack.storage().path(record["results"]["labels_npy"]))
     palette = _colours(instance_colors(np.unique(labels)))
     assert len(seen) > 20
@@ -187,6 +192,16 @@ def test_console_watches_cancels_and_shows_errors(
     assert "Segmentation failed" in page.inner_text("#job-error")
     assert page.locator("#result").is_hidden()
 
+    # an option whose prerequisite is off: the API's 422 names it, shown on the page
+    page.select_option("#method", "lrgnet")
+    page.wait_for_selector("#opt-seed_fragments")
+    assert page.locator("#opt-test_seconds").count() == 0  # only lrgnet's own options
+    page.fill("#opt-seed_fragments", "5")
+    page.click("#submit")
+    page.wait_for_function(
+        "document.querySelector('#upload-state').textContent.includes('seed_fragments')"
+    )
+    page.fill("#opt-seed_fragments", "")
     page.fill("#options", "[1, 2]")  # not an object: refused before anything is sent
     page.click("#submit")
     page.wait_for_function(
