@@ -20,9 +20,9 @@ from model.cli_common import CommandError, add_method_arguments, fail, method_kw
 from model.datasets import DATASETS, SPLITS, list_scenes, load_scene, shared_data_dir
 from model.methods import SegmentationCancelled, get_method
 from model.metrics import evaluate, mean_metrics
+from model.options import default_method
 from model.robust import SOURCES, VARIANTS, format_summary, pick, run_suite, summarize
 
-DEFAULT_METHOD = "region-growing"
 ROW_KEYS = (
     "scene",
     "points",
@@ -56,7 +56,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--json", default=None, metavar="PATH", help="write results as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
-    add_method_arguments(parser, DEFAULT_METHOD)
+    add_method_arguments(parser, default_method())
     suite = parser.add_argument_group("robustness suite (--suite robust; model/robust.py)")
     suite.add_argument(
         "--suite",

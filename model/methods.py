@@ -63,6 +63,7 @@ class Tiling:
 
 # Modules whose import registers methods. Order is the order `method_names` lists them.
 _PROVIDERS: dict[str, str] = {
+    "auto": "model.auto",
     "region-transformer": "model.grow",
     "lrgnet": "model.grow",
     "region-growing": "model.baselines",

@@ -16,11 +16,15 @@ An option whose prerequisite is off would do nothing, so naming it is an error
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 STAGES = ("run", "prepare", "seed", "grow", "post")
+# The method used when none is named, by the CLI and the API alike (REGIONTX_DEFAULT_METHOD
+# overrides it for both): see model/auto.py for why it is `auto`.
+DEFAULT_METHOD = "auto"
 # Learned-method options named "unit.NAME" go to the unit method as its option NAME.
 UNIT_OPTION_PREFIX = "unit."
 UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
@@ -169,6 +173,12 @@ class MethodOptions:
             unit_given = {}
         own = {k: v for k, v in given.items() if k not in unit_given}
         unknown = sorted(set(own) - set(self.by_name))
+        if unknown and not self.options:
+            raise OptionError(
+                f"{self.method} takes no options ({self.voxel_doc}); name a method to set "
+                f"{', '.join(unknown)}",
+                unknown[0] if len(unknown) == 1 else None,
+            )
         if unknown:
             known = ", ".join(self.by_name)
             extra = f", and {UNIT_OPTION_PREFIX}NAME for an option of the unit method"
@@ -446,6 +456,12 @@ def _baseline(method: str, *options: Option) -> MethodOptions:
 
 
 _METHODS: dict[str, MethodOptions] = {
+    "auto": MethodOptions(
+        "auto",
+        (),
+        "as the chosen method: region-transformer for clouds with colour, region-growing "
+        "without",
+    ),
     "region-transformer": MethodOptions(
         "region-transformer",
         _learned_options(True, SEED_FRAGMENT_POINTS, DEFAULT_TILE_EXTENT),
@@ -531,3 +547,8 @@ def tiles_by_itself(method: str, given: Mapping[str, Any]) -> bool:
         return parse_options(method, own)["tile_extent"] > 0
     except OptionError:
         return False
+
+
+def default_method() -> str:
+    """Return the method used when none is named: REGIONTX_DEFAULT_METHOD, else DEFAULT_METHOD."""
+    return os.environ.get("REGIONTX_DEFAULT_METHOD", "").strip() or DEFAULT_METHOD

@@ -50,9 +50,8 @@ from model.methods import (
     get_method,
     segment_cloud,
 )
-from model.options import tiles_by_itself
+from model.options import default_method, tiles_by_itself
 
-DEFAULT_METHOD = "region-growing"
 DEFAULT_CHUNK_POINTS = 500_000
 LABEL_ONLY_FORMATS = ("npy", "csv", "txt", "json")
 CLOUD_FORMATS = ("ply", "las", "laz", "npz")
@@ -91,7 +90,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     pictures.add_argument("--preview-width", type=int, default=960, metavar="PX")
     pictures.add_argument("--preview-height", type=int, default=720, metavar="PX")
-    add_method_arguments(parser, DEFAULT_METHOD)
+    add_method_arguments(parser, default_method())
     tiles = parser.add_argument_group("large scenes")
     default = Tiling()
     tiles.add_argument(
@@ -245,7 +244,7 @@ def run_summary(args: argparse.Namespace, stats: dict[str, Any]) -> dict[str, An
     summary: dict[str, Any] = {
         "input": args.input,
         "output": args.output,
-        "method": args.method,
+        "method": stats.get("method", args.method),  # auto names the method it chose
         "points": int(stats["points"]),
         "invalid_points": int(stats["invalid_points"]),
         "working_points": stats.get("working_points"),

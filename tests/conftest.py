@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+# Tests that do not name a method exercise I/O, the CLI and the service around it, so they
+# run the fast baseline (the CLI and the service read this setting alike);
+# tests/test_auto.py checks the real default with the setting removed.
+os.environ.setdefault("REGIONTX_DEFAULT_METHOD", "region-growing")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_RAW = REPO.parent / "shared" / "data" / "raw"

@@ -8,6 +8,7 @@ does. The full lifecycle through real workers is in tests/test_e2e.py.
 from __future__ import annotations
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -532,7 +533,9 @@ def test_auth_off_without_keys(
     with TestClient(app) as client:
         job = _submit(client, files["npy"]).json()  # type: ignore[arg-type]
         assert client.get(f"/v1/jobs/{job['id']}").status_code == 200
-        assert job["params"]["method"] == "region-transformer"  # the shipped default
+        # the configured default (REGIONTX_DEFAULT_METHOD, set for the tests in conftest.py;
+        # tests/test_auto.py checks the shipped one)
+        assert job["params"]["method"] == os.environ["REGIONTX_DEFAULT_METHOD"]
 
 
 def test_ops_endpoints_can_require_a_key(redis_server: EmbeddedRedis, tmp_path: Path) -> None:

@@ -531,7 +531,7 @@ def test_seed_fragments_are_the_region_transformers_default() -> None:
     given = {"unit_seeds": True, "seed_fragments": "50"}
     assert growth_config({}, None, learned_options("lrgnet", given), False, 8).seed_fragments == 50
     # Without unit seeds the option would do nothing, so it is an error.
-    with pytest.raises(GrowthError, match="seed_fragments has no effect here.*unit_seeds"):
+    with pytest.raises(GrowthError, match=r"seed_fragments has no effect here.*unit_seeds"):
         learned_options("lrgnet", {"seed_fragments": 50})
     for bad in (-1, 2.5, "many"):
         with pytest.raises(GrowthError, match="seed_fragments"):

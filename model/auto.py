@@ -1,0 +1,47 @@
+"""The `auto` method: the region-transformer for clouds with colour, region-growing without.
+
+Chosen on the robustness suite (docs/accuracy.md, "Robustness suite"): with colour the
+region-transformer leads region growing in every family of variants (as-is, grey,
+translated, rotated, density, noise); without colour it trails it by 0.145 ARI, so a cloud
+without colour (or with one constant colour, such as an unset RGB field) goes to
+region-growing. `auto` takes no method options: name a method to set them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from model.methods import SegmentResult, method_in_given_frame, register
+
+WITH_COLOUR = "region-transformer"
+WITHOUT_COLOUR = "region-growing"
+
+
+def has_colour(rgb: np.ndarray | None) -> bool:
+    """Return whether `rgb` carries colour: present and not one constant value."""
+    if rgb is None or len(rgb) == 0:
+        return False
+    values = np.asarray(rgb)
+    return bool((values.max(axis=0) != values.min(axis=0)).any())
+
+
+def chosen_method(rgb: np.ndarray | None) -> str:
+    """Return the method `auto` runs for a cloud with colours `rgb`."""
+    return WITH_COLOUR if has_colour(rgb) else WITHOUT_COLOUR
+
+
+@register("auto", defaults={"voxel_size": "auto"})
+def auto(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
+    """Return the labels of `chosen_method(rgb)` on `xyz`, with stats["method"] naming it."""
+    from model.options import COMMON_PARAMETERS, parse_options
+
+    own = {k: v for k, v in kwargs.items() if k not in COMMON_PARAMETERS}
+    parse_options("auto", own)  # no options: a clear error instead of a wrong guess
+    method = chosen_method(rgb)
+    # `register` has put the cloud in its own frame already (or a tiler put it in the frame
+    # of the whole cloud): run the chosen method where it lies.
+    result = method_in_given_frame(method)(xyz, rgb, **kwargs)
+    result.stats["method"] = method
+    return result
