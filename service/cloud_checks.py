@@ -55,7 +55,7 @@ def cloud_bounds(path: Path, format: str, header_bounds: Any, filename: str) -> 
     if path.stat().st_size > limit:
         return None
     import model.io as io
-    from service.submission import point_cloud_problem
+    from service.read_problems import point_cloud_problem
 
     try:
         cloud = io.read_point_cloud(path, format)

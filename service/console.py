@@ -18,11 +18,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Query
 from fastapi.responses import HTMLResponse, Response, StreamingResponse
 
 from model.display import DISPLAY_POINTS, HEADER_BYTES, DisplayError, decode_sample, read_header
 from model.preview import DEFAULT_HEIGHT, DEFAULT_WIDTH, MAX_SIZE, MIN_SIZE, PREVIEW_POINTS
+from service.api_context import ApiContext, Ctx, Owner
+from service.job_access import finished_job, result_key
 from service.openapi_docs import BINARY, problems
 from service.problems import Problem
 from service.storage import CHUNK_BYTES, ObjectNotFoundError
@@ -37,32 +39,6 @@ DEFAULT_POINT_LIMIT = 500_000
 PreviewView = Literal["top", "perspective"]
 
 router = APIRouter()
-
-
-def _context(request: Request) -> Any:
-    return request.app.state.ctx
-
-
-def _owner(request: Request) -> str:
-    return request.app.state.ctx.auth.owner_for(request.headers.get("authorization"))
-
-
-Ctx = Annotated[Any, Depends(_context)]
-Owner = Annotated[str, Depends(_owner)]
-
-
-def _finished(ctx: Any, job_id: str, owner: str) -> dict[str, Any]:
-    """Return the owner's succeeded job record (the API's 404/409 problems otherwise)."""
-    from service.app import _finished_job  # service.app includes this router: import late
-
-    return _finished_job(ctx, job_id, owner)
-
-
-def _result_key(record: dict[str, Any], name: str, what: str) -> str:
-    key = (record.get("results") or {}).get(name)
-    if not key:
-        raise Problem(404, "result-missing", "Result not available", f"this job has no {what}")
-    return key
 
 
 def _asset(name: str) -> bytes:
@@ -107,7 +83,7 @@ def console_asset(name: str) -> Response:
     return Response(_asset(name), media_type=ASSETS[name], headers={"Cache-Control": "no-cache"})
 
 
-def _read_prefix(ctx: Any, key: str, length: int) -> bytes:
+def _read_prefix(ctx: ApiContext, key: str, length: int) -> bytes:
     """Return the first `length` bytes of stored object `key` (fewer if it is shorter)."""
     with contextlib.closing(ctx.storage.open_read(key)) as handle:
         parts, left = [], length
@@ -122,12 +98,12 @@ def _png(data: bytes) -> Response:
 
 
 def _render_stored(
-    ctx: Any, job_id: str, record: dict[str, Any], view: str, width: int, height: int
+    ctx: ApiContext, job_id: str, record: dict[str, Any], view: str, width: int, height: int
 ) -> bytes:
     """Render a preview size that was not pre-rendered, store it with the job; returns PNG."""
     from model.preview import render_preview
 
-    display_key = _result_key(record, "display", "display sample")
+    display_key = result_key(record, "display", "display sample")
     try:
         head = read_header(_read_prefix(ctx, display_key, HEADER_BYTES))
         count = min(head.count, PREVIEW_POINTS)
@@ -169,10 +145,10 @@ def get_preview(
     Default size 960x720 (rendered by the worker when the job finished); other sizes
     (64..2048 pixels) are rendered on first request and kept until the job expires.
     """
-    record = _finished(ctx, job_id, owner)
+    record = finished_job(ctx, job_id, owner)
     width, height = width or DEFAULT_WIDTH, height or DEFAULT_HEIGHT
     if (width, height) == (DEFAULT_WIDTH, DEFAULT_HEIGHT):
-        key = _result_key(record, f"preview_{view}", f"{view} preview")
+        key = result_key(record, f"preview_{view}", f"{view} preview")
     else:
         key = f"jobs/{job_id}/preview-{view}-{width}x{height}.png"
         if not ctx.storage.exists(key):
@@ -202,8 +178,8 @@ def get_points(
     """Return up to `limit` points of the labelled result for display (binary, see
     `model/display.py`): a uniform random subsample with labels, input and instance colours,
     and the point count of every instance over the whole cloud. The labels are untouched."""
-    record = _finished(ctx, job_id, owner)
-    key = _result_key(record, "display", "display sample")
+    record = finished_job(ctx, job_id, owner)
+    key = result_key(record, "display", "display sample")
     try:
         head = read_header(_read_prefix(ctx, key, HEADER_BYTES))
     except (ObjectNotFoundError, DisplayError) as exc:

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from typing import Any
 
 from service.multipart import ParsedForm
 from service.problems import Problem
 from service.schemas import JobFromUpload
+
+IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,200}$")
 
 
 def _digest(document: dict[str, Any]) -> str:
@@ -63,3 +66,17 @@ def check_replay(record: dict[str, Any], request_hash: str, key: str) -> None:
             "request body; send the same request to get that job again, or use a new key",
             job_id=record["id"],
         )
+
+
+def check_idempotency_key(value: str | None) -> str | None:
+    """Return the Idempotency-Key header value (None without one); 400 problem when malformed."""
+    if value is None:
+        return None
+    if not IDEMPOTENCY_KEY.match(value):
+        raise Problem(
+            400,
+            "invalid-idempotency-key",
+            "Invalid Idempotency-Key",
+            "Idempotency-Key must be 1 to 200 visible ASCII characters",
+        )
+    return value

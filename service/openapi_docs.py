@@ -4,6 +4,10 @@
   clients get short function names.
 - `problems(*codes)`: the `responses` of a route, one entry per problem status it can answer,
   each with the `ProblemDetails` schema under `application/problem+json`.
+- `job_request_body()`: the two request bodies of `POST /v1/jobs` (multipart, JSON) and its
+  Idempotency-Key header, which the route reads itself.
+- `install_openapi(app)`: the app's schema, built once: FastAPI's, plus the `JobFromUpload`
+  component, finished by `finish_openapi`.
 - `finish_openapi(schema)`: adds the `ProblemDetails` component and the bearer security
   scheme (required by every `/v1` operation), and replaces FastAPI's generated 422
   (`HTTPValidationError`, which this API never sends: validation errors are problems) by a
@@ -15,10 +19,12 @@ from __future__ import annotations
 from http import HTTPStatus
 from typing import Any
 
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 
 from service.problems import PROBLEM_MEDIA_TYPE
-from service.schemas import ProblemDetails
+from service.schemas import JobFromUpload, ProblemDetails
 
 PROBLEM_REF = "#/components/schemas/ProblemDetails"
 BEARER_SCHEME = "bearerAuth"
@@ -101,3 +107,60 @@ def finish_openapi(schema: dict[str, Any]) -> dict[str, Any]:
         if f"/{name}'" not in still_used:
             schemas.pop(name, None)
     return schema
+
+
+def job_request_body() -> dict[str, Any]:
+    """Return the `openapi_extra` of `POST /v1/jobs`: its two bodies and Idempotency-Key."""
+    form_schema = {
+        "type": "object",
+        "required": ["file"],
+        "additionalProperties": False,
+        "properties": {
+            "file": {"type": "string", "format": "binary", "description": "the point cloud"},
+            "format": {"type": "string", "description": "override the format from the name"},
+            "ground_truth": {
+                "type": "string",
+                "format": "binary",
+                "description": ".npy of per-point instance ids (0 = unannotated)",
+            },
+            "ground_truth_field": {
+                "type": "string",
+                "description": "per-point field of the file holding instance ids",
+            },
+            "params": {"type": "string", "description": "JSON object of JobParams"},
+        },
+    }
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "multipart/form-data": {"schema": form_schema},
+                "application/json": {"schema": {"$ref": "#/components/schemas/JobFromUpload"}},
+            },
+        },
+        "parameters": [
+            {
+                "name": "Idempotency-Key",
+                "in": "header",
+                "required": False,
+                "schema": {"type": "string", "maxLength": 200},
+                "description": "same key + same API key = same job, no second run",
+            }
+        ],
+    }
+
+
+def install_openapi(app: FastAPI) -> None:
+    """Make `app.openapi()` return this API's finished schema (built on first call)."""
+
+    def custom_openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, routes=app.routes)
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            extra = JobFromUpload.model_json_schema(ref_template="#/components/schemas/{model}")
+            components.update(extra.pop("$defs", {}))
+            components["JobFromUpload"] = extra
+            app.openapi_schema = finish_openapi(schema)
+        return app.openapi_schema
+
+    app.openapi = custom_openapi  # type: ignore[method-assign]

@@ -16,52 +16,11 @@ from pydantic import ValidationError
 
 from service.cloud_checks import cloud_bounds
 from service.problems import Problem
+from service.read_problems import model_io, point_cloud_problem
 from service.redact import scrub_paths
 from service.schemas import JobParams
 from service.settings import Settings
 from service.webhook_guard import WebhookAllowList, WebhookUrlError, check_webhook_url
-
-
-def _io() -> Any:
-    import model.io
-
-    return model.io
-
-
-def client_message(exc: BaseException, filename: str, path: Path | None = None) -> str:
-    """Return `exc`'s message for the client: server paths replaced by `filename`, prefixed
-    with `filename` unless it already names it."""
-    message = scrub_paths(str(exc), {path: filename} if path is not None else None)
-    return message if message.startswith(filename) else f"{filename}: {message}"
-
-
-def point_cloud_problem(exc: Exception, filename: str, path: Path | None = None) -> Problem:
-    """Return the problem for a model.io error raised while reading `path` (the client's
-    `filename`); the detail names the file by `filename` and holds no server path."""
-    io = _io()
-    detail = client_message(exc, filename, path)
-    if isinstance(exc, io.UnsupportedFormatError):
-        return Problem(
-            415,
-            "unsupported-format",
-            "Unsupported point cloud format",
-            detail,
-            supported=list(io.READ_FORMATS),
-        )
-    if isinstance(exc, io.EmptyCloudError):
-        return Problem(422, "empty-cloud", "The point cloud has no points", detail)
-    if isinstance(exc, io.LabelLengthError):
-        return Problem(422, "label-length-mismatch", "Ground truth does not match", detail)
-    if isinstance(exc, io.PointCloudError):
-        return Problem(422, "unreadable-file", "The file cannot be read", detail)
-    # A reader tripping over garbage (struct/unicode errors...) is still the file's fault.
-    reason = scrub_paths(f"{type(exc).__name__}: {exc}", {path: filename} if path else None)
-    return Problem(
-        422,
-        "unreadable-file",
-        "The file cannot be read",
-        f"{filename}: not a valid point cloud file ({reason})",
-    )
 
 
 def inspect_input(path: Path, filename: str, format: str | None) -> dict[str, Any]:
@@ -72,7 +31,7 @@ def inspect_input(path: Path, filename: str, format: str | None) -> dict[str, An
     decode of a small file shows it). `bounds` is the finite points' [min xyz, max xyz] when
     known cheaply (`service.cloud_checks.cloud_bounds`), else None.
     """
-    io = _io()
+    io = model_io()
     if format is not None:
         format = format.strip().lower().lstrip(".")
         if format not in io.READ_FORMATS:
@@ -145,7 +104,7 @@ def check_ground_truth_file(path: Path, filename: str, n_points: int) -> None:
             )
         return
     try:
-        _io().read_labels(path, n_points)
+        model_io().read_labels(path, n_points)
     except Exception as exc:
         problem = point_cloud_problem(exc, filename, path)
         if problem.slug == "unreadable-file":
