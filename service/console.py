@@ -27,6 +27,7 @@ from service.api_context import ApiContext, Ctx, Owner
 from service.job_access import finished_job, result_key
 from service.openapi_docs import BINARY, problems
 from service.problems import Problem
+from service.records import JobRecord
 from service.storage import CHUNK_BYTES, ObjectNotFoundError
 
 STATIC = Path(__file__).resolve().parent / "static" / "console"
@@ -98,7 +99,7 @@ def _png(data: bytes) -> Response:
 
 
 def _render_stored(
-    ctx: ApiContext, job_id: str, record: dict[str, Any], view: str, width: int, height: int
+    ctx: ApiContext, job_id: str, record: JobRecord, view: str, width: int, height: int
 ) -> bytes:
     """Render a preview size that was not pre-rendered, store it with the job; returns PNG."""
     from model.preview import render_preview

@@ -16,6 +16,7 @@ from typing import Any
 
 from service.multipart import ParsedForm
 from service.problems import Problem
+from service.records import JobRecord
 from service.schemas import JobFromUpload
 
 IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,200}$")
@@ -51,20 +52,20 @@ def upload_fingerprint(body: JobFromUpload) -> str:
     return _digest({"kind": "upload", "body": body.model_dump(mode="json")})
 
 
-def check_replay(record: dict[str, Any], request_hash: str, key: str) -> None:
+def check_replay(record: JobRecord, request_hash: str, key: str) -> None:
     """Raise a 422 problem when `record` was created under `key` by a different request.
 
     Records made before request hashes were stored (no `request_hash`) replay as before.
     """
-    stored = record.get("request_hash")
+    stored = record.request_hash
     if stored is not None and stored != request_hash:
         raise Problem(
             422,
             "idempotency-key-reused",
             "Idempotency-Key reused with a different request",
-            f"Idempotency-Key {key!r} was already used for job {record['id']} with a different "
+            f"Idempotency-Key {key!r} was already used for job {record.id} with a different "
             "request body; send the same request to get that job again, or use a new key",
-            job_id=record["id"],
+            job_id=record.id,
         )
 
 

@@ -24,6 +24,7 @@ from service.jobs import new_job_id
 from service.multipart import MalformedFormError, ParsedForm, parse_multipart
 from service.problems import Problem, not_found
 from service.queue import QueueUnavailableError
+from service.records import JobRecord
 from service.request_body import MAX_JSON_BYTES, check_content_length, read_json, too_large
 from service.schemas import JobFromUpload
 from service.storage import ObjectNotFoundError, UploadTooLargeError
@@ -40,12 +41,12 @@ logger = logging.getLogger("regiontx.api")
 FORM_FIELDS = frozenset({"file", "format", "ground_truth", "ground_truth_field", "params"})
 
 # (the job record, whether it is an earlier job replayed for the same Idempotency-Key)
-Created = tuple[dict[str, Any], bool]
+Created = tuple[JobRecord, bool]
 
 
-def created_response(record: dict[str, Any], replayed: bool) -> JSONResponse:
+def created_response(record: JobRecord, replayed: bool) -> JSONResponse:
     """Return the 202 answer of a submission (`Idempotent-Replayed: true` for a replay)."""
-    headers = {"Location": f"/v1/jobs/{record['id']}"}
+    headers = {"Location": f"/v1/jobs/{record.id}"}
     if replayed:
         headers["Idempotent-Replayed"] = "true"
     return job_response(record, 202, **headers)
@@ -56,7 +57,7 @@ async def create_from_form(
     ctx: ApiContext,
     owner: str,
     idempotency_key: str | None,
-    existing: dict[str, Any] | None,
+    existing: JobRecord | None,
 ) -> Created:
     """Parse a multipart submission (streamed to temporary files) and create its job."""
     limit = ctx.settings.max_upload_bytes
@@ -89,7 +90,7 @@ async def create_from_json(
     ctx: ApiContext,
     owner: str,
     idempotency_key: str | None,
-    existing: dict[str, Any] | None,
+    existing: JobRecord | None,
 ) -> Created:
     """Validate a JSON submission naming an upload and create its job."""
     data = await read_json(request)

@@ -1,7 +1,7 @@
 """Job records in Redis: the source of truth for every job's status, progress and results.
 
 Layout (all keys under `regiontx:`):
-- `job:<id>`                    JSON record (fields listed in `new_record`)
+- `job:<id>`                    JSON of a `service.records.JobRecord`
 - `owner:<owner>:jobs`          sorted set of job ids by creation time (listing, newest first)
 - `status:<status>`             set of job ids per status (Prometheus jobs-by-status)
 - `idem:<owner>:<key>`          job id remembered for an Idempotency-Key
@@ -9,7 +9,9 @@ Layout (all keys under `regiontx:`):
 - `stats:duration:<status>`     hash: Prometheus-style histogram of run durations
 
 `update` is atomic (WATCH/MULTI on the record) and refuses to move a job out of a final
-state, so a worker finishing after a cancel cannot overwrite `canceled`.
+state, so a worker finishing after a cancel cannot overwrite `canceled`. Job records are
+`JobRecord`s in and out; upload records stay plain dicts (id, owner, key, filename, bytes,
+created_at, expires_at).
 """
 
 from __future__ import annotations
@@ -20,15 +22,15 @@ import json
 import random
 import time
 import uuid
+from collections.abc import Callable, Mapping
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import redis
 
+from service.records import FINAL_STATUSES, STATUSES, JobRecord
+
 PREFIX = "regiontx:"
-STATUSES = ("queued", "running", "succeeded", "failed", "canceled")
-FINAL_STATUSES = frozenset({"succeeded", "failed", "canceled"})
-STAGES = ("queued", "reading", "features", "segmenting", "writing", "done")
 # Upper bounds (seconds) of the job-duration histogram buckets; +Inf is implied.
 DURATION_BUCKETS = (1.0, 5.0, 15.0, 60.0, 300.0, 900.0, 3600.0, 4 * 3600.0, 12 * 3600.0)
 _RETRIES = 200
@@ -68,32 +70,16 @@ def new_job_id() -> str:
     return uuid.uuid4().hex
 
 
-def new_record(owner: str, ttl: int, now: datetime | None = None, **fields: Any) -> dict[str, Any]:
+def new_record(owner: str, ttl: int, now: datetime | None = None, **fields: Any) -> JobRecord:
     """Return a complete queued job record for `owner`; `fields` override the defaults."""
     moment = now or utcnow()
-    record: dict[str, Any] = {
+    defaults = {
         "id": new_job_id(),
         "owner": owner,
-        "status": "queued",
-        "progress": 0.0,
-        "stage": "queued",
         "created_at": isoformat(moment),
-        "started_at": None,
-        "finished_at": None,
-        "params": {},
-        "input": {},
-        "points": None,
-        "instances": None,
-        "error": None,
-        "results": {},
-        "metrics": None,
-        "attempts": 0,
-        "cancel_requested": False,
         "expires_at": isoformat(moment + timedelta(seconds=ttl)),
-        "idempotency_key": None,
     }
-    record.update(fields)
-    return record
+    return JobRecord.model_validate({**defaults, **fields})
 
 
 def _key(*parts: str) -> str:
@@ -151,47 +137,56 @@ class JobStore:
 
     # -- single records -------------------------------------------------------------------
 
-    def create(self, record: dict[str, Any]) -> dict[str, Any]:
-        """Store a new record (missing fields get `new_record` defaults); returns it."""
-        if "owner" not in record:
-            raise ValueError("a job record needs an owner")
-        full = new_record(record["owner"], self.ttl)
-        full.update(record)
-        if full["status"] not in STATUSES:
-            raise ValueError(f"unknown job status {full['status']!r}")
-        job_id = full["id"]
+    def create(self, record: JobRecord | Mapping[str, Any]) -> JobRecord:
+        """Store a new record; returns it.
+
+        `record` is a JobRecord or its fields by name (missing ones get `new_record`
+        defaults). Raises ValueError without an owner, for an unknown status or field, and
+        when a job with that id exists.
+        """
+        if isinstance(record, JobRecord):
+            full = record
+        else:
+            if "owner" not in record:
+                raise ValueError("a job record needs an owner")
+            if record.get("status", "queued") not in STATUSES:
+                raise ValueError(f"unknown job status {record['status']!r}")
+            fields = dict(record)
+            full = new_record(fields.pop("owner"), self.ttl, **fields)
+        job_id = full.id
         pipe = self.redis.pipeline(transaction=True)
-        pipe.set(_job_key(job_id), json.dumps(full), nx=True)
-        pipe.zadd(_owner_key(full["owner"]), {job_id: _score(full["created_at"])})
-        pipe.sadd(_status_key(full["status"]), job_id)
-        pipe.zadd(_EXPIRY_KEY, {job_id: _score(full["expires_at"])})
+        pipe.set(_job_key(job_id), full.to_json(), nx=True)
+        pipe.zadd(_owner_key(full.owner), {job_id: _score(full.created_at)})
+        pipe.sadd(_status_key(full.status), job_id)
+        pipe.zadd(_EXPIRY_KEY, {job_id: _score(full.expires_at or full.created_at)})
         created, *_ = pipe.execute()
         if not created:
             raise ValueError(f"job {job_id} already exists")
         return full
 
-    def get(self, job_id: str) -> dict[str, Any] | None:
+    def get(self, job_id: str) -> JobRecord | None:
         """Return the record of `job_id`, or None when there is none."""
         raw = self.redis.get(_job_key(job_id))
-        return None if raw is None else json.loads(raw)
+        return None if raw is None else JobRecord.from_json(raw)
 
-    def require(self, job_id: str) -> dict[str, Any]:
+    def require(self, job_id: str) -> JobRecord:
         """Return the record of `job_id`; raises JobNotFoundError when there is none."""
         record = self.get(job_id)
         if record is None:
             raise JobNotFoundError(job_id)
         return record
 
-    def update(self, job_id: str, **fields: Any) -> dict[str, Any]:
+    def update(self, job_id: str, **fields: Any) -> JobRecord:
         """Atomically merge `fields` into the record; returns the new record.
 
         Moving to `running` fills `started_at`, moving to a final status fills `finished_at`
         and restarts the result lifetime from then. Raises JobNotFoundError for a missing
-        job and FinalStateError when the job is final and `fields` change its status.
+        job, FinalStateError when the job is final and `fields` change its status, and
+        ValueError for a field JobRecord does not have or a value of the wrong type.
         """
         return self._transact(job_id, lambda record: self._apply(record, fields))
 
-    def request_cancel(self, job_id: str) -> dict[str, Any]:
+    def request_cancel(self, job_id: str) -> JobRecord:
         """Ask a job to stop; returns the new record.
 
         A queued job becomes `canceled` at once (its task will not run it); a running job
@@ -199,10 +194,10 @@ class JobStore:
         job is returned unchanged.
         """
 
-        def change(record: dict[str, Any]) -> dict[str, Any] | None:
-            if record["status"] in FINAL_STATUSES:
+        def change(record: JobRecord) -> JobRecord | None:
+            if record.status in FINAL_STATUSES:
                 return None
-            if record["status"] == "queued":
+            if record.status == "queued":
                 return self._apply(record, {"status": "canceled", "cancel_requested": True})
             return self._apply(record, {"cancel_requested": True})
 
@@ -215,12 +210,12 @@ class JobStore:
             return False
         pipe = self.redis.pipeline(transaction=True)
         pipe.delete(_job_key(job_id))
-        pipe.zrem(_owner_key(record["owner"]), job_id)
+        pipe.zrem(_owner_key(record.owner), job_id)
         for status in STATUSES:
             pipe.srem(_status_key(status), job_id)
         pipe.zrem(_EXPIRY_KEY, job_id)
-        if record.get("idempotency_key"):
-            pipe.delete(_idem_key(record["owner"], record["idempotency_key"]))
+        if record.idempotency_key:
+            pipe.delete(_idem_key(record.owner, record.idempotency_key))
         pipe.execute()
         return True
 
@@ -232,7 +227,7 @@ class JobStore:
         status: str | None = None,
         limit: int = 20,
         cursor: str | None = None,
-    ) -> tuple[list[dict[str, Any]], str | None]:
+    ) -> tuple[list[JobRecord], str | None]:
         """Return up to `limit` of `owner`'s jobs, newest first, and the next page's cursor.
 
         The cursor is None on the last page. Raises CursorError for a cursor it did not make.
@@ -243,7 +238,7 @@ class JobStore:
             raise ValueError("limit must be at least 1")
         key = _owner_key(owner)
         after: tuple[float, str] | None = _decode_cursor(cursor) if cursor else None
-        items: list[dict[str, Any]] = []
+        items: list[JobRecord] = []
         max_score: float | str = "+inf" if after is None else after[0]
         batch = max(limit * 2, 50)
         offset = 0
@@ -260,13 +255,13 @@ class JobStore:
                 if after is not None and score == after[0] and job_id >= after[1]:
                     continue
                 record = self.get(job_id)
-                if record is None or (status is not None and record["status"] != status):
+                if record is None or (status is not None and record.status != status):
                     continue
                 items.append(record)
                 if len(items) == limit:
                     return items, _encode_cursor(score, job_id)
 
-    def find_idempotent(self, owner: str, key: str) -> dict[str, Any] | None:
+    def find_idempotent(self, owner: str, key: str) -> JobRecord | None:
         """Return the job `owner` created earlier with Idempotency-Key `key`, or None."""
         job_id = self.redis.get(_idem_key(owner, key))
         if job_id is None:
@@ -284,7 +279,7 @@ class JobStore:
         """
         idem = _idem_key(owner, key)
         if self.redis.set(idem, job_id, nx=True):
-            self._transact(job_id, lambda record: {**record, "idempotency_key": key})
+            self._transact(job_id, lambda record: record.changed(idempotency_key=key))
             return job_id
         holder = self.redis.get(idem)
         return _text(holder) if holder is not None else job_id
@@ -313,28 +308,28 @@ class JobStore:
 
     # -- internals -------------------------------------------------------------------------
 
-    def _apply(self, record: dict[str, Any], fields: dict[str, Any]) -> dict[str, Any]:
-        new_status = fields.get("status", record["status"])
+    def _apply(self, record: JobRecord, fields: dict[str, Any]) -> JobRecord:
+        new_status = fields.get("status", record.status)
         if new_status not in STATUSES:
             raise ValueError(f"unknown job status {new_status!r}")
-        if record["status"] in FINAL_STATUSES and new_status != record["status"]:
+        if record.status in FINAL_STATUSES and new_status != record.status:
             raise FinalStateError(
-                f"job {record['id']} is already {record['status']}; cannot make it {new_status}"
+                f"job {record.id} is already {record.status}; cannot make it {new_status}"
             )
-        updated = {**record, **fields}
-        if new_status != record["status"]:
+        changes = dict(fields)
+        if new_status != record.status:
             now = utcnow()
-            if new_status == "running" and not updated.get("started_at"):
-                updated["started_at"] = isoformat(now)
+            if new_status == "running" and not changes.get("started_at", record.started_at):
+                changes["started_at"] = isoformat(now)
             if new_status in FINAL_STATUSES:
                 if not fields.get("finished_at"):
-                    updated["finished_at"] = isoformat(now)
+                    changes["finished_at"] = isoformat(now)
                 if "expires_at" not in fields:
-                    finished = parse_time(updated["finished_at"]) or now
-                    updated["expires_at"] = isoformat(finished + timedelta(seconds=self.ttl))
-        return updated
+                    finished = parse_time(changes["finished_at"]) or now
+                    changes["expires_at"] = isoformat(finished + timedelta(seconds=self.ttl))
+        return record.changed(**changes)
 
-    def _transact(self, job_id: str, change: Any) -> dict[str, Any]:
+    def _transact(self, job_id: str, change: Callable[[JobRecord], JobRecord | None]) -> JobRecord:
         key = _job_key(job_id)
         for attempt in range(_RETRIES):
             with self.redis.pipeline(transaction=True) as pipe:
@@ -343,12 +338,12 @@ class JobStore:
                     raw = pipe.get(key)
                     if raw is None:
                         raise JobNotFoundError(job_id)
-                    record = json.loads(raw)
+                    record = JobRecord.from_json(raw)
                     updated = change(record)
                     if updated is None:
                         return record
                     pipe.multi()
-                    pipe.set(key, json.dumps(updated))
+                    pipe.set(key, updated.to_json())
                     self._queue_index_changes(pipe, record, updated)
                     pipe.execute()
                     return updated
@@ -360,23 +355,23 @@ class JobStore:
         raise RuntimeError(f"job {job_id} is being updated too often to apply a change")
 
     def _queue_index_changes(
-        self, pipe: redis.client.Pipeline, old: dict[str, Any], new: dict[str, Any]
+        self, pipe: redis.client.Pipeline, old: JobRecord, new: JobRecord
     ) -> None:
-        if old["status"] != new["status"]:
-            pipe.smove(_status_key(old["status"]), _status_key(new["status"]), new["id"])
-            if new["status"] in FINAL_STATUSES:
+        if old.status != new.status:
+            pipe.smove(_status_key(old.status), _status_key(new.status), new.id)
+            if new.status in FINAL_STATUSES:
                 self._queue_duration(pipe, new)
-        if old.get("expires_at") != new.get("expires_at") and new.get("expires_at"):
-            pipe.zadd(_EXPIRY_KEY, {new["id"]: _score(new["expires_at"])})
+        if old.expires_at != new.expires_at and new.expires_at:
+            pipe.zadd(_EXPIRY_KEY, {new.id: _score(new.expires_at)})
 
     @staticmethod
-    def _queue_duration(pipe: redis.client.Pipeline, record: dict[str, Any]) -> None:
-        started = parse_time(record.get("started_at"))
-        finished = parse_time(record.get("finished_at"))
+    def _queue_duration(pipe: redis.client.Pipeline, record: JobRecord) -> None:
+        started = parse_time(record.started_at)
+        finished = parse_time(record.finished_at)
         if started is None or finished is None:
             return  # canceled before it ran: no run duration
         seconds = max(0.0, (finished - started).total_seconds())
-        key = _key("stats", "duration", record["status"])
+        key = _key("stats", "duration", record.status)
         for bound in DURATION_BUCKETS:
             if seconds <= bound:
                 pipe.hincrby(key, repr(bound), 1)

@@ -10,11 +10,10 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.instances_api import InstancesSummary
-from service.jobs import FINAL_STATUSES, parse_time, utcnow
+from service.jobs import parse_time, utcnow
+from service.records import FINAL_STATUSES, JobRecord, JobStage, JobStatus
 from service.webhook_guard import redact_url
 
-JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
-JobStage = Literal["queued", "reading", "features", "segmenting", "writing", "done"]
 LabelFormat = Literal["npy", "json", "csv"]
 # ply, las, laz: the labelled cloud; json, geojson, csv: the per-instance geometry files.
 ResultFormat = Literal["ply", "las", "laz", "json", "geojson", "csv"]
@@ -191,21 +190,21 @@ def json_safe(value: Any) -> Any:
     return value
 
 
-def eta_seconds(record: dict[str, Any]) -> float | None:
+def eta_seconds(record: JobRecord) -> float | None:
     """Return the estimated seconds left of a running job (linear in progress), or None."""
-    if record["status"] != "running":
+    if record.status != "running":
         return None
-    started = parse_time(record.get("started_at"))
-    progress = float(record.get("progress") or 0.0)
+    started = parse_time(record.started_at)
+    progress = float(record.progress or 0.0)
     if started is None or progress <= 0.0:
         return None
     elapsed = (utcnow() - started).total_seconds()
     return round(max(0.0, elapsed * (1.0 - progress) / progress), 1)
 
 
-def retry_after(record: dict[str, Any]) -> str | None:
+def retry_after(record: JobRecord) -> str | None:
     """Return the Retry-After seconds to suggest for an unfinished job, None when final."""
-    if record["status"] in FINAL_STATUSES:
+    if record.status in FINAL_STATUSES:
         return None
     eta = eta_seconds(record)
     if eta is None:
@@ -213,12 +212,12 @@ def retry_after(record: dict[str, Any]) -> str | None:
     return str(int(min(30.0, max(1.0, eta / 4.0))))
 
 
-def job_links(record: dict[str, Any], base: str = "/v1/jobs") -> dict[str, str]:
+def job_links(record: JobRecord, base: str = "/v1/jobs") -> dict[str, str]:
     """Return the links of a job: itself, cancel, and the downloads that exist."""
-    job = f"{base}/{record['id']}"
+    job = f"{base}/{record.id}"
     links = {"self": job, "cancel": f"{job}/cancel"}
-    if record["status"] == "succeeded":
-        results = record.get("results") or {}
+    if record.status == "succeeded":
+        results = record.results or {}
         if "labels_npy" in results:
             for fmt in ("npy", "json", "csv"):
                 links[f"labels_{fmt}"] = f"{job}/labels?format={fmt}"
@@ -237,9 +236,9 @@ def job_links(record: dict[str, Any], base: str = "/v1/jobs") -> dict[str, str]:
     return links
 
 
-def has_ground_truth(record: dict[str, Any]) -> bool:
+def has_ground_truth(record: JobRecord) -> bool:
     """Return whether the job was submitted with ground truth (a file or a field)."""
-    summary = record.get("input") or {}
+    summary = record.input or {}
     return bool(summary.get("ground_truth_key") or summary.get("ground_truth_field"))
 
 
@@ -251,9 +250,9 @@ def public_params(params: dict[str, Any]) -> dict[str, Any]:
     return {**params, "webhook_url": redact_url(str(url))}
 
 
-def job_view(record: dict[str, Any]) -> dict[str, Any]:
+def job_view(record: JobRecord) -> dict[str, Any]:
     """Return the public JSON of a job record (no owner key material, no storage keys)."""
-    summary = record.get("input") or {}
+    summary = record.input or {}
     if summary.get("ground_truth_key"):
         ground_truth = "file"
     elif summary.get("ground_truth_field"):
@@ -261,11 +260,11 @@ def job_view(record: dict[str, Any]) -> dict[str, Any]:
     else:
         ground_truth = None
     view = {
-        "id": record["id"],
-        "status": record["status"],
-        "progress": float(record.get("progress") or 0.0),
-        "stage": record.get("stage") or "queued",
-        "params": public_params(record.get("params") or {}),
+        "id": record.id,
+        "status": record.status,
+        "progress": float(record.progress or 0.0),
+        "stage": record.stage or "queued",
+        "params": public_params(record.params or {}),
         "input": {
             "filename": summary.get("filename", ""),
             "format": summary.get("format", ""),
@@ -275,17 +274,17 @@ def job_view(record: dict[str, Any]) -> dict[str, Any]:
             "fields": list(summary.get("fields") or []),
             "ground_truth": ground_truth,
         },
-        "points": record.get("points"),
-        "instances": record.get("instances"),
-        "instances_summary": record.get("instances_summary"),
-        "created_at": record["created_at"],
-        "started_at": record.get("started_at"),
-        "finished_at": record.get("finished_at"),
-        "expires_at": record.get("expires_at"),
+        "points": record.points,
+        "instances": record.instances,
+        "instances_summary": record.instances_summary,
+        "created_at": record.created_at,
+        "started_at": record.started_at,
+        "finished_at": record.finished_at,
+        "expires_at": record.expires_at,
         "eta_seconds": eta_seconds(record),
-        "attempts": int(record.get("attempts") or 0),
-        "cancel_requested": bool(record.get("cancel_requested")),
-        "error": record.get("error"),
+        "attempts": int(record.attempts or 0),
+        "cancel_requested": bool(record.cancel_requested),
+        "error": record.error,
         "links": job_links(record),
     }
     return json_safe(view)

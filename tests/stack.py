@@ -201,7 +201,7 @@ class Stack:
 
         def reached() -> dict[str, Any] | None:
             record = store.get(job_id)
-            return record if record is not None and record["status"] in statuses else None
+            return record if record is not None and record.status in statuses else None
 
         try:
             return wait_until(reached, timeout_s, f"job {job_id} to reach {sorted(statuses)}")

@@ -192,7 +192,7 @@ def test_submit_every_format_queues_a_task(api: Api, files: dict[str, Path], fmt
     assert job["params"]["method"] == "dbscan" and job["params"]["voxel_size"] == 0.05
     assert job["id"] in api.queued_task_ids()
     record = api.ctx.jobs.get(job["id"])
-    stored = record["input"]["key"]
+    stored = record.input["key"]
     assert stored == f"jobs/{job['id']}/input.{fmt}"
     with api.ctx.storage.open_read(stored) as handle:
         assert handle.read() == files[fmt].read_bytes()
@@ -209,7 +209,7 @@ def test_submit_with_ground_truth_file_and_field(api: Api, files: dict[str, Path
     job = with_file.json()
     assert job["input"]["ground_truth"] == "file"
     assert job["params"]["method"] == "dbscan"  # the deployment default of this app
-    key = api.ctx.jobs.get(job["id"])["input"]["ground_truth_key"]
+    key = api.ctx.jobs.get(job["id"]).input["ground_truth_key"]
     assert key == f"jobs/{job['id']}/ground_truth.npy"
     with api.ctx.storage.local_path(key) as path:
         np.testing.assert_array_equal(np.load(path), np.load(files["gt"]))
@@ -490,7 +490,7 @@ def test_auth_required_and_jobs_isolated_between_keys(api: Api, files: dict[str,
 
     alice, bob = api.client("alice"), api.client("bob")
     job = _submit(alice, files["ply"]).json()
-    assert api.ctx.jobs.get(job["id"])["owner"] != KEYS["alice"]  # no key material stored
+    assert api.ctx.jobs.get(job["id"]).owner != KEYS["alice"]  # no key material stored
     for method, path in (
         ("GET", f"/v1/jobs/{job['id']}"),
         ("GET", f"/v1/jobs/{job['id']}/labels"),
@@ -617,8 +617,8 @@ def test_concurrent_submits_with_one_key_make_one_job(api: Api, files: dict[str,
     (job_id,) = ids
     assert api.queued_task_ids().count(job_id) == 1
     # the losers' jobs were removed again, files included
-    owner = api.ctx.jobs.get(job_id)["owner"]
-    mine = [j["id"] for j in api.ctx.jobs.list(owner, limit=100)[0]]
+    owner = api.ctx.jobs.get(job_id).owner
+    mine = [j.id for j in api.ctx.jobs.list(owner, limit=100)[0]]
     assert job_id in mine
     stored = {k.split("/")[1] for k in api.ctx.storage.list_keys("jobs")}
     assert all(api.ctx.jobs.get(i) is not None for i in stored)
@@ -664,8 +664,8 @@ def test_streamed_upload_then_json_job(api: Api, files: dict[str, Path]) -> None
     assert job["params"]["min_region_points"] == 20
     assert job["id"] in api.queued_task_ids()
     record = api.ctx.jobs.get(job["id"])
-    assert api.ctx.storage.exists(record["input"]["key"])
-    assert api.ctx.storage.exists(record["input"]["ground_truth_key"])
+    assert api.ctx.storage.exists(record.input["key"])
+    assert api.ctx.storage.exists(record.input["ground_truth_key"])
     # the upload moved into the job: it is gone and cannot start a second job
     assert api.ctx.storage.list_keys(f"uploads/{upload['id']}") == []
     _assert_problem(alice.get(f"/v1/uploads/{upload['id']}"), 404, "not-found")
@@ -681,7 +681,7 @@ def test_format_field_overrides_the_name(api: Api, files: dict[str, Path], tmp_p
     assert response.status_code == 202, response.text
     assert response.json()["input"]["format"] == "ply"
     record = api.ctx.jobs.get(response.json()["id"])
-    assert record["input"]["key"].endswith("/input.ply")
+    assert record.input["key"].endswith("/input.ply")
 
 
 def test_vanished_upload_is_404(api: Api, files: dict[str, Path]) -> None:
@@ -794,7 +794,7 @@ def _finish_like_a_worker(api: Api, job_id: str, labels: np.ndarray, gt: np.ndar
     from model.metrics import evaluate
 
     record = api.ctx.jobs.get(job_id)
-    with api.ctx.storage.local_path(record["input"]["key"]) as path:
+    with api.ctx.storage.local_path(record.input["key"]) as path:
         cloud = mio.read_point_cloud(path)
     tmp = api.settings.data_dir / "worker-out"
     tmp.mkdir(exist_ok=True)

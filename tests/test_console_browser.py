@@ -98,8 +98,8 @@ def test_console_end_to_end(
     shot = _pixels(page.locator("#viewer").screenshot())
     seen = _colours(shot)
     record = service_stack.store().get(job_id)
-    assert record is not None and record["status"] == "succeeded"
-    labels = np.load(service_stack.storage().path(record["results"]["labels_npy"]))
+    assert record is not None and record.status == "succeeded"
+    labels = np.load(service_stack.storage().path(record.results["labels_npy"]))
     palette = _colours(instance_colors(np.unique(labels)))
     assert len(seen) > 20
     assert len(seen & palette) >= min(8, len(palette)), (len(seen & palette), len(palette))
@@ -175,8 +175,8 @@ def test_console_watches_cancels_and_shows_errors(
     )
     job_id = page.inner_text("#job-id").strip()
     record = service_stack.store().get(job_id)
-    assert record["params"]["options"] == {"seconds": 30, "steps": 300}
-    assert record["params"]["seed"] == 3
+    assert record.params["options"] == {"seconds": 30, "steps": 300}
+    assert record.params["seed"] == 3
     page.click("#cancel-job")
     page.wait_for_selector("#job-state[data-status=canceled]", timeout=60_000)
 

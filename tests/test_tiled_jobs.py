@@ -24,7 +24,8 @@ from model.methods import Tiling, segment_cloud
 from model.streaming import resolve_voxel_size, stream_working_set
 from model.synthetic import generate_scene
 from model.tiling import plan_tiles
-from service.jobs import new_record
+from service.jobs import new_job_id, new_record
+from service.records import JobRecord
 from worker.queues import SEGMENT_QUEUE, SEGMENT_TASK
 
 N_POINTS = 50_000
@@ -60,11 +61,10 @@ def hall(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 def submit(stack: Stack, path: Path, method: str, options: dict | None = None, **params) -> str:
     """Create a queued job for `path` the way the API does and send its task; returns its id."""
     store, storage = stack.store(), stack.storage()
-    record = new_record("tests", store.ttl)
-    job_id = record["id"]
+    job_id = new_job_id()
     key = f"jobs/{job_id}/input.ply"
     storage.put_file(key, path)
-    record["input"] = {
+    summary = {
         "key": key,
         "filename": path.name,
         "format": "ply",
@@ -72,7 +72,7 @@ def submit(stack: Stack, path: Path, method: str, options: dict | None = None, *
         "bytes": path.stat().st_size,
         "ground_truth_field": "gt",
     }
-    record["params"] = {
+    job_params = {
         "method": method,
         "voxel_size": None,
         "min_region_points": params.get("min_region_points"),
@@ -81,16 +81,16 @@ def submit(stack: Stack, path: Path, method: str, options: dict | None = None, *
         "options": options or {},
         "webhook_url": None,
     }
-    store.create(record)
+    store.create(new_record("tests", store.ttl, id=job_id, input=summary, params=job_params))
     stack.celery.send_task(
         SEGMENT_TASK, args=[job_id], queue=SEGMENT_QUEUE, task_id=job_id, ignore_result=True
     )
     return job_id
 
 
-def labels_of(stack: Stack, record: dict[str, Any]) -> np.ndarray:
+def labels_of(stack: Stack, record: JobRecord) -> np.ndarray:
     """Return the job's labels.npy."""
-    with stack.storage().local_path(record["results"]["labels_npy"]) as path:
+    with stack.storage().local_path(record.results["labels_npy"]) as path:
         return np.load(path)
 
 
@@ -110,19 +110,19 @@ def test_chord_over_two_workers_matches_the_in_process_tiled_run(
 ) -> None:
     job_id = submit(tile_stack, hall["path"], "region-growing", min_region_points=8)
     record = tile_stack.wait_for_job(job_id, timeout_s=240)
-    assert record["status"] == "succeeded", record["error"]
-    assert record["tiling"]["tiles"] >= 4
-    with tile_stack.storage().local_path(record["results"]["result_json"]) as path:
+    assert record.status == "succeeded", record.error
+    assert record.tiling["tiles"] >= 4
+    with tile_stack.storage().local_path(record.results["result_json"]) as path:
         records = json.loads(path.read_text())["instances"]
     tiled_labels = labels_of(tile_stack, record)
     assert [r["points"] for r in records] == np.bincount(tiled_labels).tolist()
-    assert record["instances_summary"]["count"] == record["instances"] == len(records)
+    assert record.instances_summary["count"] == record.instances == len(records)
     expected = instance_table(hall["cloud"].xyz, tiled_labels, hall["cloud"].rgb)
     np.testing.assert_allclose([r["centroid"] for r in records], expected.centroid, atol=1e-9)
     np.testing.assert_allclose(
         [r["obb"]["extents"] for r in records], expected.obb_extents, atol=1e-9
     )
-    assert record["progress"] == 1.0 and record["points"] == N_POINTS
+    assert record.progress == 1.0 and record.points == N_POINTS
     labels = labels_of(tile_stack, record)
     expected = segment_cloud(
         hall["cloud"],
@@ -132,21 +132,21 @@ def test_chord_over_two_workers_matches_the_in_process_tiled_run(
         seed=0,
         device="auto",
     )
-    assert expected.stats["tiles"] == record["tiling"]["tiles"]
+    assert expected.stats["tiles"] == record.tiling["tiles"]
     np.testing.assert_array_equal(labels, expected.labels)
     for fmt in ("ply", "las", "laz"):
-        with tile_stack.storage().local_path(record["results"][f"result_{fmt}"]) as path:
+        with tile_stack.storage().local_path(record.results[f"result_{fmt}"]) as path:
             np.testing.assert_array_equal(read_point_cloud(path).fields["instance"], labels)
-    assert record["metrics"]["ari"] > 0.5  # ground truth from the input's `gt` field
-    assert record["instances"] == len(np.unique(labels[labels >= 0]))
+    assert record.metrics["ari"] > 0.5  # ground truth from the input's `gt` field
+    assert record.instances == len(np.unique(labels[labels >= 0]))
     # the pictures, sampled from the streamed input: every point with its true label
-    sample = decode_sample(tile_stack.storage().path(record["results"]["display"]).read_bytes())
+    sample = decode_sample(tile_stack.storage().path(record.results["display"]).read_bytes())
     assert len(sample) == N_POINTS
     assert np.array_equal(sample.instance_sizes, np.bincount(labels[labels >= 0]))
     distance, index = cKDTree(hall["cloud"].xyz).query(sample.world_xyz())
     assert distance.max() < 1e-3 and np.array_equal(sample.labels, labels[index])
     for view in ("top", "perspective"):
-        png = tile_stack.storage().path(record["results"][f"preview_{view}"]).read_bytes()
+        png = tile_stack.storage().path(record.results[f"preview_{view}"]).read_bytes()
         assert png.startswith(b"\x89PNG")
     # the tile files are gone once the job is done
     assert not tile_stack.storage().list_keys(f"jobs/{job_id}/tiles")
@@ -162,16 +162,16 @@ def test_tiles_run_on_both_workers_and_progress_sums_over_tiles(
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         record = store.get(job_id)
-        if record["status"] in ("succeeded", "failed", "canceled"):
+        if record.status in ("succeeded", "failed", "canceled"):
             break
-        if record["stage"] == "segmenting":
-            seen.append(record["progress"])
+        if record.stage == "segmenting":
+            seen.append(record.progress)
         time.sleep(0.1)
-    assert record["status"] == "succeeded", record["error"]
+    assert record.status == "succeeded", record.error
     assert any(0.1 < p < 0.85 for p in seen), seen  # part-way through the tiles
     after = tiles_run_by(tile_stack)
     ran = {name: after[name] - before.get(name, 0) for name in after}
-    assert sum(ran.values()) == record["tiling"]["tiles"]
+    assert sum(ran.values()) == record.tiling["tiles"]
     assert all(count >= 1 for count in ran.values()), ran
     expected = segment_cloud(
         hall["cloud"],
@@ -196,13 +196,13 @@ def test_a_tile_that_fails_for_good_fails_the_job_naming_it(
 
     job_id = submit(tile_stack, path, "test-fail-west", {"west": west})
     record = tile_stack.wait_for_job(job_id, timeout_s=180)
-    assert record["status"] == "failed"
-    assert not record.get("results")
-    assert record["error"]["title"] == "Tiles failed"
-    detail = record["error"]["detail"]
+    assert record.status == "failed"
+    assert not record.results
+    assert record.error["title"] == "Tiles failed"
+    detail = record.error["detail"]
     assert "test-fail-west" in detail
     # every recorded failure is a failing tile; the chord's first failure ends the job
-    named = record["tiling"]["failed_tiles"]
+    named = record.tiling["failed_tiles"]
     assert named and set(named) <= set(failing), (named, failing)
     for index in named:
         assert f"tile {index}:" in detail
@@ -210,8 +210,8 @@ def test_a_tile_that_fails_for_good_fails_the_job_naming_it(
     assert f"of job {job_id} failed (attempt 1)" in logs  # retried before failing for good
     time.sleep(3)  # tiles still running finish; the job stays failed, never succeeded
     final = tile_stack.store().get(job_id)
-    assert final["status"] == "failed"
-    assert set(final["tiling"]["failed_tiles"]) <= set(failing)
+    assert final.status == "failed"
+    assert set(final.tiling["failed_tiles"]) <= set(failing)
 
 
 def test_cancel_while_tiles_run_stops_the_job(tile_stack: Stack, hall: dict[str, Any]) -> None:
@@ -221,15 +221,15 @@ def test_cancel_while_tiles_run_stops_the_job(tile_stack: Stack, hall: dict[str,
 
     def tiles_started() -> bool:
         record = store.get(job_id)
-        return record["stage"] == "segmenting" and record["progress"] > 0.1
+        return record.stage == "segmenting" and record.progress > 0.1
 
     from stack import wait_until
 
     wait_until(tiles_started, 60, "the first tile to report progress")
     store.request_cancel(job_id)
     record = tile_stack.wait_for_job(job_id, timeout_s=60)
-    assert record["status"] == "canceled"
+    assert record.status == "canceled"
     time.sleep(4)  # tiles already taken stop at their next step; nothing merges
     final = store.get(job_id)
-    assert final["status"] == "canceled" and not final.get("results")
+    assert final.status == "canceled" and not final.results
     assert not tile_stack.storage().exists(f"jobs/{job_id}/labels.npy")

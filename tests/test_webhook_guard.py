@@ -17,6 +17,7 @@ from typing import Any, ClassVar
 
 import pytest
 
+from service.records import JobRecord
 from service.schemas import job_view
 from service.webhook_guard import (
     WebhookAllowList,
@@ -130,8 +131,13 @@ def test_credentials_are_redacted_in_urls_and_job_views() -> None:
     url = "https://user:s3cret@hooks.example.com:8443/path?q=1"
     assert redact_url(url) == "https://***@hooks.example.com:8443/path?q=1"
     assert redact_url("https://hooks.example.com/x") == "https://hooks.example.com/x"
-    record = {"id": "j", "status": "queued", "created_at": "2026-01-01T00:00:00Z"}
-    view = job_view({**record, "params": {"webhook_url": url, "method": "dbscan"}})
+    record = JobRecord(
+        id="j",
+        owner="o",
+        created_at="2026-01-01T00:00:00Z",
+        params={"webhook_url": url, "method": "dbscan"},
+    )
+    view = job_view(record)
     assert view["params"]["webhook_url"] == "https://***@hooks.example.com:8443/path?q=1"
     assert "s3cret" not in str(view)
 

@@ -36,7 +36,8 @@ from stack import (
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.metrics import evaluate
 from model.synthetic import generate_scene
-from service.jobs import UploadStore, isoformat, new_record, utcnow
+from service.jobs import UploadStore, isoformat, new_job_id, new_record, utcnow
+from service.records import JobRecord
 from worker import webhooks
 from worker.queues import SEGMENT_QUEUE, SEGMENT_TASK, SWEEP_TASK
 
@@ -71,8 +72,7 @@ def submit_direct(
 ) -> str:
     """Create a queued job for `path` the way the API does and enqueue it; returns its id."""
     store, storage = stack.store(), stack.storage()
-    record = new_record("tests", store.ttl)
-    job_id = record["id"]
+    job_id = new_job_id()
     key = f"jobs/{job_id}/input.{fmt}"
     storage.put_file(key, path)
     summary: dict[str, Any] = {
@@ -87,8 +87,7 @@ def submit_direct(
         storage.put_file(summary["ground_truth_key"], gt_path)
     if gt_field is not None:
         summary["ground_truth_field"] = gt_field
-    record["input"] = summary
-    record["params"] = {
+    params = {
         "method": method,
         "voxel_size": None,
         "min_region_points": 8,
@@ -97,7 +96,7 @@ def submit_direct(
         "options": options or {},
         "webhook_url": webhook_url,
     }
-    store.create(record)
+    store.create(new_record("tests", store.ttl, id=job_id, input=summary, params=params))
     if send:
         enqueue(stack, job_id, **task_options)
     return job_id
@@ -120,41 +119,41 @@ def test_job_succeeds_with_every_output_and_metrics(
 ) -> None:
     job_id = submit_direct(worker_stack, scene_files["ply"], "ply", gt_path=scene_files["gt"])
     record = worker_stack.wait_for_job(job_id)
-    assert record["status"] == "succeeded", record["error"]
-    assert record["progress"] == 1.0 and record["stage"] == "done"
-    assert record["attempts"] == 1
-    assert record["started_at"] and record["finished_at"]
-    assert record["points"] == N_POINTS
+    assert record.status == "succeeded", record.error
+    assert record.progress == 1.0 and record.stage == "done"
+    assert record.attempts == 1
+    assert record.started_at and record.finished_at
+    assert record.points == N_POINTS
     storage = worker_stack.storage()
-    assert set(record["results"]) == {
+    assert set(record.results) == {
         "labels_npy",
         *(f"result_{fmt}" for fmt in ("ply", "las", "laz", "json", "geojson", "csv")),
         "display",
         "preview_top",
         "preview_perspective",
     }
-    with storage.local_path(record["results"]["labels_npy"]) as path:
+    with storage.local_path(record.results["labels_npy"]) as path:
         labels = np.load(path)
     assert labels.dtype == np.int32 and labels.shape == (N_POINTS,)
-    assert labels.min() == 0 and record["instances"] == len(np.unique(labels)) > 1
-    with storage.local_path(record["results"]["result_json"]) as path:
+    assert labels.min() == 0 and record.instances == len(np.unique(labels)) > 1
+    with storage.local_path(record.results["result_json"]) as path:
         records = json.loads(path.read_text())["instances"]
     assert [r["points"] for r in records] == np.bincount(labels).tolist()
-    assert record["instances_summary"]["count"] == record["instances"]
+    assert record.instances_summary["count"] == record.instances
     for fmt in ("ply", "las", "laz"):
-        with storage.local_path(record["results"][f"result_{fmt}"]) as path:
+        with storage.local_path(record.results[f"result_{fmt}"]) as path:
             result = read_point_cloud(path)
         assert len(result) == N_POINTS
         np.testing.assert_array_equal(result.fields["instance"], labels)
         np.testing.assert_allclose(result.xyz, scene_files["xyz"], atol=1e-3)
-    metrics = record["metrics"]
+    metrics = record.metrics
     for name in ("ari", "ami", "nmi", "precision", "recall", "miou"):
         assert 0.0 <= metrics[name] <= 1.0, name
     expected = evaluate(labels, scene_files["instances"])
     for name in ("ari", "ami", "nmi", "precision", "recall", "miou"):
         assert metrics[name] == pytest.approx(expected[name]), name
     assert metrics["ari"] > 0.1  # far from a random labelling
-    assert metrics["instances"] == record["instances"]
+    assert metrics["instances"] == record.instances
     assert metrics["instance_size"]["max"] >= metrics["instance_size"]["min"] >= 1
     assert metrics["method"] == "region-growing"
 
@@ -168,12 +167,12 @@ def test_ground_truth_from_a_field_and_non_finite_points(
     write_point_cloud(path, PointCloud(cloud.xyz, cloud.rgb), cloud.fields["instance"])
     job_id = submit_direct(worker_stack, path, "ply", gt_field="instance")
     record = worker_stack.wait_for_job(job_id)
-    assert record["status"] == "succeeded", record["error"]
-    with worker_stack.storage().local_path(record["results"]["labels_npy"]) as labels_path:
+    assert record.status == "succeeded", record.error
+    with worker_stack.storage().local_path(record.results["labels_npy"]) as labels_path:
         labels = np.load(labels_path)
     assert (labels[:10] == -1).all() and (labels[10:] >= 0).all()
-    assert record["metrics"]["unlabelled_points"] == 10
-    assert "ari" in record["metrics"]
+    assert record.metrics["unlabelled_points"] == 10
+    assert "ari" in record.metrics
 
 
 @pytest.mark.parametrize(
@@ -188,10 +187,10 @@ def test_failures_inside_the_job_end_failed_with_a_readable_error(
 ) -> None:
     job_id = submit_direct(worker_stack, scene_files["ply"], "ply", method=method)
     record = worker_stack.wait_for_job(job_id)
-    assert record["status"] == "failed"
-    assert record["error"]["type"].endswith(slug)
-    assert needle in record["error"]["detail"]
-    assert record["results"] == {} and record["finished_at"]
+    assert record.status == "failed"
+    assert record.error["type"].endswith(slug)
+    assert needle in record.error["detail"]
+    assert record.results == {} and record.finished_at
 
 
 def test_unreadable_input_fails_as_invalid_input(worker_stack: Stack, tmp_path: Path) -> None:
@@ -200,9 +199,9 @@ def test_unreadable_input_fails_as_invalid_input(worker_stack: Stack, tmp_path: 
     header += "property float x\nproperty float y\nproperty float z\nend_header\n"
     path.write_bytes(header.encode() + b"\x00" * 120)  # 10 points' worth, header says 1000
     record = worker_stack.wait_for_job(submit_direct(worker_stack, path, "ply"))
-    assert record["status"] == "failed"
-    assert record["error"]["type"].endswith("invalid-input"), record["error"]
-    detail = record["error"]["detail"]
+    assert record.status == "failed"
+    assert record.error["type"].endswith("invalid-input"), record.error
+    detail = record.error["detail"]
     assert detail.startswith("lying.ply"), detail  # the client's name, not the stored file
     data_dir = str(Path(worker_stack.env["REGIONTX_DATA_DIR"]).resolve())
     assert data_dir not in detail and "jobs/" not in detail and "input.ply" not in detail
@@ -218,9 +217,9 @@ def test_garbage_las_vlr_count_fails_as_invalid_input_at_once(
     path.write_bytes(bytes(data))
     started = time.monotonic()
     record = worker_stack.wait_for_job(submit_direct(worker_stack, path, "las"), timeout_s=30)
-    assert record["status"] == "failed"
-    assert record["error"]["type"].endswith("invalid-input"), record["error"]
-    assert "VLR" in record["error"]["detail"]
+    assert record.status == "failed"
+    assert record.error["type"].endswith("invalid-input"), record.error
+    assert "VLR" in record.error["detail"]
     assert time.monotonic() - started < 30
 
 
@@ -243,19 +242,19 @@ def test_read_time_limit_interrupts_a_slow_read() -> None:
 def test_canceled_queued_job_never_starts(worker_stack: Stack, scene_files: dict[str, Any]) -> None:
     store = worker_stack.store()
     canceled = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
-    assert store.request_cancel(canceled)["status"] == "canceled"
+    assert store.request_cancel(canceled).status == "canceled"
     # Cancel requested but the record still says queued (the API died between the two).
     flagged = submit_direct(worker_stack, scene_files["ply"], "ply", send=False)
     store.update(flagged, cancel_requested=True)
     enqueue(worker_stack, canceled)
     enqueue(worker_stack, flagged)
     after = submit_direct(worker_stack, scene_files["ply"], "ply")
-    assert worker_stack.wait_for_job(after)["status"] == "succeeded"  # one worker: FIFO
+    assert worker_stack.wait_for_job(after).status == "succeeded"  # one worker: FIFO
     for job_id in (canceled, flagged):
         record = worker_stack.wait_for_job(job_id)
-        assert record["status"] == "canceled"
-        assert record["attempts"] == 0 and record["started_at"] is None
-        assert record["results"] == {}
+        assert record.status == "canceled"
+        assert record.attempts == 0 and record.started_at is None
+        assert record.results == {}
         assert worker_stack.storage().list_keys(f"jobs/{job_id}") == [f"jobs/{job_id}/input.ply"]
 
 
@@ -268,20 +267,20 @@ def test_running_job_stops_at_the_next_step_when_canceled(
     )
     store = worker_stack.store()
     running = worker_stack.wait_for_job(job_id, statuses=frozenset({"running"}))
-    assert running["attempts"] == 1
+    assert running.attempts == 1
 
-    def segmenting() -> dict | None:
+    def segmenting() -> JobRecord | None:
         record = store.get(job_id)
-        return record if record and record["stage"] == "segmenting" else None
+        return record if record and record.stage == "segmenting" else None
 
     moving = wait_until(segmenting, 30, "the job to report segmentation progress")
-    assert 0.05 <= moving["progress"] < 0.9
+    assert 0.05 <= moving.progress < 0.9
     asked = time.monotonic()
-    assert store.request_cancel(job_id)["cancel_requested"] is True
+    assert store.request_cancel(job_id).cancel_requested is True
     record = worker_stack.wait_for_job(job_id, timeout_s=10)
-    assert record["status"] == "canceled"
+    assert record.status == "canceled"
     assert time.monotonic() - asked < 5  # well before the 30 s the method would take
-    assert record["results"] == {} and record["finished_at"]
+    assert record.results == {} and record.finished_at
 
 
 def test_job_that_kills_its_worker_fails_after_max_attempts(
@@ -289,13 +288,13 @@ def test_job_that_kills_its_worker_fails_after_max_attempts(
 ) -> None:
     job_id = submit_direct(worker_stack, scene_files["ply"], "ply", method="test-crash")
     record = worker_stack.wait_for_job(job_id, timeout_s=90)
-    assert record["status"] == "failed"
-    assert record["error"]["type"].endswith("worker-lost")
-    assert record["attempts"] == MAX_ATTEMPTS
-    assert f"REGIONTX_MAX_ATTEMPTS={MAX_ATTEMPTS}" in record["error"]["detail"]
+    assert record.status == "failed"
+    assert record.error["type"].endswith("worker-lost")
+    assert record.attempts == MAX_ATTEMPTS
+    assert f"REGIONTX_MAX_ATTEMPTS={MAX_ATTEMPTS}" in record.error["detail"]
     # The worker replaced its dead pool process and still runs jobs.
     after = submit_direct(worker_stack, scene_files["ply"], "ply")
-    assert worker_stack.wait_for_job(after)["status"] == "succeeded"
+    assert worker_stack.wait_for_job(after).status == "succeeded"
 
 
 def test_soft_time_limit_fails_the_job(worker_stack: Stack, scene_files: dict[str, Any]) -> None:
@@ -309,8 +308,8 @@ def test_soft_time_limit_fails_the_job(worker_stack: Stack, scene_files: dict[st
         time_limit=20,
     )
     record = worker_stack.wait_for_job(job_id, timeout_s=30)
-    assert record["status"] == "failed"
-    assert record["error"]["type"].endswith("time-limit"), record["error"]
+    assert record.status == "failed"
+    assert record.error["type"].endswith("time-limit"), record.error
 
 
 def test_hard_time_limit_fails_the_job_instead_of_leaving_it_running(
@@ -325,11 +324,11 @@ def test_hard_time_limit_fails_the_job_instead_of_leaving_it_running(
         time_limit=3,
     )
     record = worker_stack.wait_for_job(job_id, timeout_s=30)
-    assert record["status"] == "failed"
-    assert record["error"]["type"].endswith("time-limit"), record["error"]
-    assert record["attempts"] == 1  # a time-limit kill is final, not redelivered
+    assert record.status == "failed"
+    assert record.error["type"].endswith("time-limit"), record.error
+    assert record.attempts == 1  # a time-limit kill is final, not redelivered
     after = submit_direct(worker_stack, scene_files["ply"], "ply")
-    assert worker_stack.wait_for_job(after)["status"] == "succeeded"
+    assert worker_stack.wait_for_job(after).status == "succeeded"
 
 
 class _Receiver(http.server.BaseHTTPRequestHandler):
@@ -356,7 +355,7 @@ def test_webhook_is_signed_and_retried_until_delivered(
     url = f"http://127.0.0.1:{server.server_address[1]}/hook"
     try:
         job_id = submit_direct(worker_stack, scene_files["ply"], "ply", webhook_url=url)
-        assert worker_stack.wait_for_job(job_id)["status"] == "succeeded"
+        assert worker_stack.wait_for_job(job_id).status == "succeeded"
         wait_until(lambda: len(_Receiver.deliveries) >= 2, 30, "the retried webhook")
     finally:
         server.shutdown()
@@ -408,11 +407,11 @@ def test_hanging_webhooks_never_delay_a_segmentation(
             for _ in range(3)
         ]
         for job_id in hooked:
-            assert worker_stack.wait_for_job(job_id)["status"] == "succeeded"
+            assert worker_stack.wait_for_job(job_id).status == "succeeded"
         wait_until(lambda: len(receiver.accepted) >= 3, 8, "three hanging webhook deliveries")
         started = time.monotonic()
         behind = submit_direct(worker_stack, scene_files["ply"], "ply")
-        assert worker_stack.wait_for_job(behind, timeout_s=30)["status"] == "succeeded"
+        assert worker_stack.wait_for_job(behind, timeout_s=30).status == "succeeded"
         finished = time.monotonic()
         assert finished - started < 8.0, f"the job took {finished - started:.1f} s"
         first_accept = receiver.accepted[0][0]
@@ -452,7 +451,7 @@ def test_leftovers_of_killed_processes_are_removed_from_tmp(
     (interrupted / "half").mkdir(parents=True)
     (interrupted / "half" / "result.laz").write_bytes(b"")  # empty: killed mid-write
     enqueue(worker_stack, rerun)
-    assert worker_stack.wait_for_job(rerun)["status"] == "succeeded"
+    assert worker_stack.wait_for_job(rerun).status == "succeeded"
     assert not interrupted.exists()
 
     gone_job = tmp / f"job-{'f' * 32}-left"  # its job no longer exists
@@ -511,8 +510,8 @@ def test_region_transformer_job(worker_stack: Stack, scene_files: dict[str, Any]
         gt_path=scene_files["gt"],
     )
     record = worker_stack.wait_for_job(job_id, timeout_s=300)
-    assert record["status"] == "succeeded", record["error"]
-    assert record["instances"] > 1 and record["metrics"]["ari"] > 0.0
+    assert record.status == "succeeded", record.error
+    assert record.instances > 1 and record.metrics["ari"] > 0.0
     # Options of the unit method travel with the job; a bad one fails it with its message.
     finer = {"unit.normal_threshold": 0.995}
     bad = {"unit.normal_threshold": "steep"}
@@ -523,10 +522,10 @@ def test_region_transformer_job(worker_stack: Stack, scene_files: dict[str, Any]
         for o in (finer, bad)
     )
     ok = worker_stack.wait_for_job(ok_id, timeout_s=300)
-    assert ok["status"] == "succeeded", ok["error"]
+    assert ok.status == "succeeded", ok.error
     failed = worker_stack.wait_for_job(bad_id, timeout_s=300)
-    assert failed["status"] == "failed"
-    assert "normal_threshold" in str(failed["error"]) and "steep" in str(failed["error"])
+    assert failed.status == "failed"
+    assert "normal_threshold" in str(failed.error) and "steep" in str(failed.error)
 
 
 def test_weights_are_loaded_once_per_process_and_reloaded_when_retrained(
@@ -573,7 +572,7 @@ def test_job_canceled_while_queued_still_gets_its_webhook_once(
         enqueue(worker_stack, job_id)
         enqueue(worker_stack, job_id)  # a duplicate delivery must not announce it twice
         after = submit_direct(worker_stack, scene_files["ply"], "ply")
-        assert worker_stack.wait_for_job(after)["status"] == "succeeded"
+        assert worker_stack.wait_for_job(after).status == "succeeded"
         wait_until(lambda: _OkReceiver.deliveries, 30, "the canceled job's webhook")
         time.sleep(1.0)
     finally:
@@ -597,7 +596,7 @@ def test_job_deleted_while_running_stops_and_leaves_no_files(
     storage.delete_prefix(f"jobs/{job_id}")
     after = submit_direct(worker_stack, scene_files["ply"], "ply")
     # The slow job would hold the only worker for 30 s; it stops at its next step instead.
-    assert worker_stack.wait_for_job(after, timeout_s=15)["status"] == "succeeded"
+    assert worker_stack.wait_for_job(after, timeout_s=15).status == "succeeded"
     assert store.get(job_id) is None and storage.list_keys(f"jobs/{job_id}") == []
 
 
@@ -686,8 +685,8 @@ def test_torch_loads_in_the_pool_process_never_in_the_worker_parent(
         options={"weights": str(missing)},
     )
     record = worker_stack.wait_for_job(job_id, timeout_s=120)
-    assert record["status"] == "failed"
-    assert "weights file not found" in record["error"]["detail"]  # torch code ran, then failed
+    assert record.status == "failed"
+    assert "weights file not found" in record.error["detail"]  # torch code ran, then failed
     parent = worker_stack.processes["worker0"].pid
     pool = _child_pids(parent)
     assert pool, "the prefork worker has no pool process"
@@ -719,10 +718,10 @@ def test_cold_shutdown_puts_the_running_job_back_on_its_queue(
     held = [json.loads(raw)[0]["headers"]["id"] for raw in redis_client.hvals("unacked")]
     assert job_id not in held
     store = worker_stack.store()  # make the rerun quick
-    store.update(job_id, params={**store.get(job_id)["params"], "options": {"seconds": 0.5}})
+    store.update(job_id, params={**store.get(job_id).params, "options": {"seconds": 0.5}})
     worker_stack.start_worker("cold-b", queues="cold")
     record = worker_stack.wait_for_job(job_id, timeout_s=60)
-    assert record["status"] == "succeeded" and record["attempts"] == 2
+    assert record.status == "succeeded" and record.attempts == 2
     stop_process(worker_stack.processes.pop("cold-b"))
 
 

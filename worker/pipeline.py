@@ -25,6 +25,7 @@ import numpy as np
 import redis
 
 from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError, JobStore
+from service.records import JobRecord
 from service.redact import scrub_paths
 from service.settings import Settings
 from service.storage import Storage, get_storage
@@ -44,7 +45,6 @@ INSTANCE_FORMATS = ("json", "geojson", "csv")
 # tests/test_worker.py checks that both agree).
 PROBLEM_TYPE_PREFIX = "urn:regiontx:problem:"
 
-JobRecord = dict[str, Any]
 # Called with the final record of a job (to send its webhook).
 FinalHook = Callable[[JobRecord], None]
 
@@ -156,7 +156,7 @@ class ProgressReporter:
         except JobNotFoundError:  # deleted while running: nothing left to work for
             self.cancel = True
             return True
-        self.cancel = bool(record.get("cancel_requested")) or record["status"] in FINAL_STATUSES
+        self.cancel = bool(record.cancel_requested) or record.status in FINAL_STATUSES
         return self.cancel
 
     def __call__(self, fraction: float, info: dict | None = None) -> bool:
@@ -182,15 +182,15 @@ def _finish(
 
 def _announce(ctx: WorkerContext, record: JobRecord, on_final: FinalHook | None) -> JobRecord:
     """Run the final hook (the webhook) once for a final record; returns the record."""
-    if on_final is None or record.get("final_hook_sent"):
+    if on_final is None or record.final_hook_sent:
         return record
     try:
-        record = ctx.store.update(record["id"], final_hook_sent=True)
+        record = ctx.store.update(record.id, final_hook_sent=True)
         on_final(record)
     except JobNotFoundError:
         pass
     except Exception:  # a webhook problem must not change the job's outcome
-        logger.exception("final hook failed for job %s", record["id"])
+        logger.exception("final hook failed for job %s", record.id)
     return record
 
 
@@ -221,7 +221,7 @@ def fail_job(
     client's file name (`service.redact.scrub_paths`).
     """
     record = ctx.store.get(job_id)
-    if record is None or record["status"] in FINAL_STATUSES:
+    if record is None or record.status in FINAL_STATUSES:
         return record
     error = {**error, "detail": client_detail(record, str(error.get("detail", "")))}
     return _finish(ctx, job_id, on_final, status="failed", stage="done", error=error)
@@ -229,7 +229,7 @@ def fail_job(
 
 def client_detail(record: JobRecord, detail: str) -> str:
     """Return `detail` with the job's storage paths named as the client named its files."""
-    summary = record.get("input") or {}
+    summary = record.input or {}
     keys = {}
     if summary.get("key"):
         keys[str(summary["key"])] = str(summary.get("filename") or "the input")
@@ -241,7 +241,7 @@ def client_detail(record: JobRecord, detail: str) -> str:
 def _read_ground_truth(ctx: WorkerContext, record: JobRecord, cloud: Any) -> np.ndarray | None:
     from model.io import LabelLengthError, PointCloudError, read_labels
 
-    summary = record.get("input") or {}
+    summary = record.input or {}
     if summary.get("ground_truth_key"):
         with ctx.storage.local_path(summary["ground_truth_key"]) as path:
             return read_labels(path, n_points=len(cloud))
@@ -324,16 +324,16 @@ def _start(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> JobRe
     if record is None:
         logger.info("job %s no longer exists; nothing to do", job_id)
         return None
-    if record["status"] in FINAL_STATUSES:
-        logger.info("job %s is already %s; not running it again", job_id, record["status"])
-        if record["status"] == "canceled" and not record.get("final_hook_sent"):
+    if record.status in FINAL_STATUSES:
+        logger.info("job %s is already %s; not running it again", job_id, record.status)
+        if record.status == "canceled" and not record.final_hook_sent:
             # Canceled by the API while queued: nobody has announced it yet.
             _announce(ctx, record, on_final)
         return None
-    if record.get("cancel_requested"):
+    if record.cancel_requested:
         _finish(ctx, job_id, on_final, status="canceled", stage="done")
         return None
-    attempts = int(record.get("attempts") or 0) + 1
+    attempts = int(record.attempts or 0) + 1
     max_attempts = ctx.settings.max_attempts
     if attempts > max_attempts:
         # The previous attempts were started but never finished: their worker died.
@@ -368,15 +368,15 @@ def run_job(
     current = ctx.store.get(job_id)
     if (
         current is not None
-        and current["status"] == "running"
-        and (current.get("tiling") or {}).get("dispatched")
+        and current.status == "running"
+        and (current.tiling or {}).get("dispatched")
     ):
         logger.info("job %s: its tiles were already sent; not splitting it again", job_id)
         return "running"
     record = _start(ctx, job_id, on_final)
     if record is None:
         current = ctx.store.get(job_id)
-        return "skipped" if current is None else str(current["status"])
+        return "skipped" if current is None else str(current.status)
     if dispatch_tiles is not None and tiled.is_large(ctx, record):
         return tiled.split_job(ctx, job_id, record, on_final, dispatch_tiles)
     status = _run_started(ctx, job_id, record, on_final)
@@ -398,7 +398,7 @@ def _run_started(
     try:
         from model.io import read_point_cloud
 
-        summary = record.get("input") or {}
+        summary = record.input or {}
         with (
             ctx.storage.local_path(summary["key"]) as path,
             read_time_limit(ctx.settings.read_time_limit),
@@ -407,7 +407,7 @@ def _run_started(
         ground_truth = _read_ground_truth(ctx, record, cloud)
         if reporter.report(READ_END, "features", force=True):
             raise SegmentationCancelled("canceled before segmentation")
-        method, kwargs = _method_kwargs(ctx, record.get("params") or {})
+        method, kwargs = _method_kwargs(ctx, record.params or {})
         result = segment_cloud(cloud, method, progress=reporter, **kwargs)
         if reporter.report(SEGMENT_END, "writing", force=True):
             raise SegmentationCancelled("canceled after segmentation")
@@ -435,13 +435,13 @@ def _run_started(
     except SegmentationCancelled:
         logger.info("job %s canceled while running", job_id)
         final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
-        return "canceled" if final is None else str(final["status"])
+        return "canceled" if final is None else str(final.status)
     except REDIS_ERRORS:
         raise  # Redis is down, not the job: the task waits for it and runs the job again
     except Exception as exc:
         logger.exception("job %s failed", job_id)
         final = fail_job(ctx, job_id, error_for_exception(exc), on_final)
-        return "failed" if final is None else str(final["status"])
+        return "failed" if final is None else str(final.status)
     final = _finish(
         ctx,
         job_id,
@@ -456,7 +456,7 @@ def _run_started(
         metrics=metrics,
         error=None,
     )
-    return "skipped" if final is None else str(final["status"])
+    return "skipped" if final is None else str(final.status)
 
 
 def _json_scalars(values: dict[str, Any]) -> dict[str, Any]:

@@ -15,6 +15,7 @@ from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 from celery.signals import worker_process_init
 
 from service.jobs import FINAL_STATUSES, utcnow
+from service.records import JobRecord
 from service.schemas import job_view
 from service.settings import get_settings
 from service.webhook_guard import WebhookAllowList
@@ -67,18 +68,18 @@ def _reset_after_fork(**_: Any) -> None:
     _context = None
 
 
-def _event_name(record: dict[str, Any]) -> str:
-    return f"job.{record['status']}"
+def _event_name(record: JobRecord) -> str:
+    return f"job.{record.status}"
 
 
-def send_final_webhook(record: dict[str, Any]) -> None:
+def send_final_webhook(record: JobRecord) -> None:
     """Queue the webhook of a job that reached a final state, if it asked for one."""
-    url = (record.get("params") or {}).get("webhook_url")
+    url = (record.params or {}).get("webhook_url")
     if not url:
         return
     app.send_task(
         WEBHOOK_TASK,
-        args=[record["id"], url, _event_name(record), job_view(record)],
+        args=[record.id, url, _event_name(record), job_view(record)],
         queue=WEBHOOK_QUEUE,
     )
 
@@ -206,7 +207,7 @@ def merge_tiles(self: Task, job_id: str) -> str:
 def tiles_failed(job_id: str) -> str:
     """Chord error callback: fail job `job_id` naming its failed tiles; returns its status."""
     record = tiled.fail_for_tiles(worker_context(), job_id, send_final_webhook, wait_s=5.0)
-    return "skipped" if record is None else str(record["status"])
+    return "skipped" if record is None else str(record.status)
 
 
 @app.task(
@@ -274,7 +275,7 @@ def sweep_expired_now(ctx: WorkerContext) -> dict[str, int]:
 
 def _job_is_live(ctx: WorkerContext, job_id: str) -> bool:
     record = ctx.store.get(job_id)
-    return record is not None and record["status"] not in FINAL_STATUSES
+    return record is not None and record.status not in FINAL_STATUSES
 
 
 @app.task(name=SWEEP_TASK, queue=MAINTENANCE_QUEUE)

@@ -102,7 +102,7 @@ def _load_npy(ctx: WorkerContext, key: str) -> np.ndarray:
 def is_large(ctx: WorkerContext, record: JobRecord) -> bool:
     """Return whether the job's input is above the tiling threshold (by its header count)."""
     above = ctx.settings.tile_above_points
-    points = int((record.get("input") or {}).get("points") or 0)
+    points = int((record.input or {}).get("points") or 0)
     return above > 0 and points > above
 
 
@@ -130,8 +130,8 @@ def split_job(
 
     store = ctx.store
     try:
-        summary = record.get("input") or {}
-        method, kwargs = _method_kwargs(ctx, record.get("params") or {})
+        summary = record.input or {}
+        method, kwargs = _method_kwargs(ctx, record.params or {})
         from model.methods import get_method
 
         get_method(method)  # an unknown method fails the job before reading the input
@@ -139,9 +139,7 @@ def split_job(
             ctx,
             job_id,
             lambda done, total: SPLIT_END * done / max(2 * (total or done), 1),
-            lambda current: (
-                bool(current.get("cancel_requested")) or current["status"] in FINAL_STATUSES
-            ),
+            lambda current: bool(current.cancel_requested) or current.status in FINAL_STATUSES,
             "reading",
         )
 
@@ -191,7 +189,7 @@ def split_job(
                 "dispatched": True,
             },
         )
-        if current.get("cancel_requested"):
+        if current.cancel_requested:
             raise SegmentationCancelled("canceled before the tiles were sent")
         if not tiles:
             raise ValueError("the input has no finite points to tile")
@@ -246,7 +244,7 @@ def _report_tile(
         record = ctx.store.update(job_id, progress=round(_job_progress(ctx, job_id, sizes), 4))
     except JobNotFoundError:
         return True
-    return bool(record.get("cancel_requested")) or record["status"] in FINAL_STATUSES
+    return bool(record.cancel_requested) or record.status in FINAL_STATUSES
 
 
 def count_tile_attempt(ctx: WorkerContext, job_id: str, index: int) -> int:
@@ -266,14 +264,14 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
     from model.methods import method_in_given_frame
 
     record = ctx.store.get(job_id)
-    if record is None or record["status"] in FINAL_STATUSES:
+    if record is None or record.status in FINAL_STATUSES:
         return "skipped"
-    if record.get("cancel_requested"):
+    if record.cancel_requested:
         _finish(ctx, job_id, on_final, status="canceled", stage="done")
         return "skipped"
-    tiling = record.get("tiling") or {}
+    tiling = record.tiling or {}
     sizes = list(tiling.get("tile_points") or [])
-    method, kwargs = _method_kwargs(ctx, record.get("params") or {})
+    method, kwargs = _method_kwargs(ctx, record.params or {})
     kwargs["voxel_size"] = float(tiling["voxel_size"])
     xyz = _load_npy(ctx, _tile_key(job_id, index, "xyz"))
     rgb_key = _tile_key(job_id, index, "rgb")
@@ -307,7 +305,7 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
 
 def _cancel_if_requested(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> None:
     record = ctx.store.get(job_id)
-    if record is not None and record.get("cancel_requested"):
+    if record is not None and record.cancel_requested:
         _finish(ctx, job_id, on_final, status="canceled", stage="done")
 
 
@@ -361,10 +359,10 @@ def fail_for_tiles(
     record = ctx.store.get(job_id)
     if record is None:
         return None
-    tiling = {**(record.get("tiling") or {}), "failed_tiles": sorted(failures)}
-    if record["status"] == "failed" and (record.get("tiling") or {}).get("failed_tiles"):
+    tiling = {**(record.tiling or {}), "failed_tiles": sorted(failures)}
+    if record.status == "failed" and (record.tiling or {}).get("failed_tiles"):
         return ctx.store.update(job_id, error=error, tiling=tiling)  # another tile failed too
-    if record["status"] in FINAL_STATUSES:
+    if record.status in FINAL_STATUSES:
         return record
     with suppress(FinalStateError, JobNotFoundError):
         ctx.store.update(job_id, tiling=tiling)
@@ -387,17 +385,17 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
     if record is None:
         _cleanup(ctx, job_id)
         return "skipped"
-    if record["status"] in FINAL_STATUSES:
+    if record.status in FINAL_STATUSES:
         _cleanup(ctx, job_id)
-        return str(record["status"])
-    if record.get("cancel_requested"):
+        return str(record.status)
+    if record.cancel_requested:
         final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
         _cleanup(ctx, job_id)
-        return "canceled" if final is None else str(final["status"])
+        return "canceled" if final is None else str(final.status)
     started = time.perf_counter()
     try:
         failures = failed_tiles(ctx, job_id)
-        tiling = record.get("tiling") or {}
+        tiling = record.tiling or {}
         n_tiles = int(tiling.get("tiles") or 0)
         missing = [
             i for i in range(n_tiles) if not ctx.storage.exists(_tile_key(job_id, i, "labels"))
@@ -409,7 +407,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 _redis_key(job_id, "errors"), mapping={str(k): v for k, v in failures.items()}
             )
             final = fail_for_tiles(ctx, job_id, on_final)
-            return "failed" if final is None else str(final["status"])
+            return "failed" if final is None else str(final.status)
         ctx.store.update(job_id, stage="writing", progress=TILES_END)
         with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
             plan_path = Path(tmp) / "plan.npz"
@@ -433,14 +431,14 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 low=stored["low"],
                 high=stored["high"],
             )
-            summary = record.get("input") or {}
+            summary = record.input or {}
             outputs = {fmt: Path(tmp) / f"result.{fmt}" for fmt in RESULT_FORMATS}
             labels_path = Path(tmp) / "labels.npy"
             progress = _streaming_progress(
                 ctx,
                 job_id,
                 lambda done, total: TILES_END + (1 - TILES_END) * 0.9 * done / max(total or 1, 1),
-                lambda current: bool(current.get("cancel_requested")),
+                lambda current: bool(current.cancel_requested),
                 "writing",
             )
 
@@ -481,7 +479,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 results[f"result_{fmt}"] = f"jobs/{job_id}/result.{fmt}"
                 ctx.storage.put_file(results[f"result_{fmt}"], path, move=True)
         results.update(store_instances(ctx, job_id, table))
-        metrics["method"] = record.get("params", {}).get("method") or ctx.settings.default_method
+        metrics["method"] = record.params.get("method") or ctx.settings.default_method
         metrics["stats"] = _json_scalars(
             {
                 "points": written.points,
@@ -512,7 +510,7 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
     if ctx.store.get(job_id) is None:
         ctx.storage.delete_prefix(f"jobs/{job_id}")
         return "skipped"
-    return "skipped" if final is None else str(final["status"])
+    return "skipped" if final is None else str(final.status)
 
 
 def _end_early(ctx: Any, job_id: str, on_final: Any, exc: Exception, during: str) -> str:
@@ -528,7 +526,7 @@ def _end_early(ctx: Any, job_id: str, on_final: Any, exc: Exception, during: str
         final = fail_job(ctx, job_id, error_for_exception(exc), on_final)
         fallback = "failed"
     _cleanup(ctx, job_id)
-    return fallback if final is None else str(final["status"])
+    return fallback if final is None else str(final.status)
 
 
 def _streaming_progress(

@@ -91,26 +91,26 @@ async def get_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
 def cancel_job(job_id: str, owner: Owner, ctx: Ctx) -> JSONResponse:
     """Cancel a job: a queued one never starts, a running one stops at its next step."""
     record = load_job(ctx, job_id, owner)
-    if record["status"] in ("succeeded", "failed"):
+    if record.status in ("succeeded", "failed"):
         raise Problem(
             409,
             "job-finished",
             "Job already finished",
-            f"job {job_id} already {record['status']}; nothing to cancel",
-            job_status=record["status"],
+            f"job {job_id} already {record.status}; nothing to cancel",
+            job_status=record.status,
         )
     try:
         record = ctx.jobs.request_cancel(job_id)
     except JobNotFoundError as exc:
         raise not_found("Job", job_id) from exc
-    return job_response(record, 202 if record["status"] == "running" else 200)
+    return job_response(record, 202 if record.status == "running" else 200)
 
 
 @router.delete("/{job_id}", status_code=204, responses=problems(401, 404))
 def delete_job(job_id: str, owner: Owner, ctx: Ctx) -> Response:
     """Remove a job and all its files (a running job is asked to stop first)."""
     record = load_job(ctx, job_id, owner)
-    if record["status"] not in FINAL_STATUSES:
+    if record.status not in FINAL_STATUSES:
         with contextlib.suppress(JobNotFoundError):
             ctx.jobs.request_cancel(job_id)
     remove_job(ctx, job_id)

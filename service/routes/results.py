@@ -117,7 +117,7 @@ def get_metrics(job_id: str, owner: Owner, ctx: Ctx) -> dict[str, Any]:
             "file or ground_truth_field to get metrics",
         )
     record = finished_job(ctx, job_id, owner)
-    metrics = record.get("metrics")
+    metrics = record.metrics
     if not metrics:
         raise Problem(404, "result-missing", "Result not available", "no metrics recorded")
-    return json_safe({"job_id": job_id, "instances": record.get("instances"), **metrics})
+    return json_safe({"job_id": job_id, "instances": record.instances, **metrics})
