@@ -5,9 +5,11 @@ in Redis), what the API's responses are made from (`service.schemas.job_view`) a
 worker reads. It imports only pydantic, so the worker and the API share it without torch
 or the web framework.
 
-The stored JSON is the record's fields by name (`to_json`); `from_json` also reads records
-written before a field existed (the field gets its default) and drops names this version no
-longer knows. Times are ISO 8601 UTC strings as `service.jobs.isoformat` writes them.
+The stored JSON is one object of the record's fields by name (`to_json`: compact, NaN and
+infinities written as Python's json module writes them, so any JSON reader of the old
+records reads the new ones); `from_json` also reads records written before a field existed
+(the field gets its default) and drops names this version no longer knows. Times are
+ISO 8601 UTC strings as `service.jobs.isoformat` writes them.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from __future__ import annotations
 import json
 from typing import Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 JobStage = Literal["queued", "reading", "features", "segmenting", "writing", "done"]
@@ -30,7 +32,7 @@ class JobRecord(BaseModel):
     Frozen: a change is a new record from `JobStore.update`, written atomically.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_inf_nan="constants")
 
     id: str = Field(description="32 hex characters")
     owner: str = Field(description="owner id of the API key (`service.auth.owner_id`)")
@@ -75,13 +77,18 @@ class JobRecord(BaseModel):
     @classmethod
     def from_json(cls, raw: bytes | str) -> JobRecord:
         """Return the record stored as `raw` (fields it lacks get their defaults)."""
-        data = json.loads(raw)
+        try:
+            return cls.model_validate_json(raw)
+        except ValidationError as exc:
+            if any(error["type"] != "extra_forbidden" for error in exc.errors()):
+                raise
+        data = json.loads(raw)  # a name this version no longer has: drop it
         return cls.model_validate({k: v for k, v in data.items() if k in cls.model_fields})
 
     def to_json(self) -> str:
-        """Return the JSON stored for this record (NaN and infinities kept, as json writes)."""
-        return json.dumps(self.model_dump())
+        """Return the JSON stored for this record (NaN and infinities kept as json writes them)."""
+        return self.model_dump_json()
 
     def changed(self, **fields: Any) -> JobRecord:
         """Return a validated copy with `fields` changed (ValueError for an unknown field)."""
-        return type(self).model_validate({**self.model_dump(), **fields})
+        return type(self).model_validate({**self.__dict__, **fields})
