@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from typing import Any
 
 from service.multipart import ParsedForm
 from service.problems import Problem
+from service.records import JobRecord
 from service.schemas import JobFromUpload
+
+IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,200}$")
 
 
 def _digest(document: dict[str, Any]) -> str:
@@ -48,18 +52,32 @@ def upload_fingerprint(body: JobFromUpload) -> str:
     return _digest({"kind": "upload", "body": body.model_dump(mode="json")})
 
 
-def check_replay(record: dict[str, Any], request_hash: str, key: str) -> None:
+def check_replay(record: JobRecord, request_hash: str, key: str) -> None:
     """Raise a 422 problem when `record` was created under `key` by a different request.
 
     Records made before request hashes were stored (no `request_hash`) replay as before.
     """
-    stored = record.get("request_hash")
+    stored = record.request_hash
     if stored is not None and stored != request_hash:
         raise Problem(
             422,
             "idempotency-key-reused",
             "Idempotency-Key reused with a different request",
-            f"Idempotency-Key {key!r} was already used for job {record['id']} with a different "
+            f"Idempotency-Key {key!r} was already used for job {record.id} with a different "
             "request body; send the same request to get that job again, or use a new key",
-            job_id=record["id"],
+            job_id=record.id,
         )
+
+
+def check_idempotency_key(value: str | None) -> str | None:
+    """Return the Idempotency-Key header value (None without one); 400 problem when malformed."""
+    if value is None:
+        return None
+    if not IDEMPOTENCY_KEY.match(value):
+        raise Problem(
+            400,
+            "invalid-idempotency-key",
+            "Invalid Idempotency-Key",
+            "Idempotency-Key must be 1 to 200 visible ASCII characters",
+        )
+    return value
