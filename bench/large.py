@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sklearn.metrics import adjusted_rand_score
 
-from model.methods import get_method
+from model.methods import get_method, tile_method
 from model.metrics import evaluate
 from model.synthetic import SCENE_KINDS, generate_scene
 from model.tiling import segment_large, segment_tiled
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             result = segment_tiled(
                 scene.xyz,
                 scene.rgb,
-                args.method,
+                tile_method(args.method),
                 tile_size=tile_size,
                 overlap=overlap,
                 workers=args.workers,
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                 result = segment_large(
                     scene.xyz,
                     scene.rgb,
-                    args.method,
+                    tile_method(args.method),
                     voxel_size=args.voxel_size,
                     tile_size=tile_size,
                     overlap=overlap,

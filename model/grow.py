@@ -1099,22 +1099,24 @@ def _grow_in_tiles(
     """
     from functools import partial
 
-    from model.tiling import segment_large
+    from model.tiling import TileMethod, segment_large
 
     started = time.perf_counter()
     vs = _working_voxel(xyz, voxel_size)  # one working voxel for all tiles
-    kwargs["tile_extent"] = 0.0  # the tiles themselves are not tiled again
     workers = _tile_workers(kwargs)
+    # The engine cuts tiles of `tile` metres and grows each with tile_extent=0: the tiles
+    # themselves are not tiled again.
+    method = TileMethod(run=partial(_segment_in_frame, arch), tile_extent=tile)
     result = segment_large(
         xyz,
         rgb,
-        partial(_segment_in_frame, arch),
+        method,
         voxel_size=vs,
         tile_size=tile,
         overlap=TILE_OVERLAP,
         workers=workers,
         progress=progress,
-        **kwargs,
+        **{**kwargs, "tile_extent": tile},
     )
     per_tile = result.stats.pop("per_tile")
     counters = ("regions", "network_calls", "steps", "evaluations", "units")

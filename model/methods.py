@@ -11,37 +11,40 @@ import functools
 import importlib
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from model.method_types import MethodFn, ProgressFn, SegmentationCancelled, SegmentResult
+
 if TYPE_CHECKING:
     from model.features import AutoVoxel
     from model.io import PointCloud
+    from model.tiling import TileMethod
 
-
-class SegmentationCancelled(Exception):  # noqa: N818 (contract name)
-    """Raised by a method when its progress callback asked it to stop."""
+__all__ = [
+    "MethodFn",
+    "ProgressFn",
+    "SegmentResult",
+    "SegmentationCancelled",
+    "Tiling",
+    "UnknownMethodError",
+    "auto_voxel_rule",
+    "get_method",
+    "method_defaults",
+    "method_in_given_frame",
+    "method_names",
+    "own_frame",
+    "register",
+    "segment_cloud",
+    "segment_in_given_frame",
+    "tile_method",
+]
 
 
 class UnknownMethodError(ValueError):
     """Raised for a method name that is not registered."""
-
-
-# (fraction of working points labelled, info such as {"regions": 12}) -> True to cancel
-ProgressFn = Callable[[float, dict], bool | None]
-
-
-@dataclass
-class SegmentResult:
-    """Labels for the points a method was given (int32, 0..K-1) and run statistics."""
-
-    labels: np.ndarray
-    stats: dict[str, Any] = field(default_factory=dict)
-
-
-MethodFn = Callable[..., SegmentResult]
 
 
 @dataclass(frozen=True)
@@ -51,7 +54,9 @@ class Tiling:
     Clouds with more than `above_points` finite points (None: never) are voxel-equalized
     once and their working set is segmented tile by tile (`model.tiling.segment_large`),
     `workers` tiles at a time (also the learned methods' own tiles, any size, when given to
-    `segment_cloud`); per-tile instances are joined by agreement in the overlaps.
+    `segment_cloud`); per-tile instances are joined by agreement in the overlaps. For a
+    method that tiles by itself (`tile_extent`) the tiles are no larger than its own tile
+    extent and are not tiled again.
     Tile size and overlap defaults come from bench/large.py (docs/benchmarks.md).
     """
 
@@ -165,6 +170,32 @@ def method_defaults(name: str) -> dict[str, Any]:
     return dict(_DEFAULTS.get(name, {}))
 
 
+def segment_in_given_frame(
+    name: str, xyz: np.ndarray, rgb: np.ndarray | None, **options: Any
+) -> SegmentResult:
+    """Return method `name`'s result on `xyz` where it lies (`method_in_given_frame`); a
+    module-level function, so `functools.partial(segment_in_given_frame, name)` pickles into
+    a tile process."""
+    return method_in_given_frame(name)(xyz, rgb, **options)
+
+
+def tile_method(name: str) -> TileMethod:
+    """Return method `name` as the tiling engine runs it (`model.tiling.TileMethod`): tiles
+    segmented where they lie, with the method's default voxel size, auto-voxel rule and (for
+    the learned methods) the default of its own `tile_extent`. UnknownMethodError as
+    `get_method`."""
+    from model.tiling import TileMethod
+
+    defaults = method_defaults(name)
+    extent = defaults.get("tile_extent") if "tile_extent" in defaults else None
+    return TileMethod(
+        run=functools.partial(segment_in_given_frame, name),
+        voxel_size=defaults.get("voxel_size"),
+        auto_voxel=auto_voxel_rule(name),
+        tile_extent=None if extent is None else float(extent),
+    )
+
+
 def segment_cloud(
     cloud: PointCloud, method: str, *, tiling: Tiling | None = None, **options: Any
 ) -> SegmentResult:
@@ -194,7 +225,7 @@ def segment_cloud(
             result = segment_large(
                 xyz,
                 rgb,
-                method,
+                tile_method(method),
                 tile_size=tiling.tile_size,
                 overlap=tiling.overlap,
                 workers=tiling.workers,

@@ -530,11 +530,13 @@ def segment_file(
     Returns (stats, what stream_labels wrote). `progress` receives the fraction of the
     whole run (reading 0-10 %, tiles 10-90 %, writing 90-100 %); True from it cancels
     (SegmentationCancelled). `on_chunk` goes to stream_labels. `options` go to the method
-    (voxel_size resolved once here).
+    (voxel_size resolved once here); the working set runs through the tiling engine
+    (`model.tiling.segment_tiled`, `workers` local processes), so a method that tiles by
+    itself gets tiles of at most its own extent, not tiled again.
     """
     import time
 
-    from model.methods import SegmentationCancelled
+    from model.methods import SegmentationCancelled, tile_method
     from model.tiling import segment_tiled
 
     started = time.perf_counter()
@@ -564,7 +566,7 @@ def segment_file(
     result = segment_tiled(
         working.xyz,
         working.rgb,
-        method,
+        tile_method(method),
         tile_size=tile_size,
         overlap=overlap,
         workers=workers,

@@ -1,4 +1,4 @@
-"""Large scenes: cut a working set into overlapping xy tiles, segment them, merge the labels.
+"""The one tiling engine: plan overlapping xy tiles, run a method on each, merge the labels.
 
 Tiles are square cells of an xy grid over the cloud (cores, which partition the points),
 each grown by `overlap` metres on every side (the expanded tile the method sees). After the
@@ -7,8 +7,17 @@ points both tiles saw are joined (union-find, as connected components of a spars
 and every point takes its label from the one tile whose core holds it, so an instance seen
 by two tiles is never counted twice.
 
-Pure numpy/scipy: the service's tile tasks, its merge callback and the CLI's in-process
-path (`segment_tiled`) all use these functions.
+Three stages, whoever runs them: `plan_for` (the tiles, at most the method's own tile
+extent, with the options every tile gets: an "auto" voxel size resolved once, `tile_extent=0`
+so a tile is never tiled again), `run_tile` (one tile), `merge_tile_labels`. The executor is
+the only thing that differs between callers: `InProcessExecutor` and
+`ProcessPoolTileExecutor` (`segment_tiled`/`segment_large`, used by
+`model.methods.segment_cloud`, `model.streaming.segment_file` and the learned methods' own
+tiles in `model.grow`), and the service's Celery chord (`worker.tiled`: the split task
+plans, one task per tile runs `run_tile`, the chord's callback merges).
+
+Numpy/scipy only, below the method registry: a method comes in as a `TileMethod`
+(`model.methods.tile_method(name)`) or a plain method function.
 """
 
 from __future__ import annotations
@@ -21,25 +30,14 @@ from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import current_process, get_context
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from model.methods import (
-    MethodFn,
-    ProgressFn,
-    SegmentationCancelled,
-    SegmentResult,
-    auto_voxel_rule,
-    get_method,
-    method_defaults,
-    method_in_given_frame,
-)
-
-if TYPE_CHECKING:
-    from model.features import AutoVoxel
+from model.features import BASELINE_AUTO_VOXEL, AutoVoxel, auto_voxel_size, voxelize
+from model.method_types import MethodFn, ProgressFn, SegmentationCancelled, SegmentResult
 
 # Defaults (metres / working points), from bench/large.py on a generated 1M-point
 # industrial hall (38 x 30 m) with region-growing at 0.1 m voxels: the agreement (ARI)
@@ -352,7 +350,235 @@ def merge_tile_labels(
     return labels
 
 
-# ----------------------------------------------------------------------------- running
+# ----------------------------------------------------------------------------- the engine
+
+
+@dataclass(frozen=True)
+class TileMethod:
+    """A segmentation method as the tiling engine runs it on tiles.
+
+    `run(xyz, rgb, **options)` segments points where they lie (no own-frame step, so every
+    tile keeps the voxel grid of the whole cloud); for a process pool it must pickle (a
+    module-level function, or a functools.partial of one). `voxel_size` is the method's
+    default voxel size (None, metres or "auto"), `auto_voxel` the rule "auto" follows (None:
+    the baselines' `BASELINE_AUTO_VOXEL`), and `tile_extent` the default of the method's own
+    `tile_extent` option (None: the method has no such option and never tiles by itself).
+    `model.methods.tile_method(name)` builds one for a registered method.
+    """
+
+    run: MethodFn
+    voxel_size: float | str | None = None
+    auto_voxel: AutoVoxel | None = None
+    tile_extent: float | None = None
+
+
+def as_tile_method(method: TileMethod | MethodFn) -> TileMethod:
+    """Return `method` as a TileMethod (a bare function: no defaults, no tiles of its own)."""
+    if isinstance(method, TileMethod):
+        return method
+    if not callable(method):
+        raise TilingError(
+            f"the method to tile must be a function or model.methods.tile_method(name), "
+            f"got {method!r}"
+        )
+    return TileMethod(run=method)
+
+
+def own_tile_extent(method: TileMethod, options: dict[str, Any]) -> float:
+    """Return the metres of the tiles `method` would cut by itself under `options` (0: none)."""
+    if method.tile_extent is None:
+        return 0.0
+    value = options.get("tile_extent", method.tile_extent)
+    try:
+        extent = float(value)
+    except (TypeError, ValueError):
+        extent = float("nan")
+    if isinstance(value, bool) or not math.isfinite(extent) or extent < 0:
+        raise TilingError(f"option tile_extent must be a number of metres >= 0, got {value!r}")
+    return extent
+
+
+def outer_tile_size(method: TileMethod, options: dict[str, Any], tile_size: float) -> float:
+    """Return the tile size the engine cuts for `method`: `tile_size`, but no larger than the
+    method's own tile extent when it has one (its tiles then hold at most its trained size)."""
+    own = own_tile_extent(method, options)
+    if own > 0 and isinstance(tile_size, int | float) and own < tile_size:
+        return own
+    return tile_size
+
+
+def tile_options(method: TileMethod, options: dict[str, Any]) -> dict[str, Any]:
+    """Return the options every tile of `method` gets: `options`, with `tile_extent=0` for a
+    method that tiles by itself, so a tile is never tiled again."""
+    if method.tile_extent is None:
+        return dict(options)
+    own_tile_extent(method, options)  # a bad value is an error, not silently replaced
+    return {**options, "tile_extent": 0.0}
+
+
+def fixed_voxel_size(
+    method: TileMethod, xyz: np.ndarray, options: dict[str, Any]
+) -> dict[str, Any]:
+    """Return options with an "auto" voxel size resolved once, on the whole cloud.
+
+    Left to each tile, "auto" would pick a size from the tile's extent, so neighbouring
+    tiles would work at different resolutions and disagree in their overlap.
+    """
+    if options.get("voxel_size", method.voxel_size) != "auto":
+        return options
+    return {**options, "voxel_size": auto_voxel_size(xyz, _auto_rule(method))}
+
+
+def _auto_rule(method: TileMethod) -> AutoVoxel:
+    return method.auto_voxel or BASELINE_AUTO_VOXEL
+
+
+@dataclass
+class TilePlan:
+    """What the engine cut: the tiles, the tile size and overlap used, the tiles' options."""
+
+    tiles: list[Tile]
+    tile_size: float
+    overlap: float
+    options: dict[str, Any]
+
+
+def plan_for(
+    xyz: np.ndarray,
+    method: TileMethod,
+    tile_size: float,
+    overlap: float,
+    options: dict[str, Any],
+) -> TilePlan:
+    """Return the tile plan of finite points `xyz` for `method` under `options`.
+
+    The tiles are at most `outer_tile_size` metres, an "auto" voxel size is resolved once on
+    the whole cloud and methods that tile by themselves get `tile_extent=0` (`tile_options`).
+    TilingError for bad parameters or points.
+    """
+    size = outer_tile_size(method, options, tile_size)
+    tiles = plan_tiles(xyz, size, overlap)  # checks the parameters and the points
+    if not tiles:
+        return TilePlan([], float(size), float(overlap), dict(options))
+    resolved = tile_options(method, fixed_voxel_size(method, xyz, options))
+    return TilePlan(tiles, float(size), float(overlap), resolved)
+
+
+def run_tile(
+    method: TileMethod, xyz: np.ndarray, rgb: np.ndarray | None, options: dict[str, Any]
+) -> SegmentResult:
+    """Segment one tile's points with `method` (where they lie); returns the method's result.
+
+    Every executor runs its tiles through this function: in this process, in a process
+    pool, and in the service's Celery tile tasks (`worker.tiled.run_tile`)."""
+    return method.run(xyz, rgb, **options)
+
+
+TileInput = Callable[[Tile], tuple[np.ndarray, np.ndarray | None]]
+
+
+class TileExecutor(Protocol):
+    """Runs the tiles of a plan; returns their results in tile order.
+
+    `progress` (may be None) hears the fraction of all tile points done; True from it
+    cancels (SegmentationCancelled). `workers` is how many tiles run at once.
+    """
+
+    workers: int
+
+    def run(
+        self,
+        method: TileMethod,
+        tiles: list[Tile],
+        tile_input: TileInput,
+        options: dict[str, Any],
+        progress: ProgressFn | None,
+    ) -> list[SegmentResult]: ...
+
+
+class InProcessExecutor:
+    """Runs the tiles one after another in this process."""
+
+    workers = 1
+
+    def run(
+        self,
+        method: TileMethod,
+        tiles: list[Tile],
+        tile_input: TileInput,
+        options: dict[str, Any],
+        progress: ProgressFn | None,
+    ) -> list[SegmentResult]:
+        """Return the tiles' results in tile order (see TileExecutor)."""
+        total = float(sum(len(t) for t in tiles)) or 1.0
+        results: list[SegmentResult] = []
+        done = 0.0
+        for t in tiles:
+            tile_opts = dict(options)
+            if progress is not None:
+                tile_opts["progress"] = _tile_progress(progress, done, len(t), total, t.index)
+            results.append(run_tile(method, *tile_input(t), tile_opts))
+            done += len(t)
+            if progress is not None and progress(done / total, {"tiles_done": t.index + 1}):
+                raise SegmentationCancelled("cancelled between tiles")
+        return results
+
+
+class ProcessPoolTileExecutor:
+    """Runs the tiles in `workers` spawned processes, biggest first, each process limited to
+    its share of the CPU threads."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+
+    def run(
+        self,
+        method: TileMethod,
+        tiles: list[Tile],
+        tile_input: TileInput,
+        options: dict[str, Any],
+        progress: ProgressFn | None,
+    ) -> list[SegmentResult]:
+        """Return the tiles' results in tile order (see TileExecutor)."""
+        workers = min(self.workers, len(tiles))
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        sizes = np.array([len(t) for t in tiles], dtype=np.float64)
+        total = float(sizes.sum()) or 1.0
+        results: list[SegmentResult | None] = [None] * len(tiles)
+        done = 0.0
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=get_context("spawn"),  # fork after torch/OpenMP threads can deadlock
+            initializer=_limit_threads,
+            initargs=(threads,),
+        ) as pool:
+            pending: dict[Future, int] = {}
+            for i in np.argsort(-sizes, kind="stable").tolist():
+                future = pool.submit(run_tile, method, *tile_input(tiles[i]), dict(options))
+                pending[future] = i
+            try:
+                while pending:
+                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for future in finished:
+                        i = pending.pop(future)
+                        results[i] = future.result()
+                        done += sizes[i]
+                        if progress is not None and progress(
+                            done / total, {"tiles_done": len(tiles) - len(pending)}
+                        ):
+                            raise SegmentationCancelled("cancelled between tiles")
+            except BaseException:
+                for future in pending:
+                    future.cancel()
+                raise
+        return results  # type: ignore[return-value]
+
+
+def local_executor(workers: int | None = 1) -> TileExecutor:
+    """Return the executor for `workers` local tile processes (`local_workers`): in this
+    process for 1, else a spawned process pool."""
+    count = local_workers(workers)
+    return InProcessExecutor() if count == 1 else ProcessPoolTileExecutor(count)
 
 
 _TILE_PROCESS_ENV = "REGIONTX_TILE_PROCESS"  # set in tile pool processes: no pools inside
@@ -381,19 +607,21 @@ def _limit_threads(threads: int) -> None:
         sys.modules["torch"].set_num_threads(threads)
 
 
-def _run_tile(
-    method: str | MethodFn, xyz: np.ndarray, rgb: np.ndarray | None, options: dict[str, Any]
-) -> SegmentResult:
-    """Segment one tile's points with `method`; returns the method's result. The tile is in
-    the frame of the whole cloud, so a registered method runs without its own frame step."""
-    fn = method_in_given_frame(method) if isinstance(method, str) else method
-    return fn(xyz, rgb, **options)
+def _tile_progress(
+    progress: ProgressFn, done: float, size: int, total: float, index: int
+) -> ProgressFn:
+    """Return a tile's progress callback that reports the fraction of all tile points."""
+
+    def report(fraction: float, info: dict) -> bool | None:
+        return progress((done + fraction * size) / total, {**info, "tile": index})
+
+    return report
 
 
 def segment_tiled(
     xyz: np.ndarray,
     rgb: np.ndarray | None,
-    method: str | MethodFn,
+    method: TileMethod | MethodFn,
     tile_size: float = DEFAULT_TILE_SIZE,
     overlap: float = DEFAULT_OVERLAP,
     workers: int = 1,
@@ -401,23 +629,24 @@ def segment_tiled(
     min_overlap_iou: float = DEFAULT_MIN_OVERLAP_IOU,
     min_shared: int | None = DEFAULT_MIN_SHARED,
     min_contained: float = DEFAULT_MIN_CONTAINED,
+    executor: TileExecutor | None = None,
     **options: Any,
 ) -> SegmentResult:
     """Segment finite points `xyz` (N,3) tile by tile; returns int32 labels 0..K-1 for all N.
 
-    Every tile is segmented where it lies (`methods.method_in_given_frame`), so all tiles
-    share the voxel grid of the whole cloud: the grid `model.streaming` builds for files too
-    large to load, anchored at the coordinate origin. The tiled paths therefore give the same
+    Plan (`plan_for`), run every tile (`executor`, default `local_executor(workers)`: in
+    this process for workers=1, else a spawned pool; 1 inside a daemonic or tile process),
+    merge (`merge_tile_labels`). Every tile is segmented where it lies, so all tiles share
+    the voxel grid of the whole cloud: the grid `model.streaming` builds for files too large
+    to load, anchored at the coordinate origin. The tiled paths therefore give the same
     labels in memory, streamed and through the service's tile tasks; unlike a whole-cloud
     run, a translated copy can get other labels (the grid falls elsewhere on the points).
 
-    `method` is a registered name (or a method function); `options` go to it unchanged.
-    workers=1 runs the tiles one after another in this process; more runs them in that
-    many processes (spawned, each limited to its share of the CPU threads), except inside
-    a daemonic or tile process (`local_workers`), where they run in turn. `progress`
-    receives the fraction of all tile points done (the sum over tiles); returning True
-    cancels (SegmentationCancelled). stats: tiles, tile_points, joined_instances, seconds,
-    and `per_tile` (each tile's own stats).
+    `method` is `model.methods.tile_method(name)` or a method function; `options` go to it
+    (see `plan_for`). `progress` receives the fraction of all tile points done (the sum over
+    tiles); returning True cancels (SegmentationCancelled). stats: tiles, workers,
+    tile_size, overlap, tile_points, tile_instances, joined_instances, seconds, and
+    `per_tile` (each tile's own stats).
     """
     started = time.perf_counter()
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -425,53 +654,38 @@ def segment_tiled(
         raise TilingError(f"{len(rgb)} colours for {len(xyz)} points")
     if not isinstance(workers, int) or workers < 1:
         raise TilingError(f"workers must be a positive integer, got {workers!r}")
-    if isinstance(method, str):
-        get_method(method)  # unknown names fail here, before any work
-    tiles = plan_tiles(xyz, tile_size, overlap)  # checks the parameters and the points
-    if not tiles:
+    method = as_tile_method(method)
+    plan = plan_for(xyz, method, tile_size, overlap, options)
+    if not plan.tiles:
         return SegmentResult(np.empty(0, dtype=np.int32), {"tiles": 0, "seconds": 0.0})
-    if isinstance(method, str):
-        options = _fixed_voxel_size(method, xyz, options)
-    sizes = np.array([len(t) for t in tiles], dtype=np.float64)
-    total = float(sizes.sum()) or 1.0
+    if executor is None:
+        executor = local_executor(workers)
+    if len(plan.tiles) <= 1:
+        executor = InProcessExecutor()
 
-    def tile_args(t: Tile) -> tuple:
-        return (xyz[t.points], None if rgb is None else rgb[t.points])
+    def tile_input(t: Tile) -> tuple[np.ndarray, np.ndarray | None]:
+        return xyz[t.points], None if rgb is None else rgb[t.points]
 
-    results: list[SegmentResult | None] = [None] * len(tiles)
-    workers = local_workers(workers)  # 1 in a daemon or a tile process: tiles run in turn
-    if workers == 1 or len(tiles) <= 1:
-        done = 0.0
-        for t in tiles:
-            tile_options = dict(options)
-            if progress is not None:
-                tile_options["progress"] = _tile_progress(progress, done, len(t), total, t.index)
-            results[t.index] = _run_tile(method, *tile_args(t), tile_options)
-            done += len(t)
-            if progress is not None and progress(done / total, {"tiles_done": t.index + 1}):
-                raise SegmentationCancelled("cancelled between tiles")
-    else:
-        results = _run_parallel(method, tiles, tile_args, options, workers, progress, sizes, total)
-
+    results = executor.run(method, plan.tiles, tile_input, plan.options, progress)
     labels = merge_tile_labels(
         len(xyz),
-        tiles,
-        [r.labels for r in results],  # type: ignore[union-attr]
+        plan.tiles,
+        [r.labels for r in results],
         min_overlap_iou=min_overlap_iou,
         min_shared=min_shared,
         min_contained=min_contained,
     )
-    instances_before = sum(int(r.labels.max()) + 1 for r in results if len(r.labels))  # type: ignore[union-attr]
+    instances_before = sum(int(r.labels.max()) + 1 for r in results if len(r.labels))
     instances = int(labels.max()) + 1 if len(labels) else 0
     stats: dict[str, Any] = {
-        "tiles": len(tiles),
-        "workers": min(workers, max(len(tiles), 1)),
-        "tile_size": float(tile_size),
-        "overlap": float(overlap),
-        "tile_points": [len(t) for t in tiles],
+        "tiles": len(plan.tiles),
+        "workers": min(executor.workers, len(plan.tiles)),
+        "tile_size": plan.tile_size,
+        "overlap": plan.overlap,
+        "tile_points": [len(t) for t in plan.tiles],
         "tile_instances": instances_before,
         "joined_instances": instances_before - instances,
-        "per_tile": [r.stats for r in results],  # type: ignore[union-attr]
+        "per_tile": [r.stats for r in results],
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=labels, stats=stats)
@@ -480,29 +694,29 @@ def segment_tiled(
 def segment_large(
     xyz: np.ndarray,
     rgb: np.ndarray | None,
-    method: str | MethodFn,
+    method: TileMethod | MethodFn,
     voxel_size: float | str | None = None,
     tile_size: float = DEFAULT_TILE_SIZE,
     overlap: float = DEFAULT_OVERLAP,
     workers: int = 1,
     progress: ProgressFn | None = None,
+    executor: TileExecutor | None = None,
     **options: Any,
 ) -> SegmentResult:
     """Segment a large cloud through its working set; returns int32 labels for every point.
 
     The cloud is voxel-equalized once (`voxel_size` metres; None or "auto": the method's
-    numeric default if it has one, else its `auto_voxel_rule` on the cloud), the working set
+    numeric default if it has one, else its auto-voxel rule on the cloud), the working set
     of voxel representatives is segmented tile by tile (`segment_tiled`, the method given
     the same voxel size, so it keeps one point per voxel), and every input point takes
     the label of its voxel's representative. Tiles then carry the working set, not the
     raw points. stats: those of segment_tiled plus points, working_points, voxel_size.
     """
-    from model.features import auto_voxel_size, voxelize
-
     started = time.perf_counter()
     xyz = np.asarray(xyz, dtype=np.float64)
-    if voxel_size is None and isinstance(method, str):
-        voxel_size = method_defaults(method).get("voxel_size")
+    method = as_tile_method(method)
+    if voxel_size is None:
+        voxel_size = method.voxel_size
     if voxel_size is None or voxel_size == "auto":
         voxel_size = auto_voxel_size(xyz, _auto_rule(method))
     vox = voxelize(xyz, float(voxel_size))
@@ -515,6 +729,7 @@ def segment_large(
         overlap=overlap,
         workers=workers,
         progress=progress,
+        executor=executor,
         voxel_size=float(voxel_size),
         **options,
     )
@@ -527,79 +742,3 @@ def segment_large(
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=labels, stats=stats)
-
-
-def _fixed_voxel_size(method: str, xyz: np.ndarray, options: dict[str, Any]) -> dict[str, Any]:
-    """Return options with an "auto" voxel size resolved once, on the whole cloud.
-
-    Left to each tile, "auto" would pick a size from the tile's extent, so neighbouring
-    tiles would work at different resolutions and disagree in their overlap.
-    """
-    voxel_size = options.get("voxel_size", method_defaults(method).get("voxel_size"))
-    if voxel_size != "auto":
-        return options
-    from model.features import auto_voxel_size
-
-    return {**options, "voxel_size": auto_voxel_size(xyz, _auto_rule(method))}
-
-
-def _auto_rule(method: str | MethodFn) -> AutoVoxel:
-    """Return the auto-voxel rule of `method` (a function passed directly: the baselines')."""
-    from model.features import BASELINE_AUTO_VOXEL
-
-    return auto_voxel_rule(method) if isinstance(method, str) else BASELINE_AUTO_VOXEL
-
-
-def _tile_progress(
-    progress: ProgressFn, done: float, size: int, total: float, index: int
-) -> ProgressFn:
-    """Return a tile's progress callback that reports the fraction of all tile points."""
-
-    def report(fraction: float, info: dict) -> bool | None:
-        return progress((done + fraction * size) / total, {**info, "tile": index})
-
-    return report
-
-
-def _run_parallel(
-    method: str | MethodFn,
-    tiles: list[Tile],
-    tile_args: Callable[[Tile], tuple],
-    options: dict[str, Any],
-    workers: int,
-    progress: ProgressFn | None,
-    sizes: np.ndarray,
-    total: float,
-) -> list[SegmentResult]:
-    """Run the tiles in a process pool, biggest first; returns results in tile order."""
-    workers = min(workers, len(tiles))
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    results: list[SegmentResult | None] = [None] * len(tiles)
-    order = np.argsort(-sizes, kind="stable")
-    done = 0.0
-    with ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=get_context("spawn"),  # fork after torch/OpenMP threads can deadlock
-        initializer=_limit_threads,
-        initargs=(threads,),
-    ) as pool:
-        pending: dict[Future, int] = {}
-        for i in order.tolist():
-            future = pool.submit(_run_tile, method, *tile_args(tiles[i]), dict(options))
-            pending[future] = i
-        try:
-            while pending:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    i = pending.pop(future)
-                    results[i] = future.result()
-                    done += sizes[i]
-                    if progress is not None and progress(
-                        done / total, {"tiles_done": len(tiles) - len(pending)}
-                    ):
-                        raise SegmentationCancelled("cancelled between tiles")
-        except BaseException:
-            for future in pending:
-                future.cancel()
-            raise
-    return results  # type: ignore[return-value]

@@ -14,7 +14,7 @@ import pytest
 
 from model.features import voxelize
 from model.io import PointCloud, read_labels, read_point_cloud, write_point_cloud
-from model.methods import Tiling, segment_cloud
+from model.methods import Tiling, segment_cloud, tile_method
 from model.streaming import StreamingError, stream_labels, stream_working_set
 from model.synthetic import generate_scene
 from model.tiling import segment_large, segment_tiled
@@ -56,7 +56,12 @@ def test_streamed_labels_equal_the_in_memory_tiled_path(hall_files, tmp_path: Pa
     finite = cloud.finite_mask()
     working = stream_working_set(paths["ply"], 0.1, chunk_points=9_000)
     tiled = segment_tiled(
-        working.xyz, working.rgb, "region-growing", tile_size=12, overlap=1, voxel_size=0.1
+        working.xyz,
+        working.rgb,
+        tile_method("region-growing"),
+        tile_size=12,
+        overlap=1,
+        voxel_size=0.1,
     )
     outputs = {fmt: tmp_path / f"out.{fmt}" for fmt in ("ply", "laz", "csv", "json")}
     written = stream_labels(
@@ -70,7 +75,11 @@ def test_streamed_labels_equal_the_in_memory_tiled_path(hall_files, tmp_path: Pa
     )
     expected = np.full(len(cloud), -1, dtype=np.int64)
     expected[finite] = segment_large(
-        cloud.xyz[finite], cloud.rgb[finite], "region-growing", voxel_size=0.1, tile_size=12
+        cloud.xyz[finite],
+        cloud.rgb[finite],
+        tile_method("region-growing"),
+        voxel_size=0.1,
+        tile_size=12,
     ).labels
     labels = read_labels(tmp_path / "labels.npy")
     np.testing.assert_array_equal(labels, expected)

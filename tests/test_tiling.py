@@ -268,7 +268,7 @@ def test_progress_can_cancel() -> None:
 
 def test_a_registered_baseline_runs_tiled_on_a_generated_scene() -> None:
 
-    from model.methods import get_method, method_names, own_frame
+    from model.methods import get_method, method_names, own_frame, tile_method
     from model.synthetic import generate_scene
 
     if "dbscan" not in method_names():
@@ -277,7 +277,8 @@ def test_a_registered_baseline_runs_tiled_on_a_generated_scene() -> None:
     scene = generate_scene("industrial", 60_000, seed=0)
     keep = scene.instances > 5  # drop floor and walls: the objects stand apart
     xyz = own_frame(scene.xyz[keep])  # one voxel grid for the tiled and the whole run
-    tiled = segment_tiled(xyz, None, "dbscan", tile_size=12.0, overlap=1.0, voxel_size=0.15)
+    dbscan = tile_method("dbscan")
+    tiled = segment_tiled(xyz, None, dbscan, tile_size=12.0, overlap=1.0, voxel_size=0.15)
     whole = get_method("dbscan")(xyz, None, voxel_size=0.15)
     assert tiled.stats["tiles"] >= 4
     assert len(np.unique(tiled.labels)) == pytest.approx(len(np.unique(whole.labels)), rel=0.15)
@@ -286,14 +287,19 @@ def test_a_registered_baseline_runs_tiled_on_a_generated_scene() -> None:
 
 
 def test_unknown_method_and_bad_workers_fail_early() -> None:
+    from model.methods import tile_method
+
     xyz, _ = _scene(with_u=False)
     with pytest.raises(ValueError, match="unknown method"):
-        segment_tiled(xyz, None, "no-such-method", tile_size=10.0, overlap=1.0)
+        tile_method("no-such-method")
+    with pytest.raises(TilingError, match="function"):
+        segment_tiled(xyz, None, "dbscan", tile_size=10.0, overlap=1.0)  # a name: tile_method
     with pytest.raises(TilingError, match="workers"):
         segment_tiled(xyz, None, connected_components_method, 10.0, 1.0, workers=0)
+    dbscan = tile_method("dbscan")
     with pytest.raises(TilingError, match="tile size"):
-        segment_tiled(xyz, None, "dbscan", tile_size=-1.0, overlap=1.0)
-    assert len(segment_tiled(np.empty((0, 3)), None, "dbscan").labels) == 0
+        segment_tiled(xyz, None, dbscan, tile_size=-1.0, overlap=1.0)
+    assert len(segment_tiled(np.empty((0, 3)), None, dbscan).labels) == 0
 
 
 def test_segment_large_tiles_the_working_set_and_labels_every_input_point() -> None:
