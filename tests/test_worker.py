@@ -225,7 +225,7 @@ def test_garbage_las_vlr_count_fails_as_invalid_input_at_once(
 
 
 def test_read_time_limit_interrupts_a_slow_read() -> None:
-    from worker.pipeline import error_for_exception
+    from worker.finish import error_for_exception
     from worker.read_limit import ReadTimeLimitError, read_time_limit
 
     started = time.monotonic()
@@ -618,7 +618,7 @@ def test_device_pinning_and_worker_command_line(tmp_path: Path) -> None:
 
 
 def test_webhook_backoff_and_instance_statistics() -> None:
-    from worker.pipeline import instance_statistics
+    from worker.finish import instance_statistics
 
     delays = [webhooks.backoff_delay(attempt, 1.0, 10.0) for attempt in range(6)]
     assert delays == [1.0, 2.0, 4.0, 8.0, 10.0, 10.0]
@@ -652,7 +652,7 @@ def test_celery_app_is_configured_not_to_lose_jobs() -> None:
 
 def test_worker_error_types_match_the_api_problem_types() -> None:
     from service.problems import problem_type
-    from worker.pipeline import error_info
+    from worker.finish import error_info
 
     assert error_info("time-limit", "t", "d")["type"] == problem_type("time-limit")
 

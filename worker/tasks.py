@@ -20,14 +20,9 @@ from service.settings import get_settings
 from service.webhook_guard import WebhookAllowList
 from worker import tiled, webhooks
 from worker.celery_app import app
-from worker.pipeline import (
-    REDIS_ERRORS,
-    WorkerContext,
-    error_for_exception,
-    fail_job,
-    run_job,
-    wait_for_redis,
-)
+from worker.context import WorkerContext
+from worker.finish import REDIS_ERRORS, error_for_exception, fail_job
+from worker.pipeline import run_job, wait_for_redis
 from worker.queues import (
     MAINTENANCE_QUEUE,
     MERGE_TASK,

@@ -3,13 +3,16 @@
 A job whose input has more points than `REGIONTX_TILE_ABOVE_POINTS` is not segmented by
 its segment task. That task *splits* it instead (`split_job`): it streams the working set
 from the input (model.streaming, memory bounded by the working set + one chunk), plans
-overlapping xy tiles (model.tiling.plan_tiles), stores the working set, the plan and each
+overlapping xy tiles (`model.tiling.plan_for`, the tiling engine's plan: tiles no larger
+than a learned method's own tile extent), stores the working set, the plan and each
 tile's points in storage under `jobs/<id>/tiles/`, and dispatches
 `chord(group(tile tasks), merge task)` on the `segment` queue, so every worker of the
-deployment takes tiles. Each tile task (`run_tile`) segments one tile and stores its
-labels; the merge task (`merge_job`) joins the tiles' instances (merge_tile_labels),
-streams labels to every input point and the result files, computes metrics and finishes
-the job.
+deployment takes tiles. The chord is the engine's third executor: each tile task
+(`run_tile`) segments one tile through `model.tiling.run_tile` with the engine's
+`tile_options` (no tile is tiled again) and stores its labels; the merge task
+(`merge_job`) joins the tiles' instances (`merge_tile_labels`), streams labels to every
+input point and the result files, and finishes the job through `worker.finish.finish_job`,
+the success path whole jobs take too.
 
 Progress in the record: splitting 0-10 %, tiles 10-85 % (the size-weighted sum of the
 per-tile fractions, kept in a Redis hash), merging and writing 85-100 %.
@@ -28,6 +31,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from contextlib import closing, suppress
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -35,19 +39,14 @@ from typing import Any
 import numpy as np
 
 from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError
-from worker.pipeline import (
+from worker.context import FinalHook, JobRecord, WorkerContext, method_kwargs
+from worker.finish import (
     RESULT_FORMATS,
-    FinalHook,
-    JobRecord,
-    WorkerContext,
-    _finish,
-    _json_scalars,
-    _method_kwargs,
     error_for_exception,
     error_info,
     fail_job,
-    instance_statistics,
-    store_instances,
+    finish,
+    finish_job,
 )
 from worker.previews import SampleTap, store_previews
 
@@ -124,17 +123,15 @@ def split_job(
     Returns "running" once the chord is sent (its tasks finish the job), else the final
     status the job reached here (canceled, failed).
     """
-    from model.methods import SegmentationCancelled
+    from model.methods import SegmentationCancelled, tile_method
     from model.streaming import stream_working_set
-    from model.tiling import plan_tiles, save_plan
+    from model.tiling import plan_for, save_plan
 
     store = ctx.store
     try:
         summary = record.get("input") or {}
-        method, kwargs = _method_kwargs(ctx, record.get("params") or {})
-        from model.methods import get_method
-
-        get_method(method)  # an unknown method fails the job before reading the input
+        method, kwargs = method_kwargs(ctx, record.get("params") or {})
+        tiled_method = tile_method(method)  # an unknown method fails before the input is read
         progress = _streaming_progress(
             ctx,
             job_id,
@@ -150,7 +147,15 @@ def split_job(
             working = stream_working_set(
                 path, voxel_size, format=summary.get("format"), progress=progress
             )
-        tiles = plan_tiles(working.xyz, ctx.settings.tile_size, ctx.settings.tile_overlap)
+        # the engine's plan: tiles no larger than a learned method's own tile extent
+        plan = plan_for(
+            working.xyz,
+            tiled_method,
+            ctx.settings.tile_size,
+            ctx.settings.tile_overlap,
+            {**kwargs, "voxel_size": working.voxel_size},
+        )
+        tiles = plan.tiles
         _put_npz(
             ctx,
             f"{tiles_prefix(job_id)}/working.npz",
@@ -186,8 +191,8 @@ def split_job(
                 "tile_points": sizes,
                 "working_points": len(working),
                 "voxel_size": working.voxel_size,
-                "tile_size": ctx.settings.tile_size,
-                "overlap": ctx.settings.tile_overlap,
+                "tile_size": plan.tile_size,
+                "overlap": plan.overlap,
                 "dispatched": True,
             },
         )
@@ -263,18 +268,21 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
     Raises the method's exception when the tile fails (the task retries it); a canceled
     job cancels the tile ("skipped").
     """
-    from model.methods import method_in_given_frame
+    from model.methods import SegmentationCancelled, tile_method
+    from model.tiling import run_tile as run_one_tile
+    from model.tiling import tile_options
 
     record = ctx.store.get(job_id)
     if record is None or record["status"] in FINAL_STATUSES:
         return "skipped"
     if record.get("cancel_requested"):
-        _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        finish(ctx, job_id, on_final, status="canceled", stage="done")
         return "skipped"
     tiling = record.get("tiling") or {}
     sizes = list(tiling.get("tile_points") or [])
-    method, kwargs = _method_kwargs(ctx, record.get("params") or {})
-    kwargs["voxel_size"] = float(tiling["voxel_size"])
+    method, kwargs = method_kwargs(ctx, record.get("params") or {})
+    tiled_method = tile_method(method)
+    kwargs = tile_options(tiled_method, {**kwargs, "voxel_size": float(tiling["voxel_size"])})
     xyz = _load_npy(ctx, _tile_key(job_id, index, "xyz"))
     rgb_key = _tile_key(job_id, index, "rgb")
     rgb = _load_npy(ctx, rgb_key) if ctx.storage.exists(rgb_key) else None
@@ -287,12 +295,10 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
         last[0] = now
         return _report_tile(ctx, job_id, index, min(max(float(fraction), 0.0), 1.0), sizes)
 
-    from model.methods import SegmentationCancelled
-
     try:
         # The tile holds working points on the streamed voxel grid of the whole input: it is
-        # segmented where it lies, so every tile keeps that one grid.
-        result = method_in_given_frame(method)(xyz, rgb, progress=progress, **kwargs)
+        # segmented where it lies (the engine's run_tile), so every tile keeps that one grid.
+        result = run_one_tile(tiled_method, xyz, rgb, {**kwargs, "progress": progress})
     except SegmentationCancelled:
         _cancel_if_requested(ctx, job_id, on_final)
         return "skipped"
@@ -308,7 +314,7 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
 def _cancel_if_requested(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> None:
     record = ctx.store.get(job_id)
     if record is not None and record.get("cancel_requested"):
-        _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        finish(ctx, job_id, on_final, status="canceled", stage="done")
 
 
 def record_tile_failure(
@@ -376,14 +382,54 @@ def fail_for_tiles(
 # ----------------------------------------------------------------------------- merge
 
 
+@dataclass
+class MergedJob:
+    """A tiled job's merged outputs, stored: what `finish_job` needs to finish it."""
+
+    labels: np.ndarray  # every input point's label (a memory map of the stored labels)
+    table: Any  # model.instances.InstanceTable
+    results: dict[str, str]
+    ground_truth: np.ndarray | None
+    stats: dict[str, Any]
+
+
 def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
     """Merge the tiles of job `job_id`, write its results and finish it; returns its status."""
-    from model.instances import instance_table_from_file
-    from model.io import read_labels
-    from model.streaming import WorkingSet, stream_labels
-    from model.tiling import load_plan, merge_tile_labels
-
     record = ctx.store.get(job_id)
+    stopped = _stop_before_merge(ctx, job_id, record, on_final)
+    if stopped is not None:
+        return stopped
+    started = time.perf_counter()
+    try:
+        failed = _fail_for_missing_tiles(ctx, job_id, record, on_final)
+        if failed is not None:
+            return failed
+        ctx.store.update(job_id, stage="writing", progress=TILES_END)
+        with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
+            merged = _write_merged(ctx, job_id, record, Path(tmp))
+            merged.stats["merge_seconds"] = time.perf_counter() - started
+            status = finish_job(
+                ctx,
+                job_id,
+                on_final,
+                method=method_kwargs(ctx, record.get("params") or {})[0],
+                labels=merged.labels,
+                table=merged.table,
+                results=merged.results,
+                ground_truth=merged.ground_truth,
+                stats=merged.stats,
+            )
+    except Exception as exc:  # SegmentationCancelled included
+        return _end_early(ctx, job_id, on_final, exc, "merging its tiles")
+    _cleanup(ctx, job_id)
+    return status
+
+
+def _stop_before_merge(
+    ctx: WorkerContext, job_id: str, record: JobRecord | None, on_final: FinalHook | None
+) -> str | None:
+    """Return the status of a job that must not be merged (gone, final, cancel asked),
+    after removing its tile files; None when it is to be merged."""
     if record is None:
         _cleanup(ctx, job_id)
         return "skipped"
@@ -391,128 +437,117 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
         _cleanup(ctx, job_id)
         return str(record["status"])
     if record.get("cancel_requested"):
-        final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        final = finish(ctx, job_id, on_final, status="canceled", stage="done")
         _cleanup(ctx, job_id)
         return "canceled" if final is None else str(final["status"])
-    started = time.perf_counter()
-    try:
-        failures = failed_tiles(ctx, job_id)
-        tiling = record.get("tiling") or {}
-        n_tiles = int(tiling.get("tiles") or 0)
-        missing = [
-            i for i in range(n_tiles) if not ctx.storage.exists(_tile_key(job_id, i, "labels"))
-        ]
-        if failures or missing:
-            for i in missing:
-                failures.setdefault(i, "the tile's labels are missing")
-            ctx.store.redis.hset(
-                _redis_key(job_id, "errors"), mapping={str(k): v for k, v in failures.items()}
-            )
-            final = fail_for_tiles(ctx, job_id, on_final)
-            return "failed" if final is None else str(final["status"])
-        ctx.store.update(job_id, stage="writing", progress=TILES_END)
-        with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
-            plan_path = Path(tmp) / "plan.npz"
-            with closing(ctx.storage.open_read(f"{tiles_prefix(job_id)}/plan.npz")) as src:
-                plan_path.write_bytes(src.read())
-            tiles, n_working = load_plan(plan_path)
-            tile_labels = [_load_npy(ctx, _tile_key(job_id, t.index, "labels")) for t in tiles]
-            working_labels = merge_tile_labels(n_working, tiles, tile_labels)
-            del tile_labels
-            stored = _load_npz(ctx, f"{tiles_prefix(job_id)}/working.npz")
-            working = WorkingSet(
-                voxel_size=float(stored["voxel_size"]),
-                origin=stored["origin"],
-                keys=stored["keys"],
-                xyz=np.empty((len(stored["keys"]), 3)),
-                rgb=None,
-                counts=stored["counts"],
-                source_index=np.empty(0, dtype=np.int64),
-                points=int(stored["points"]),
-                invalid_points=int(stored["invalid_points"]),
-                low=stored["low"],
-                high=stored["high"],
-            )
-            summary = record.get("input") or {}
-            outputs = {fmt: Path(tmp) / f"result.{fmt}" for fmt in RESULT_FORMATS}
-            labels_path = Path(tmp) / "labels.npy"
-            progress = _streaming_progress(
-                ctx,
-                job_id,
-                lambda done, total: TILES_END + (1 - TILES_END) * 0.9 * done / max(total or 1, 1),
-                lambda current: bool(current.get("cancel_requested")),
-                "writing",
-            )
+    return None
 
-            tap = SampleTap(job_id, working.points)
-            with ctx.storage.local_path(summary["key"]) as path:
-                written = stream_labels(
-                    path,
-                    working,
-                    working_labels,
-                    labels_path,
-                    "npy",
-                    format=summary.get("format"),
-                    also=outputs,
-                    collect_field=summary.get("ground_truth_field"),
-                    progress=progress,
-                    on_chunk=tap,
-                )
-                labels = np.load(labels_path, mmap_mode="r")
-                table = instance_table_from_file(path, labels, format=summary.get("format"))
-            metrics = instance_statistics(np.asarray(labels))
-            ground_truth = None
-            if summary.get("ground_truth_key"):
-                with ctx.storage.local_path(summary["ground_truth_key"]) as gt_path:
-                    ground_truth = read_labels(gt_path, n_points=written.points)
-            elif written.field is not None:
-                ground_truth = written.field
-            if ground_truth is not None:
-                from model.metrics import evaluate
 
-                metrics.update(_json_scalars(evaluate(np.asarray(labels), ground_truth)))
-            del labels
-            pictures = store_previews(
-                ctx.storage, job_id, partial(tap.sample, written.instance_sizes), _tmp(ctx)
-            )
-            results = {"labels_npy": f"jobs/{job_id}/labels.npy", **pictures}
-            ctx.storage.put_file(results["labels_npy"], labels_path, move=True)
-            for fmt, path in outputs.items():
-                results[f"result_{fmt}"] = f"jobs/{job_id}/result.{fmt}"
-                ctx.storage.put_file(results[f"result_{fmt}"], path, move=True)
-        results.update(store_instances(ctx, job_id, table))
-        metrics["method"] = record.get("params", {}).get("method") or ctx.settings.default_method
-        metrics["stats"] = _json_scalars(
-            {
-                "points": written.points,
-                "invalid_points": written.invalid_points,
-                "working_points": n_working,
-                "voxel_size": working.voxel_size,
-                "tiles": len(tiles),
-                "merge_seconds": time.perf_counter() - started,
-            }
-        )
-    except Exception as exc:  # SegmentationCancelled included
-        return _end_early(ctx, job_id, on_final, exc, "merging its tiles")
-    final = _finish(
+def _fail_for_missing_tiles(
+    ctx: WorkerContext, job_id: str, record: JobRecord, on_final: FinalHook | None
+) -> str | None:
+    """Fail the job when a tile failed or left no labels; returns its status, else None."""
+    failures = failed_tiles(ctx, job_id)
+    n_tiles = int((record.get("tiling") or {}).get("tiles") or 0)
+    missing = [i for i in range(n_tiles) if not ctx.storage.exists(_tile_key(job_id, i, "labels"))]
+    if not failures and not missing:
+        return None
+    for i in missing:
+        failures.setdefault(i, "the tile's labels are missing")
+    ctx.store.redis.hset(
+        _redis_key(job_id, "errors"), mapping={str(k): v for k, v in failures.items()}
+    )
+    final = fail_for_tiles(ctx, job_id, on_final)
+    return "failed" if final is None else str(final["status"])
+
+
+def _merged_working_labels(ctx: WorkerContext, job_id: str, tmp: Path) -> tuple[np.ndarray, int]:
+    """Return the working set's labels merged from the stored tiles, and the tile count."""
+    from model.tiling import load_plan, merge_tile_labels
+
+    plan_path = tmp / "plan.npz"
+    with closing(ctx.storage.open_read(f"{tiles_prefix(job_id)}/plan.npz")) as src:
+        plan_path.write_bytes(src.read())
+    tiles, n_working = load_plan(plan_path)
+    tile_labels = [_load_npy(ctx, _tile_key(job_id, t.index, "labels")) for t in tiles]
+    return merge_tile_labels(n_working, tiles, tile_labels), len(tiles)
+
+
+def _stored_working_set(ctx: WorkerContext, job_id: str) -> Any:
+    """Return the job's WorkingSet as split_job stored it (voxel tables, no points)."""
+    from model.streaming import WorkingSet
+
+    stored = _load_npz(ctx, f"{tiles_prefix(job_id)}/working.npz")
+    return WorkingSet(
+        voxel_size=float(stored["voxel_size"]),
+        origin=stored["origin"],
+        keys=stored["keys"],
+        xyz=np.empty((len(stored["keys"]), 3)),
+        rgb=None,
+        counts=stored["counts"],
+        source_index=np.empty(0, dtype=np.int64),
+        points=int(stored["points"]),
+        invalid_points=int(stored["invalid_points"]),
+        low=stored["low"],
+        high=stored["high"],
+    )
+
+
+def _write_merged(ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path) -> MergedJob:
+    """Merge the tiles, stream the labels to every input point and the result files, store
+    them with the pictures; returns what finishing the job needs."""
+    from model.instances import instance_table_from_file
+    from model.io import read_labels
+    from model.streaming import stream_labels
+
+    working_labels, n_tiles = _merged_working_labels(ctx, job_id, tmp)
+    working = _stored_working_set(ctx, job_id)
+    summary = record.get("input") or {}
+    outputs = {fmt: tmp / f"result.{fmt}" for fmt in RESULT_FORMATS}
+    labels_path = tmp / "labels.npy"
+    progress = _streaming_progress(
         ctx,
         job_id,
-        on_final,
-        status="succeeded",
-        stage="done",
-        progress=1.0,
-        points=written.points,
-        instances=metrics["instances"],
-        instances_summary=table.summary(),
-        results=results,
-        metrics=metrics,
-        error=None,
+        lambda done, total: TILES_END + (1 - TILES_END) * 0.9 * done / max(total or 1, 1),
+        lambda current: bool(current.get("cancel_requested")),
+        "writing",
     )
-    _cleanup(ctx, job_id)
-    if ctx.store.get(job_id) is None:
-        ctx.storage.delete_prefix(f"jobs/{job_id}")
-        return "skipped"
-    return "skipped" if final is None else str(final["status"])
+    tap = SampleTap(job_id, working.points)
+    with ctx.storage.local_path(summary["key"]) as path:
+        written = stream_labels(
+            path,
+            working,
+            working_labels,
+            labels_path,
+            "npy",
+            format=summary.get("format"),
+            also=outputs,
+            collect_field=summary.get("ground_truth_field"),
+            progress=progress,
+            on_chunk=tap,
+        )
+        labels = np.load(labels_path, mmap_mode="r")  # stays readable once the file is moved
+        table = instance_table_from_file(path, labels, format=summary.get("format"))
+    ground_truth = written.field
+    if summary.get("ground_truth_key"):
+        with ctx.storage.local_path(summary["ground_truth_key"]) as gt_path:
+            ground_truth = read_labels(gt_path, n_points=written.points)
+    pictures = store_previews(
+        ctx.storage, job_id, partial(tap.sample, written.instance_sizes), _tmp(ctx)
+    )
+    results = {"labels_npy": f"jobs/{job_id}/labels.npy", **pictures}
+    ctx.storage.put_file(results["labels_npy"], labels_path, move=True)
+    for fmt, out in outputs.items():
+        results[f"result_{fmt}"] = f"jobs/{job_id}/result.{fmt}"
+        ctx.storage.put_file(results[f"result_{fmt}"], out, move=True)
+    stats = {
+        "points": written.points,
+        "invalid_points": written.invalid_points,
+        "working_points": len(working_labels),
+        "voxel_size": working.voxel_size,
+        "tiles": n_tiles,
+    }
+    return MergedJob(labels, table, results, ground_truth, stats)
 
 
 def _end_early(ctx: Any, job_id: str, on_final: Any, exc: Exception, during: str) -> str:
@@ -521,7 +556,7 @@ def _end_early(ctx: Any, job_id: str, on_final: Any, exc: Exception, during: str
     from model.methods import SegmentationCancelled
 
     if isinstance(exc, SegmentationCancelled):
-        final = _finish(ctx, job_id, on_final, status="canceled", stage="done")
+        final = finish(ctx, job_id, on_final, status="canceled", stage="done")
         fallback = "canceled"
     else:
         logger.exception("job %s failed while %s", job_id, during)
