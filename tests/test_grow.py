@@ -528,6 +528,27 @@ def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not
     assert "tiles" not in lrg.stats
 
 
+def test_tiled_runs_of_a_learned_method_are_its_own_tiles_not_tiled_again() -> None:
+    from model.io import PointCloud
+    from model.methods import Tiling, segment_cloud, tile_method
+    from model.tiling import segment_large
+
+    # 20 m tiles asked of the engine (segment_cloud above --tile-above, the streamed and the
+    # service's tiled paths) are cut at the region-transformer's own 10 m and grown with
+    # tile_extent=0: the same tiles, so the same labels, as the method tiling it by itself.
+    plant, rgb = _colour_coded("industrial", 6_000, seed=4)  # 29 x 22 m
+    kw = {"voxel_size": 0.2, "policy": ColourOracle()}
+    own = get_method("region-transformer")(plant.xyz, rgb, **kw)
+    assert own.stats["tiles"] > 2 and own.stats["tile_size"] == 10.0
+    outer = segment_large(plant.xyz, rgb, tile_method("region-transformer"), tile_size=20.0, **kw)
+    assert outer.stats["tile_size"] == 10.0 and outer.stats["tiles"] == own.stats["tiles"]
+    assert not any("tiles" in tile for tile in outer.stats["per_tile"])  # none tiled again
+    np.testing.assert_array_equal(outer.labels, own.labels)
+    tiling = Tiling(above_points=1_000, tile_size=20.0)
+    cloud = segment_cloud(PointCloud(plant.xyz, rgb), "region-transformer", tiling=tiling, **kw)
+    np.testing.assert_array_equal(cloud.labels, own.labels)
+
+
 def test_tiles_grow_in_parallel_processes_with_the_serial_labels() -> None:
     from model.io import PointCloud
     from model.methods import Tiling, segment_cloud

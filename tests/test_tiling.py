@@ -302,6 +302,50 @@ def test_unknown_method_and_bad_workers_fail_early() -> None:
     assert len(segment_tiled(np.empty((0, 3)), None, dbscan).labels) == 0
 
 
+def _record_tile_options(
+    xyz: np.ndarray, rgb: np.ndarray | None, *, tile_extent: float = -1.0, **options: Any
+) -> SegmentResult:
+    """A method that tiles by itself (`tile_extent`): labels all its points by the extent it
+    was given, so the test can read which extent every tile got."""
+    return SegmentResult(np.zeros(len(xyz), dtype=np.int32), {"tile_extent": tile_extent})
+
+
+def test_a_method_that_tiles_by_itself_gets_tiles_of_its_own_extent_never_tiled_again() -> None:
+    from model.tiling import TileMethod, plan_for, segment_tiled
+
+    xyz, _ = _scene(with_u=False)  # 20 x 16 m
+    own = TileMethod(run=_record_tile_options, tile_extent=5.0)
+    plan = plan_for(xyz, own, 20.0, 1.0, {})
+    assert plan.tile_size == 5.0 and plan.options == {"tile_extent": 0.0}
+    assert all(t.core[2] - t.core[0] <= 5.0 + 1e-9 for t in plan.tiles)
+    assert plan_for(xyz, own, 4.0, 1.0, {}).tile_size == 4.0  # smaller asked: smaller cut
+    assert plan_for(xyz, own, 20.0, 1.0, {"tile_extent": 8}).tile_size == 8.0
+    assert plan_for(xyz, own, 20.0, 1.0, {"tile_extent": 0}).tile_size == 20.0  # its own off
+    result = segment_tiled(xyz, None, own, tile_size=20.0, overlap=1.0)
+    assert result.stats["tile_size"] == 5.0 and result.stats["tiles"] == len(plan.tiles)
+    assert {s["tile_extent"] for s in result.stats["per_tile"]} == {0.0}
+    with pytest.raises(TilingError, match="tile_extent"):
+        plan_for(xyz, own, 20.0, 1.0, {"tile_extent": "wide"})
+    # a method without its own tiles is cut at the size asked, its options untouched
+    plain = plan_for(xyz, TileMethod(run=_record_tile_options), 20.0, 1.0, {"seed": 3})
+    assert plain.tile_size == 20.0 and plain.options == {"seed": 3}
+
+
+def test_every_executor_gives_the_same_labels() -> None:
+    from model.tiling import InProcessExecutor, ProcessPoolTileExecutor, local_executor
+
+    xyz, gt = _scene()
+    runs = [
+        segment_tiled(xyz, None, connected_components_method, 10.0, 1.5, executor=executor)
+        for executor in (InProcessExecutor(), ProcessPoolTileExecutor(2))
+    ]
+    assert [r.stats["workers"] for r in runs] == [1, 2]
+    np.testing.assert_array_equal(runs[0].labels, runs[1].labels)
+    assert _same_partition(runs[0].labels, gt)
+    assert isinstance(local_executor(1), InProcessExecutor)
+    assert isinstance(local_executor(2), ProcessPoolTileExecutor)
+
+
 def test_segment_large_tiles_the_working_set_and_labels_every_input_point() -> None:
     from model.features import voxelize
 
