@@ -183,6 +183,25 @@ def test_tiles_run_on_both_workers_and_progress_sums_over_tiles(
     np.testing.assert_array_equal(labels_of(tile_stack, record), expected.labels)
 
 
+def test_a_method_with_tiles_of_its_own_gets_job_tiles_of_its_extent_not_tiled_again(
+    tile_stack: Stack, hall: dict[str, Any]
+) -> None:
+    from worker_plugins import OWN_TILE_EXTENT
+
+    job_id = submit(tile_stack, hall["path"], "test-own-tiles", {"cell": 2.0})
+    record = tile_stack.wait_for_job(job_id, timeout_s=180)
+    assert record["status"] == "succeeded", record["error"]  # the method raises when nested
+    assert record["tiling"]["tile_size"] == OWN_TILE_EXTENT < TILE_SIZE
+    expected = segment_cloud(
+        hall["cloud"],
+        "test-own-tiles",
+        tiling=Tiling(TILE_ABOVE, 2 * TILE_SIZE, OVERLAP),
+        cell=2.0,
+    )
+    assert expected.stats["tiles"] == record["tiling"]["tiles"]
+    np.testing.assert_array_equal(labels_of(tile_stack, record), expected.labels)
+
+
 def test_a_tile_that_fails_for_good_fails_the_job_naming_it(
     tile_stack: Stack, hall: dict[str, Any]
 ) -> None:

@@ -79,3 +79,26 @@ def fail_west(
     if len(xyz) and float(xyz[:, 0].min()) < west:
         raise RuntimeError(f"test-fail-west: a point lies west of x = {west:g}")
     return SegmentResult(labels=grid_labels(xyz, cell))
+
+
+OWN_TILE_EXTENT = 8.0
+
+
+@register("test-own-tiles", defaults={"tile_extent": OWN_TILE_EXTENT, "cell": 1.0})
+def own_tiles(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    *,
+    tile_extent: float = OWN_TILE_EXTENT,
+    cell: float = 1.0,
+    **_: Any,
+) -> SegmentResult:
+    """A method with tiles of its own (like the region-transformer's `tile_extent`): raises
+    unless the tiling engine gave it a tile no wider than its own extent (plus a 1 m overlap
+    each side) with its own tiles off, so a succeeding tiled job shows no tile was tiled again."""
+    if float(tile_extent) != 0.0:
+        raise RuntimeError(f"test-own-tiles: asked to tile again (tile_extent={tile_extent})")
+    width = float(np.ptp(xyz[:, :2], axis=0).max()) if len(xyz) else 0.0
+    if width > OWN_TILE_EXTENT + 2.0 + 1e-6:
+        raise RuntimeError(f"test-own-tiles: a {width:.1f} m tile, wider than its own tiles")
+    return SegmentResult(labels=grid_labels(xyz, cell), stats={"width": width})
