@@ -31,8 +31,8 @@ from model.grow import (
     wants_surfaces,
 )
 from model.methods import own_frame
+from model.samples import augment_xyz, empty_samples
 from model.scene import Scene
-from model.simulate import augment_xyz, empty_samples
 from model.units import majority_per_group, surface_units, unit_method_options
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")

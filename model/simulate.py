@@ -35,6 +35,7 @@ from model.region import (
     sample_fixed,
     spread_decisions,
 )
+from model.samples import augment_xyz, empty_samples
 from model.scene import Scene
 from model.units import UNIT_OPTION_PREFIX
 
@@ -159,24 +160,6 @@ class ShardWriter:
         tmp.rename(self.out / "meta.json")
 
 
-def augment_xyz(xyz: np.ndarray, code: int, angle: float) -> np.ndarray:
-    """Return `xyz` flipped/swapped by `code` (bit 0: flip x, 1: flip y, 2: swap x and y)
-    about its xy centre, then rotated by `angle` radians about the vertical axis."""
-    centre = np.array([*((xyz[:, :2].min(axis=0) + xyz[:, :2].max(axis=0)) / 2), 0.0])
-    out = xyz - centre
-    if code & 1:
-        out[:, 0] = -out[:, 0]
-    if code & 2:
-        out[:, 1] = -out[:, 1]
-    if code & 4:
-        out = out[:, [1, 0, 2]]
-    c, s = np.cos(angle), np.sin(angle)
-    x, y = out[:, 0].copy(), out[:, 1].copy()
-    out[:, 0] = c * x - s * y
-    out[:, 1] = s * x + c * y
-    return out + centre
-
-
 def simulate_trajectories(
     keys: np.ndarray,
     xyz: np.ndarray,
@@ -259,18 +242,6 @@ def simulate_trajectories(
         )
     return Trajectories(
         np.stack(inl_rows), np.stack(nb_rows), np.asarray(targets, dtype=np.int64), regions
-    )
-
-
-def empty_samples(
-    inlier_points: int, neighbour_points: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Return (inliers, neighbours, remove, add) arrays of zero samples in the shard layout."""
-    return (
-        np.empty((0, inlier_points, 13), np.float32),
-        np.empty((0, neighbour_points, 13), np.float32),
-        np.empty((0, inlier_points), np.uint8),
-        np.empty((0, neighbour_points), np.uint8),
     )
 
 

@@ -99,7 +99,7 @@ def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_opt
     from model.features import compute_features
     from model.grow import arch_options, grow, growth_config
     from model.methods import own_frame
-    from model.simulate import augment_xyz
+    from model.samples import augment_xyz
     from model.units import surface_units
 
     scene = generate_scene("room", 6000, seed=3)
@@ -209,7 +209,7 @@ class _AddAll:
 
 def test_onpolicy_recording_tiles_a_wide_cloud_as_inference_does() -> None:
     from model.grow import segment_with_network
-    from model.simulate import augment_xyz
+    from model.samples import augment_xyz
 
     scene = generate_scene("industrial", 20_000, seed=0)
     assert np.ptp(scene.xyz[:, :2], axis=0).max() > 15  # wider than 1.5 tiles of 10 m

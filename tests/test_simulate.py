@@ -10,8 +10,9 @@ import numpy as np
 from stack import run_cli
 
 from model.features import compute_features
+from model.samples import augment_xyz
 from model.scene import Scene
-from model.simulate import augment_xyz, simulate_scene, simulate_trajectories
+from model.simulate import simulate_scene, simulate_trajectories
 from model.synthetic import generate_scene
 
 
