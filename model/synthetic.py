@@ -268,13 +268,24 @@ def _add_shelf(
         s.add_box((cx, cy, z), (hd - 2 * t, hw - 2 * t, t), yaw, inst, bottom=True)
 
 
-def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _Layout:
-    s = _Surfaces()
-    lx, ly = rng.uniform(4.0, 8.0, 2)
-    hz = float(rng.uniform(2.5, 3.1))
-    floor = s.new_instance(_pick(rng, _ROOM_COLORS["floor"]))
+_ROOM_GAP = 0.05  # least distance (m) between the footprints of floor objects in a room
+
+
+def _add_shell(
+    s: _Surfaces,
+    rng: np.random.Generator,
+    size: tuple[float, float, float],
+    palette: dict[str, list],
+    top: str,
+    top_chance: float,
+    ceiling: bool | None,
+) -> None:
+    """Add the floor, the four walls and (with probability `top_chance`, or as `ceiling`
+    says) the `top` surface (ceiling or roof) of a box-shaped space of `size` (lx, ly, hz)."""
+    lx, ly, hz = size
+    floor = s.new_instance(_pick(rng, palette["floor"]))
     s.add_rect((0, 0, 0), (lx, 0, 0), (0, ly, 0), floor)
-    wall_color = _pick(rng, _ROOM_COLORS["wall"])
+    wall_color = _pick(rng, palette["wall"])
     for origin, edge in (
         ((0, 0, 0), (lx, 0, 0)),
         ((lx, 0, 0), (0, ly, 0)),
@@ -282,13 +293,15 @@ def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _
         ((0, ly, 0), (0, -ly, 0)),
     ):
         s.add_rect(origin, edge, (0, 0, hz), s.new_instance(_jitter_color(rng, wall_color, 6)))
-    has_ceiling = bool(rng.random() < 0.6) if ceiling is None else ceiling
-    if has_ceiling:
-        s.add_rect((0, 0, hz), (lx, 0, 0), (0, ly, 0), s.new_instance(_ROOM_COLORS["ceiling"][0]))
+    has_top = bool(rng.random() < top_chance) if ceiling is None else ceiling
+    if has_top:
+        s.add_rect((0, 0, hz), (lx, 0, 0), (0, ly, 0), s.new_instance(palette[top][0]))
 
-    feet = _Footprints()
-    gap = 0.05
-    # shelves against walls, backs to the wall
+
+def _place_shelves(
+    s: _Surfaces, rng: np.random.Generator, feet: _Footprints, lx: float, ly: float
+) -> None:
+    """Add 1-3 shelves standing against the walls, backs to the wall."""
     for _ in range(int(rng.integers(1, 4))):
         width, depth, height = rng.uniform(0.7, 1.4), rng.uniform(0.3, 0.45), rng.uniform(1.2, 2.2)
         for _try in range(20):
@@ -298,11 +311,43 @@ def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _
             d = depth / 2 + 0.01
             cx, cy = ((d, along), (along, d), (lx - d, along), (along, ly - d))[wall]
             box = _yaw_aabb(cx, cy, depth / 2, width / 2, yaw)
-            if feet.free(*box, gap):
+            if feet.free(*box, _ROOM_GAP):
                 feet.add(*box)
                 _add_shelf(s, rng, cx, cy, yaw, width, depth, height)
                 break
-    # tables with chairs around them
+
+
+def _place_table_chairs(
+    s: _Surfaces,
+    rng: np.random.Generator,
+    feet: _Footprints,
+    room: tuple[float, float],
+    table: tuple[float, float, float, float, float],
+) -> None:
+    """Add chairs on the long sides of `table` (cx, cy, yaw, hx, hy), facing it, seats reaching
+    a little under the top: they are checked against everything but their own table."""
+    lx, ly = room
+    cx, cy, yaw, hx, hy = table
+    c, si = np.cos(yaw), np.sin(yaw)
+    for side in (-1.0, 1.0):
+        for off in rng.uniform(-hx * 0.6, hx * 0.6, int(rng.integers(1, 3))):
+            dist = hy + float(rng.uniform(0.15, 0.35))
+            ox, oy = off, side * dist
+            px, py = cx + c * ox - si * oy, cy + si * ox + c * oy
+            # the backrest (local -x) points away from the table
+            chair_yaw = yaw - side * np.pi / 2 + float(rng.normal(0, 0.15))
+            cb = _yaw_aabb(px, py, 0.25, 0.25, chair_yaw)
+            inside = cb[0] > 0.05 and cb[1] > 0.05 and cb[2] < lx - 0.05
+            if inside and cb[3] < ly - 0.05 and feet.free(*cb, _ROOM_GAP):
+                feet.add(*cb)
+                _add_chair(s, rng, px, py, chair_yaw)
+
+
+def _place_tables(
+    s: _Surfaces, rng: np.random.Generator, feet: _Footprints, lx: float, ly: float
+) -> list[tuple[float, float, float, float, float, float]]:
+    """Add 1-2 tables with chairs around them; returns each placed table's
+    (cx, cy, yaw, hx, hy, height)."""
     table_tops: list[tuple[float, float, float, float, float, float]] = []
     for _ in range(int(rng.integers(1, 3))):
         hx, hy = rng.uniform(0.5, 0.9), rng.uniform(0.35, 0.5)
@@ -314,30 +359,22 @@ def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _
             if feet.free(*box, 0.15):
                 _add_table(s, rng, cx, cy, yaw, hx, hy, height)
                 table_tops.append((cx, cy, yaw, hx, hy, height))
-                # chairs on the long sides, facing the table, seats reaching a little under
-                # the top: they are checked against everything but their own table
-                c, si = np.cos(yaw), np.sin(yaw)
-                for side in (-1.0, 1.0):
-                    for off in rng.uniform(-hx * 0.6, hx * 0.6, int(rng.integers(1, 3))):
-                        dist = hy + float(rng.uniform(0.15, 0.35))
-                        ox, oy = off, side * dist
-                        px, py = cx + c * ox - si * oy, cy + si * ox + c * oy
-                        # the backrest (local -x) points away from the table
-                        chair_yaw = yaw - side * np.pi / 2 + float(rng.normal(0, 0.15))
-                        cb = _yaw_aabb(px, py, 0.25, 0.25, chair_yaw)
-                        inside = cb[0] > 0.05 and cb[1] > 0.05 and cb[2] < lx - 0.05
-                        if inside and cb[3] < ly - 0.05 and feet.free(*cb, gap):
-                            feet.add(*cb)
-                            _add_chair(s, rng, px, py, chair_yaw)
+                _place_table_chairs(s, rng, feet, (lx, ly), (cx, cy, yaw, hx, hy))
                 feet.add(*box)
                 break
+    return table_tops
 
-    # loose chairs, boxes and bins on the floor
+
+def _place_loose_objects(
+    s: _Surfaces, rng: np.random.Generator, feet: _Footprints, lx: float, ly: float
+) -> None:
+    """Add loose chairs, boxes and bins on the free floor."""
+
     def place(hx: float, hy: float, yaw: float) -> tuple[float, float] | None:
         for _try in range(30):
             cx, cy = rng.uniform(hx + 0.1, lx - hx - 0.1), rng.uniform(hy + 0.1, ly - hy - 0.1)
             box = _yaw_aabb(cx, cy, hx, hy, yaw)
-            if feet.free(*box, gap):
+            if feet.free(*box, _ROOM_GAP):
                 feet.add(*box)
                 return cx, cy
         return None
@@ -358,7 +395,15 @@ def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _
             inst = s.new_instance(_pick(rng, _ROOM_COLORS["bin"]))
             s.add_cylinder((p[0], p[1], 0.0), (0, 0, 1), radius, height, inst)
             s.add_disc((p[0], p[1], height), (0, 0, 1), radius, inst)
-    # small boxes resting on table tops, apart from each other (footprints in table axes)
+
+
+def _place_table_top_boxes(
+    s: _Surfaces,
+    rng: np.random.Generator,
+    table_tops: list[tuple[float, float, float, float, float, float]],
+) -> None:
+    """Add small boxes resting on the table tops, apart from each other (footprints in the
+    table's axes)."""
     for cx, cy, yaw, hx, hy, height in table_tops:
         on_top = _Footprints()
         for _ in range(int(rng.integers(0, 3))):
@@ -376,6 +421,11 @@ def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _
                 (cx + c * ox - si * oy, cy + si * ox + c * oy, height + half[2]), half, yaw, inst
             )
 
+
+def _room_scanners_and_occluders(
+    rng: np.random.Generator, lx: float, ly: float, hz: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return a room's (scanners (S,3), occluder spheres (6,4), occluder slabs (3,7))."""
     n_scanners = int(rng.integers(1, 3))
     scanners = np.column_stack(
         [
@@ -404,6 +454,22 @@ def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _
             rng.uniform(-np.pi, np.pi, n_slabs),
         ]
     )
+    return scanners, spheres, slabs
+
+
+def _room_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _Layout:
+    """Return a 4-8 m room: shell, shelves, tables with chairs, loose objects, boxes on the
+    tables, then the scanners and occluders (each step draws from `rng` in this order)."""
+    s = _Surfaces()
+    lx, ly = rng.uniform(4.0, 8.0, 2)
+    hz = float(rng.uniform(2.5, 3.1))
+    _add_shell(s, rng, (lx, ly, hz), _ROOM_COLORS, "ceiling", 0.6, ceiling)
+    feet = _Footprints()
+    _place_shelves(s, rng, feet, lx, ly)
+    table_tops = _place_tables(s, rng, feet, lx, ly)
+    _place_loose_objects(s, rng, feet, lx, ly)
+    _place_table_top_boxes(s, rng, table_tops)
+    scanners, spheres, slabs = _room_scanners_and_occluders(rng, lx, ly, hz)
     return _Layout(
         name=f"room-{seed}",
         surfaces=s,
@@ -449,26 +515,27 @@ def _add_pipe(s: _Surfaces, rng: np.random.Generator, points: np.ndarray, radius
             s.add_torus(center, -u_out, u_in, bend, radius, np.pi / 2, inst)
 
 
-def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _Layout:
-    s = _Surfaces()
-    lx, ly = rng.uniform(20.0, 60.0), rng.uniform(20.0, 45.0)
-    hz = float(rng.uniform(7.0, 12.0))
-    floor = s.new_instance(_pick(rng, _IND_COLORS["floor"]))
-    s.add_rect((0, 0, 0), (lx, 0, 0), (0, ly, 0), floor)
-    wall_color = _pick(rng, _IND_COLORS["wall"])
-    for origin, edge in (
-        ((0, 0, 0), (lx, 0, 0)),
-        ((lx, 0, 0), (0, ly, 0)),
-        ((lx, ly, 0), (-lx, 0, 0)),
-        ((0, ly, 0), (0, -ly, 0)),
-    ):
-        s.add_rect(origin, edge, (0, 0, hz), s.new_instance(_jitter_color(rng, wall_color, 6)))
-    has_roof = bool(rng.random() < 0.4) if ceiling is None else ceiling
-    if has_roof:
-        s.add_rect((0, 0, hz), (lx, 0, 0), (0, ly, 0), s.new_instance(_IND_COLORS["roof"][0]))
+@dataclass
+class _Hall:
+    """An industrial hall being furnished: its size, the floor footprints taken, and the
+    lanes half-way between column lines that carry pipes and trays."""
 
+    lx: float
+    ly: float
+    hz: float
+    feet: _Footprints
+    lane_x: np.ndarray
+    lane_y: np.ndarray
+    beam_z: float  # centre height of the beams
+    beam_half: tuple[float, float]  # half width, half height of a beam
+
+
+def _place_columns_and_beams(
+    s: _Surfaces, rng: np.random.Generator, lx: float, ly: float, hz: float
+) -> _Hall:
+    """Add a column grid with beams along x between neighbouring columns under the roof;
+    returns the hall with the columns' footprints and the lanes between column lines."""
     feet = _Footprints()
-    # column grid; beams along x between neighbouring columns under the roof
     spacing = float(rng.uniform(6.0, 10.0))
     xs = np.linspace(0.0, lx, max(2, round(lx / spacing)) + 1)[1:-1]
     ys = np.linspace(0.0, ly, max(2, round(ly / spacing)) + 1)[1:-1]
@@ -498,11 +565,16 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
                 inst,
                 bottom=True,
             )
-    # lanes half-way between column lines carry pipes and trays
     edges_x, edges_y = np.concatenate([[0.0], xs, [lx]]), np.concatenate([[0.0], ys, [ly]])
     lane_x, lane_y = (edges_x[:-1] + edges_x[1:]) / 2, (edges_y[:-1] + edges_y[1:]) / 2
+    return _Hall(lx, ly, hz, feet, lane_x, lane_y, beam_z, beam_half)
 
-    # tanks and machinery on the floor, away from columns and lanes' crossings
+
+def _place_floor_equipment(s: _Surfaces, rng: np.random.Generator, hall: _Hall) -> float:
+    """Add tanks and machinery on the floor, away from the columns and each other; returns
+    the top of the highest of them (pipes run above it)."""
+    lx, ly, feet = hall.lx, hall.ly, hall.feet
+
     def place(hx: float, hy: float, margin: float) -> tuple[float, float] | None:
         for _try in range(40):
             cx, cy = rng.uniform(hx + 0.5, lx - hx - 0.5), rng.uniform(hy + 0.5, ly - hy - 0.5)
@@ -512,9 +584,9 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
         return None
 
     area_scale = lx * ly / 900.0
-    tallest = 0.0  # top of the highest floor object: pipes run above it
+    tallest = 0.0
     for _ in range(int(rng.integers(2, 4 + int(3 * area_scale)))):
-        radius, height = float(rng.uniform(0.8, 2.2)), float(rng.uniform(2.0, 0.45 * hz))
+        radius, height = float(rng.uniform(0.8, 2.2)), float(rng.uniform(2.0, 0.45 * hall.hz))
         if (p := place(radius, radius, 0.6)) is not None:
             tallest = max(tallest, height)
             inst = s.new_instance(_pick(rng, _IND_COLORS["tank"]))
@@ -536,10 +608,15 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
                 s.add_cylinder(
                     (p[0] - base[0] * 0.9, p[1], 2 * base[2] + r), (1, 0, 0), r, base[0] * 0.6, inst
                 )
+    return tallest
 
-    # pipe runs: riser from the floor at a lane crossing, elbow, along x, elbow, along y,
-    # elbow, down; each pipe at its own height so runs do not cross
-    low, high = tallest + 0.5, hz - 1.5  # trays and beams are above `high`
+
+def _place_pipes(s: _Surfaces, rng: np.random.Generator, hall: _Hall, tallest: float) -> None:
+    """Add pipe runs: a riser from the floor at a lane crossing, elbow, along x, elbow, along
+    y, elbow, down; each pipe at its own height above `tallest` so runs do not cross."""
+    lx, feet, lane_x, lane_y = hall.lx, hall.feet, hall.lane_x, hall.lane_y
+    area_scale = hall.lx * hall.ly / 900.0
+    low, high = tallest + 0.5, hall.hz - 1.5  # trays and beams are above `high`
     n_pipes = int(rng.integers(3, 6 + int(4 * area_scale)))
     n_pipes = max(1, min(n_pipes, int((high - low) / 0.45) + 1))  # levels >= 2 radii apart
     levels = np.linspace(low, high, n_pipes)
@@ -570,18 +647,27 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
             corners.append((x1, y0, 0.0))
         feet.add(x0 - radius, y0 - radius, x0 + radius, y0 + radius)
         _add_pipe(s, rng, np.array(corners), radius)
-    # cable trays: U channels along x in lanes, just under the beams
+
+
+def _place_cable_trays(s: _Surfaces, rng: np.random.Generator, hall: _Hall) -> None:
+    """Add cable trays: U channels along x in 1-3 lanes, just under the beams."""
+    lane_y = hall.lane_y
     tray_color = _pick(rng, _IND_COLORS["tray"])
     for y in rng.choice(lane_y, size=min(len(lane_y), int(rng.integers(1, 4))), replace=False):
         inst = s.new_instance(_jitter_color(rng, tray_color, 4))
         width, side = float(rng.uniform(0.3, 0.6)), float(rng.uniform(0.08, 0.15))
-        x0, x1 = 0.5, lx - 0.5
-        z = beam_z - beam_half[1] - 0.3
+        x0, x1 = 0.5, hall.lx - 0.5
+        z = hall.beam_z - hall.beam_half[1] - 0.3
         y = float(y) + float(rng.uniform(-1.0, 1.0))
         s.add_rect((x0, y - width / 2, z), (x1 - x0, 0, 0), (0, width, 0), inst)
         s.add_rect((x0, y - width / 2, z), (x1 - x0, 0, 0), (0, 0, side), inst)
         s.add_rect((x0, y + width / 2, z), (x1 - x0, 0, 0), (0, 0, side), inst)
 
+
+def _hall_scanners_and_occluders(
+    rng: np.random.Generator, lx: float, ly: float, hz: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return a hall's (scanners (S,3), occluder spheres (12,4), occluder slabs (6,7))."""
     n_scanners = int(rng.integers(1, 3))
     scanners = np.column_stack(
         [
@@ -610,6 +696,21 @@ def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None
             rng.uniform(-np.pi, np.pi, n_slabs),
         ]
     )
+    return scanners, spheres, slabs
+
+
+def _industrial_layout(rng: np.random.Generator, seed: int, ceiling: bool | None) -> _Layout:
+    """Return a 20-60 m hall: shell, columns and beams, tanks and machinery, pipe runs,
+    cable trays, then the scanners and occluders (each step draws from `rng` in this order)."""
+    s = _Surfaces()
+    lx, ly = rng.uniform(20.0, 60.0), rng.uniform(20.0, 45.0)
+    hz = float(rng.uniform(7.0, 12.0))
+    _add_shell(s, rng, (lx, ly, hz), _IND_COLORS, "roof", 0.4, ceiling)
+    hall = _place_columns_and_beams(s, rng, lx, ly, hz)
+    tallest = _place_floor_equipment(s, rng, hall)
+    _place_pipes(s, rng, hall, tallest)
+    _place_cable_trays(s, rng, hall)
+    scanners, spheres, slabs = _hall_scanners_and_occluders(rng, lx, ly, hz)
     return _Layout(
         name=f"industrial-{seed}",
         surfaces=s,
