@@ -271,15 +271,55 @@ def _sums(labels: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     return np.bincount(labels, weights=values, minlength=size)
 
 
-def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
-    """Return the InstanceTable of the points `chunks()` yields (called three times, once per
-    pass; it must yield the same points each time).
+@dataclass
+class _Moments:
+    """Pass 1 of an instance table: label-indexed accumulators (on the last axis: `count`,
+    `shift` (each instance's first point), `s1`/`s2` (first and second moments relative to
+    it), `min`/`max`, `rgb` sums), whether every chunk had colours, and the points' z range."""
 
-    Per-instance reductions are scatters into label-indexed arrays (np.bincount with
-    weights, np.minimum.at / np.maximum.at), so no pass sorts or gathers the points; the
-    per-point lookups read small per-instance tables.
-    """
-    # Pass 1: counts, sums relative to each instance's first point, boxes, colours, z range.
+    acc: dict[str, np.ndarray]
+    has_rgb: bool
+    z_low: float
+    z_high: float
+    total: int
+
+    @property
+    def size(self) -> int:
+        """Return the length of the label-indexed arrays (largest label + 1, or more)."""
+        return self.acc["count"].shape[0]
+
+
+@dataclass
+class _Principal:
+    """Per-instance PCA of the moments: rows are the present labels, ascending."""
+
+    present: np.ndarray  # (K,) labels with points
+    n: np.ndarray  # (K,) float64 point counts
+    mean: np.ndarray  # (K,3) centroid relative to the instance's first point
+    axes: np.ndarray  # (K,3,3) oriented axes as rows, largest spread first
+    linearity: np.ndarray
+    planarity: np.ndarray
+    shape: np.ndarray  # (K,) int8 into SHAPES
+    xy_axes: np.ndarray  # (K,2,2) footprint axes as rows
+    frame: np.ndarray  # (3,3,size) label-indexed `axes`: [axis][component]
+    frame2: np.ndarray  # (2,2,size) label-indexed `xy_axes`
+
+
+@dataclass
+class _Extents:
+    """Pass 2 of an instance table: label-indexed extents along the oriented axes
+    (`lo`, `hi` (3,size)) and the footprint axes (`lo2`, `hi2` (2,size)), and the floor."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    lo2: np.ndarray
+    hi2: np.ndarray
+    floor_z: float
+
+
+def _moments_pass(chunks: ChunkSource) -> _Moments:
+    """Return pass 1: counts, sums relative to each instance's first point, boxes, colours,
+    the z range."""
     acc: dict[str, np.ndarray] = {
         "count": np.zeros(0, np.int64),
         "shift": np.zeros((3, 0)),
@@ -317,12 +357,16 @@ def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
         total += lab.size
         z_low = min(z_low, float(xyz[:, 2].min()))
         z_high = max(z_high, float(xyz[:, 2].max()))
+    return _Moments(acc, has_rgb, z_low, z_high, total)
 
-    size = acc["count"].shape[0]
+
+def _principal_axes(moments: _Moments) -> _Principal:
+    """Return the instances' PCA axes, shape features and label-indexed axis tables (one
+    batched eigh of the (K,3,3) covariances)."""
+    acc, size = moments.acc, moments.size
     present = np.flatnonzero(acc["count"] > 0)
     k = present.size
     n = acc["count"][present].astype(np.float64)
-    shift = acc["shift"][:, present].T
     mean = acc["s1"][:, present].T / n[:, None]
     second = acc["s2"][:, present].T / n[:, None]
     cov = np.empty((k, 3, 3))
@@ -340,33 +384,45 @@ def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
     # Label-indexed lookup tables for the per-point passes: [axis][component] -> (size,).
     frame = _by_label(axes.reshape(k, 9), present, size).reshape(3, 3, size)
     frame2 = _by_label(xy_axes.reshape(k, 4), present, size).reshape(2, 2, size)
-    origin = acc["shift"]
+    return _Principal(present, n, mean, axes, linearity, planarity, shape, xy_axes, frame, frame2)
 
-    # Pass 2: extents along the oriented and footprint axes, the floor histogram.
+
+def _extents_pass(chunks: ChunkSource, moments: _Moments, pca: _Principal) -> _Extents:
+    """Return pass 2: extents along the oriented and footprint axes, the floor level from
+    the z histogram."""
+    size, origin = moments.size, moments.acc["shift"]
     lo = np.full((3, size), np.inf)
     hi = np.full((3, size), -np.inf)
     lo2 = np.full((2, size), np.inf)
     hi2 = np.full((2, size), -np.inf)
     histogram = np.zeros(FLOOR_BINS, dtype=np.int64)
-    width = (z_high - z_low) / FLOOR_BINS if total else 0.0
+    width = (moments.z_high - moments.z_low) / FLOOR_BINS if moments.total else 0.0
     for raw_xyz, raw_labels, _ in chunks():
         xyz, lab, _ = _clean(raw_xyz, raw_labels, None)
         if not lab.size:
             continue
         if width > 0:
-            bins = np.minimum(((xyz[:, 2] - z_low) / width).astype(np.intp), FLOOR_BINS - 1)
+            bins = np.minimum(((xyz[:, 2] - moments.z_low) / width).astype(np.intp), FLOOR_BINS - 1)
             histogram += np.bincount(bins, minlength=FLOOR_BINS)
         d = [xyz[:, i] - origin[i][lab] for i in range(3)]
-        for a, proj in enumerate(_project(d, frame, lab)):
+        for a, proj in enumerate(_project(d, pca.frame, lab)):
             np.minimum.at(lo[a], lab, proj)
             np.maximum.at(hi[a], lab, proj)
-        for a, proj in enumerate(_project(d[:2], frame2, lab)):
+        for a, proj in enumerate(_project(d[:2], pca.frame2, lab)):
             np.minimum.at(lo2[a], lab, proj)
             np.maximum.at(hi2[a], lab, proj)
-    floor_z = _floor_level(histogram, z_low, width, total)
-    extents_by_label = np.where(acc["count"] > 0, hi - lo, 0.0)
+    floor_z = _floor_level(histogram, moments.z_low, width, moments.total)
+    return _Extents(lo, hi, lo2, hi2, floor_z)
 
-    # Pass 3: points near each face of the oriented box.
+
+def _face_pass(
+    chunks: ChunkSource, moments: _Moments, pca: _Principal, extents: _Extents
+) -> np.ndarray:
+    """Return pass 3: (6,size) label-indexed counts of the points near each face of the
+    oriented box (within FACE_TOLERANCE x the box's largest extent)."""
+    size, origin = moments.size, moments.acc["shift"]
+    lo, hi = extents.lo, extents.hi
+    extents_by_label = np.where(moments.acc["count"] > 0, hi - lo, 0.0)
     tolerance = FACE_TOLERANCE * extents_by_label.max(axis=0, initial=0.0)
     near = np.zeros((6, size))
     for raw_xyz, raw_labels, _ in chunks():
@@ -375,33 +431,50 @@ def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
             continue
         d = [xyz[:, i] - origin[i][lab] for i in range(3)]
         tol = tolerance[lab]
-        for a, proj in enumerate(_project(d, frame, lab)):
+        for a, proj in enumerate(_project(d, pca.frame, lab)):
             near[2 * a] += _sums(lab, (proj - lo[a][lab] <= tol).astype(np.float64), size)
             near[2 * a + 1] += _sums(lab, (hi[a][lab] - proj <= tol).astype(np.float64), size)
+    return near
 
-    lo, hi = lo[:, present].T, hi[:, present].T
-    lo2, hi2 = lo2[:, present].T, hi2[:, present].T
+
+def instance_table_from_chunks(chunks: ChunkSource) -> InstanceTable:
+    """Return the InstanceTable of the points `chunks()` yields (called three times, once per
+    pass; it must yield the same points each time).
+
+    Per-instance reductions are scatters into label-indexed arrays (np.bincount with
+    weights, np.minimum.at / np.maximum.at), so no pass sorts or gathers the points; the
+    per-point lookups read small per-instance tables.
+    """
+    moments = _moments_pass(chunks)
+    pca = _principal_axes(moments)
+    extents = _extents_pass(chunks, moments, pca)
+    near = _face_pass(chunks, moments, pca, extents)
+
+    acc, present, n, axes = moments.acc, pca.present, pca.n, pca.axes
+    shift = acc["shift"][:, present].T
+    lo, hi = extents.lo[:, present].T, extents.hi[:, present].T
+    lo2, hi2 = extents.lo2[:, present].T, extents.hi2[:, present].T
     corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64)
     span2 = lo2[:, None, :] + corners[None] * (hi2 - lo2)[:, None, :]  # (K,4,2) in xy axes
     aabb_min = acc["min"][:, present].T
     return InstanceTable(
         ids=present.astype(np.int64),
         points=acc["count"][present].astype(np.int64),
-        centroid=shift + mean,
+        centroid=shift + pca.mean,
         aabb_min=aabb_min,
         aabb_max=acc["max"][:, present].T,
         obb_center=shift + np.einsum("ka,kai->ki", (lo + hi) / 2.0, axes),
         obb_axes=axes,
         obb_extents=hi - lo,
-        footprint=shift[:, None, :2] + np.einsum("kca,kai->kci", span2, xy_axes),
+        footprint=shift[:, None, :2] + np.einsum("kca,kai->kci", span2, pca.xy_axes),
         normal=_positive_largest(axes[:, 2]),
-        linearity=linearity,
-        planarity=planarity,
-        shape=shape,
-        color=acc["rgb"][:, present].T / n[:, None] if has_rgb else None,
-        height_above_floor=aabb_min[:, 2] - floor_z,
+        linearity=pca.linearity,
+        planarity=pca.planarity,
+        shape=pca.shape,
+        color=acc["rgb"][:, present].T / n[:, None] if moments.has_rgb else None,
+        height_above_floor=aabb_min[:, 2] - extents.floor_z,
         face_fractions=near[:, present].T / np.maximum(n, 1.0)[:, None],
-        floor_z=floor_z,
+        floor_z=extents.floor_z,
     )
 
 
