@@ -436,16 +436,29 @@ def _grow_options(pairs: list[str]) -> dict[str, str]:
     return options
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Simulate the scenes the arguments name into shards; returns the final metadata."""
+@dataclass
+class _Recorder:
+    """Who decides a simulate run's trajectories (`policy_name`; `network` is None for noisy
+    ground truth, else (policy, weights metadata, weights path)) and the options it grows with."""
+
+    policy_name: str
+    network: tuple[object, dict, str] | None
+    unit_options: dict[str, str]
+    grow_options: dict[str, str]
+
+
+def _check_sizes(args: argparse.Namespace) -> None:
+    """Raise a SimulationError for a count or voxel size that cannot be used."""
     for name in ("augment", "points", "step_cap", "shard_samples"):
         if getattr(args, name) < 1:
             raise SimulationError(f"--{name.replace('_', '-')} must be at least 1")
     if not args.voxel_size > 0:
         raise SimulationError("--voxel-size must be a positive number of metres")
-    names, load = _scene_sources(args)
-    if not names:
-        raise SimulationError(f"no scenes selected from {args.dataset!r}")
+
+
+def _recorder(args: argparse.Namespace) -> _Recorder:
+    """Return the run's recorder: its policy, the loaded `--policy` network if any, and its
+    unit and growth options; a SimulationError for options the policy cannot use."""
     policy_name = getattr(args, "policy", "ground-truth")
     unit_options = _pair_options("--unit-option", getattr(args, "unit_option", []))
     if unit_options and (policy_name == "ground-truth" or args.units == "none"):
@@ -453,48 +466,102 @@ def run(args: argparse.Namespace) -> dict:
     grow_options = _grow_options(getattr(args, "grow_option", []))
     if grow_options and policy_name == "ground-truth":
         raise SimulationError("--grow-option needs a --policy network")
-    network = None
+    network = None if policy_name == "ground-truth" else _network_policy(args, policy_name)
+    return _Recorder(policy_name, network, unit_options, grow_options)
+
+
+def _shard_settings(args: argparse.Namespace, recorder: _Recorder) -> dict:
+    """Return the recording settings a new shard directory's meta.json starts with."""
     settings = {"step_cap": args.step_cap, "decision_spread": "nearest sampled point"}
-    if policy_name == "ground-truth":
+    if recorder.network is None:
         settings |= {
             "mistake_probabilities": list(MISTAKE_PROBABILITIES),
             "mistake_decay": MISTAKE_DECAY,
             "step_rules": [r.describe() for r in SIMULATION_RULES],
         }
     else:
-        network = _network_policy(args, policy_name)
         settings["growth"] = "batched loop, default options of the learned methods"
+    return settings
+
+
+def _source_description(args: argparse.Namespace, names: list[str], recorder: _Recorder) -> dict:
+    """Return the meta.json record of this run's source: dataset, scenes, augmentation, policy
+    and, for a network policy, its weights, units and options."""
+    network = recorder.network
+    return {
+        "dataset": args.dataset,
+        "scenes": names,
+        "voxel_size": args.voxel_size,
+        "augment": args.augment,
+        "rotate": bool(args.rotate),
+        "seed": args.seed,
+        "policy": recorder.policy_name,
+        **(
+            {
+                "weights": network[2],
+                "units": args.units,
+                "unit_options": recorder.unit_options,
+                **({"grow_options": recorder.grow_options} if recorder.grow_options else {}),
+            }
+            if network
+            else {}
+        ),
+    }
+
+
+def _scene_copies(
+    args: argparse.Namespace, scene: Scene, rng: np.random.Generator, recorder: _Recorder
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]]:
+    """Return the iterator of `scene`'s augmented copies' samples (in `simulate_scene`'s
+    layout), recorded by noisy ground truth or by the `--policy` network."""
+    if recorder.network is None:
+        return simulate_scene(
+            scene,
+            args.voxel_size,
+            args.augment,
+            rng,
+            rotate=args.rotate,
+            inlier_points=args.points,
+            neighbour_points=args.points,
+            step_cap=args.step_cap,
+        )
+    from model.onpolicy import onpolicy_scene
+
+    return onpolicy_scene(
+        scene,
+        args.voxel_size,
+        args.augment,
+        rng,
+        recorder.network[0],
+        recorder.network[1],
+        rotate=args.rotate,
+        options={
+            **recorder.grow_options,
+            "step_cap": args.step_cap,
+            "units": args.units,
+            **{UNIT_OPTION_PREFIX + k: v for k, v in recorder.unit_options.items()},
+        },
+    )
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Simulate the scenes the arguments name into shards; returns the final metadata."""
+    _check_sizes(args)
+    names, load = _scene_sources(args)
+    if not names:
+        raise SimulationError(f"no scenes selected from {args.dataset!r}")
+    recorder = _recorder(args)
     writer = ShardWriter(
         Path(args.out),
         args.points,
         args.points,
         args.voxel_size,
-        settings,
+        _shard_settings(args, recorder),
         shard_samples=args.shard_samples,
         seed=args.seed,
         append=args.append,
     )
-    writer.start_source(
-        {
-            "dataset": args.dataset,
-            "scenes": names,
-            "voxel_size": args.voxel_size,
-            "augment": args.augment,
-            "rotate": bool(args.rotate),
-            "seed": args.seed,
-            "policy": policy_name,
-            **(
-                {
-                    "weights": network[2],
-                    "units": args.units,
-                    "unit_options": unit_options,
-                    **({"grow_options": grow_options} if grow_options else {}),
-                }
-                if network
-                else {}
-            ),
-        }
-    )
+    writer.start_source(_source_description(args, names, recorder))
     from tqdm import tqdm
 
     started = time.perf_counter()
@@ -504,36 +571,7 @@ def run(args: argparse.Namespace) -> dict:
     for i, name in enumerate(names):
         scene = load(name)
         rng = np.random.default_rng([args.seed, i, len(writer.meta["sources"])])
-        if network is None:
-            copies = simulate_scene(
-                scene,
-                args.voxel_size,
-                args.augment,
-                rng,
-                rotate=args.rotate,
-                inlier_points=args.points,
-                neighbour_points=args.points,
-                step_cap=args.step_cap,
-            )
-        else:
-            from model.onpolicy import onpolicy_scene
-
-            copies = onpolicy_scene(
-                scene,
-                args.voxel_size,
-                args.augment,
-                rng,
-                network[0],
-                network[1],
-                rotate=args.rotate,
-                options={
-                    **grow_options,
-                    "step_cap": args.step_cap,
-                    "units": args.units,
-                    **{UNIT_OPTION_PREFIX + k: v for k, v in unit_options.items()},
-                },
-            )
-        for inl, nb, remove, add, _regions in copies:
+        for inl, nb, remove, add, _regions in _scene_copies(args, scene, rng, recorder):
             if len(inl):
                 writer.add(inl, nb, remove, add)
             bar.update(1)
