@@ -431,14 +431,19 @@ def _weights_meta(
     }
 
 
-def run_training(args: argparse.Namespace) -> RunState:
-    """Train as `args` says; returns the final RunState. Raises TrainError/ShardError."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = resolve_device(args.device)
-    config_for(args.arch, args.config)  # a clear error for an unknown name before any I/O
-    if args.batch_size < 2:
-        raise TrainError("--batch-size must be at least 2 (BatchNorm)")
+@dataclass
+class _Data:
+    """The training and validation shards of a run and the sample sources reading them."""
+
+    train: ShardSet
+    val: ShardSet
+    train_source: SampleSource
+    val_source: SampleSource
+
+
+def _open_data(args: argparse.Namespace) -> _Data:
+    """Return the run's shards (`--val`, else the last 10% of `--data`'s shard files held out)
+    with their RAM-cached sample sources."""
     shards = open_shard_dirs(args.data)
     if args.val:
         train_set, val_set = shards, open_shard_dirs(args.val)
@@ -446,9 +451,17 @@ def run_training(args: argparse.Namespace) -> RunState:
         log("no --val given: holding out the last 10% of shard files (not scene-disjoint)")
         train_set, val_set = holdout_split(shards, 0.1)
     cache = int(args.cache_gb * (1 << 30))
-    train_source = SampleSource(train_set, cache_bytes=cache)
-    val_source = SampleSource(val_set, cache_bytes=cache)
+    return _Data(
+        train_set,
+        val_set,
+        SampleSource(train_set, cache_bytes=cache),
+        SampleSource(val_set, cache_bytes=cache),
+    )
 
+
+def _initial_network(args: argparse.Namespace, device: torch.device) -> tuple[nn.Module, dict]:
+    """Return (the seeded network, or `--init`'s weights in it, on `device`; the `extra`
+    training metadata its weights files carry)."""
     torch.manual_seed(args.seed)
     net = build_network(args.arch, args.config)
     extra: dict[str, Any] = {"device": str(device), "data": args.data, "val": args.val}
@@ -465,11 +478,19 @@ def run_training(args: argparse.Namespace) -> RunState:
             "training": init_meta.get("training", {}),
         }
     net.to(device)
-    optimizer = torch.optim.Adam(net.parameters(), lr=args.lr)
-    setup = {"arch": args.arch, "config": args.config, "seed": args.seed}
-    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / "train" / Path(args.out).stem
-    run_dir.mkdir(parents=True, exist_ok=True)
-    last = run_dir / "last.pt"
+    return net, extra
+
+
+def _start_state(
+    args: argparse.Namespace,
+    last: Path,
+    net: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    setup: dict,
+    val: ShardSet,
+) -> RunState:
+    """Return a fresh RunState, or with `--resume` the one `last` restores (net and optimizer
+    included, at this run's --lr); the best validation loss restarts when `val` changed."""
     state = RunState()
     if args.resume:
         if not last.exists():
@@ -478,12 +499,88 @@ def run_training(args: argparse.Namespace) -> RunState:
         for group in optimizer.param_groups:
             group["lr"] = args.lr
         log(f"resumed from {last} after epoch {state.epoch} ({state.samples_seen} samples)")
-    signature = validation_signature(val_set, args.val_samples)
+    signature = validation_signature(val, args.val_samples)
     if state.val_signature != signature:
         if state.history:
             log("the validation set changed: the best validation loss starts afresh")
         state.best_val = math.inf
         state.val_signature = signature
+    return state
+
+
+def _record_epoch(
+    args: argparse.Namespace,
+    state: RunState,
+    epoch: int,
+    seen: int,
+    seconds: float,
+    rows: tuple[dict[str, float], dict[str, float]],
+) -> dict[str, float]:
+    """Count the finished `epoch` into `state` and append its history row (train and
+    validation `rows`); returns that row."""
+    state.epoch = epoch
+    state.samples_seen += seen
+    state.wall_s += seconds
+    row = {
+        "epoch": epoch,
+        "samples_seen": state.samples_seen,
+        "wall_s": round(state.wall_s, 1),
+        "lr": args.lr,
+        **rows[0],
+        **rows[1],
+    }
+    # plain Python numbers, so last.pt loads with torch.load(weights_only=True)
+    row = {k: int(v) if k in ("epoch", "samples_seen") else float(v) for k, v in row.items()}
+    state.history.append(row)
+    return row
+
+
+def _save_epoch(
+    args: argparse.Namespace,
+    run_dir: Path,
+    net: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    state: RunState,
+    setup: dict,
+    data: _Data,
+    extra: dict,
+) -> bool:
+    """Write the last epoch's files: `--out` if the validation loss improved (returns whether
+    it did), `epoch-NNN.pt` with `--keep-epochs`, `last.pt`, the history and its plot."""
+    row = state.history[-1]
+    improved = row["val_loss"] < state.best_val
+    if improved:
+        state.best_val = row["val_loss"]
+        save_weights(args.out, net, _weights_meta(args, data.train, data.val, state, extra))
+    if args.keep_epochs:
+        # Every epoch's network, so the one to ship can be chosen by segmentation metrics
+        # (the validation loss measures single steps, not whole growths).
+        save_weights(
+            run_dir / f"epoch-{row['epoch']:03d}.pt",
+            net,
+            _weights_meta(args, data.train, data.val, state, extra, row),
+        )
+    _checkpoint(run_dir / "last.pt", net, optimizer, state, setup)
+    write_history(run_dir, state.history)
+    return improved
+
+
+def run_training(args: argparse.Namespace) -> RunState:
+    """Train as `args` says; returns the final RunState. Raises TrainError/ShardError."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    config_for(args.arch, args.config)  # a clear error for an unknown name before any I/O
+    if args.batch_size < 2:
+        raise TrainError("--batch-size must be at least 2 (BatchNorm)")
+    data = _open_data(args)
+    train_set, val_set = data.train, data.val
+    net, extra = _initial_network(args, device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=args.lr)
+    setup = {"arch": args.arch, "config": args.config, "seed": args.seed}
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / "train" / Path(args.out).stem
+    run_dir.mkdir(parents=True, exist_ok=True)
+    state = _start_state(args, run_dir / "last.pt", net, optimizer, setup, val_set)
     amp = bool(args.amp) and device.type == "cuda"
     log(
         f"training {args.arch}/{args.config} ({parameter_count(net):,} parameters) on {device}: "
@@ -502,7 +599,7 @@ def run_training(args: argparse.Namespace) -> RunState:
         train_row, seen = train_epoch(
             net,
             optimizer,
-            train_source,
+            data.train_source,
             epoch=epoch,
             seed=args.seed,
             batch_size=args.batch_size,
@@ -514,35 +611,10 @@ def run_training(args: argparse.Namespace) -> RunState:
             progress=progress,
         )
         progress.close()
-        val_row = validate(net, val_source, args.batch_size * 2, device, args.val_samples)
-        state.epoch = epoch
-        state.samples_seen += seen
-        state.wall_s += time.perf_counter() - epoch_start
-        row = {
-            "epoch": epoch,
-            "samples_seen": state.samples_seen,
-            "wall_s": round(state.wall_s, 1),
-            "lr": args.lr,
-            **train_row,
-            **val_row,
-        }
-        # plain Python numbers, so last.pt loads with torch.load(weights_only=True)
-        row = {k: int(v) if k in ("epoch", "samples_seen") else float(v) for k, v in row.items()}
-        state.history.append(row)
-        improved = row["val_loss"] < state.best_val
-        if improved:
-            state.best_val = row["val_loss"]
-            save_weights(args.out, net, _weights_meta(args, train_set, val_set, state, extra))
-        if args.keep_epochs:
-            # Every epoch's network, so the one to ship can be chosen by segmentation metrics
-            # (the validation loss measures single steps, not whole growths).
-            save_weights(
-                run_dir / f"epoch-{epoch:03d}.pt",
-                net,
-                _weights_meta(args, train_set, val_set, state, extra, row),
-            )
-        _checkpoint(last, net, optimizer, state, setup)
-        write_history(run_dir, state.history)
+        val_row = validate(net, data.val_source, args.batch_size * 2, device, args.val_samples)
+        seconds = time.perf_counter() - epoch_start
+        _record_epoch(args, state, epoch, seen, seconds, (train_row, val_row))
+        improved = _save_epoch(args, run_dir, net, optimizer, state, setup, data, extra)
         log(
             f"epoch {epoch}: train {train_row['train_loss']:.4f}, val {val_row['val_loss']:.4f} "
             f"(add acc {val_row['val_add_acc']:.3f} f1 {val_row['val_add_f1']:.3f}, remove acc "
