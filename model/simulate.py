@@ -35,7 +35,7 @@ from model.region import (
     sample_fixed,
     spread_decisions,
 )
-from model.samples import augment_xyz, empty_samples
+from model.samples import FEATURES, augment_xyz, empty_samples
 from model.scene import Scene
 from model.units import UNIT_OPTION_PREFIX
 
@@ -108,7 +108,7 @@ class ShardWriter:
                 "inlier_points": self.inlier_points,
                 "neighbour_points": self.neighbour_points,
                 "voxel_size": self.voxel_size,
-                "features": 13,
+                "features": FEATURES,
                 "samples": 0,
                 "shards": 0,
                 "sources": [],

@@ -68,6 +68,17 @@ def test_simulate_scene_is_deterministic_and_normalized() -> None:
     assert np.abs(np.median(inl[:, :, 2], axis=1)).max() > 0.1
 
 
+def test_an_unannotated_copy_yields_empty_samples_in_the_shard_layout() -> None:
+    scene = generate_scene("room", 3_000, seed=4)
+    labelled = next(simulate_scene(scene, 0.1, 1, np.random.default_rng(0), inlier_points=32))
+    bare = Scene("bare", scene.xyz, scene.rgb, np.zeros(len(scene), np.int64))
+    *empty, regions = next(simulate_scene(bare, 0.1, 1, np.random.default_rng(0)))
+    assert regions == 0
+    assert [a.shape for a in empty] == [(0, 128, 13), (0, 128, 13), (0, 128), (0, 128)]
+    assert [a.dtype for a in empty] == [a.dtype for a in labelled[:4]]
+    assert [a.shape[2:] for a in empty[:2]] == [a.shape[2:] for a in labelled[:2]]
+
+
 def test_cli_writes_shards_and_meta(tmp_path: Path) -> None:
     out = tmp_path / "shards"
     args = [
