@@ -30,8 +30,8 @@ from model.grow import (
     prepare,
 )
 from model.methods import own_frame
+from model.samples import augment_xyz, empty_samples
 from model.scene import Scene
-from model.simulate import augment_xyz, empty_samples
 from model.units import majority_per_group
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")
