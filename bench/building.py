@@ -34,7 +34,7 @@ if str(REPO) not in sys.path:
 
 def build(rooms: int, gap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return (xyz float64, rgb uint8, gt int64) of `rooms` ScanNet scans on a grid."""
-    from model import datasets
+    from model.data import datasets
 
     data_dir = datasets.shared_data_dir("scannet")
     names = datasets.list_scenes("scannet", data_dir)

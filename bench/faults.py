@@ -325,8 +325,8 @@ def run_bench(
     job_seconds: float = JOB_SECONDS,
 ) -> list[Round]:
     """Run `rounds` rounds of every fault in `faults`; returns all rounds."""
+    from model.data.synthetic import generate_scene
     from model.io import PointCloud, write_point_cloud
-    from model.synthetic import generate_scene
 
     own_root = root is None
     root = Path(tempfile.mkdtemp(prefix="regiontx-faults-")) if root is None else root

@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from model.features import auto_voxel_size, compute_features
-from model.synthetic import generate_scene
+from model.data.synthetic import generate_scene
+from model.geometry.features import auto_voxel_size, compute_features
 
 
 def time_features(xyz: np.ndarray, rgb: np.ndarray | None, voxel: float, repeat: int) -> tuple:

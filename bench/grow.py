@@ -47,11 +47,11 @@ def expand_scenes(spec: str) -> list[str]:
 def load_bench_scene(name: str):
     """Return the Scene a bench scene name refers to."""
     if name.startswith("synthetic-"):
-        from model.synthetic import generate_scene
+        from model.data.synthetic import generate_scene
 
         kind, points = name[len("synthetic-") :].rsplit("-", 1)
         return generate_scene(kind, int(points), seed=0)
-    from model import datasets
+    from model.data import datasets
 
     dataset, scene = name.split(":", 1)
     return datasets.load_scene(dataset, datasets.shared_data_dir(dataset), scene)
@@ -79,8 +79,8 @@ def parse_config(config: str) -> tuple[str, dict]:
 def oracle_policy(xyz, instances, voxel_size: float):
     """Return a growth policy answering from ground truth on the working set of `xyz` at
     `voxel_size` (every voxel takes its points' majority instance)."""
-    from model.features import voxelize
-    from model.onpolicy import row_majority, voxel_majority
+    from model.geometry.features import voxelize
+    from model.training.onpolicy import row_majority, voxel_majority
 
     vox = voxelize(xyz, voxel_size)
     truth = voxel_majority(vox.inverse, instances, len(vox))
@@ -100,9 +100,9 @@ def run_one(scene_name: str, config: str, common: dict) -> dict:
     import numpy as np
     import torch
 
+    from model.eval.metrics import evaluate
     from model.io import PointCloud
     from model.methods import segment_cloud
-    from model.metrics import evaluate
 
     torch.set_num_threads(int(common.get("threads") or torch.get_num_threads()))
     scene = load_bench_scene(scene_name)
@@ -113,8 +113,8 @@ def run_one(scene_name: str, config: str, common: dict) -> dict:
             options.setdefault("weights", common["weights"])
         method = common.get("arch", method) if method == "region-transformer" else method
         if method == "oracle":
-            from model.features import auto_voxel_size
-            from model.grow import LEARNED_AUTO_VOXEL
+            from model.geometry.features import auto_voxel_size
+            from model.growth.grow import LEARNED_AUTO_VOXEL
 
             size = options.get("voxel_size") or auto_voxel_size(scene.xyz, LEARNED_AUTO_VOXEL)
             options["policy"] = oracle_policy(scene.xyz, scene.instances, float(size))

@@ -1,4 +1,4 @@
-"""Benchmark: per-instance geometry (model.instances) of 10,000 instances over many points.
+"""Benchmark: per-instance geometry (model.results.instances) of 10,000 instances over many points.
 
 Run: `OMP_NUM_THREADS=1 .venv/bin/python -m bench.instances [--points N] [--instances K]`.
 Generates K random objects (planes, pipes, closed boxes; random size and orientation) in a
@@ -22,8 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from model.instances import SHAPES, instance_table, instance_table_from_file, write_instances
 from model.io import PointCloud, write_point_cloud
+from model.results.instances import (
+    SHAPES,
+    instance_table,
+    instance_table_from_file,
+    write_instances,
+)
 
 UTM = np.array([500_000.0, 4_100_000.0, 200.0])
 KINDS = ("planar", "linear", "compact")

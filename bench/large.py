@@ -2,7 +2,7 @@
 
 In-process (default): for every (tile size, overlap) it reports the wall time, the metrics
 against ground truth and the agreement (ARI) with the untiled labels of the same method,
-so the tiling defaults in model/tiling.py can be chosen from numbers:
+so the tiling defaults in model/large/tiling.py can be chosen from numbers:
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/large.py --points 1000000 --workers 2 \\
         --tile-sizes 10 20 30 --overlaps 0.5 1 2 --json runs/bench-large.json
@@ -36,10 +36,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sklearn.metrics import adjusted_rand_score
 
+from model.data.synthetic import SCENE_KINDS, generate_scene
+from model.eval.metrics import evaluate
+from model.large.tiling import segment_large, segment_tiled
 from model.methods import get_method, tile_method
-from model.metrics import evaluate
-from model.synthetic import SCENE_KINDS, generate_scene
-from model.tiling import segment_large, segment_tiled
 
 
 def _agreement(a: np.ndarray, b: np.ndarray, rng: np.random.Generator) -> float:

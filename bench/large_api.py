@@ -26,8 +26,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from model.data.synthetic import generate_scene  # noqa: E402
 from model.io import PointCloud, write_point_cloud  # noqa: E402
-from model.synthetic import generate_scene  # noqa: E402
 from service.client import RegionTxClient  # noqa: E402
 
 MIB = 1024 * 1024

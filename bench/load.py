@@ -62,8 +62,8 @@ def run_load(
     method: str = "region-transformer",
 ) -> dict[str, float]:
     """Run the load against a fresh stack; returns rps and latency percentiles (ms)."""
+    from model.data.synthetic import generate_scene
     from model.io import PointCloud, write_point_cloud
-    from model.synthetic import generate_scene
 
     scene = generate_scene("room", points, seed=0)
     cloud = root / "room.ply"

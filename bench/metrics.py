@@ -1,4 +1,4 @@
-"""Benchmark model.metrics.evaluate on large labellings, optionally against scikit-learn.
+"""Benchmark model.eval.metrics.evaluate on large labellings, optionally against scikit-learn.
 
 Ground truth: `--points` points in `--instances` instances whose sizes follow a log-normal
 law (sigma 1.5: a few walls and floors of tens of thousands of points, many objects of a few
@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.metrics import contingency, evaluate
+from model.eval.metrics import contingency, evaluate
 
 
 def synthetic_labels(

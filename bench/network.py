@@ -18,7 +18,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.network import build_network, parameter_count, resolve_device
+from model.nn.network import build_network, parameter_count, resolve_device
 
 
 def _sync(device: torch.device) -> None:

@@ -19,9 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.display import encode_sample, sample_cloud
-from model.preview import VIEWS, render_preview
-from model.synthetic import generate_scene
+from model.data.synthetic import generate_scene
+from model.results.display import encode_sample, sample_cloud
+from model.results.preview import VIEWS, render_preview
 
 
 def measure(points: int, seed: int) -> dict:

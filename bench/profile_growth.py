@@ -2,7 +2,7 @@
 
 Every scene runs `--repeats` times through `model.methods.segment_cloud` in this process
 (the weights are loaded once, before the first timed run), with timers wrapped around the
-functions `model.grow` calls, and `region-growing` runs on the same scene in between, so
+functions `model.growth.grow` calls, and `region-growing` runs on the same scene in between, so
 the ratio compares runs of the same minute. Per scene it prints the median seconds of:
 
 - features: `compute_features` (voxel equalization, normals, the 13-D features);
@@ -92,8 +92,8 @@ class Timers:
 
 
 def install(timers: Timers) -> None:
-    """Wrap the functions model.grow calls (module globals and NetworkPolicy.__call__)."""
-    import model.grow as grow
+    """Wrap the functions model.growth.grow calls (module globals and NetworkPolicy.__call__)."""
+    import model.growth.grow as grow
 
     for name, part in GROW_FUNCTIONS.items():
         setattr(grow, name, timers.wrap(getattr(grow, name), part))
@@ -105,9 +105,9 @@ def profile_scene(name: str, repeats: int, options: dict) -> dict:
     """Return the median seconds per part (and counts) of `repeats` runs on scene `name`."""
     import numpy as np
 
+    from model.eval.metrics import evaluate
     from model.io import PointCloud
     from model.methods import segment_cloud
-    from model.metrics import evaluate
 
     scene = load_bench_scene(name)
     cloud = PointCloud(xyz=scene.xyz, rgb=scene.rgb)
@@ -168,7 +168,7 @@ _ORIGINALS: dict[str, Any] = {}
 
 def _remember() -> None:
     """Keep the unwrapped functions so each run starts from clean timers."""
-    import model.grow as grow
+    import model.growth.grow as grow
 
     for name in (*GROW_FUNCTIONS, "grow"):
         _ORIGINALS[name] = getattr(grow, name)
@@ -177,7 +177,7 @@ def _remember() -> None:
 
 def _uninstall() -> None:
     """Put the unwrapped functions back."""
-    import model.grow as grow
+    import model.growth.grow as grow
 
     for name, fn in _ORIGINALS.items():
         if name == "__call__":

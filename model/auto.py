@@ -35,7 +35,7 @@ def chosen_method(rgb: np.ndarray | None) -> str:
 @register("auto", defaults={"voxel_size": "auto"})
 def auto(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return the labels of `chosen_method(rgb)` on `xyz`, with stats["method"] naming it."""
-    from model.options import COMMON_PARAMETERS, parse_options
+    from model.growth.options import COMMON_PARAMETERS, parse_options
 
     own = {k: v for k, v in kwargs.items() if k not in COMMON_PARAMETERS}
     parse_options("auto", own)  # no options: a clear error instead of a wrong guess

@@ -1,7 +1,7 @@
 """What every segmentation method shares: its result, its progress callback, its cancellation.
 
 The lowest layer of the method code (numpy only): the registry (`model.methods`) and the
-tiling engine (`model.tiling`) both build on these names, and `model.methods` re-exports
+tiling engine (`model.large.tiling`) both build on these names, and `model.methods` re-exports
 them, so `from model.methods import SegmentResult` is the usual spelling.
 """
 

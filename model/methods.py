@@ -19,9 +19,9 @@ import numpy as np
 from model.method_types import MethodFn, ProgressFn, SegmentationCancelled, SegmentResult
 
 if TYPE_CHECKING:
-    from model.features import AutoVoxel
+    from model.geometry.features import AutoVoxel
     from model.io import PointCloud
-    from model.tiling import TileMethod
+    from model.large.tiling import TileMethod
 
 __all__ = [
     "MethodFn",
@@ -52,7 +52,7 @@ class Tiling:
     """When and how `segment_cloud` cuts a large cloud into overlapping xy tiles.
 
     Clouds with more than `above_points` finite points (None: never) are voxel-equalized
-    once and their working set is segmented tile by tile (`model.tiling.segment_large`),
+    once and their working set is segmented tile by tile (`model.large.tiling.segment_large`),
     `workers` tiles at a time (also the learned methods' own tiles, any size, when given to
     `segment_cloud`); per-tile instances are joined by agreement in the overlaps. For a
     method that tiles by itself (`tile_extent`) the tiles are no larger than its own tile
@@ -69,12 +69,12 @@ class Tiling:
 # Modules whose import registers methods. Order is the order `method_names` lists them.
 _PROVIDERS: dict[str, str] = {
     "auto": "model.auto",
-    "region-transformer": "model.grow",
-    "lrgnet": "model.grow",
-    "region-growing": "model.baselines",
-    "smoothness": "model.baselines",
-    "fpfh": "model.baselines",
-    "dbscan": "model.baselines",
+    "region-transformer": "model.growth.grow",
+    "lrgnet": "model.growth.grow",
+    "region-growing": "model.baselines.classic",
+    "smoothness": "model.baselines.classic",
+    "fpfh": "model.baselines.classic",
+    "dbscan": "model.baselines.classic",
 }
 _REGISTRY: dict[str, MethodFn] = {}
 _IN_GIVEN_FRAME: dict[str, MethodFn] = {}
@@ -159,7 +159,7 @@ def method_in_given_frame(name: str) -> MethodFn:
 
 def auto_voxel_rule(name: str) -> AutoVoxel:
     """Return the rule by which method `name` turns voxel size "auto" into metres."""
-    from model.features import BASELINE_AUTO_VOXEL
+    from model.geometry.features import BASELINE_AUTO_VOXEL
 
     get_method(name)
     return _AUTO_VOXEL.get(name, BASELINE_AUTO_VOXEL)
@@ -181,11 +181,11 @@ def segment_in_given_frame(
 
 
 def tile_method(name: str) -> TileMethod:
-    """Return method `name` as the tiling engine runs it (`model.tiling.TileMethod`): tiles
+    """Return method `name` as the tiling engine runs it (`model.large.tiling.TileMethod`): tiles
     segmented where they lie, with the method's default voxel size, auto-voxel rule and (for
     the learned methods) the default of its own `tile_extent`. UnknownMethodError as
     `get_method`."""
-    from model.tiling import TileMethod
+    from model.large.tiling import TileMethod
 
     defaults = method_defaults(name)
     extent = defaults.get("tile_extent") if "tile_extent" in defaults else None
@@ -208,7 +208,7 @@ def segment_cloud(
     A `tiling` given also sets `tile_workers` of methods that tile by themselves (the
     learned methods' `tile_extent` tiles) unless the options set it.
     """
-    from model.options import tiles_by_itself
+    from model.growth.options import tiles_by_itself
 
     fn = get_method(method)
     if tiling is not None and tiles_by_itself(method, options):
@@ -223,7 +223,7 @@ def segment_cloud(
         xyz = np.ascontiguousarray(cloud.xyz[valid], dtype=np.float64)
         rgb = None if cloud.rgb is None else np.ascontiguousarray(cloud.rgb[valid])
         if tiling.above_points is not None and n_valid > tiling.above_points:
-            from model.tiling import segment_large
+            from model.large.tiling import segment_large
 
             result = segment_large(
                 xyz,

@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO / "tests"))
 from stack import API_KEYS, start_stack  # noqa: E402
 
 import model.io as mio  # noqa: E402
-from model.synthetic import generate_scene  # noqa: E402
+from model.data.synthetic import generate_scene  # noqa: E402
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-sync"]
 

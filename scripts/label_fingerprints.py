@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.eval.robust import SOURCES
 from model.methods import get_method, method_names
-from model.robust import SOURCES
 
 
 def fingerprint(labels: np.ndarray) -> str:

@@ -18,8 +18,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model.datasets import SPLITS  # noqa: E402
-from model.robust import SOURCES, summarize  # noqa: E402
+from model.data.datasets import SPLITS  # noqa: E402
+from model.eval.robust import SOURCES, summarize  # noqa: E402
 
 
 def keep(row: dict, split: str) -> bool:

@@ -15,11 +15,11 @@ from typing import TextIO
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "segment": ("model.segment", "segment one point cloud file and write labels"),
-    "eval": ("model.evaluate", "evaluate a method on a dataset and print metrics"),
-    "generate": ("model.synthetic", "generate an instance-labelled synthetic scene"),
-    "simulate": ("model.simulate", "simulate growth trajectories into training shards"),
-    "train": ("model.train", "train a region-growing network"),
+    "segment": ("model.cli.segment", "segment one point cloud file and write labels"),
+    "eval": ("model.eval.evaluate", "evaluate a method on a dataset and print metrics"),
+    "generate": ("model.data.synthetic", "generate an instance-labelled synthetic scene"),
+    "simulate": ("model.training.simulate", "simulate growth trajectories into training shards"),
+    "train": ("model.training.train", "train a region-growing network"),
     "serve": ("service.server", "run the whole stack: Redis, API and workers"),
     "worker": ("worker.main", "run a Celery worker (for other machines)"),
     "submit": ("service.client", "submit a file to a running service"),

@@ -24,7 +24,7 @@ from service.problems import Problem
 
 DECODE_LIMIT_BYTES = 32 * 1024**2
 TEXT_DECODE_LIMIT_BYTES = 8 * 1024**2
-GRID_CELLS_PER_AXIS = 2**21  # model.streaming packs 21 bits per axis
+GRID_CELLS_PER_AXIS = 2**21  # model.large.streaming packs 21 bits per axis
 SPACING_FRACTION = 0.1
 MIN_VOXELS_ALONG_EXTENT = 4
 

@@ -6,9 +6,9 @@ ordinary `/v1` routes with the API key it keeps in the browser's session storage
 
 `GET /v1/jobs/{id}/preview.png` serves the PNG the worker rendered when the job finished
 (`worker.previews`); another width/height is rendered here from the stored display sample
-(`model.preview`: numpy + matplotlib, no torch) and stored beside the job's results, so it
+(`model.results.preview`: numpy + matplotlib, no torch) and stored beside the job's results, so it
 expires with them. `GET /v1/jobs/{id}/points` serves the first `limit` points of the stored
-display sample (`model.display`: random order, so a prefix is a uniform subsample).
+display sample (`model.results.display`: random order, so a prefix is a uniform subsample).
 """
 
 from __future__ import annotations
@@ -21,8 +21,14 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Query
 from fastapi.responses import HTMLResponse, Response, StreamingResponse
 
-from model.display import DISPLAY_POINTS, HEADER_BYTES, DisplayError, decode_sample, read_header
-from model.preview import DEFAULT_HEIGHT, DEFAULT_WIDTH, MAX_SIZE, MIN_SIZE, PREVIEW_POINTS
+from model.results.display import (
+    DISPLAY_POINTS,
+    HEADER_BYTES,
+    DisplayError,
+    decode_sample,
+    read_header,
+)
+from model.results.preview import DEFAULT_HEIGHT, DEFAULT_WIDTH, MAX_SIZE, MIN_SIZE, PREVIEW_POINTS
 from service.api_context import ApiContext, Ctx, Owner
 from service.job_access import finished_job, result_key
 from service.openapi_docs import BINARY, problems
@@ -59,9 +65,9 @@ def console_page() -> HTMLResponse:
 def console_config(ctx: Ctx) -> dict[str, Any]:
     """Return what the console's form needs: method names, the params schema, every method's
     options model, limits."""
+    from model.growth.options import method_options, option_methods
     from model.methods import method_names
-    from model.options import method_options, option_methods
-    from model.preview import VIEWS
+    from model.results.preview import VIEWS
     from service.schemas import JobParams
 
     names = method_names()
@@ -70,7 +76,7 @@ def console_config(ctx: Ctx) -> dict[str, Any]:
         "methods": methods,
         "default_method": ctx.settings.default_method,
         "params_schema": JobParams.model_json_schema(),
-        # each method's options model (model.options): the console builds its fields from it
+        # each method's options model (model.growth.options): the console builds its fields from it
         "method_options": {m: method_options(m).schema() for m in option_methods()},
         "auth_required": ctx.auth.enabled,
         "max_upload_bytes": ctx.settings.max_upload_bytes,
@@ -106,7 +112,7 @@ def _render_stored(
     ctx: ApiContext, job_id: str, record: JobRecord, view: str, width: int, height: int
 ) -> bytes:
     """Render a preview size that was not pre-rendered, store it with the job; returns PNG."""
-    from model.preview import render_preview
+    from model.results.preview import render_preview
 
     display_key = result_key(record, "display", "display sample")
     try:
@@ -181,7 +187,7 @@ def get_points(
     limit: Annotated[int, Query(ge=1, le=DISPLAY_POINTS)] = DEFAULT_POINT_LIMIT,
 ) -> Response:
     """Return up to `limit` points of the labelled result for display (binary, see
-    `model/display.py`): a uniform random subsample with labels, input and instance colours,
+    `model/results/display.py`): a uniform random subsample with labels, input and instance colours,
     and the point count of every instance over the whole cloud. The labels are untouched."""
     record = finished_job(ctx, job_id, owner)
     key = result_key(record, "display", "display sample")

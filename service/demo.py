@@ -73,8 +73,8 @@ def write_sample_scene(directory: Path, n_points: int, seed: int) -> tuple[Path,
     """Write a synthetic room as binary PLY plus its ground truth .npy; returns paths, size."""
     import numpy as np
 
+    from model.data.synthetic import generate_scene
     from model.io import PointCloud, write_point_cloud
-    from model.synthetic import generate_scene
 
     directory.mkdir(parents=True, exist_ok=True)
     scene = generate_scene("room", n_points, seed=seed)

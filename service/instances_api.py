@@ -1,7 +1,7 @@
 """The API side of per-instance geometry: response models and one page of instance records.
 
 The worker stores every finished job's records as `jobs/<id>/instances.json`
-(model.instances.instances_json). `instance_page` reads that document (a few documents are
+(model.results.instances.instances_json). `instance_page` reads that document (a few documents are
 kept in memory, since results never change once written), filters by point count, sorts by
 points, volume or height (largest first, ids ascending on ties) and cuts one page. The
 cursor is opaque: base64url of the offset with the sort and min_points it was made for, so a

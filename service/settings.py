@@ -16,7 +16,7 @@ from typing import Annotated
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from model.options import DEFAULT_METHOD
+from model.growth.options import DEFAULT_METHOD
 
 GIB = 1024**3
 
@@ -66,7 +66,7 @@ class Settings(BaseSettings):
     visibility_timeout: int = Field(
         default=12 * 3600, gt=0, description="seconds; must exceed the hard time limit"
     )
-    default_method: str = DEFAULT_METHOD  # the CLI's default too (model/options.py)
+    default_method: str = DEFAULT_METHOD  # the CLI's default too (model/growth/options.py)
     extra_methods: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="comma-separated method names that workers register through plugins "

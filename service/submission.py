@@ -155,7 +155,7 @@ def params_problem(exc: ValidationError) -> Problem:
 def check_method_options(method: str, options: dict[str, Any]) -> None:
     """Raise a 422 invalid-params Problem when `options` do not parse for `method`'s options
     model; methods without one (plugins) pass."""
-    from model.options import OptionError, option_methods, parse_options
+    from model.growth.options import OptionError, option_methods, parse_options
 
     if method not in option_methods():
         return
@@ -173,7 +173,7 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
 
     Method names are checked against `model.methods.method_names()` (which imports no
     provider module, so no torch) plus REGIONTX_EXTRA_METHODS (plugin methods). Options are
-    parsed with the method's options model (`model.options`, torch-free): an unknown option,
+    parsed with the method's options model (`model.growth.options`, torch-free): an unknown option,
     a bad value or an option that would do nothing is a 422 invalid-params problem naming the
     option (`field` "options.NAME"), before anything is queued; plugin methods check their
     own options in the worker. A webhook URL must pass the SSRF guard (`service.webhook_guard`):

@@ -44,7 +44,7 @@ def framed(scene):
     """Return `scene` moved into its own frame (`model.methods.own_frame`: minimum at 0), the
     frame every method works in, so that what a test builds by hand from the scene's points
     (oracles over the working set, units, tiles on the origin-anchored grid) matches it."""
+    from model.data.scene import Scene
     from model.methods import own_frame
-    from model.scene import Scene
 
     return Scene(scene.name, own_frame(scene.xyz), scene.rgb, scene.instances)

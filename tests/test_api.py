@@ -26,7 +26,7 @@ import uvicorn
 from stack import write_every_format
 
 import model.io as mio
-from model.synthetic import generate_scene
+from model.data.synthetic import generate_scene
 from service.app import create_app
 from service.embedded_redis import EmbeddedRedis
 from service.jobs import isoformat, utcnow
@@ -811,7 +811,7 @@ def test_list_newest_first_with_cursor_pagination(api: Api, files: dict[str, Pat
 
 def _finish_like_a_worker(api: Api, job_id: str, labels: np.ndarray, gt: np.ndarray | None) -> None:
     """Write labels and results into storage and mark the job succeeded, as the worker does."""
-    from model.metrics import evaluate
+    from model.eval.metrics import evaluate
 
     record = api.ctx.jobs.get(job_id)
     with api.ctx.storage.local_path(record.input["key"]) as path:
@@ -985,7 +985,8 @@ with TestClient(app) as client:
     assert r.status_code == 202, r.text
     assert client.get(r.headers["location"]).status_code == 200
 heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "open3d", "sklearn")
-               or m in ("model.network", "model.grow", "model.baselines", "worker.tasks"))
+               or m in ("model.nn.network", "model.growth.grow", "model.baselines.classic",
+                        "worker.tasks"))
 print(json.dumps(heavy))
 """
     result = subprocess.run(

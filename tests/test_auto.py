@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from model.auto import chosen_method, has_colour
+from model.data.synthetic import generate_scene
+from model.growth.options import DEFAULT_METHOD, OptionError
 from model.io import PointCloud, write_point_cloud
 from model.methods import get_method
-from model.options import DEFAULT_METHOD, OptionError
-from model.synthetic import generate_scene
 from service.settings import Settings
 
 

@@ -7,16 +7,16 @@ from collections import deque
 import numpy as np
 import pytest
 
-from model.baselines import BaselineOptionError, grow_regions
-from model.datasets import load_scene
+from model.baselines.classic import BaselineOptionError, grow_regions
+from model.data.datasets import load_scene
+from model.eval.metrics import evaluate
+from model.geometry.postprocess import merge_small_segments, relabel_consecutive
 from model.methods import (
     SegmentationCancelled,
     get_method,
     method_defaults,
     segment_cloud,
 )
-from model.metrics import evaluate
-from model.postprocess import merge_small_segments, relabel_consecutive
 
 BASELINES = ("region-growing", "smoothness", "fpfh", "dbscan")
 

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from model.data.synthetic import generate_scene
 from model.io import PointCloud, read_point_cloud, write_point_cloud
-from model.synthetic import generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}

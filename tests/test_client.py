@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import model.io as mio
-from model.synthetic import generate_scene
+from model.data.synthetic import generate_scene
 from service.client import ClientError, RegionTxClient, ServiceUnavailableError, WaitTimeoutError
 
 REPO = Path(__file__).resolve().parents[1]

@@ -17,9 +17,9 @@ from scipy.spatial import cKDTree
 from stack import API_KEYS, Stack
 
 import model.io as mio
-from model.display import decode_sample, read_header
+from model.data.synthetic import generate_scene
 from model.io import instance_colors
-from model.synthetic import generate_scene
+from model.results.display import decode_sample, read_header
 from service.client import RegionTxClient
 
 N_POINTS = 3000

@@ -17,8 +17,8 @@ from matplotlib.image import imread
 from stack import API_KEYS, Stack
 
 import model.io as mio
+from model.data.synthetic import generate_scene
 from model.io import instance_colors
-from model.synthetic import generate_scene
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [

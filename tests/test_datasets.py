@@ -1,4 +1,4 @@
-"""model.datasets: loaders on the real scans in ../shared (skipping when absent) and on
+"""model.data.datasets: loaders on the real scans in ../shared (skipping when absent) and on
 small files in each dataset's layout written by the test."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import model.io as mio
-from model.datasets import (
+from model.data.datasets import (
     DATASETS,
     SPLITS,
     DatasetError,

@@ -38,9 +38,9 @@ from stack import (
 )
 
 import model.io as mio
-from model.display import decode_sample
-from model.metrics import evaluate
-from model.synthetic import generate_scene
+from model.data.synthetic import generate_scene
+from model.eval.metrics import evaluate
+from model.results.display import decode_sample
 from service.client import ClientError, RegionTxClient
 from worker import webhooks
 

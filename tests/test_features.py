@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.features import (
+from model.geometry.features import (
     FEATURE_NAMES,
     FeatureError,
     Voxelization,

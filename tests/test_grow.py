@@ -12,8 +12,11 @@ import pytest
 import torch
 from policies import ColourOracle, Oracle, framed
 
-from model.features import auto_voxel_size, compute_features, voxelize
-from model.grow import (
+from model.data.synthetic import generate_scene
+from model.eval.metrics import evaluate
+from model.geometry.features import auto_voxel_size, compute_features, voxelize
+from model.geometry.region import REFERENCE_RULE
+from model.growth.grow import (
     _REPORT_INTERVAL,
     LEARNED_AUTO_VOXEL,
     GrowthConfig,
@@ -23,9 +26,6 @@ from model.grow import (
     segment_with_network,
 )
 from model.methods import SegmentationCancelled, get_method, method_in_given_frame, own_frame
-from model.metrics import evaluate
-from model.region import REFERENCE_RULE
-from model.synthetic import generate_scene
 
 
 def _oracle_for(scene, voxel_size: float) -> Oracle:
@@ -261,7 +261,7 @@ def test_local_search_keeps_the_largest_restart() -> None:
 def test_registered_method_runs_a_saved_network(arch: str, tmp_path: Path) -> None:
     import torch
 
-    from model.network import build_network, save_weights
+    from model.nn.network import build_network, save_weights
 
     torch.manual_seed(0)
     net = build_network(arch, "tiny")
@@ -344,8 +344,8 @@ def test_learned_methods_pick_the_trained_voxel_for_rooms_and_tabletops() -> Non
 
 def test_streamed_and_tiled_runs_use_the_learned_auto_rule(tmp_path: Path) -> None:
     from model.io import PointCloud, write_point_cloud
+    from model.large.streaming import resolve_voxel_size
     from model.methods import auto_voxel_rule
-    from model.streaming import resolve_voxel_size
 
     assert auto_voxel_rule("region-transformer") == LEARNED_AUTO_VOXEL
     assert auto_voxel_rule("lrgnet") == LEARNED_AUTO_VOXEL
@@ -361,8 +361,8 @@ def test_streamed_and_tiled_runs_use_the_learned_auto_rule(tmp_path: Path) -> No
 def test_decisions_spread_along_surfaces_not_across_them() -> None:
     """A floor point at a wall's foot takes the decision of the nearest sampled floor point,
     not of the (closer) sampled wall point, once normals take part in the spreading."""
-    from model.grow import _spread_coordinates
-    from model.region import spread_decisions
+    from model.geometry.region import spread_decisions
+    from model.growth.grow import _spread_coordinates
 
     features = np.zeros((3, 13), dtype=np.float32)
     features[0, :3] = (0.0, 0.0, 0.0)  # sampled floor point, normal z
@@ -433,7 +433,7 @@ def test_whole_number_options_reject_other_values(room, options: dict, message: 
 
 @pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
 def test_one_point_inlier_set_gives_the_outputs_of_its_copies(arch: str) -> None:
-    from model.network import build_network
+    from model.nn.network import build_network
 
     net = build_network(arch, "tiny").eval()
     policy = NetworkPolicy(net, torch.device("cpu"))
@@ -474,9 +474,9 @@ def _colour_coded(kind: str, points: int, seed: int):
 def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     from functools import partial
 
-    from model.grow import TILE_ABOVE_FACTOR
-    from model.options import DEFAULT_TILE_EXTENT
-    from model.tiling import segment_large
+    from model.growth.grow import TILE_ABOVE_FACTOR
+    from model.growth.options import DEFAULT_TILE_EXTENT
+    from model.large.tiling import segment_large
 
     plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 45 m
     kw = {"voxel_size": 0.1, "policy": ColourOracle()}
@@ -510,7 +510,7 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
 
 
 def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not() -> None:
-    from model.options import DEFAULT_TILE_EXTENT
+    from model.growth.options import DEFAULT_TILE_EXTENT
 
     plant, rgb = _colour_coded("industrial", 30_000, seed=4)
     xyz, truth, policy = plant.xyz, plant.instances, ColourOracle()
@@ -531,8 +531,8 @@ def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not
 
 def test_tiled_runs_of_a_learned_method_are_its_own_tiles_not_tiled_again() -> None:
     from model.io import PointCloud
+    from model.large.tiling import segment_large
     from model.methods import Tiling, segment_cloud, tile_method
-    from model.tiling import segment_large
 
     # 20 m tiles asked of the engine (segment_cloud above --tile-above, the streamed and the
     # service's tiled paths) are cut at the region-transformer's own 10 m and grown with

@@ -1,4 +1,4 @@
-"""Per-instance geometry (model/instances.py) on generated shapes with known answers."""
+"""Per-instance geometry (model/results/instances.py) on generated shapes with known answers."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.instances import (
+from model.io import PointCloud, write_point_cloud
+from model.results.instances import (
     CSV_COLUMNS,
     FACE_TOLERANCE,
     SHAPES,
@@ -20,7 +21,6 @@ from model.instances import (
     instance_table_from_file,
     write_instances,
 )
-from model.io import PointCloud, write_point_cloud
 
 N = 6000
 UTM = np.array([500_123.25, 4_100_456.75, 312.5])
@@ -204,7 +204,7 @@ def test_from_a_file_read_chunk_by_chunk(generated, tmp_path: Path) -> None:
 def test_segment_command_writes_the_instances(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], tile_above: str
 ) -> None:
-    from model.synthetic import generate_scene
+    from model.data.synthetic import generate_scene
     from service.cli import main
 
     room = generate_scene("room", 12_000, seed=4)

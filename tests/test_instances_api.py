@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 from stack import API_KEYS, Stack, wait_until
 
-from model.instances import CSV_COLUMNS, instance_table
+from model.data.synthetic import generate_scene
 from model.io import PointCloud, read_point_cloud, write_point_cloud
-from model.synthetic import generate_scene
+from model.results.instances import CSV_COLUMNS, instance_table
 from service.client import ClientError, RegionTxClient
 
 UTM = np.array([512_345.5, 4_321_987.25, 120.0])

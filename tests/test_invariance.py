@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.datasets import load_scene
-from model.features import compute_features
+from model.data.datasets import load_scene
+from model.data.synthetic import generate_scene
+from model.eval.robust import ECEF_OFFSET, UTM_OFFSET
+from model.geometry.features import compute_features
 from model.io import PointCloud
 from model.methods import get_method, own_frame, segment_cloud
-from model.robust import ECEF_OFFSET, UTM_OFFSET
-from model.synthetic import generate_scene
 
 OFFSETS = {"utm": UTM_OFFSET, "ecef": ECEF_OFFSET}
 LEARNED = ("region-transformer", "lrgnet")

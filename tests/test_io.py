@@ -575,7 +575,7 @@ def test_e57_without_pye57_says_what_to_install(
 
 def test_io_imports_neither_torch_nor_open3d() -> None:
     code = (
-        "import sys, model.io, model.datasets; "
+        "import sys, model.io, model.data.datasets; "
         "bad = [m for m in ('torch', 'open3d', 'laspy', 'pye57') if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )

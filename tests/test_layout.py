@@ -38,7 +38,7 @@ def _imports(name: str, path: Path, modules: dict[str, Path]) -> list[tuple[str,
                 base = ".".join(anchor + ([base] if base else []))
             for alias in node.names:
                 sub = f"{base}.{alias.name}"
-                if sub in modules:  # `from model import datasets`
+                if sub in modules:  # `from model.data import datasets`
                     found.append((sub, "", node.lineno))
                 else:
                     found.append((base, alias.name, node.lineno))

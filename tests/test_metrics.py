@@ -14,7 +14,7 @@ from sklearn.metrics.cluster._expected_mutual_info_fast import (
     expected_mutual_information as sklearn_emi,
 )
 
-from model.metrics import (
+from model.eval.metrics import (
     MetricsError,
     contingency,
     evaluate,

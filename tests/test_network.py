@@ -1,4 +1,4 @@
-"""Tests of model.network and model.layers: shapes, attention, equivariance, weights files."""
+"""Tests of model.nn.network and model.nn.layers: shapes, attention, equivariance, weights files."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import pytest
 import torch
 from torch import nn
 
-from model.layers import PointTransformerLayer, knn_graph, relative_positions
-from model.network import (
+from model.nn.layers import PointTransformerLayer, knn_graph, relative_positions
+from model.nn.network import (
     CONFIGS,
     DEFAULT_WEIGHTS,
     LrgNet,
@@ -72,7 +72,7 @@ def test_attention_weights_sum_to_one_over_neighbours() -> None:
 
 
 def test_knn_is_computed_once_per_branch_on_xyz(monkeypatch: pytest.MonkeyPatch) -> None:
-    import model.network as network
+    import model.nn.network as network
 
     calls: list[torch.Tensor] = []
 

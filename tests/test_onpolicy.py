@@ -1,4 +1,4 @@
-"""On-policy training states (model/onpolicy.py) and `regiontx simulate --policy`."""
+"""On-policy training states (model/training/onpolicy.py) and `regiontx simulate --policy`."""
 
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from stack import run_cli
 
-from model.onpolicy import (
+from model.data.synthetic import generate_scene
+from model.training.onpolicy import (
     RecordingPolicy,
     load_network_policy,
     onpolicy_scene,
     row_majority,
     voxel_majority,
 )
-from model.synthetic import generate_scene
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -96,11 +96,11 @@ def test_onpolicy_states_are_the_network_growth_labelled_exactly() -> None:
 def test_onpolicy_growth_votes_over_units_as_inference_does(units: str, unit_options) -> None:
     # One recorded state per evaluation of the batched loop run with the same units: with
     # units on (the default) the recorded trajectory is the unit-voting one.
-    from model.features import compute_features
-    from model.grow import grow, growth_config, learned_options
+    from model.geometry.features import compute_features
+    from model.growth.grow import grow, growth_config, learned_options
+    from model.growth.units import surface_units
     from model.methods import own_frame
-    from model.samples import augment_xyz
-    from model.units import surface_units
+    from model.training.samples import augment_xyz
 
     scene = generate_scene("room", 6000, seed=3)
     policy, meta = load_network_policy("region-transformer", None)
@@ -208,8 +208,8 @@ class _AddAll:
 
 
 def test_onpolicy_recording_tiles_a_wide_cloud_as_inference_does() -> None:
-    from model.grow import segment_with_network
-    from model.samples import augment_xyz
+    from model.growth.grow import segment_with_network
+    from model.training.samples import augment_xyz
 
     scene = generate_scene("industrial", 20_000, seed=0)
     assert np.ptp(scene.xyz[:, :2], axis=0).max() > 15  # wider than 1.5 tiles of 10 m

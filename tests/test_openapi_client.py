@@ -23,7 +23,7 @@ import pytest
 from stack import API_KEYS, Stack
 
 import model.io as mio
-from model.synthetic import generate_scene
+from model.data.synthetic import generate_scene
 
 N_POINTS = 2000
 PROBLEM_REF = "#/components/schemas/ProblemDetails"

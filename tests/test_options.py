@@ -1,4 +1,4 @@
-"""The options model (model/options.py): every method's options once, parsed the same way by
+"""The options model (model/growth/options.py): every method's options once, parsed the same way by
 the methods, the CLI and the API."""
 
 from __future__ import annotations
@@ -8,8 +8,7 @@ import sys
 
 import pytest
 
-from model.methods import method_defaults, method_names
-from model.options import (
+from model.growth.options import (
     STAGES,
     OptionError,
     method_options,
@@ -17,6 +16,7 @@ from model.options import (
     parse_options,
     tiles_by_itself,
 )
+from model.methods import method_defaults, method_names
 
 
 def test_every_registered_method_has_an_options_model_matching_its_registry_defaults() -> None:
@@ -62,7 +62,6 @@ def test_derived_defaults_follow_the_loop() -> None:
         ("region-growing", {"graph": "grid"}, "graph", "one of voxel, knn"),
         ("smoothness", {"angle_threshold": 0}, "angle_threshold", "> 0"),
         ("region-transformer", {"threshold": 1.0}, "threshold", "< 1"),
-        ("region-transformer", {"tail_fraction": 1.0}, "tail_fraction", "< 1"),
         ("region-transformer", {"unit_snap": "maybe"}, "unit_snap", "true or false"),
         ("region-transformer", {"patience": None}, "patience", "cannot be none"),
         ("region-transformer", {"weights": 3}, "weights", "text"),
@@ -70,7 +69,7 @@ def test_derived_defaults_follow_the_loop() -> None:
         ("lrgnet", {"seed_fragments": 50}, "seed_fragments", "unit_seeds true"),
         ("lrgnet", {"unit_seed_radius": 4}, "unit_seed_radius", "unit_seeds true"),
         ("lrgnet", {"reference": True, "batch_regions": 4}, "batch_regions", "batched loop"),
-        ("lrgnet", {"local_search": 2, "tail_fraction": 0.1}, "tail_fraction", "batched loop"),
+        ("lrgnet", {"local_search": 2, "skip_fragments": True}, "skip_fragments", "batched loop"),
         ("region-transformer", {"units": "none", "surface_snap": True}, "surface_snap", "units"),
         ("region-transformer", {"unit_votes": False, "unit_settle": True}, "unit_settle", "units"),
         (
@@ -127,7 +126,7 @@ def test_describe_and_schema_list_every_option_in_pipeline_order() -> None:
 
 def test_the_options_model_imports_neither_torch_nor_numpy() -> None:
     code = (
-        "import sys, model.options; "
+        "import sys, model.growth.options; "
         "assert 'torch' not in sys.modules and 'numpy' not in sys.modules, sorted(sys.modules)"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

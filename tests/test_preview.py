@@ -1,4 +1,4 @@
-"""Display samples and preview pictures (model/display.py, model/preview.py), and
+"""Display samples and preview pictures (model/results/display.py, model/results/preview.py), and
 `regiontx segment --preview`: real generated rooms, real PNG decoding (matplotlib's reader)."""
 
 from __future__ import annotations
@@ -14,7 +14,9 @@ from scipy.spatial import cKDTree
 from stack import run_cli
 
 import model.io as mio
-from model.display import (
+from model.data.synthetic import generate_scene
+from model.io import instance_colors
+from model.results.display import (
     DisplayError,
     decode_sample,
     encode_sample,
@@ -22,9 +24,7 @@ from model.display import (
     sample_chunks,
     sample_cloud,
 )
-from model.io import instance_colors
-from model.preview import PreviewError, overhead_mask, render_preview
-from model.synthetic import generate_scene
+from model.results.preview import PreviewError, overhead_mask, render_preview
 
 
 @pytest.fixture(scope="module")

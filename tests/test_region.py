@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model import region
-from model.features import normalize_region
-from model.region import (
+from model.geometry import region
+from model.geometry.features import normalize_region
+from model.geometry.region import (
     FAST_RULE,
     FREE,
     REFERENCE_RULE,

@@ -20,7 +20,7 @@ from schemathesis import checks as st_checks  # noqa: E402
 from stack import API_KEYS, Stack  # noqa: E402
 
 import model.io as mio  # noqa: E402
-from model.synthetic import generate_scene  # noqa: E402
+from model.data.synthetic import generate_scene  # noqa: E402
 from service.client import RegionTxClient  # noqa: E402
 
 MAX_EXAMPLES = 20

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from policies import framed
 
+from model.data.synthetic import generate_scene
+from model.eval.metrics import evaluate
 from model.io import PointCloud, read_labels, write_point_cloud
 from model.methods import Tiling, segment_cloud
-from model.metrics import evaluate
-from model.synthetic import generate_scene
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 from stack import run_cli
 
-from model.features import compute_features
-from model.samples import augment_xyz
-from model.scene import Scene
-from model.simulate import simulate_scene, simulate_trajectories
-from model.synthetic import generate_scene
+from model.data.scene import Scene
+from model.data.synthetic import generate_scene
+from model.geometry.features import compute_features
+from model.training.samples import augment_xyz
+from model.training.simulate import simulate_scene, simulate_trajectories
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

@@ -1,4 +1,4 @@
-"""model.streaming: working sets and labels streamed chunk by chunk, and `regiontx segment`
+"""model.large.streaming: working sets and labels streamed chunk by chunk, and `regiontx segment`
 on a LAZ file larger than the memory its process may use."""
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.features import voxelize
+from model.data.synthetic import generate_scene
+from model.geometry.features import voxelize
 from model.io import PointCloud, read_labels, read_point_cloud, write_point_cloud
+from model.large.streaming import StreamingError, stream_labels, stream_working_set
+from model.large.tiling import segment_large, segment_tiled
 from model.methods import Tiling, segment_cloud, tile_method
-from model.streaming import StreamingError, stream_labels, stream_working_set
-from model.synthetic import generate_scene
-from model.tiling import segment_large, segment_tiled
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -130,7 +130,8 @@ def test_cli_streams_above_the_threshold_and_refuses_npz(hall_files, tmp_path: P
 # HEADROOM: the streamed CLI must finish under the cap, the in-memory path must not.
 LIMITED_CHILD = """
 import resource, sys
-import model.baselines, model.segment, model.streaming, model.tiling, service.cli
+import model.baselines.classic, model.cli.segment, model.large.streaming, model.large.tiling
+import service.cli
 from model.io import read_point_cloud
 from model.methods import Tiling, segment_cloud
 

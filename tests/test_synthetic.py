@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.scene import Scene
-from model.synthetic import (
+from model.data.scene import Scene
+from model.data.synthetic import (
     SCENE_KINDS,
     SceneParameterError,
     _keep_mask,
@@ -168,7 +168,7 @@ def test_cli_rejects_bad_arguments(tmp_path: Path) -> None:
 def test_pipe_elbows_join_the_straight_runs_as_one_tube() -> None:
     from scipy.spatial import cKDTree
 
-    from model.synthetic import _add_pipe, _sample_surfaces, _stack, _Surfaces
+    from model.data.synthetic import _add_pipe, _sample_surfaces, _stack, _Surfaces
 
     surfaces = _Surfaces()
     corners = np.array([[0, 0, 0], [0, 0, 4], [5, 0, 4], [5, 3, 4], [5, 3, 1]], dtype=float)

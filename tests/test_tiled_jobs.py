@@ -17,13 +17,13 @@ import worker_plugins  # noqa: F401 (registers the test methods in this process 
 from scipy.spatial import cKDTree
 from stack import Stack, start_stack
 
-from model.display import decode_sample
-from model.instances import instance_table
+from model.data.synthetic import generate_scene
 from model.io import PointCloud, read_point_cloud, write_point_cloud
+from model.large.streaming import resolve_voxel_size, stream_working_set
+from model.large.tiling import plan_tiles
 from model.methods import Tiling, segment_cloud
-from model.streaming import resolve_voxel_size, stream_working_set
-from model.synthetic import generate_scene
-from model.tiling import plan_tiles
+from model.results.display import decode_sample
+from model.results.instances import instance_table
 from service.jobs import new_job_id, new_record
 from service.records import JobRecord
 from worker.queues import SEGMENT_QUEUE, SEGMENT_TASK

@@ -10,8 +10,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from model.methods import SegmentationCancelled, SegmentResult
-from model.tiling import (
+from model.large.tiling import (
     Tile,
     TilingError,
     merge_tile_labels,
@@ -19,6 +18,7 @@ from model.tiling import (
     segment_large,
     segment_tiled,
 )
+from model.methods import SegmentationCancelled, SegmentResult
 
 LINK_RADIUS = 0.15  # connected-components linking distance; objects are >= 0.35 m apart
 
@@ -268,8 +268,8 @@ def test_progress_can_cancel() -> None:
 
 def test_a_registered_baseline_runs_tiled_on_a_generated_scene() -> None:
 
+    from model.data.synthetic import generate_scene
     from model.methods import get_method, method_names, own_frame, tile_method
-    from model.synthetic import generate_scene
 
     if "dbscan" not in method_names():
         pytest.skip("dbscan is not registered")
@@ -311,7 +311,7 @@ def _record_tile_options(
 
 
 def test_a_method_that_tiles_by_itself_gets_tiles_of_its_own_extent_never_tiled_again() -> None:
-    from model.tiling import TileMethod, plan_for, segment_tiled
+    from model.large.tiling import TileMethod, plan_for, segment_tiled
 
     xyz, _ = _scene(with_u=False)  # 20 x 16 m
     own = TileMethod(run=_record_tile_options, tile_extent=5.0)
@@ -332,7 +332,7 @@ def test_a_method_that_tiles_by_itself_gets_tiles_of_its_own_extent_never_tiled_
 
 
 def test_every_executor_gives_the_same_labels() -> None:
-    from model.tiling import InProcessExecutor, ProcessPoolTileExecutor, local_executor
+    from model.large.tiling import InProcessExecutor, ProcessPoolTileExecutor, local_executor
 
     xyz, gt = _scene()
     runs = [
@@ -347,7 +347,7 @@ def test_every_executor_gives_the_same_labels() -> None:
 
 
 def test_segment_large_tiles_the_working_set_and_labels_every_input_point() -> None:
-    from model.features import voxelize
+    from model.geometry.features import voxelize
 
     xyz, gt = _scene()
     result = segment_large(
@@ -363,7 +363,7 @@ def test_segment_large_tiles_the_working_set_and_labels_every_input_point() -> N
 
 
 def test_a_plan_survives_a_round_trip_through_a_file(tmp_path) -> None:
-    from model.tiling import load_plan, save_plan
+    from model.large.tiling import load_plan, save_plan
 
     xyz, _ = _scene()
     tiles = plan_tiles(xyz, 10.0, 1.5)
@@ -417,7 +417,7 @@ def test_a_daemonic_process_runs_its_tiles_in_turn() -> None:
 def test_local_workers_are_the_cores_except_inside_a_tile_process(monkeypatch) -> None:
     import os
 
-    from model.tiling import local_workers
+    from model.large.tiling import local_workers
 
     assert local_workers(None) == len(os.sched_getaffinity(0))
     assert local_workers(3) == 3

@@ -1,4 +1,4 @@
-"""Tests of model.train and model.shard_reader on small shards written here."""
+"""Tests of model.training.train and model.training.shard_reader on small shards written here."""
 
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from model.network import load_weights
-from model.shard_reader import SampleSource, ShardError, open_shard_dirs, open_shards
-from model.train import (
+from model.nn.network import load_weights
+from model.training.shard_reader import SampleSource, ShardError, open_shard_dirs, open_shards
+from model.training.train import (
     DecisionCounts,
     augment,
     configure_parser,

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from policies import ColourOracle, Oracle, framed
 
-from model.features import compute_features, voxelize
-from model.grow import GrowthError, segment_with_network
-from model.metrics import evaluate
-from model.synthetic import generate_scene
-from model.units import (
+from model.data.synthetic import generate_scene
+from model.eval.metrics import evaluate
+from model.geometry.features import compute_features, voxelize
+from model.growth.grow import GrowthError, segment_with_network
+from model.growth.units import (
     UnitError,
     follow_surfaces,
     join_detached_pieces,
@@ -117,8 +117,8 @@ def test_unit_votes_decide_each_unit_as_a_whole(room) -> None:
 
 
 def test_unit_votes_overrule_a_minority_of_point_decisions() -> None:
-    from model.grow import GrowthConfig, grow
-    from model.region import StepRule
+    from model.geometry.region import StepRule
+    from model.growth.grow import GrowthConfig, grow
 
     # Two flat slabs side by side, one unit each, and a margin that puts every point in the
     # first neighbour set. The policy adds all of slab A and the three lowest rows of slab B:
@@ -189,8 +189,8 @@ class Counting(ConstantAdd):
 
 
 def test_a_unit_the_network_refuses_is_settled_after_one_evaluation() -> None:
-    from model.grow import GrowthConfig, grow
-    from model.region import StepRule
+    from model.geometry.region import StepRule
+    from model.growth.grow import GrowthConfig, grow
 
     # The policy adds nothing, so every seed stays a region of one point. Without settling,
     # every point of the strip is a seed and costs an evaluation; with it, each unit costs
@@ -213,8 +213,8 @@ def test_a_unit_the_network_refuses_is_settled_after_one_evaluation() -> None:
 
 
 def test_a_unit_held_by_one_finished_region_is_seeded_no_more() -> None:
-    from model.grow import GrowthConfig, _Growth, _label_settled
-    from model.region import VoxelGrid
+    from model.geometry.region import VoxelGrid
+    from model.growth.grow import GrowthConfig, _Growth, _label_settled
 
     feats, keys, local = _strip(10, rows=1)
     units = np.where(local[:, 0] < 5, 0, 1).astype(np.int64)  # five points each
@@ -246,8 +246,8 @@ def test_a_unit_held_by_one_finished_region_is_seeded_no_more() -> None:
 
 
 def test_a_region_with_only_declined_units_in_reach_finishes_without_a_call() -> None:
-    from model.grow import GrowthConfig, grow
-    from model.region import StepRule
+    from model.geometry.region import StepRule
+    from model.growth.grow import GrowthConfig, grow
 
     # Two slabs, one unit each, all in every neighbour box. A region takes its own slab in
     # its first step and declines the other; its next neighbour set holds only the declined
@@ -283,7 +283,7 @@ def test_default_units_are_colour_aware_region_growing(room) -> None:
 
 
 def test_unit_options_reach_the_unit_method(room) -> None:
-    from model.units import unit_method_options
+    from model.growth.units import unit_method_options
 
     assert unit_method_options({"unit.k": 8, "units": "auto", "k": 3}) == {"k": 8}
     _, vox = compute_features(room.xyz, room.rgb, 0.1)
@@ -300,8 +300,8 @@ def test_unit_options_reach_the_unit_method(room) -> None:
 
 
 def test_unit_seeds_start_each_region_as_its_whole_unit() -> None:
-    from model.grow import GrowthConfig, grow
-    from model.region import StepRule
+    from model.geometry.region import StepRule
+    from model.growth.grow import GrowthConfig, grow
 
     # Two 20-point units side by side on a long strip; the oracle adds its own unit only.
     # From one-point seeds the 1-voxel margin needs many steps to cross a unit; seeded as
@@ -324,8 +324,8 @@ def test_unit_seeds_start_each_region_as_its_whole_unit() -> None:
 
 
 def test_unit_seed_radius_keeps_the_seed_region_near_the_seed() -> None:
-    from model.grow import GrowthConfig, GrowthError, grow
-    from model.region import StepRule
+    from model.geometry.region import StepRule
+    from model.growth.grow import GrowthConfig, GrowthError, grow
 
     feats, keys, local = _strip(40, rows=1)
     units = (local[:, 0] >= 20).astype(np.int64)
@@ -376,8 +376,8 @@ class Seesaw:
 
 
 def test_stall_on_best_ends_a_region_that_grows_and_shrinks_in_turn() -> None:
-    from model.grow import GrowthConfig, grow
-    from model.region import StepRule
+    from model.geometry.region import StepRule
+    from model.growth.grow import GrowthConfig, grow
 
     feats, keys, _ = _strip(8, rows=1)
     cfg = GrowthConfig(
@@ -396,7 +396,7 @@ def test_stall_on_best_ends_a_region_that_grows_and_shrinks_in_turn() -> None:
 
 
 def test_unit_seed_options_reach_learned_growth() -> None:
-    from model.grow import growth_config, learned_options
+    from model.growth.grow import growth_config, learned_options
 
     config = growth_config({}, None, learned_options("lrgnet", {"unit_seeds": "true"}), False, 8)
     assert config.unit_seeds and config.stall_on_best and config.join_shared_units
@@ -426,7 +426,7 @@ def test_unit_seed_options_reach_learned_growth() -> None:
 
 
 def test_join_shared_units_merges_growing_regions_only_within_a_unit() -> None:
-    from model.grow import _merge_groups, _Slot
+    from model.growth.grow import _merge_groups, _Slot
 
     # Region 0 (points 0, 1) adds all of region 1 (points 2, 3) in its neighbour set.
     live = [_Slot(region=np.array([0, 1]), code=-2), _Slot(region=np.array([2, 3]), code=-3)]
@@ -443,7 +443,7 @@ def test_join_shared_units_merges_growing_regions_only_within_a_unit() -> None:
 
 
 def test_join_shared_units_follows_unit_seeds_unless_set() -> None:
-    from model.grow import growth_config, learned_options
+    from model.growth.grow import growth_config, learned_options
 
     assert growth_config(
         {}, None, learned_options("lrgnet", {"unit_seeds": True}), False, 8
@@ -456,7 +456,7 @@ def test_join_shared_units_follows_unit_seeds_unless_set() -> None:
 
 
 def test_region_growing_with_surfaces_equals_two_region_growing_runs(room) -> None:
-    from model.baselines import region_growing_with_surfaces
+    from model.baselines.classic import region_growing_with_surfaces
     from model.methods import get_method
 
     grow_rg = get_method("region-growing")
@@ -492,8 +492,8 @@ def test_surface_units_give_smooth_surfaces_only_when_asked(room) -> None:
 
 
 def test_seed_fragments_join_the_small_units_of_the_seed_surface() -> None:
-    from model.grow import GrowthConfig, grow
-    from model.region import StepRule
+    from model.geometry.region import StepRule
+    from model.growth.grow import GrowthConfig, grow
 
     # A strip of 40 points: one smooth surface of three colour units (20 + 5 + 5 points)
     # and a second surface of one unit (10 points). The policy adds nothing, so every
@@ -522,8 +522,8 @@ def test_seed_fragments_join_the_small_units_of_the_seed_surface() -> None:
 
 
 def test_seed_fragments_are_the_region_transformers_default() -> None:
-    from model.grow import growth_config, learned_options
-    from model.options import SEED_FRAGMENT_POINTS
+    from model.growth.grow import growth_config, learned_options
+    from model.growth.options import SEED_FRAGMENT_POINTS
 
     assert learned_options("region-transformer", {})["seed_fragments"] == SEED_FRAGMENT_POINTS
     assert learned_options("lrgnet", {})["seed_fragments"] == 0
@@ -590,8 +590,8 @@ def test_a_surface_no_region_is_built_on_goes_to_the_smallest_region_holding_a_s
 def _real_scan_runner(dataset: str, folder, name: str, arch: str, voxel: float):
     """(scene, labels(**options) of `arch` on it at seed 0, the smooth surface of every point,
     the detached step's voxel) for a real scan."""
-    from model.datasets import load_scene
-    from model.features import auto_voxel_size
+    from model.data.datasets import load_scene
+    from model.geometry.features import auto_voxel_size
 
     scene = framed(load_scene(dataset, folder, name))
 
@@ -747,7 +747,7 @@ def test_a_region_of_one_surface_is_left_as_it_is() -> None:
 
 @pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
 def test_detached_snap_runs_after_the_surface_snap_unless_switched_off(arch) -> None:
-    from model.features import auto_voxel_size
+    from model.geometry.features import auto_voxel_size
 
     # Growth that follows the ground truth of a small generated plant, untiled: at 20k
     # points its pipes and tray pieces leave detached pieces in neighbouring regions.

@@ -33,9 +33,9 @@ from stack import (
     wait_until,
 )
 
+from model.data.synthetic import generate_scene
+from model.eval.metrics import evaluate
 from model.io import PointCloud, read_point_cloud, write_point_cloud
-from model.metrics import evaluate
-from model.synthetic import generate_scene
 from service.jobs import UploadStore, isoformat, new_job_id, new_record, utcnow
 from service.records import JobRecord
 from worker import webhooks
@@ -475,7 +475,7 @@ def test_leftovers_of_killed_processes_are_removed_from_tmp(
 def test_worker_modules_do_not_import_torch() -> None:
     code = (
         "import sys, worker.celery_app, worker.tasks, worker.main; "
-        "print('torch' in sys.modules, 'model.grow' in sys.modules)"
+        "print('torch' in sys.modules, 'model.growth.grow' in sys.modules)"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True
@@ -531,7 +531,7 @@ def test_region_transformer_job(worker_stack: Stack, scene_files: dict[str, Any]
 def test_weights_are_loaded_once_per_process_and_reloaded_when_retrained(
     tmp_path: Path,
 ) -> None:
-    from model.network import build_network, load_weights_cached, save_weights
+    from model.nn.network import build_network, load_weights_cached, save_weights
 
     path = tmp_path / "rt.pt"
     net = build_network("region-transformer", "small")

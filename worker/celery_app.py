@@ -1,7 +1,7 @@
 """The Celery application, configured from `service.settings` for long jobs that are never lost.
 
 The API imports this module to send tasks by name, so it must stay light: no torch, no
-`model.network`/`model.grow`, and not even `worker.tasks` (that is only imported by worker
+`model.nn.network`/`model.growth.grow`, and not even `worker.tasks` (that is only imported by worker
 processes, through `include`).
 
 Why each setting:

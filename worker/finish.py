@@ -21,7 +21,7 @@ logger = logging.getLogger("regiontx.worker")
 
 # The labelled clouds of every succeeded job, results `result_<fmt>`.
 RESULT_FORMATS = ("ply", "las", "laz")
-# Per-instance geometry files (model.instances), results `result_<fmt>` like the clouds.
+# Per-instance geometry files (model.results.instances), results `result_<fmt>` like the clouds.
 INSTANCE_FORMATS = ("json", "geojson", "csv")
 
 # The `type` URIs of service.problems (kept here so workers do not import the web framework;
@@ -164,7 +164,7 @@ def client_detail(record: JobRecord, detail: str) -> str:
 def store_instances(ctx: WorkerContext, job_id: str, table: Any) -> dict[str, str]:
     """Write an InstanceTable as jobs/<id>/instances.{json,geojson,csv}; returns the
     `results` entries (result_json, result_geojson, result_csv) naming their keys."""
-    from model.instances import write_instances
+    from model.results.instances import write_instances
 
     results: dict[str, str] = {}
     ctx.settings.tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -182,11 +182,11 @@ def job_metrics(
     labels: np.ndarray, ground_truth: np.ndarray | None, method: str, stats: dict[str, Any]
 ) -> dict[str, Any]:
     """Return a job's `metrics`: instance statistics, the scores against `ground_truth` when
-    there is one (model.metrics.evaluate), the method and the run's scalar `stats`."""
+    there is one (model.eval.metrics.evaluate), the method and the run's scalar `stats`."""
     labels = np.asarray(labels)
     metrics = instance_statistics(labels)
     if ground_truth is not None:
-        from model.metrics import evaluate
+        from model.eval.metrics import evaluate
 
         metrics.update(json_scalars(evaluate(labels, ground_truth)))
     metrics["method"] = method

@@ -218,8 +218,8 @@ def _run_started(
     ctx: WorkerContext, job_id: str, record: JobRecord, on_final: FinalHook | None
 ) -> str:
     """Run a job already marked running; returns its final status."""
-    from model.display import sample_cloud
     from model.methods import SegmentationCancelled, segment_cloud
+    from model.results.display import sample_cloud
 
     reporter = ProgressReporter(ctx.store, job_id)
     try:
@@ -240,7 +240,7 @@ def _run_started(
             raise SegmentationCancelled("canceled after segmentation")
         labels = np.asarray(result.labels, dtype=np.int32)
         results = _write_outputs(ctx, job_id, cloud, labels, reporter)
-        from model.instances import instance_table
+        from model.results.instances import instance_table
 
         table = instance_table(cloud.xyz, labels, cloud.rgb)
         results.update(

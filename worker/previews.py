@@ -18,8 +18,8 @@ from service.storage import Storage
 if TYPE_CHECKING:
     import numpy as np
 
-    from model.display import DisplaySample
     from model.io import PointCloud
+    from model.results.display import DisplaySample
 
 logger = logging.getLogger("regiontx.worker")
 
@@ -36,11 +36,11 @@ def store_previews(
 ) -> dict[str, str]:
     """Store the display sample and a default-size PNG per view; returns their result keys.
 
-    `make_sample` returns the job's `model.display.DisplaySample`. Returns {} (and logs why)
+    `make_sample` returns the job's `model.results.display.DisplaySample`. Returns {} (and logs why)
     when the pictures cannot be made.
     """
-    from model.display import encode_sample
-    from model.preview import VIEWS, render_preview
+    from model.results.display import encode_sample
+    from model.results.preview import VIEWS, render_preview
 
     results: dict[str, str] = {}
     try:
@@ -72,7 +72,7 @@ class SampleTap:
     """
 
     def __init__(self, job_id: str, total_points: int) -> None:
-        from model.display import ChunkSampler
+        from model.results.display import ChunkSampler
 
         self.job_id = job_id
         self.sampler = ChunkSampler(total_points)

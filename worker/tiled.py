@@ -2,13 +2,13 @@
 
 A job whose input has more points than `REGIONTX_TILE_ABOVE_POINTS` is not segmented by
 its segment task. That task *splits* it instead (`split_job`): it streams the working set
-from the input (model.streaming, memory bounded by the working set + one chunk), plans
-overlapping xy tiles (`model.tiling.plan_for`, the tiling engine's plan: tiles no larger
+from the input (model.large.streaming, memory bounded by the working set + one chunk), plans
+overlapping xy tiles (`model.large.tiling.plan_for`, the tiling engine's plan: tiles no larger
 than a learned method's own tile extent), stores the working set, the plan and each
 tile's points in storage under `jobs/<id>/tiles/`, and dispatches
 `chord(group(tile tasks), merge task)` on the `segment` queue, so every worker of the
 deployment takes tiles. The chord is the engine's third executor: each tile task
-(`run_tile`) segments one tile through `model.tiling.run_tile` with the engine's
+(`run_tile`) segments one tile through `model.large.tiling.run_tile` with the engine's
 `tile_options` (no tile is tiled again) and stores its labels; the merge task
 (`merge_job`) joins the tiles' instances (`merge_tile_labels`), streams labels to every
 input point and the result files, and finishes the job through `worker.finish.finish_job`,
@@ -106,7 +106,7 @@ def is_large(ctx: WorkerContext, record: JobRecord) -> bool:
 
 
 def _voxel_size(path: Path, method: str, kwargs: dict[str, Any], fmt: str | None) -> float:
-    from model.streaming import resolve_voxel_size
+    from model.large.streaming import resolve_voxel_size
 
     return resolve_voxel_size(path, method, kwargs.get("voxel_size"), format=fmt)
 
@@ -123,9 +123,9 @@ def split_job(
     Returns "running" once the chord is sent (its tasks finish the job), else the final
     status the job reached here (canceled, failed).
     """
+    from model.large.streaming import stream_working_set
+    from model.large.tiling import plan_for, save_plan
     from model.methods import SegmentationCancelled, tile_method
-    from model.streaming import stream_working_set
-    from model.tiling import plan_for, save_plan
 
     store = ctx.store
     try:
@@ -136,9 +136,7 @@ def split_job(
             ctx,
             job_id,
             lambda done, total: SPLIT_END * done / max(2 * (total or done), 1),
-            lambda current: (
-                bool(current.cancel_requested) or current.status in FINAL_STATUSES
-            ),
+            lambda current: bool(current.cancel_requested) or current.status in FINAL_STATUSES,
             "reading",
         )
 
@@ -268,9 +266,9 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
     Raises the method's exception when the tile fails (the task retries it); a canceled
     job cancels the tile ("skipped").
     """
+    from model.large.tiling import run_tile as run_one_tile
+    from model.large.tiling import tile_options
     from model.methods import SegmentationCancelled, tile_method
-    from model.tiling import run_tile as run_one_tile
-    from model.tiling import tile_options
 
     record = ctx.store.get(job_id)
     if record is None or record.status in FINAL_STATUSES:
@@ -387,7 +385,7 @@ class MergedJob:
     """A tiled job's merged outputs, stored: what `finish_job` needs to finish it."""
 
     labels: np.ndarray  # every input point's label (a memory map of the stored labels)
-    table: Any  # model.instances.InstanceTable
+    table: Any  # model.results.instances.InstanceTable
     results: dict[str, str]
     ground_truth: np.ndarray | None
     stats: dict[str, Any]
@@ -463,7 +461,7 @@ def _fail_for_missing_tiles(
 
 def _merged_working_labels(ctx: WorkerContext, job_id: str, tmp: Path) -> tuple[np.ndarray, int]:
     """Return the working set's labels merged from the stored tiles, and the tile count."""
-    from model.tiling import load_plan, merge_tile_labels
+    from model.large.tiling import load_plan, merge_tile_labels
 
     plan_path = tmp / "plan.npz"
     with closing(ctx.storage.open_read(f"{tiles_prefix(job_id)}/plan.npz")) as src:
@@ -475,7 +473,7 @@ def _merged_working_labels(ctx: WorkerContext, job_id: str, tmp: Path) -> tuple[
 
 def _stored_working_set(ctx: WorkerContext, job_id: str) -> Any:
     """Return the job's WorkingSet as split_job stored it (voxel tables, no points)."""
-    from model.streaming import WorkingSet
+    from model.large.streaming import WorkingSet
 
     stored = _load_npz(ctx, f"{tiles_prefix(job_id)}/working.npz")
     return WorkingSet(
@@ -496,9 +494,9 @@ def _stored_working_set(ctx: WorkerContext, job_id: str) -> Any:
 def _write_merged(ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path) -> MergedJob:
     """Merge the tiles, stream the labels to every input point and the result files, store
     them with the pictures; returns what finishing the job needs."""
-    from model.instances import instance_table_from_file
     from model.io import read_labels
-    from model.streaming import stream_labels
+    from model.large.streaming import stream_labels
+    from model.results.instances import instance_table_from_file
 
     working_labels, n_tiles = _merged_working_labels(ctx, job_id, tmp)
     working = _stored_working_set(ctx, job_id)

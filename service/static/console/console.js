@@ -60,7 +60,7 @@ function upload(file, label) {
 const shown = (value) => (value === null || value === undefined ? "none" : String(value));
 
 function optionField(option) {
-  // One field of a method's options model (model.options); empty means the method's default.
+  // One field of a method's options model (model.growth.options); empty means the method's default.
   const label = document.createElement("label");
   label.textContent = option.name.replaceAll("_", " ");
   const needs = option.requires.length ? ` (needs ${option.requires.join("; ")})` : "";

@@ -5,7 +5,7 @@
 const HEADER_BYTES = 56;
 const RECORD_BYTES = 24;
 
-// Decode the binary display sample (layout: model/display.py).
+// Decode the binary display sample (layout: model/results/display.py).
 export function decodePoints(buffer) {
   const view = new DataView(buffer);
   const magic = String.fromCharCode(...new Uint8Array(buffer, 0, 4));

@@ -16,12 +16,12 @@ from typing import Any
 
 from tqdm import tqdm
 
-from model.cli_common import CommandError, add_method_arguments, fail, method_kwargs
-from model.datasets import DATASETS, SPLITS, list_scenes, load_scene, shared_data_dir
+from model.cli.cli_common import CommandError, add_method_arguments, fail, method_kwargs
+from model.data.datasets import DATASETS, SPLITS, list_scenes, load_scene, shared_data_dir
+from model.eval.metrics import evaluate, mean_metrics
+from model.eval.robust import SOURCES, VARIANTS, format_summary, pick, run_suite, summarize
+from model.growth.options import default_method
 from model.methods import SegmentationCancelled, get_method
-from model.metrics import evaluate, mean_metrics
-from model.options import default_method
-from model.robust import SOURCES, VARIANTS, format_summary, pick, run_suite, summarize
 
 ROW_KEYS = (
     "scene",
@@ -52,12 +52,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--split",
         default="all",
         choices=("all", "train", "val"),
-        help="all scenes in the folder (default), or the train/val split of model.datasets",
+        help="all scenes in the folder (default), or the train/val split of model.data.datasets",
     )
     parser.add_argument("--json", default=None, metavar="PATH", help="write results as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     add_method_arguments(parser, default_method())
-    suite = parser.add_argument_group("robustness suite (--suite robust; model/robust.py)")
+    suite = parser.add_argument_group("robustness suite (--suite robust; model/eval/robust.py)")
     suite.add_argument(
         "--suite",
         choices=("robust",),

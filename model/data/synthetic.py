@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
-from model.scene import Scene
+from model.data.scene import Scene
 
 SCENE_KINDS = ("room", "industrial")
 

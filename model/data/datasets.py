@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.data.scene import Scene
 from model.io import PointCloudError, read_point_cloud
-from model.scene import Scene
 
 __all__ = [
     "DATASETS",
@@ -54,7 +54,7 @@ class DatasetError(ValueError):
 
 DATASETS: tuple[str, ...] = ("scannet", "scannet-raw", "mosd", "s3dis", "semantickitti")
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "raw"
+SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "raw"
 SHARED_DATA_ENV = "REGIONTX_SHARED_DATA"
 _SHARED_SUBDIRS = {
     "scannet": "picwoon__votenet/scannet/scannet_train_detection_data",

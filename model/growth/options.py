@@ -5,7 +5,7 @@ submit time with the same model the methods parse them with (`parse_options`), a
 `regiontx segment --help-options METHOD` and the web console show them (`describe`,
 `options_schema`).
 
-Stages follow the learned methods' pipeline (`model.grow.PIPELINE`): `run` (weights, threads,
+Stages follow the learned methods' pipeline (`model.growth.grow.PIPELINE`): `run` (weights, threads,
 tiles), `prepare` (working set, features, surface units), `seed`, `grow`, `post` (rules after
 growth). A baseline's options are all `prepare` or `grow`.
 
@@ -364,9 +364,6 @@ def _learned_options(unit_seeds: bool, seed_fragments: int, tile_extent: float) 
         Option("skip_fragments", "bool", None, "seed",
                "seeds whose neighbourhood cannot reach min_region_points finish without a call; "
                "none: on in the batched loop", nullable=True, requires=b),
-        Option("tail_fraction", "number", 0.0, "seed",
-               "stop seeding once this fraction of the working points is free", minimum=0,
-               maximum=1, below=True, requires=b),
         Option("reference", "bool", False, "grow",
                "the faithful one-region loop (LRGNet margins, no units) instead of batched growth"),
         Option("local_search", "int", 0, "grow",

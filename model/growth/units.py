@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.features import Voxelization, symmetric_eig3, voxel_neighbour_pairs, voxelize
-from model.options import UNIT_METHODS, UNIT_OPTION_PREFIX
+from model.geometry.features import Voxelization, symmetric_eig3, voxel_neighbour_pairs, voxelize
+from model.growth.options import UNIT_METHODS, UNIT_OPTION_PREFIX
 
 # Methods whose segments may serve as units (classic, fast, torch-free).
 # Options the units start from, before "unit.NAME" options: region-growing units also need
@@ -103,7 +103,7 @@ def surface_units(
     """
     if method not in UNIT_METHODS:
         raise UnitError(f"units must be one of {', '.join(UNIT_METHODS)} or none, got {method!r}")
-    from model.baselines import region_growing_with_surfaces
+    from model.baselines.classic import region_growing_with_surfaces
     from model.methods import get_method
 
     settings = {**UNIT_DEFAULTS.get(method, {}), **(options or {})}

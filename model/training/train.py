@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from model.network import (
+from model.nn.network import (
     ARCHS,
     DEFAULT_CONFIG,
     WeightsError,
@@ -40,7 +40,7 @@ from model.network import (
     resolve_device,
     save_weights,
 )
-from model.shard_reader import Batch, SampleSource, ShardError, ShardSet, open_shard_dirs
+from model.training.shard_reader import Batch, SampleSource, ShardError, ShardSet, open_shard_dirs
 
 CHECKPOINT_VERSION = 1
 HISTORY_FIELDS = (

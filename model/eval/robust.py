@@ -2,7 +2,7 @@
 scans come in (no colour, grey intensity, georeferenced offsets, rotation, density, noise,
 units), plus generated rooms and halls with seeds never used in training.
 
-`regiontx eval --suite robust --method M` runs it (`model/evaluate.py`). One row per
+`regiontx eval --suite robust --method M` runs it (`model/eval/evaluate.py`). One row per
 (source, scan, variant, seed); `summarize` reports each variant family and each source with
 the mean, the standard error over scans (seeds averaged first) and the number of scans.
 Translated variants also report how far their labels agree with the untranslated run of the
@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from model.datasets import SPLITS, list_scenes, load_scene, shared_data_dir
-from model.metrics import evaluate
-from model.scene import Scene
+from model.data.datasets import SPLITS, list_scenes, load_scene, shared_data_dir
+from model.data.scene import Scene
+from model.eval.metrics import evaluate
 
 UTM_OFFSET = np.array([500_000.0, 5_200_000.0, 300.0])
 ECEF_OFFSET = np.array([4_201_234.567, 1_012_345.678, 4_765_432.109])
@@ -138,7 +138,7 @@ class Source:
     """A family of labelled scans: a dataset folder, or generated scenes of one kind."""
 
     name: str
-    dataset: str  # a model.datasets name, or "generated"
+    dataset: str  # a model.data.datasets name, or "generated"
     folder: str | None = None  # under ../shared/data/raw; None: the dataset's own folder
     kind: str | None = None  # generated scenes: "room" | "industrial"
     full_resolution: bool = True
@@ -151,7 +151,7 @@ class Source:
 
     def scans(self, split: str = "all") -> list[str]:
         """Return the names of this source's scans ([] when its folder is absent); `split`
-        "train"/"val" keeps the scans of that side of `model.datasets.SPLITS` (generated
+        "train"/"val" keeps the scans of that side of `model.data.datasets.SPLITS` (generated
         scenes, never trained on, are always kept)."""
         if self.dataset == "generated":
             return [f"{self.kind}-{seed}" for seed in GENERATED_SEEDS]
@@ -165,7 +165,7 @@ class Source:
     def load(self, name: str) -> Scene:
         """Return scan `name` of this source."""
         if self.dataset == "generated":
-            from model.synthetic import generate_scene
+            from model.data.synthetic import generate_scene
 
             kind, seed = name.rsplit("-", 1)
             scene = generate_scene(kind, GENERATED_POINTS[kind], int(seed))

@@ -1,7 +1,7 @@
 """The region-growing networks: Region-Transformer and the LRGNet baseline, and their weights.
 
 Both map an inlier set `(B, Ni, 13)` and a neighbour set `(B, Nn, 13)` of region-normalized
-13-D features (model.features.FEATURE_NAMES) to per-inlier remove logits `(B, Ni)` and
+13-D features (model.geometry.features.FEATURE_NAMES) to per-inlier remove logits `(B, Ni)` and
 per-neighbour add logits `(B, Nn)`. Positions for kNN and positional encoding are the first
 three feature columns. Any Ni, Nn >= 1 is accepted; the set sizes a network was trained
 with travel in its weights file's meta.
@@ -17,12 +17,12 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from model.layers import BlockStack, knn_graph, pointwise_mlp, relative_positions
+from model.nn.layers import BlockStack, knn_graph, pointwise_mlp, relative_positions
 
 FEATURES = 13
 FORMAT_VERSION = 1
 ARCHS = ("region-transformer", "lrgnet")
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 DEFAULT_WEIGHTS: dict[str, Path] = {arch: WEIGHTS_DIR / f"{arch}.pt" for arch in ARCHS}
 
 

@@ -3,11 +3,11 @@
 The output format follows OUTPUT's extension (or --output-format): ply, las, laz and npz
 write the cloud with its instance field; npy, csv, txt and json write the labels alone
 (int32, -1 for points with non-finite coordinates). `--instances FILE` also writes one
-record per instance (model.instances: .json, .geojson or .csv). One JSON line on stdout
+record per instance (model.results.instances: .json, .geojson or .csv). One JSON line on stdout
 summarizes the run: points, instances, seconds, and the metrics when ground truth is given.
 (int32, -1 for points with non-finite coordinates). One JSON line on stdout summarizes the
 run: points, instances, seconds, and the metrics when ground truth is given. `--preview
-PNG` also draws the labelled cloud in instance colours (`model.preview`, the picture the
+PNG` also draws the labelled cloud in instance colours (`model.results.preview`, the picture the
 service renders for a job).
 """
 
@@ -22,20 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from model.cli_common import (
+from model.cli.cli_common import (
     CommandError,
     add_method_arguments,
     fail,
     method_kwargs,
     progress_bar,
 )
-from model.instances import (
-    InstanceTable,
-    instance_file_format,
-    instance_table,
-    instance_table_from_file,
-    write_instances,
-)
+from model.growth.options import default_method, tiles_by_itself
 from model.io import (
     PointCloud,
     inspect_point_cloud,
@@ -50,7 +44,13 @@ from model.methods import (
     get_method,
     segment_cloud,
 )
-from model.options import default_method, tiles_by_itself
+from model.results.instances import (
+    InstanceTable,
+    instance_file_format,
+    instance_table,
+    instance_table_from_file,
+    write_instances,
+)
 
 DEFAULT_CHUNK_POINTS = 500_000
 LABEL_ONLY_FORMATS = ("npy", "csv", "txt", "json")
@@ -183,7 +183,7 @@ def check_preview(args: argparse.Namespace) -> None:
     """Raise CommandError when the --preview arguments cannot make a picture."""
     if args.preview is None:
         return
-    from model.preview import PreviewError, check_request
+    from model.results.preview import PreviewError, check_request
 
     if Path(args.preview).suffix.lower() != ".png":
         raise CommandError(f"--preview writes a PNG: {args.preview!r} must end in .png")
@@ -194,8 +194,8 @@ def check_preview(args: argparse.Namespace) -> None:
 
 
 def write_preview_file(args: argparse.Namespace, sample: Any) -> None:
-    """Render `sample` (a model.display.DisplaySample) to args.preview."""
-    from model.preview import render_preview
+    """Render `sample` (a model.results.display.DisplaySample) to args.preview."""
+    from model.results.preview import render_preview
 
     png = render_preview(sample, args.preview_view, args.preview_width, args.preview_height)
     Path(args.preview).write_bytes(png)
@@ -226,8 +226,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             bar.close()
     write_output(args.output, fmt, cloud, result.labels)
     if args.preview is not None:
-        from model.display import sample_cloud
-        from model.preview import PREVIEW_POINTS
+        from model.results.display import sample_cloud
+        from model.results.preview import PREVIEW_POINTS
 
         write_preview_file(args, sample_cloud(cloud.xyz, None, result.labels, PREVIEW_POINTS))
     summary = run_summary(args, result.stats)
@@ -265,8 +265,8 @@ def instances_written(path: str, table: InstanceTable) -> dict[str, Any]:
 
 
 def rounded_metrics(labels: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
-    """Return model.metrics.evaluate(labels, gt) with counts as ints and scores rounded."""
-    from model.metrics import evaluate  # scipy: only when there is ground truth
+    """Return model.eval.metrics.evaluate(labels, gt) with counts as ints and scores rounded."""
+    from model.eval.metrics import evaluate  # scipy: only when there is ground truth
 
     metrics = evaluate(labels, gt)
     return {k: int(v) if k.startswith("instances_") else round(v, 4) for k, v in metrics.items()}
@@ -278,12 +278,12 @@ def run_streamed(
     """Segment a file above the tiling threshold without loading it; returns the summary.
 
     The working set is streamed from the file, tiled, and the labels streamed back out
-    (model.streaming), so memory is bounded by the working set and one chunk. Ground truth,
+    (model.large.streaming), so memory is bounded by the working set and one chunk. Ground truth,
     when given, costs one integer per point more (for the metrics).
     """
     import tempfile
 
-    from model.streaming import segment_file
+    from model.large.streaming import segment_file
 
     if fmt == "npz":
         raise CommandError(
@@ -297,8 +297,8 @@ def run_streamed(
         also = {"npy": Path(tmp) / "labels.npy"} if want_labels and fmt != "npy" else None
         sampler = None
         if args.preview is not None:
-            from model.display import ChunkSampler
-            from model.preview import PREVIEW_POINTS
+            from model.results.display import ChunkSampler
+            from model.results.preview import PREVIEW_POINTS
 
             total = inspect_point_cloud(args.input, format=args.format).points
             sampler = ChunkSampler(total, PREVIEW_POINTS)

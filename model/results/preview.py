@@ -2,7 +2,7 @@
 
 Points are drawn in their instance colours (`model.io.instance_colors`, the colours of the
 result files) with matplotlib's Agg canvas (no display, no GPU, no pyplot state), from a
-`model.display.DisplaySample` cut to `PREVIEW_POINTS`: large clouds are subsampled for the
+`model.results.display.DisplaySample` cut to `PREVIEW_POINTS`: large clouds are subsampled for the
 picture, never for the labels. Flat instances at the top (a ceiling, a roof:
 `overhead_mask`) are left out of the picture so the inside shows; the legend says so, and
 gives the instance count, the points and the largest instances. Torch-free: the API may
@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from model.display import DisplaySample, sample_cloud
 from model.io import instance_colors
+from model.results.display import DisplaySample, sample_cloud
 
 VIEWS = ("top", "perspective")
 DEFAULT_VIEW = "top"

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model.features import normalize_region
+from model.geometry.features import normalize_region
 
 # Owner codes of working points (owner >= 0: the id of a finished region).
 FREE = -1

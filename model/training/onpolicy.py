@@ -1,8 +1,9 @@
 """On-policy training states: grow with a trained network, label what it saw from ground truth.
 
-The simulated trajectories of `model.simulate` follow ground truth with injected noise, so a
-network trained only on them never sees the states its own mistakes lead to: a region that
-has already swallowed part of the floor, a chair cut in two by an early removal. Here the
+The simulated trajectories of `model.training.simulate` follow ground truth with injected
+noise, so a network trained only on them never sees the states its own mistakes lead to: a
+region that has already swallowed part of the floor, a chair cut in two by an early removal.
+Here the
 network drives the real batched growth loop on an instance-labelled scan, and every state it
 evaluates becomes a training sample with exact labels for the instance the region holds most
 of (the DAgger recipe: aggregate the learner's states, label them with the expert).
@@ -19,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from model.features import voxelize
-from model.grow import (
+from model.data.scene import Scene
+from model.geometry.features import voxelize
+from model.growth.grow import (
     TILE_OVERLAP,
     Policy,
     grow_prepared,
@@ -29,10 +31,9 @@ from model.grow import (
     learned_options,
     prepare,
 )
+from model.growth.units import majority_per_group
 from model.methods import own_frame
-from model.samples import augment_xyz, empty_samples
-from model.scene import Scene
-from model.units import majority_per_group
+from model.training.samples import augment_xyz, empty_samples
 
 NETWORK_POLICIES = ("region-transformer", "lrgnet")
 MIN_REGION_POINTS = 8  # the learned methods' default: smaller seeds finish without a call
@@ -106,8 +107,8 @@ class RecordingPolicy:
 def load_network_policy(arch: str, weights: str | None, device: str = "cpu") -> tuple[Any, dict]:
     """Return (NetworkPolicy, weights metadata plus `network_config`, the network's config) for
     `arch` from `weights` (default: the shipped file)."""
-    from model.grow import NetworkPolicy
-    from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
+    from model.growth.grow import NetworkPolicy
+    from model.nn.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
     if arch not in NETWORK_POLICIES:
         raise ValueError(f"unknown policy network {arch!r}; choose one of {NETWORK_POLICIES}")
@@ -130,7 +131,7 @@ def onpolicy_scene(
     """Yield, per augmented copy of `scene`, the labelled states `policy` visits while it
     grows the copy with the batched loop (`options` as for the learned methods).
 
-    Items have the layout of `model.simulate.simulate_scene`: (inliers (S,Ni,13) f32,
+    Items have the layout of `model.training.simulate.simulate_scene`: (inliers (S,Ni,13) f32,
     neighbours (S,Nn,13) f32, remove (S,Ni) u8, add (S,Nn) u8, regions grown). Growth
     votes over surface units as inference does (`units` option, default "auto"), and a
     cloud wider than the network's tiles is grown tile by tile as inference grows it
@@ -151,7 +152,7 @@ def onpolicy_scene(
         for part_xyz, part_rgb, part_instances in _growth_parts(
             xyz, scene, voxel_size, growth_tile_extent(opts, xyz)
         ):
-            # The pipeline's prepare and grow steps (model.grow.PIPELINE), with a recorder.
+            # The pipeline's prepare and grow steps (model.growth.grow.PIPELINE), with a recorder.
             prepared = prepare(part_xyz, part_rgb, voxel_size, opts, config, for_labels=False)
             truth = voxel_majority(prepared.vox.inverse, part_instances, len(prepared.features))
             recorder = RecordingPolicy(policy, truth)
@@ -172,12 +173,12 @@ def _growth_parts(
 ) -> Iterator[tuple[np.ndarray, np.ndarray | None, np.ndarray]]:
     """Yield (xyz, rgb, instances) of every growth inference would run on `xyz` (one copy of
     `scene`): the cloud itself, or with `tile` > 0 the xy tiles of its working set, as
-    `model.grow._grow_in_tiles` cuts them (voxel representatives, 1 m overlap; each
+    `model.growth.grow._grow_in_tiles` cuts them (voxel representatives, 1 m overlap; each
     representative carries its voxel's majority instance)."""
     if tile <= 0:
         yield xyz, scene.rgb, scene.instances
         return
-    from model.tiling import plan_tiles
+    from model.large.tiling import plan_tiles
 
     vox = voxelize(xyz, voxel_size)
     rep = vox.representative

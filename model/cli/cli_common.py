@@ -9,8 +9,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from model.growth.options import COMMON_PARAMETERS, OptionError, method_options, option_methods
 from model.methods import ProgressFn, method_names
-from model.options import COMMON_PARAMETERS, OptionError, method_options, option_methods
 
 
 class CommandError(ValueError):

@@ -1,15 +1,16 @@
 """Training samples shared by both recorders: the shard layout and the scene augmentation.
 
-`model.simulate` (noisy ground-truth growth) and `model.onpolicy` (growth driven by a
-trained network) both augment a scene with `augment_xyz` and both yield samples in the
-layout `empty_samples` spells out, so `model.simulate.ShardWriter` writes either.
+`model.training.simulate` (noisy ground-truth growth) and `model.training.onpolicy`
+(growth driven by a trained network) both augment a scene with `augment_xyz` and both yield
+samples in the layout `empty_samples` spells out, so `model.training.simulate.ShardWriter`
+writes either.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-FEATURES = 13  # feature columns of every inlier and neighbour point (model.features)
+FEATURES = 13  # feature columns of every inlier and neighbour point (model.geometry.features)
 
 
 def augment_xyz(xyz: np.ndarray, code: int, angle: float) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 Spec: docs ALGORITHM.md section 4. For every augmented copy of an instance-labelled scan,
 seeds are taken in random order; each grows towards its ground-truth instance with the
-step geometry of `model.region` (the same rule inference uses), with decisions taken from
+step geometry of `model.geometry.region` (the same rule inference uses), with decisions taken from
 ground truth and flipped with a per-region mistake probability that decays by 0.01 per step
 and drops to 0 once the region's box stops growing. Every step with a non-empty neighbour
 set is one training sample; its labels are always exact ground truth.
@@ -22,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from model.features import compute_features
-from model.region import (
+from model.data.scene import Scene
+from model.geometry.features import compute_features
+from model.geometry.region import (
     FAST_RULE,
     FREE,
     REFERENCE_RULE,
@@ -35,9 +36,8 @@ from model.region import (
     sample_fixed,
     spread_decisions,
 )
-from model.samples import FEATURES, augment_xyz, empty_samples
-from model.scene import Scene
-from model.units import UNIT_OPTION_PREFIX
+from model.growth.units import UNIT_OPTION_PREFIX
+from model.training.samples import FEATURES, augment_xyz, empty_samples
 
 MISTAKE_PROBABILITIES = (0.2, 0.3, 0.4)
 MISTAKE_DECAY = 0.01
@@ -290,7 +290,7 @@ def simulate_scene(
 def _scene_sources(args: argparse.Namespace) -> tuple[list[str], callable]:
     """Return the scene names to simulate and a function that loads one by name."""
     if args.dataset in SYNTHETIC_DATASETS:
-        from model.synthetic import generate_scene
+        from model.data.synthetic import generate_scene
 
         kind = SYNTHETIC_DATASETS[args.dataset]
         base = {"train": 0, "val": 100_000, "all": 0}[args.split]
@@ -299,7 +299,7 @@ def _scene_sources(args: argparse.Namespace) -> tuple[list[str], callable]:
         by_name = dict(zip(names, seeds, strict=True))
         return names, lambda name: generate_scene(kind, args.scene_points, seed=by_name[name])
     try:
-        from model import datasets
+        from model.data import datasets
     except ImportError as exc:
         raise SimulationError(
             f"unknown dataset {args.dataset!r}: the dataset loaders are not installed ({exc})"
@@ -416,7 +416,7 @@ def _pair_options(flag: str, pairs: list[str]) -> dict[str, str]:
 def _grow_options(pairs: list[str]) -> dict[str, str]:
     """Return the --grow-option pairs as a dict; SimulationError for a malformed pair or a
     name that is not a growth option (or that simulate sets itself)."""
-    from model.options import method_options
+    from model.growth.options import method_options
 
     options = _pair_options("--grow-option", pairs)
     # Recording runs the prepare and grow steps of the batched loop (in tiles where inference
@@ -529,7 +529,7 @@ def _scene_copies(
             neighbour_points=args.points,
             step_cap=args.step_cap,
         )
-    from model.onpolicy import onpolicy_scene
+    from model.training.onpolicy import onpolicy_scene
 
     return onpolicy_scene(
         scene,
@@ -589,9 +589,9 @@ def run(args: argparse.Namespace) -> dict:
 def _network_policy(args: argparse.Namespace, arch: str) -> tuple[object, dict, str]:
     """Return (policy, weights metadata, weights path) of the `--policy` network; a
     SimulationError when its set sizes differ from `--points`."""
-    from model.grow import DEFAULT_CPU_THREADS, growth_config, learned_options
-    from model.network import DEFAULT_WEIGHTS
-    from model.onpolicy import MIN_REGION_POINTS, load_network_policy
+    from model.growth.grow import DEFAULT_CPU_THREADS, growth_config, learned_options
+    from model.nn.network import DEFAULT_WEIGHTS
+    from model.training.onpolicy import MIN_REGION_POINTS, load_network_policy
 
     path = str(args.weights or DEFAULT_WEIGHTS[arch])
     policy, meta = load_network_policy(arch, path, args.device)

@@ -2,7 +2,7 @@
 
 `stream_working_set` reads a point cloud file chunk by chunk (model.io.iter_point_chunks:
 LAS/LAZ decode per chunk, binary PLY slices a memory map, text parses per block) and
-builds the same working set as `model.features.voxelize` would on the whole cloud: one
+builds the same working set as `model.geometry.features.voxelize` would on the whole cloud: one
 representative per occupied voxel, the input point nearest to its voxel's centroid (ties:
 the earliest). It takes two passes (the centroids must be complete before the nearest
 point can be chosen), and holds only the per-voxel tables plus one chunk.
@@ -31,7 +31,7 @@ from model.io import PointCloud, PointCloudError, iter_point_chunks
 from model.io.cloud import PathLike
 
 if TYPE_CHECKING:
-    from model.features import AutoVoxel
+    from model.geometry.features import AutoVoxel
 
 DEFAULT_CHUNK_POINTS = 1_000_000
 AXIS_BITS = 21
@@ -124,7 +124,7 @@ def estimate_voxel_size(
     One extra pass; the sample keeps at most about AUTO_SAMPLE_POINTS points of each chunk
     scaled so the whole sample stays bounded whatever the file size.
     """
-    from model.features import BASELINE_AUTO_VOXEL, auto_voxel_size
+    from model.geometry.features import BASELINE_AUTO_VOXEL, auto_voxel_size
     from model.io import inspect_point_cloud
 
     total = inspect_point_cloud(path, format).points
@@ -169,7 +169,7 @@ def stream_working_set(
 ) -> WorkingSet:
     """Return the working set of the file at `path` (see WorkingSet), read chunk by chunk.
 
-    The representatives equal those of `model.features.voxelize` on the whole file's
+    The representatives equal those of `model.geometry.features.voxelize` on the whole file's
     finite points; memory is the per-voxel tables plus one chunk. `progress` hears after
     each chunk of both passes (points done out of twice the file's points).
     Raises StreamingError when no point is finite or the cloud spans more than 2^21
@@ -405,7 +405,7 @@ def stream_labels(
     the same pass. `collect_field` returns that per-point field of the input (e.g. ground
     truth) as int64, gathered chunk by chunk. The result also lists the indices of the
     non-finite points. `on_chunk(chunk, labels)` sees every chunk with its int32 labels
-    (e.g. `model.display.ChunkSampler.add`). Never holds more than one chunk of points.
+    (e.g. `model.results.display.ChunkSampler.add`). Never holds more than one chunk of points.
     """
     working_labels = np.asarray(working_labels)
     if working_labels.shape != (len(working),):
@@ -531,13 +531,13 @@ def segment_file(
     whole run (reading 0-10 %, tiles 10-90 %, writing 90-100 %); True from it cancels
     (SegmentationCancelled). `on_chunk` goes to stream_labels. `options` go to the method
     (voxel_size resolved once here); the working set runs through the tiling engine
-    (`model.tiling.segment_tiled`, `workers` local processes), so a method that tiles by
+    (`model.large.tiling.segment_tiled`, `workers` local processes), so a method that tiles by
     itself gets tiles of at most its own extent, not tiled again.
     """
     import time
 
+    from model.large.tiling import segment_tiled
     from model.methods import SegmentationCancelled, tile_method
-    from model.tiling import segment_tiled
 
     started = time.perf_counter()
 

@@ -1,7 +1,7 @@
 """Growth inference: the faithful one-region loop and batched multi-region growing.
 
 Spec: docs ALGORITHM.md sections 2 and 5. Both loops share the step geometry of
-`model.region` with the training simulation (`model.simulate`):
+`model.geometry.region` with the training simulation (`model.training.simulate`):
 
 - `grow_reference`: one region at a time, one network call per step, seeds by lowest
   curvature, LRGNet's one-voxel margin, the three termination rules.
@@ -27,17 +27,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.features import AutoVoxel, Voxelization, auto_voxel_size, compute_features
-from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_frame, register
-from model.options import (
-    DEFAULT_BATCH_CPU,
-    DEFAULT_BATCH_GPU,
-    LEARNED_METHODS,
-    OptionError,
-    method_options,
-    parse_options,
-)
-from model.region import (
+from model.geometry.features import AutoVoxel, Voxelization, auto_voxel_size, compute_features
+from model.geometry.region import (
     FREE,
     REFERENCE_RULE,
     StepRule,
@@ -48,7 +39,15 @@ from model.region import (
     sample_fixed,
     spread_decisions,
 )
-from model.units import (
+from model.growth.options import (
+    DEFAULT_BATCH_CPU,
+    DEFAULT_BATCH_GPU,
+    LEARNED_METHODS,
+    OptionError,
+    method_options,
+    parse_options,
+)
+from model.growth.units import (
     SMALL_GUEST_RATIO,
     SurfaceUnits,
     follow_surfaces,
@@ -58,6 +57,7 @@ from model.units import (
     surface_units,
     unit_vote,
 )
+from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_frame, register
 
 # (inliers (B,Ni,13), neighbours (B,Nn,13), inlier_index (B,Ni), neighbour_index (B,Nn))
 #   -> (p_remove (B,Ni), p_add (B,Nn)), probabilities in [0, 1]
@@ -98,9 +98,6 @@ class GrowthConfig:
     # Batched loop: a fresh seed whose neighbour set holds fewer than this many points, the
     # seed included, is a crumb that cannot reach a kept region size: finished, no call.
     fragment_points: int = 0
-    # Batched loop: stop seeding once at most this fraction of the working points is free;
-    # those points stay -1 and join their nearest region in small-segment merging.
-    tail_fraction: float = 0.0
     # Decisions made on the sampled points spread to the others by nearest sampled point in
     # (xyz, spread_normal * |normal|): metres per unit of normal difference; 0 = xyz only.
     # Without it a floor point next to a sampled wall point takes the wall's decision.
@@ -146,8 +143,6 @@ class GrowthConfig:
         for name in ("inlier_points", "neighbour_points", "patience", "step_cap", "batch_regions"):
             if getattr(self, name) < 1:
                 raise GrowthError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if not 0.0 <= self.tail_fraction < 1.0:
-            raise GrowthError(f"tail_fraction must be in [0, 1), got {self.tail_fraction}")
         if self.local_search < 0:
             raise GrowthError(f"local_search must be >= 0, got {self.local_search}")
         if self.unit_seed_radius < 0:
@@ -457,9 +452,6 @@ def _refill(g: _Growth, slots: list[_Slot], next_code: int) -> int:
     want = g.config.batch_regions - len(slots)
     if want <= 0:
         return next_code
-    tail = g.config.tail_fraction * len(g.owner)
-    if tail > 0 and np.count_nonzero(g.owner == FREE) <= tail:
-        return next_code
     cand = g.free_candidates(_SEED_CANDIDATES)
     if len(cand) == 0:
         return next_code
@@ -672,8 +664,8 @@ def grow(
 
     `keys` are the working points' voxel keys. `reference=True` (or local search) runs the
     faithful one-region loop; otherwise `config.batch_regions` regions grow per call.
-    Every working point ends with a region label 0..R-1 (small regions not yet merged),
-    except points left free by `tail_fraction`, which are -1. `units` are the working
+    Every working point ends with a region label 0..R-1 (small regions not yet merged; free
+    points of settled units take their unit's majority region). `units` are the working
     points' surface units, `surfaces` their smooth surfaces (used by `seed_fragments`).
     """
     if len(features) == 0:
@@ -729,7 +721,7 @@ def _spread_coordinates(features: np.ndarray, normal_weight: float) -> np.ndarra
 def merge_small_regions(xyz: np.ndarray, labels: np.ndarray, min_points: int) -> np.ndarray:
     """Return labels 0..K-1 where regions under `min_points` points took the label of the
     nearest point of a kept region (all kept if none is large enough)."""
-    from model.postprocess import merge_small_segments
+    from model.geometry.postprocess import merge_small_segments
 
     return merge_small_segments(xyz, labels, min_points=min_points).astype(np.int64)
 
@@ -737,9 +729,9 @@ def merge_small_regions(xyz: np.ndarray, labels: np.ndarray, min_points: int) ->
 # ---- the learned methods' pipeline ------------------------------------------------------
 
 # What a learned method does, in order (`_segment_in_frame` runs these steps; on-policy
-# recording, `model.onpolicy`, runs the first two with a recording policy):
+# recording, `model.training.onpolicy`, runs the first two with a recording policy):
 PIPELINE = (
-    ("options", "resolve the options (model.options) and the GrowthConfig"),
+    ("options", "resolve the options (model.growth.options) and the GrowthConfig"),
     ("prepare", "working voxels, per-voxel features, surface units (and smooth surfaces)"),
     ("grow", "seed and grow regions with the network (seeds are taken as slots free up)"),
     ("post", "merge small regions, label every point, unit snap, surface snap, detached snap"),
@@ -748,7 +740,7 @@ PIPELINE = (
 
 def learned_options(arch: str, options: dict) -> dict[str, Any]:
     """Return every option of the learned method `arch` resolved from `options` (defaults
-    filled; model.options); GrowthError for an unknown option, a bad value, or an option
+    filled; model.growth.options); GrowthError for an unknown option, a bad value, or an option
     whose prerequisite is off."""
     try:
         return parse_options(arch if arch in LEARNED_METHODS else "lrgnet", options)
@@ -767,7 +759,6 @@ def growth_config(
     """Return the GrowthConfig of the resolved learned-method options `opts`
     (`learned_options`), with set sizes from the weights' `meta` (or the network config
     `net_cfg`) when the options leave them to the weights, and spread in metres."""
-    reference = bool(opts["reference"])
     trained_inliers = int(meta.get("inlier_points") or getattr(net_cfg, "inlier_points", 128))
     trained_neighbours = int(
         meta.get("neighbour_points") or getattr(net_cfg, "neighbour_points", 128)
@@ -788,7 +779,6 @@ def growth_config(
         batch_regions=batch,
         local_search=opts["local_search"],
         fragment_points=min_region_points if opts["skip_fragments"] else 0,
-        tail_fraction=0.0 if reference else opts["tail_fraction"],
         spread_normal=opts["spread_normal"] * voxel_size,
         unit_settle=opts["unit_settle"],
         small_region=min_region_points,
@@ -926,7 +916,7 @@ def segment_with_network(
 def _network_policy(arch: str, opts: dict, device: str) -> tuple[Policy, dict, Any, bool]:
     """Return (policy, weights metadata, network config, on_gpu) of the `arch` network (the
     `weights` option or the shipped file; loaded once per process) with its CPU threads set."""
-    from model.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
+    from model.nn.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
     path = Path(opts["weights"] or DEFAULT_WEIGHTS[arch])
     dev = resolve_device(device)
@@ -1027,7 +1017,7 @@ def _grow_in_tiles(
     **kwargs: Any,
 ) -> SegmentResult:
     """Return the labels of `segment_with_network` run on xy tiles of `tile` metres
-    (`tile_workers` processes at once, stitched by model/tiling.py); stats sum the tiles'
+    (`tile_workers` processes at once, stitched by model/large/tiling.py); stats sum the tiles'
     counters.
 
     The cloud is reduced to its working set once (`segment_large`), so every tile sees the
@@ -1035,7 +1025,7 @@ def _grow_in_tiles(
     """
     from functools import partial
 
-    from model.tiling import TileMethod, segment_large
+    from model.large.tiling import TileMethod, segment_large
 
     started = time.perf_counter()
     vs = _working_voxel(xyz, voxel_size)  # one working voxel for all tiles
@@ -1080,7 +1070,7 @@ def _tile_workers(options: dict) -> int:
     """Return how many tile processes `_grow_in_tiles` runs: option tile_workers, or (None)
     the local cores for a network and 1 for a given `policy` (an oracle is cheaper than a
     process start); 1 for a policy that cannot be sent to another process."""
-    from model.tiling import local_workers
+    from model.large.tiling import local_workers
 
     value = options.get("tile_workers")
     if value is None and options.get("policy") is not None:
@@ -1098,7 +1088,7 @@ def _tile_workers(options: dict) -> int:
 
 def method_defaults_of(arch: str) -> dict[str, Any]:
     """Return the documented defaults of the learned method `arch` (voxel_size and every
-    option of model.options) as the method registry shows them."""
+    option of model.growth.options) as the method registry shows them."""
     return {"voxel_size": "auto", **method_options(arch).defaults()}
 
 

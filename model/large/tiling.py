@@ -12,8 +12,8 @@ extent, with the options every tile gets: an "auto" voxel size resolved once, `t
 so a tile is never tiled again), `run_tile` (one tile), `merge_tile_labels`. The executor is
 the only thing that differs between callers: `InProcessExecutor` and
 `ProcessPoolTileExecutor` (`segment_tiled`/`segment_large`, used by
-`model.methods.segment_cloud`, `model.streaming.segment_file` and the learned methods' own
-tiles in `model.grow`), and the service's Celery chord (`worker.tiled`: the split task
+`model.methods.segment_cloud`, `model.large.streaming.segment_file` and the learned methods' own
+tiles in `model.growth.grow`), and the service's Celery chord (`worker.tiled`: the split task
 plans, one task per tile runs `run_tile`, the chord's callback merges).
 
 Numpy/scipy only, below the method registry: a method comes in as a `TileMethod`
@@ -36,7 +36,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from model.features import BASELINE_AUTO_VOXEL, AutoVoxel, auto_voxel_size, voxelize
+from model.geometry.features import BASELINE_AUTO_VOXEL, AutoVoxel, auto_voxel_size, voxelize
 from model.method_types import MethodFn, ProgressFn, SegmentationCancelled, SegmentResult
 
 # Defaults (metres / working points), from bench/large.py on a generated 1M-point
@@ -638,7 +638,7 @@ def segment_tiled(
     Plan (`plan_for`), run every tile (`executor`, default `local_executor(workers)`: in
     this process for workers=1, else a spawned pool; 1 inside a daemonic or tile process),
     merge (`merge_tile_labels`). Every tile is segmented where it lies, so all tiles share
-    the voxel grid of the whole cloud: the grid `model.streaming` builds for files too large
+    the voxel grid of the whole cloud: the grid `model.large.streaming` builds for files too large
     to load, anchored at the coordinate origin. The tiled paths therefore give the same
     labels in memory, streamed and through the service's tile tasks; unlike a whole-cloud
     run, a translated copy can get other labels (the grid falls elsewhere on the points).

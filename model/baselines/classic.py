@@ -1,12 +1,12 @@
 """Classic segmentation baselines: normal region growing, smoothness constraint, FPFH, DBSCAN.
 
-All four run on the voxel-equalized working set of model.features (normals and curvature
+All four run on the voxel-equalized working set of model.geometry.features (normals and curvature
 from the PCA of each voxel's 3x3x3 block), build a neighbourhood graph, and grow regions
 in one vectorized pass (see `grow_regions`). Segments under `min_region_points` working
 points take the label of their nearest kept neighbour; labels are then propagated to
 every input point through the voxel map.
 
-Every method's options (type, default, range) are in its options model (`model.options`);
+Every method's options (type, default, range) are in its options model (`model.growth.options`);
 the `*_DEFAULTS` dicts here are registered with the methods so the service and the CLI show
 them. The defaults were tuned on the ScanNet and mOSD validation scans (docs/accuracy.md).
 """
@@ -22,7 +22,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from model.features import (
+from model.geometry.features import (
     LocalShape,
     Voxelization,
     auto_voxel_size,
@@ -31,9 +31,9 @@ from model.features import (
     voxel_neighbour_pairs,
     voxelize,
 )
+from model.geometry.postprocess import merge_small_segments
+from model.growth.options import OptionError, method_options, parse_options
 from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_frame, register
-from model.options import OptionError, method_options, parse_options
-from model.postprocess import merge_small_segments
 
 DEFAULT_VOXEL_SIZE = "auto"  # 1% of the cloud's largest extent, 5 mm..10 cm (features)
 
@@ -68,7 +68,7 @@ def _resolve_options(
     options: Mapping[str, Any],
     xyz: np.ndarray,
 ) -> dict[str, Any]:
-    """Return the method's options resolved from `options` (model.options) with the working
+    """Return the method's options resolved from `options` (model.growth.options) with the working
     voxel in metres.
 
     voxel_size None means the method default; "auto" means `auto_voxel_size(xyz)`.

@@ -1,0 +1,1 @@
+"""model.baselines.classic: see docs/ARCHITECTURE.md."""

@@ -1,0 +1,1 @@
+"""model.cli: see docs/ARCHITECTURE.md."""

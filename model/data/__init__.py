@@ -1,0 +1,1 @@
+"""model.data: see docs/ARCHITECTURE.md."""

@@ -1,0 +1,1 @@
+"""model.eval: see docs/ARCHITECTURE.md."""

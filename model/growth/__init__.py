@@ -1,0 +1,1 @@
+"""model.growth: see docs/ARCHITECTURE.md."""

@@ -1,0 +1,1 @@
+"""model.large: see docs/ARCHITECTURE.md."""

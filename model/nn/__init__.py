@@ -1,0 +1,1 @@
+"""model.nn: see docs/ARCHITECTURE.md."""

@@ -1,0 +1,1 @@
+"""model.results: see docs/ARCHITECTURE.md."""

@@ -1,0 +1,1 @@
+"""model.training: see docs/ARCHITECTURE.md."""
