@@ -279,13 +279,14 @@ def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
     monkeypatch.setenv("REGIONTX_API_KEYS_FILE", str(keys_file))
     monkeypatch.setenv("REGIONTX_RESULT_TTL", "60")
     monkeypatch.setenv("REGIONTX_DATA_DIR", str(tmp_path))
+    monkeypatch.delenv("REGIONTX_DEFAULT_METHOD", raising=False)  # conftest sets it for tests
     settings = Settings()
     assert settings.redis_url == "unix:///tmp/r.sock"
     assert settings.api_keys == ["a", "b", "c"]
     assert settings.all_api_keys() == ["a", "b", "c", "file-key"]
     assert settings.result_ttl == 60
     assert settings.storage_dir == tmp_path / "storage"
-    assert settings.max_attempts == 3 and settings.default_method == "region-transformer"
+    assert settings.max_attempts == 3 and settings.default_method == "auto"
     secret = settings.resolved_webhook_secret()
     assert len(secret) == 64 and Settings().resolved_webhook_secret() == secret
     assert Settings(webhook_secret="s3cret").resolved_webhook_secret() == "s3cret"
