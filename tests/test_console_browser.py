@@ -87,6 +87,7 @@ def test_console_end_to_end(
     page.set_input_files("#gt-file", str(scene_files["gt"]))
     page.select_option("#method", "region-growing")
     # the option fields come from the method's options model, grouped by pipeline stage
+    page.click("#option-panel summary")  # the option fields are folded away until asked for
     page.wait_for_selector("#option-fields fieldset[data-stage=grow] #opt-normal_threshold")
     assert page.get_attribute("#opt-k", "placeholder") == "default 16"
     page.fill("#opt-k", "12")
@@ -171,6 +172,7 @@ def test_console_watches_cancels_and_shows_errors(
     page.wait_for_selector("#method option[value=test-slow]", state="attached")
     page.set_input_files("#file", str(scene_files["cloud"]))
     page.select_option("#method", "test-slow")
+    page.click("#option-panel summary")  # open the method options (folded by default)
     page.fill("#options", '{"seconds": 30, "steps": 300}')
     page.fill("#param-seed", "3")
     page.click("#submit")
