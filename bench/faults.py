@@ -12,11 +12,17 @@ loopback receiver), waits until one runs and the others are queued, then SIGKILL
 - `stack`: `regiontx serve` and every process under it (a power cut), then starts it again
   on the same data directory.
 
+Tiled rounds (`--tiled`, fault names `tiles-redis`, `merge-redis`) submit jobs on a cloud
+above the stack's tiling threshold, so each runs as a chord (split, one task per tile, a
+merge callback), and SIGKILL the embedded redis-server while the tile tasks run
+(`tiles-redis`) or while the merge task writes the results (`merge-redis`).
+
 A round passes when, within `--timeout` seconds, every job of it ended `succeeded`, its
 webhook was delivered under exactly one delivery id, and `data/tmp` holds no job leftovers.
 
     python bench/faults.py --rounds 20                 # the numbers in docs/reliability.md
     python bench/faults.py --rounds 1 --faults api,redis
+    python bench/faults.py --rounds 20 --tiled         # the tiled rounds only
 """
 
 from __future__ import annotations
@@ -46,8 +52,19 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 FAULTS = ("worker-child", "worker-main", "api", "redis", "stack")
+# Redis killed while a tiled job's tile tasks run, or while its merge task runs.
+TILED_FAULTS = ("tiles-redis", "merge-redis")
 FINAL = ("succeeded", "failed", "canceled")
 JOB_SECONDS = 2.0
+# The stack tiles inputs above TILE_ABOVE points into TILE_SIZE m tiles: the whole-job
+# rounds' cloud stays below it, the tiled rounds' room (6.6 x 5.1 m) makes 6 tiles.
+WHOLE_POINTS = 2_000
+TILED_POINTS = 20_000
+TILE_ABOVE = 10_000
+TILE_SIZE = 3.0
+TILE_OVERLAP = 0.5
+# test-slow seconds per tile (each tile of a tiled job runs the method once).
+TILE_SECONDS = 0.5
 # Redis writes its append-only file every second: let a submission reach the disk first.
 FSYNC_WAIT_S = 1.5
 
@@ -136,6 +153,9 @@ class Serve:
                 "REGIONTX_WORKER_PLUGINS": "worker_plugins",
                 "REGIONTX_EXTRA_METHODS": "test-slow",
                 "REGIONTX_WEBHOOK_ALLOWED_HOSTS": "127.0.0.1",
+                "REGIONTX_TILE_ABOVE_POINTS": str(TILE_ABOVE),
+                "REGIONTX_TILE_SIZE": str(TILE_SIZE),
+                "REGIONTX_TILE_OVERLAP": str(TILE_OVERLAP),
                 "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")]),
                 "OMP_NUM_THREADS": "1",
                 "PYTHONUNBUFFERED": "1",
@@ -217,6 +237,8 @@ class Round:
     attempts: dict[str, int] = field(default_factory=dict)
     deliveries: dict[str, int] = field(default_factory=dict)
     tmp_left: list[str] = field(default_factory=list)
+    killed_during: str | None = None  # the stage a job was in at the kill (tiled rounds)
+    lost_redis_logged: int = 0  # tasks that logged "lost Redis" after the kill
     error: str | None = None
 
     @property
@@ -264,25 +286,82 @@ def wait_running(serve: Serve, jobs: list[str], timeout_s: float = 60.0) -> None
     raise TimeoutError("no job started")
 
 
+def wait_stage(
+    serve: Serve, jobs: list[str], stage: str, above: float, timeout_s: float = 60.0
+) -> str:
+    """Wait until one of `jobs` runs in `stage` with progress above `above`; returns its id.
+
+    Polls as fast as the API answers, so a short stage (a tiled job's merge) is caught.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for job_id in jobs:
+            job = _get(f"{serve.url}/v1/jobs/{job_id}")
+            if job is None or job["status"] != "running":
+                continue
+            if job["stage"] == stage and job["progress"] > above:
+                return job_id
+        time.sleep(0.02)
+    raise TimeoutError(f"no job reached stage {stage!r}")
+
+
+def _wait_for_fault(serve: Serve, fault: str, jobs: list[str]) -> str | None:
+    """Wait until the moment of `fault` (after FSYNC_WAIT_S for the submissions to reach
+    Redis's append-only file); returns the stage a tiled job was in, None for whole jobs."""
+    if fault not in TILED_FAULTS:
+        wait_running(serve, jobs)
+        time.sleep(FSYNC_WAIT_S)
+        return None
+    # progress passes SPLIT_END (0.10) once a tile reported: the chord is running
+    wait_stage(serve, jobs, "segmenting", 0.1)
+    time.sleep(FSYNC_WAIT_S)
+    if fault == "tiles-redis":
+        wait_stage(serve, jobs, "segmenting", 0.1)
+        return "segmenting"
+    wait_stage(serve, jobs, "writing", 0.0)
+    return "writing"
+
+
+def kill(serve: Serve, fault: str, redis_down_s: float = 0.0) -> list[int]:
+    """SIGKILL the process(es) of `fault`; returns the pids killed.
+
+    `redis_down_s` > 0 keeps Redis down that long after a Redis kill (an external Redis that
+    takes a while to restart, longer than redis-py's own reconnect retries): the supervisor
+    is stopped (SIGSTOP) meanwhile, so it restarts Redis only when continued.
+    """
+    if fault == "stack":
+        killed = [serve.process.pid] if serve.process else []
+        serve.kill_all()
+        serve.start()
+        return killed
+    target = "redis" if fault in TILED_FAULTS else fault
+    targets = serve.pids()[target]
+    if not targets:
+        raise RuntimeError(f"no {target} process found")
+    hold = target == "redis" and redis_down_s > 0 and serve.process is not None
+    if hold:
+        os.kill(serve.process.pid, signal.SIGSTOP)
+    try:
+        os.kill(targets[0], signal.SIGKILL)
+        if hold:
+            time.sleep(redis_down_s)
+    finally:
+        if hold:
+            os.kill(serve.process.pid, signal.SIGCONT)
+    return targets[:1]
+
+
 def run_round(serve: Serve, fault: str, index: int, cloud: Path, hook: str, n_jobs: int,
-              timeout_s: float, job_seconds: float = JOB_SECONDS) -> Round:  # fmt: skip
+              timeout_s: float, job_seconds: float = JOB_SECONDS,
+              redis_down_s: float = 0.0) -> Round:  # fmt: skip
     """Run one fault round; returns what it found."""
     result = Round(fault, index)
     try:
         result.jobs = [submit(serve, cloud, hook, job_seconds) for _ in range(n_jobs)]
-        wait_running(serve, result.jobs)
-        time.sleep(FSYNC_WAIT_S)
+        result.killed_during = _wait_for_fault(serve, fault, result.jobs)
+        log_start = serve.log.stat().st_size
         killed_at = time.monotonic()
-        if fault == "stack":
-            result.killed = [serve.process.pid] if serve.process else []
-            serve.kill_all()
-            serve.start()
-        else:
-            targets = serve.pids()[fault]
-            if not targets:
-                raise RuntimeError(f"no {fault} process found")
-            result.killed = targets[:1]
-            os.kill(targets[0], signal.SIGKILL)
+        result.killed = kill(serve, fault, redis_down_s)
         deadline = killed_at + timeout_s
         pending = set(result.jobs)
         while pending and time.monotonic() < deadline:
@@ -308,11 +387,25 @@ def run_round(serve: Serve, fault: str, index: int, cloud: Path, hook: str, n_jo
         with Receiver.lock:
             for job_id in result.jobs:
                 result.deliveries[job_id] = len({d for j, d, _ in Receiver.seen if j == job_id})
+        with open(serve.log, "rb") as log:
+            log.seek(log_start)
+            result.lost_redis_logged = log.read().count(b"lost Redis")
         tmp = serve.data / "tmp"
         result.tmp_left = sorted(p.name for p in tmp.iterdir()) if tmp.is_dir() else []
     except Exception as exc:  # a bench records what went wrong and goes on
         result.error = f"{type(exc).__name__}: {exc}"
     return result
+
+
+def _room(root: Path, points: int) -> Path:
+    """Write a generated room of `points` points as PLY under `root`; returns its path."""
+    from model.data.synthetic import generate_scene
+    from model.io import PointCloud, write_point_cloud
+
+    scene = generate_scene("room", points, seed=0)
+    cloud = root / f"room-{points}.ply"
+    write_point_cloud(cloud, PointCloud(scene.xyz, scene.rgb), None)
+    return cloud
 
 
 def run_bench(
@@ -323,16 +416,18 @@ def run_bench(
     root: Path | None = None,
     progress: bool = True,
     job_seconds: float = JOB_SECONDS,
+    tile_seconds: float = TILE_SECONDS,
+    redis_down_s: float = 0.0,
 ) -> list[Round]:
-    """Run `rounds` rounds of every fault in `faults`; returns all rounds."""
-    from model.data.synthetic import generate_scene
-    from model.io import PointCloud, write_point_cloud
+    """Run `rounds` rounds of every fault in `faults`; returns all rounds.
 
+    Whole-job faults submit `test-slow` jobs of `job_seconds` on a cloud below the tiling
+    threshold; tiled faults (TILED_FAULTS) submit jobs above it, `tile_seconds` per tile.
+    """
     own_root = root is None
     root = Path(tempfile.mkdtemp(prefix="regiontx-faults-")) if root is None else root
-    scene = generate_scene("room", 2000, seed=0)
-    cloud = root / "room.ply"
-    write_point_cloud(cloud, PointCloud(scene.xyz, scene.rgb), None)
+    whole = _room(root, WHOLE_POINTS) if set(faults) - set(TILED_FAULTS) else None
+    tiled = _room(root, TILED_POINTS) if set(faults) & set(TILED_FAULTS) else None
     receiver = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Receiver)
     threading.Thread(target=receiver.serve_forever, daemon=True).start()
     hook = f"http://127.0.0.1:{receiver.server_address[1]}/hook"
@@ -341,8 +436,14 @@ def run_bench(
     try:
         serve.start()
         for fault in faults:
+            is_tiled = fault in TILED_FAULTS
+            cloud = tiled if is_tiled else whole
+            seconds = tile_seconds if is_tiled else job_seconds
+            assert cloud is not None
             for index in range(rounds):
-                result = run_round(serve, fault, index, cloud, hook, n_jobs, timeout_s, job_seconds)
+                result = run_round(
+                    serve, fault, index, cloud, hook, n_jobs, timeout_s, seconds, redis_down_s
+                )
                 results.append(result)
                 if progress:
                     print(json.dumps({**result.__dict__, "ok": result.ok}), flush=True)
@@ -386,17 +487,28 @@ def main() -> int:
     """Run the bench from the command line; returns 0 when every round passed."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rounds", type=int, default=20)
-    parser.add_argument("--faults", default=",".join(FAULTS))
+    parser.add_argument("--faults", default=None, help=f"default: {','.join(FAULTS)}")
+    parser.add_argument(
+        "--tiled", action="store_true", help=f"the tiled-job faults ({','.join(TILED_FAULTS)})"
+    )
     parser.add_argument("--jobs", type=int, default=3, help="jobs per round")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per round")
+    parser.add_argument(
+        "--redis-down",
+        type=float,
+        default=0.0,
+        help="seconds Redis stays down after a Redis kill (default: restarted at once)",
+    )
     args = parser.parse_args()
-    faults = tuple(f.strip() for f in args.faults.split(",") if f.strip())
-    unknown = sorted(set(faults) - set(FAULTS))
+    names = args.faults or ",".join(TILED_FAULTS if args.tiled else FAULTS)
+    faults = tuple(f.strip() for f in names.split(",") if f.strip())
+    known = (*FAULTS, *TILED_FAULTS)
+    unknown = sorted(set(faults) - set(known))
     if unknown:
-        print(f"unknown fault(s): {', '.join(unknown)}; choose from {', '.join(FAULTS)}")
+        print(f"unknown fault(s): {', '.join(unknown)}; choose from {', '.join(known)}")
         return 2
     started = time.monotonic()
-    results = run_bench(args.rounds, faults, args.jobs, args.timeout)
+    results = run_bench(args.rounds, faults, args.jobs, args.timeout, redis_down_s=args.redis_down)
     print(f"\n{platform.node()}, {os.cpu_count()} cores, {time.monotonic() - started:.0f} s")
     print(summary(results))
     return 0 if all(r.ok for r in results) else 1
