@@ -10,6 +10,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import kombu.exceptions
 import numpy as np
 import redis
 
@@ -29,7 +30,8 @@ INSTANCE_FORMATS = ("json", "geojson", "csv")
 PROBLEM_TYPE_PREFIX = "urn:regiontx:problem:"
 
 # Losing Redis mid-job is the deployment's fault, not the job's (worker.tasks reruns it).
-REDIS_ERRORS = (redis.ConnectionError, redis.TimeoutError)
+# kombu's OperationalError is a publish to the broker (that same Redis) that failed.
+REDIS_ERRORS = (redis.ConnectionError, redis.TimeoutError, kombu.exceptions.OperationalError)
 
 
 def error_info(slug: str, title: str, detail: str) -> dict[str, str]:
@@ -122,14 +124,24 @@ def finish(
 
 
 def announce(ctx: WorkerContext, record: JobRecord, on_final: FinalHook | None) -> JobRecord:
-    """Run the final hook (the webhook) once for a final record; returns the record."""
+    """Run the final hook (the webhook) once for a final record; returns the record.
+
+    Raises REDIS_ERRORS when Redis is lost before the hook was marked sent: the task then
+    waits for Redis and runs again, and that run announces the still unannounced record.
+    """
     if on_final is None or record.final_hook_sent:
         return record
     try:
         record = ctx.store.update(record.id, final_hook_sent=True)
-        on_final(record)
     except JobNotFoundError:
-        pass
+        return record
+    except REDIS_ERRORS:
+        raise
+    except Exception:  # the record could not be marked: do not risk a second webhook
+        logger.exception("could not mark the final hook of job %s as sent", record.id)
+        return record
+    try:
+        on_final(record)
     except Exception:  # a webhook problem must not change the job's outcome
         logger.exception("final hook failed for job %s", record.id)
     return record

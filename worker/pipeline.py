@@ -153,8 +153,9 @@ def _start(ctx: WorkerContext, job_id: str, on_final: FinalHook | None) -> JobRe
         return None
     if record.status in FINAL_STATUSES:
         logger.info("job %s is already %s; not running it again", job_id, record.status)
-        if record.status == "canceled" and not record.final_hook_sent:
-            # Canceled by the API while queued: nobody has announced it yet.
+        if not record.final_hook_sent:
+            # Canceled by the API while queued, or Redis was lost right after the job ended:
+            # nobody has announced it yet.
             announce(ctx, record, on_final)
         return None
     if record.cancel_requested:

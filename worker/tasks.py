@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from celery import Task, chord, group
+from celery import Task, chord
 from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 from celery.signals import worker_process_init
 
@@ -44,6 +44,14 @@ WEBHOOK_BACKOFF_BASE_S = 1.0
 WEBHOOK_BACKOFF_CAP_S = 300.0
 WEBHOOK_TIMEOUT_S = 10.0
 REDIS_WAIT_S = 120.0
+# How a task's own publishes (the merge task when the last tile ends, a final webhook) ride
+# out a broker (Redis) restart: retried every 0.5-2 s for about two minutes.
+PUBLISH_RETRY_POLICY = {
+    "max_retries": 60,
+    "interval_start": 0.5,
+    "interval_step": 0.5,
+    "interval_max": 2.0,
+}
 
 _context: WorkerContext | None = None
 
@@ -76,6 +84,8 @@ def send_final_webhook(record: JobRecord) -> None:
         WEBHOOK_TASK,
         args=[record.id, url, _event_name(record), job_view(record)],
         queue=WEBHOOK_QUEUE,
+        retry=True,
+        retry_policy=PUBLISH_RETRY_POLICY,
     )
 
 
@@ -101,18 +111,33 @@ class JobTask(Task):
             logger.exception("could not record the failure of job %s", job_id)
 
 
+def tile_task_id(job_id: str, index: int) -> str:
+    """Return the Celery task id of tile `index` of job `job_id` (the same every dispatch)."""
+    return f"{job_id}-tile-{index:05d}"
+
+
 def dispatch_tiles(job_id: str, n_tiles: int) -> None:
     """Send chord(group(one tile task per tile), merge task) for job `job_id` to `segment`.
 
     The merge task's error callback (`tiles_failed`) runs when a tile fails for good, so
-    the chord never waits forever on a failed tile.
+    the chord never waits forever on a failed tile. Every id is fixed by the job id (tile
+    tasks `tile_task_id`, the group `<id>-tiles`, the merge `<id>-merge`): a job sent again
+    after Redis was lost mid-dispatch is the same chord, whose Redis backend counts each
+    tile once however often it ran. The merge task's publish (when the last tile ends)
+    retries through a broker restart (PUBLISH_RETRY_POLICY).
     """
-    header = group(
-        segment_tile.si(job_id, index).set(queue=SEGMENT_QUEUE) for index in range(n_tiles)
+    header = [
+        segment_tile.si(job_id, index).set(queue=SEGMENT_QUEUE, task_id=tile_task_id(job_id, index))
+        for index in range(n_tiles)
+    ]
+    errback = tiles_failed.si(job_id).set(queue=SEGMENT_QUEUE, retry_policy=PUBLISH_RETRY_POLICY)
+    body = (
+        merge_tiles.si(job_id)
+        .set(queue=SEGMENT_QUEUE, retry=True, retry_policy=PUBLISH_RETRY_POLICY)
+        .on_error(errback)
     )
-    errback = tiles_failed.si(job_id).set(queue=SEGMENT_QUEUE)
-    body = merge_tiles.si(job_id).set(queue=SEGMENT_QUEUE).on_error(errback)
-    chord(header)(body)
+    # a chord's own task_id option names its header group; the call's names the body
+    chord(header).set(task_id=f"{job_id}-tiles")(body, task_id=f"{job_id}-merge")
 
 
 @app.task(name=SEGMENT_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
@@ -163,37 +188,78 @@ class TileTask(Task):
 def segment_tile(self: Task, job_id: str, index: int) -> str:
     """Segment tile `index` of job `job_id`; returns "done" or "skipped".
 
-    Every start counts in the tile's attempt counter (redeliveries after a lost worker
+    A tile whose labels are stored is done already (a task sent or delivered again). Every
+    other start counts in the tile's attempt counter (redeliveries after a lost worker
     too): an error is retried until REGIONTX_MAX_ATTEMPTS starts, then the tile fails for
-    good and its job ends failed naming it.
+    good and its job ends failed naming it. When Redis goes away meanwhile, the tile is not
+    failed: the task waits up to REDIS_WAIT_S for it and runs the tile again (the same
+    start), and it returns only with Redis answering, so Celery can count the tile in the
+    chord.
     """
     ctx = worker_context()
-    attempts = tiled.count_tile_attempt(ctx, job_id, index)
-    limit = ctx.settings.max_attempts
-    if attempts > limit:
-        reason = f"the worker running it was lost on all {attempts - 1} attempts"
+    attempts: list[int] = []  # this start's count, once it was counted
+    while True:
+        try:
+            status = _segment_tile_once(self, ctx, job_id, index, attempts)
+            if wait_for_redis(ctx, REDIS_WAIT_S):
+                return status
+        except REDIS_ERRORS as exc:
+            logger.warning("tile %d of job %s: lost Redis (%s); waiting", index, job_id, exc)
+            if not wait_for_redis(ctx, REDIS_WAIT_S):
+                raise
+            continue
+        raise TimeoutError(f"Redis did not come back within {REDIS_WAIT_S:.0f} s")
+
+
+def _segment_tile_once(
+    task: Task, ctx: WorkerContext, job_id: str, index: int, attempts: list[int]
+) -> str:
+    """Run tile `index` once (counting its start into `attempts` the first time); returns
+    its status. Raises REDIS_ERRORS when Redis is lost, TileFailedError when it failed for
+    good, Celery's Retry to try it again."""
+    if tiled.tile_done(ctx, job_id, index):
+        return "done"
+    if not attempts:
+        attempts.append(tiled.count_tile_attempt(ctx, job_id, index))
+    attempt, limit = attempts[0], ctx.settings.max_attempts
+    if attempt > limit:
+        reason = f"the worker running it was lost on all {attempt - 1} attempts"
         tiled.record_tile_failure(ctx, job_id, index, reason, send_final_webhook)
         raise TileFailedError(f"tile {index} of job {job_id}: {reason}")
     try:
         return tiled.run_tile(ctx, job_id, index, on_final=send_final_webhook)
+    except REDIS_ERRORS:
+        raise
     except (SoftTimeLimitExceeded, TimeLimitExceeded) as exc:
         reason = error_for_exception(exc)["detail"]
         tiled.record_tile_failure(ctx, job_id, index, reason, send_final_webhook)
         raise TileFailedError(f"tile {index} of job {job_id}: {reason}") from exc
     except Exception as exc:
         reason = error_for_exception(exc)["detail"]
-        if attempts >= limit:
+        if attempt >= limit:
             logger.error("tile %d of job %s failed for good: %s", index, job_id, reason)
             tiled.record_tile_failure(ctx, job_id, index, reason, send_final_webhook)
             raise TileFailedError(f"tile {index} of job {job_id}: {reason}") from exc
-        logger.warning("tile %d of job %s failed (attempt %d): %s", index, job_id, attempts, reason)
-        raise self.retry(exc=exc, countdown=1.0) from exc
+        logger.warning("tile %d of job %s failed (attempt %d): %s", index, job_id, attempt, reason)
+        raise task.retry(exc=exc, countdown=1.0, retry_policy=PUBLISH_RETRY_POLICY) from exc
 
 
 @app.task(name=MERGE_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
 def merge_tiles(self: Task, job_id: str) -> str:
-    """Chord callback: merge the tiles of job `job_id` and finish it; returns its status."""
-    status = tiled.merge_job(worker_context(), job_id, on_final=send_final_webhook)
+    """Chord callback: merge the tiles of job `job_id` and finish it; returns its status.
+
+    When Redis goes away mid-merge, the job is not failed: the task waits up to
+    REDIS_WAIT_S for Redis and merges again (a merge only reads the stored tiles).
+    """
+    ctx = worker_context()
+    while True:
+        try:
+            status = tiled.merge_job(ctx, job_id, on_final=send_final_webhook)
+            break
+        except REDIS_ERRORS as exc:
+            logger.warning("job %s: lost Redis while merging (%s); waiting", job_id, exc)
+            if not wait_for_redis(ctx, REDIS_WAIT_S):
+                raise
     logger.info("job %s: %s", job_id, status)
     return status
 

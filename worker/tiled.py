@@ -41,7 +41,9 @@ import numpy as np
 from service.jobs import FINAL_STATUSES, FinalStateError, JobNotFoundError
 from worker.context import FinalHook, JobRecord, WorkerContext, method_kwargs
 from worker.finish import (
+    REDIS_ERRORS,
     RESULT_FORMATS,
+    announce,
     error_for_exception,
     error_info,
     fail_job,
@@ -191,14 +193,19 @@ def split_job(
                 "voxel_size": working.voxel_size,
                 "tile_size": plan.tile_size,
                 "overlap": plan.overlap,
-                "dispatched": True,
             },
         )
         if current.cancel_requested:
             raise SegmentationCancelled("canceled before the tiles were sent")
         if not tiles:
             raise ValueError("the input has no finite points to tile")
+        # Sent with fixed task ids (worker.tasks.dispatch_tiles): when Redis goes away before
+        # `dispatched` is recorded, the job is split and sent again, and Celery's chord counts
+        # each tile once however often it ran.
         dispatch(job_id, len(tiles))
+        store.update(job_id, tiling={**(current.tiling or {}), "dispatched": True})
+    except REDIS_ERRORS:
+        raise  # Redis is down, not the job: the task waits for it and splits the job again
     except Exception as exc:  # SegmentationCancelled included
         return _end_early(ctx, job_id, on_final, exc, "splitting")
     logger.info("job %s: %d tiles sent", job_id, len(tiles))
@@ -258,6 +265,11 @@ def count_tile_attempt(ctx: WorkerContext, job_id: str, index: int) -> int:
     attempts = int(ctx.store.redis.hincrby(key, str(index), 1))
     ctx.store.redis.expire(key, ctx.settings.result_ttl)
     return attempts
+
+
+def tile_done(ctx: WorkerContext, job_id: str, index: int) -> bool:
+    """Return whether tile `index` of job `job_id` has its labels stored (ran to the end)."""
+    return ctx.storage.exists(_tile_key(job_id, index, "labels"))
 
 
 def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | None = None) -> str:
@@ -417,6 +429,8 @@ def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None
                 ground_truth=merged.ground_truth,
                 stats=merged.stats,
             )
+    except REDIS_ERRORS:
+        raise  # Redis is down, not the job: the task waits for it and merges again
     except Exception as exc:  # SegmentationCancelled included
         return _end_early(ctx, job_id, on_final, exc, "merging its tiles")
     _cleanup(ctx, job_id)
@@ -432,6 +446,7 @@ def _stop_before_merge(
         _cleanup(ctx, job_id)
         return "skipped"
     if record.status in FINAL_STATUSES:
+        announce(ctx, record, on_final)  # a merge that lost Redis right after finishing
         _cleanup(ctx, job_id)
         return str(record.status)
     if record.cancel_requested:
