@@ -12,10 +12,11 @@ loopback receiver), waits until one runs and the others are queued, then SIGKILL
 - `stack`: `regiontx serve` and every process under it (a power cut), then starts it again
   on the same data directory.
 
-Tiled rounds (`--tiled`, fault names `tiles-redis`, `merge-redis`) submit jobs on a cloud
-above the stack's tiling threshold, so each runs as a chord (split, one task per tile, a
-merge callback), and SIGKILL the embedded redis-server while the tile tasks run
-(`tiles-redis`) or while the merge task writes the results (`merge-redis`).
+Tiled rounds (`--tiled`, fault names `split-redis`, `tiles-redis`, `merge-redis`) submit
+jobs on a cloud above the stack's tiling threshold, so each runs as a chord (split, one task
+per tile, a merge callback), and SIGKILL the embedded redis-server while a job is split
+(`split-redis`), while the tile tasks run (`tiles-redis`) or while the merge task writes the
+results (`merge-redis`).
 
 A round passes when, within `--timeout` seconds, every job of it ended `succeeded`, its
 webhook was delivered under exactly one delivery id, and `data/tmp` holds no job leftovers.
@@ -52,14 +53,16 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 FAULTS = ("worker-child", "worker-main", "api", "redis", "stack")
-# Redis killed while a tiled job's tile tasks run, or while its merge task runs.
-TILED_FAULTS = ("tiles-redis", "merge-redis")
+# Redis killed while a tiled job is split (its segment task streams the input and sends the
+# chord), while its tile tasks run, or while its merge task runs.
+TILED_FAULTS = ("split-redis", "tiles-redis", "merge-redis")
 FINAL = ("succeeded", "failed", "canceled")
 JOB_SECONDS = 2.0
 # The stack tiles inputs above TILE_ABOVE points into TILE_SIZE m tiles: the whole-job
 # rounds' cloud stays below it, the tiled rounds' room (6.6 x 5.1 m) makes 6 tiles.
 WHOLE_POINTS = 2_000
 TILED_POINTS = 20_000
+SPLIT_POINTS = 400_000  # the split-redis rounds' room: streaming it takes long enough to hit
 TILE_ABOVE = 10_000
 TILE_SIZE = 3.0
 TILE_OVERLAP = 0.5
@@ -312,6 +315,9 @@ def _wait_for_fault(serve: Serve, fault: str, jobs: list[str]) -> str | None:
         wait_running(serve, jobs)
         time.sleep(FSYNC_WAIT_S)
         return None
+    if fault == "split-redis":  # the first job's split starts at once: no time to wait
+        wait_stage(serve, jobs, "reading", -1.0)
+        return "reading"
     # progress passes SPLIT_END (0.10) once a tile reported: the chord is running
     wait_stage(serve, jobs, "segmenting", 0.1)
     time.sleep(FSYNC_WAIT_S)
@@ -428,6 +434,7 @@ def run_bench(
     root = Path(tempfile.mkdtemp(prefix="regiontx-faults-")) if root is None else root
     whole = _room(root, WHOLE_POINTS) if set(faults) - set(TILED_FAULTS) else None
     tiled = _room(root, TILED_POINTS) if set(faults) & set(TILED_FAULTS) else None
+    large = _room(root, SPLIT_POINTS) if "split-redis" in faults else None
     receiver = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Receiver)
     threading.Thread(target=receiver.serve_forever, daemon=True).start()
     hook = f"http://127.0.0.1:{receiver.server_address[1]}/hook"
@@ -437,7 +444,7 @@ def run_bench(
         serve.start()
         for fault in faults:
             is_tiled = fault in TILED_FAULTS
-            cloud = tiled if is_tiled else whole
+            cloud = large if fault == "split-redis" else tiled if is_tiled else whole
             seconds = tile_seconds if is_tiled else job_seconds
             assert cloud is not None
             for index in range(rounds):

@@ -38,9 +38,10 @@ def test_every_tiled_job_survives_redis_down_during_its_tiles_and_its_merge(
     # Redis held down 10 s, mostly longer than redis-py's own reconnect retries (3, with
     # random backoff), so the tile and merge tasks see it gone; with the supervisor's
     # immediate restart they mostly would not.
+    chord_faults = ("tiles-redis", "merge-redis")  # split-redis needs a large cloud: bench only
     results = faults.run_bench(
         1,
-        faults.TILED_FAULTS,
+        chord_faults,
         n_jobs=2,
         timeout_s=90,
         root=tmp_path,
@@ -48,7 +49,7 @@ def test_every_tiled_job_survives_redis_down_during_its_tiles_and_its_merge(
         tile_seconds=0.3,
         redis_down_s=10.0,
     )
-    assert [r.fault for r in results] == list(faults.TILED_FAULTS)
+    assert [r.fault for r in results] == list(chord_faults)
     failed = [r.__dict__ for r in results if not r.ok]
     assert not failed, (
         f"{faults.summary(results)}\n{failed}\n" + ((tmp_path / "serve.log").read_text()[-3000:])
