@@ -1,10 +1,11 @@
 """The `auto` method: the region-transformer for clouds with colour, region-growing without.
 
-Chosen on the robustness suite (docs/accuracy.md, "Robustness suite"): with colour the
-region-transformer leads region growing in every family of variants (as-is, grey,
-translated, rotated, density, noise); without colour it trails it by 0.145 ARI, so a cloud
-without colour (or with one constant colour, such as an unset RGB field) goes to
-region-growing. `auto` takes no method options: name a method to set them.
+Chosen on the robustness suite's validation scans (docs/accuracy.md, "The default method:
+auto"; not by k-fold over rooms): with colour the region-transformer leads or matches region
+growing in every family of variants but rotated scans (-0.018, inside one standard error);
+without colour it trails it by 0.145 ARI, so a cloud without colour (or with one constant
+colour, such as an unset RGB field) goes to region-growing. `auto` takes no method options:
+name a method to set them.
 """
 
 from __future__ import annotations
@@ -35,10 +36,9 @@ def chosen_method(rgb: np.ndarray | None) -> str:
 @register("auto", defaults={"voxel_size": "auto"})
 def auto(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return the labels of `chosen_method(rgb)` on `xyz`, with stats["method"] naming it."""
-    from model.growth.options import COMMON_PARAMETERS, parse_options
+    from model.growth.options import own_options, parse_options
 
-    own = {k: v for k, v in kwargs.items() if k not in COMMON_PARAMETERS}
-    parse_options("auto", own)  # no options: a clear error instead of a wrong guess
+    parse_options("auto", own_options(kwargs))  # no options: a clear error instead of a wrong guess
     method = chosen_method(rgb)
     # `register` has put the cloud in its own frame already (or a tiler put it in the frame
     # of the whole cloud): run the chosen method where it lies.

@@ -35,24 +35,10 @@ from model.geometry.postprocess import merge_small_segments
 from model.growth.options import OptionError, method_options, parse_options
 from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_frame, register
 
-DEFAULT_VOXEL_SIZE = "auto"  # 1% of the cloud's largest extent, 5 mm..10 cm (features)
-
-REGION_GROWING_DEFAULTS: dict[str, Any] = {
-    "voxel_size": DEFAULT_VOXEL_SIZE,
-    **method_options("region-growing").defaults(),
-}
-SMOOTHNESS_DEFAULTS: dict[str, Any] = {
-    "voxel_size": DEFAULT_VOXEL_SIZE,
-    **method_options("smoothness").defaults(),
-}
-FPFH_DEFAULTS: dict[str, Any] = {
-    "voxel_size": DEFAULT_VOXEL_SIZE,
-    **method_options("fpfh").defaults(),
-}
-DBSCAN_DEFAULTS: dict[str, Any] = {
-    "voxel_size": DEFAULT_VOXEL_SIZE,
-    **method_options("dbscan").defaults(),
-}
+REGION_GROWING_DEFAULTS: dict[str, Any] = method_options("region-growing").registry_defaults()
+SMOOTHNESS_DEFAULTS: dict[str, Any] = method_options("smoothness").registry_defaults()
+FPFH_DEFAULTS: dict[str, Any] = method_options("fpfh").registry_defaults()
+DBSCAN_DEFAULTS: dict[str, Any] = method_options("dbscan").registry_defaults()
 
 _GRAPHS = ("voxel", "knn")
 

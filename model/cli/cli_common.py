@@ -9,7 +9,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from model.growth.options import COMMON_PARAMETERS, OptionError, method_options, option_methods
+from model.growth.options import OptionError, method_options, option_methods, own_options
 from model.methods import ProgressFn, method_names
 
 
@@ -112,9 +112,8 @@ def check_options(method: str | None, kwargs: dict[str, Any]) -> None:
     (plugins) check their own."""
     if method not in option_methods():
         return
-    own = {k: v for k, v in kwargs.items() if k not in COMMON_PARAMETERS}
     try:
-        method_options(str(method)).parse(own)
+        method_options(str(method)).parse(own_options(kwargs))
     except OptionError as e:
         raise CommandError(str(e)) from None
 

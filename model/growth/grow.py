@@ -915,15 +915,13 @@ def segment_with_network(
 
 def _network_policy(arch: str, opts: dict, device: str) -> tuple[Policy, dict, Any, bool]:
     """Return (policy, weights metadata, network config, on_gpu) of the `arch` network (the
-    `weights` option or the shipped file; loaded once per process) with its CPU threads set."""
+    `weights` option or the shipped file; loaded once per process)."""
     from model.nn.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
 
     path = Path(opts["weights"] or DEFAULT_WEIGHTS[arch])
     dev = resolve_device(device)
     net, meta = load_weights_cached(path, device=dev, arch=arch)
-    on_gpu = dev.type == "cuda"
-    _set_threads(opts, on_gpu)
-    return NetworkPolicy(net, dev), meta, getattr(net, "cfg", None), on_gpu
+    return NetworkPolicy(net, dev), meta, getattr(net, "cfg", None), dev.type == "cuda"
 
 
 def _set_threads(opts: dict, on_gpu: bool) -> None:
@@ -963,8 +961,7 @@ def _segment_in_frame(
     on_gpu = False
     if policy is None:
         policy, meta, net_cfg, on_gpu = _network_policy(arch, opts, device)
-    else:
-        _set_threads(opts, on_gpu)
+    _set_threads(opts, on_gpu)
     vs = _working_voxel(xyz, voxel_size)
     config = growth_config(meta, net_cfg, opts, on_gpu, min_region_points, vs)
     prepared = prepare(xyz, rgb, vs, opts, config)
@@ -1086,15 +1083,9 @@ def _tile_workers(options: dict) -> int:
     return workers
 
 
-def method_defaults_of(arch: str) -> dict[str, Any]:
-    """Return the documented defaults of the learned method `arch` (voxel_size and every
-    option of model.growth.options) as the method registry shows them."""
-    return {"voxel_size": "auto", **method_options(arch).defaults()}
-
-
 @register(
     "region-transformer",
-    defaults=method_defaults_of("region-transformer"),
+    defaults=method_options("region-transformer").registry_defaults(),
     auto_voxel=LEARNED_AUTO_VOXEL,
 )
 def region_transformer(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
@@ -1102,7 +1093,9 @@ def region_transformer(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -
     return _segment_in_frame("region-transformer", xyz, rgb, **kwargs)
 
 
-@register("lrgnet", defaults=method_defaults_of("lrgnet"), auto_voxel=LEARNED_AUTO_VOXEL)
+@register(
+    "lrgnet", defaults=method_options("lrgnet").registry_defaults(), auto_voxel=LEARNED_AUTO_VOXEL
+)
 def lrgnet(xyz: np.ndarray, rgb: np.ndarray | None, **kwargs: Any) -> SegmentResult:
     """Return LRGNet labels for `xyz` (see `segment_with_network`)."""
     return _segment_in_frame("lrgnet", xyz, rgb, **kwargs)

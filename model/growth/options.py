@@ -32,6 +32,14 @@ LEARNED_METHODS = ("region-transformer", "lrgnet")
 # Keyword arguments every method takes besides its options (not part of an options model).
 COMMON_PARAMETERS = ("voxel_size", "min_region_points", "device", "seed", "progress", "policy")
 _TRUE = ("1", "true", "yes")
+
+
+def own_options(kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """Return the method options among a method's keyword arguments (all but
+    COMMON_PARAMETERS)."""
+    return {k: v for k, v in kwargs.items() if k not in COMMON_PARAMETERS}
+
+
 _FALSE = ("0", "false", "no")
 
 
@@ -162,6 +170,10 @@ class MethodOptions:
     def defaults(self) -> dict[str, Any]:
         """Return {name: default} of every option (derived defaults still None)."""
         return {o.name: o.default for o in self.options}
+
+    def registry_defaults(self) -> dict[str, Any]:
+        """Return the defaults the method registry shows: voxel_size "auto" and every option's."""
+        return {"voxel_size": "auto", **self.defaults()}
 
     def parse(self, given: Mapping[str, Any]) -> dict[str, Any]:
         """Return every option of the method resolved from `given` (coerced, defaults filled,
@@ -539,9 +551,8 @@ def tiles_by_itself(method: str, given: Mapping[str, Any]) -> bool:
     method reports those itself)."""
     if method not in _METHODS or "tile_extent" not in _METHODS[method].by_name:
         return False
-    own = {k: v for k, v in given.items() if k not in COMMON_PARAMETERS}
     try:
-        return parse_options(method, own)["tile_extent"] > 0
+        return parse_options(method, own_options(given))["tile_extent"] > 0
     except OptionError:
         return False
 
