@@ -180,9 +180,9 @@ class MethodOptions:
         derived defaults worked out); OptionError for an unknown option, a bad value, or an
         option whose prerequisite is off."""
         given = dict(given)
-        unit_given = {k: v for k, v in given.items() if k.startswith(UNIT_OPTION_PREFIX)}
-        if unit_given and not self.unit_options:
-            unit_given = {}
+        unit_given = {
+            k: v for k, v in given.items() if self.unit_options and k.startswith(UNIT_OPTION_PREFIX)
+        }
         own = {k: v for k, v in given.items() if k not in unit_given}
         unknown = sorted(set(own) - set(self.by_name))
         if unknown and not self.options:
@@ -229,9 +229,7 @@ class MethodOptions:
             lines += ["", f"{stage}:"]
             for o in chosen:
                 detail = [o.kind, f"default {_show(o.default)}"]
-                if o.range_text() and o.kind != "choice":
-                    detail.append(o.range_text())
-                if o.kind == "choice":
+                if o.range_text():
                     detail.append(o.range_text())
                 lines.append(f"  {o.name} ({'; '.join(detail)}): {o.doc}")
                 for need in o.requires:
