@@ -17,7 +17,7 @@ import json
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -397,6 +397,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="growth option of the --policy network, as inference's --option NAME=VALUE, "
         "e.g. unit_seeds=true (repeatable)",
     )
+    parser.add_argument(
+        "--no-colour",
+        action="store_true",
+        help="drop the scans' colour before simulating, as a laser scan without RGB arrives "
+        "(a --policy network then grows on geometry only)",
+    )
     parser.add_argument("--shard-samples", type=int, default=SHARD_SAMPLES)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -499,6 +505,7 @@ def _source_description(args: argparse.Namespace, names: list[str], recorder: _R
         "augment": args.augment,
         "rotate": bool(args.rotate),
         "seed": args.seed,
+        "colour": not getattr(args, "no_colour", False),
         "policy": recorder.policy_name,
         **(
             {
@@ -574,6 +581,8 @@ def run(args: argparse.Namespace) -> dict:
     )
     for i, name in enumerate(names):
         scene = load(name)
+        if getattr(args, "no_colour", False):
+            scene = replace(scene, rgb=None)
         rng = np.random.default_rng([args.seed, i, len(writer.meta["sources"])])
         for inl, nb, remove, add, _regions in _scene_copies(args, scene, rng, recorder):
             if len(inl):

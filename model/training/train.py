@@ -142,6 +142,19 @@ def augment(x: Tensor, flip_x: Tensor, flip_y: Tensor, swap: Tensor) -> Tensor:
     return torch.where(swap.view(-1, 1, 1), x[..., _SWAP], x)
 
 
+COLOUR_COLUMNS = slice(6, 9)  # r g b of the 13 features (region-normalized: inlier median 0)
+
+
+def drop_colour(x: Tensor, dropped: Tensor) -> Tensor:
+    """Return x (B, N, 13) with the colour columns of the samples where `dropped` (B,) is
+    true set to 0: exactly what the region normalization makes of a cloud without colour
+    (one constant colour minus its inlier median)."""
+    keep = (~dropped).view(-1, 1, 1).to(x.dtype)
+    x = x.clone()
+    x[..., COLOUR_COLUMNS] = x[..., COLOUR_COLUMNS] * keep
+    return x
+
+
 def to_tensors(batch: Batch, device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Return the batch as float32 tensors on `device` (inliers, neighbours, remove, add)."""
 
@@ -259,6 +272,7 @@ def train_epoch(
     amp: bool,
     deadline: float,
     progress: Progress,
+    colour_dropout: float = 0.0,
 ) -> tuple[dict[str, float], int]:
     """Run one epoch; returns (mean losses, samples seen). Stops early past `deadline`."""
     net.train()
@@ -274,6 +288,9 @@ def train_epoch(
             flips = torch.from_numpy(rng.random((3, len(batch))) < 0.5).to(device)
             inliers = augment(inliers, *flips)
             neighbours = augment(neighbours, *flips)
+        if colour_dropout > 0:
+            dropped = torch.from_numpy(rng.random(len(batch)) < colour_dropout).to(device)
+            inliers, neighbours = drop_colour(inliers, dropped), drop_colour(neighbours, dropped)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             remove_logits, add_logits = net(inliers, neighbours)
         total, add_loss, remove_loss = region_loss(
@@ -297,15 +314,25 @@ def train_epoch(
 
 @torch.no_grad()
 def validate(
-    net: nn.Module, source: SampleSource, batch_size: int, device: torch.device, limit: int = 0
+    net: nn.Module,
+    source: SampleSource,
+    batch_size: int,
+    device: torch.device,
+    limit: int = 0,
+    colour_dropout: float = 0.0,
 ) -> dict[str, float]:
-    """Return validation loss terms and add/remove accuracy and F1 (no augmentation)."""
+    """Return validation loss terms and add/remove accuracy and F1 (no augmentation; the
+    colour of the first `colour_dropout` fraction of every batch dropped, so the number
+    is the same every epoch)."""
     net.eval()
     sums = np.zeros(3)
     seen = 0
     add_counts, remove_counts = DecisionCounts(), DecisionCounts()
     for batch in source.batches(batch_size, None, limit):
         inliers, neighbours, remove, add = to_tensors(batch, device)
+        if colour_dropout > 0:
+            dropped = torch.arange(len(batch), device=device) < round(colour_dropout * len(batch))
+            inliers, neighbours = drop_colour(inliers, dropped), drop_colour(neighbours, dropped)
         remove_logits, add_logits = net(inliers, neighbours)
         total, add_loss, remove_loss = region_loss(remove_logits, add_logits, remove, add)
         n = len(batch)
@@ -410,6 +437,8 @@ def _weights_meta(
         "inlier_points": train.inlier_points,
         "neighbour_points": train.neighbour_points,
         "voxel_size": train.meta.get("voxel_size"),
+        # a file trained with every sample's colour dropped reads geometry only
+        "colour": getattr(args, "colour_dropout", 0.0) < 1.0,
         "training": {
             **extra,
             "epochs": state.epoch,
@@ -419,6 +448,7 @@ def _weights_meta(
             "batch_size": args.batch_size,
             "lr": args.lr,
             "seed": args.seed,
+            "colour_dropout": getattr(args, "colour_dropout", 0.0),
             "train_samples": train.samples,
             "val_samples": val.samples,
             "train_sources": train.meta.get("sources"),
@@ -573,6 +603,9 @@ def run_training(args: argparse.Namespace) -> RunState:
     config_for(args.arch, args.config)  # a clear error for an unknown name before any I/O
     if args.batch_size < 2:
         raise TrainError("--batch-size must be at least 2 (BatchNorm)")
+    args.colour_dropout = getattr(args, "colour_dropout", 0.0)
+    if not 0.0 <= args.colour_dropout <= 1.0:
+        raise TrainError(f"--colour-dropout must be in 0..1, got {args.colour_dropout}")
     data = _open_data(args)
     train_set, val_set = data.train, data.val
     net, extra = _initial_network(args, device)
@@ -609,9 +642,12 @@ def run_training(args: argparse.Namespace) -> RunState:
             amp=amp,
             deadline=deadline,
             progress=progress,
+            colour_dropout=args.colour_dropout,
         )
         progress.close()
-        val_row = validate(net, data.val_source, args.batch_size * 2, device, args.val_samples)
+        val_row = validate(
+            net, data.val_source, args.batch_size * 2, device, args.val_samples, args.colour_dropout
+        )
         seconds = time.perf_counter() - epoch_start
         _record_epoch(args, state, epoch, seen, seconds, (train_row, val_row))
         improved = _save_epoch(args, run_dir, net, optimizer, state, setup, data, extra)
@@ -654,6 +690,14 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache-gb", type=float, default=4.0, help="RAM cache for shards")
     parser.add_argument("--amp", action="store_true", help="bf16 autocast (CUDA only)")
     parser.add_argument("--no-augment", action="store_true", help="no x/y flips and swaps")
+    parser.add_argument(
+        "--colour-dropout",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="drop the colour of each training sample with probability P (1: a geometry-only "
+        "file, used for clouds without colour)",
+    )
     parser.add_argument("--no-bar", action="store_true", help="log lines instead of a bar")
     parser.add_argument("--log-every", type=float, default=60.0, help="seconds between lines")
 
