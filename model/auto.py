@@ -14,18 +14,11 @@ from typing import Any
 
 import numpy as np
 
+from model.geometry.features import has_colour
 from model.methods import SegmentResult, method_in_given_frame, register
 
 WITH_COLOUR = "region-transformer"
 WITHOUT_COLOUR = "region-growing"
-
-
-def has_colour(rgb: np.ndarray | None) -> bool:
-    """Return whether `rgb` carries colour: present and not one constant value."""
-    if rgb is None or len(rgb) == 0:
-        return False
-    values = np.asarray(rgb)
-    return bool((values.max(axis=0) != values.min(axis=0)).any())
 
 
 def chosen_method(rgb: np.ndarray | None) -> str:

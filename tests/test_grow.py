@@ -612,3 +612,47 @@ def test_tile_extent_must_be_metres(bad) -> None:
         segment_with_network(
             "region-transformer", xyz, None, tile_extent=bad, policy=ColourOracle()
         )
+
+
+def test_a_cloud_without_colour_grows_with_the_geometry_only_file(tmp_path: Path) -> None:
+    from model.nn.network import build_network, save_weights
+
+    torch.manual_seed(0)
+    meta = {"config": "tiny", "inlier_points": 32, "neighbour_points": 32}
+    coloured, geometry = tmp_path / "colour.pt", tmp_path / "geometry.pt"
+    save_weights(coloured, build_network("region-transformer", "tiny"), meta)
+    torch.manual_seed(1)
+    save_weights(geometry, build_network("region-transformer", "tiny"), {**meta, "colour": False})
+    scene = generate_scene("room", 6_000, seed=5)
+    method = get_method("region-transformer")
+    files = {"weights": str(coloured), "colourless_weights": str(geometry)}
+    run = {"device": "cpu", "batch_regions": 4, **files}
+    with_colour = method(scene.xyz, scene.rgb, **run)
+    without = method(scene.xyz, None, **run)
+    assert with_colour.stats["weights"] == "colour.pt"
+    assert without.stats["weights"] == "geometry.pt"
+    # A geometry-only file never reads colour: a coloured cloud grows as if it had none.
+    forced = method(scene.xyz, scene.rgb, device="cpu", batch_regions=4, weights=str(geometry))
+    np.testing.assert_array_equal(forced.labels, without.labels)
+    # One constant colour (an unset RGB field) is no colour.
+    flat = np.full_like(scene.rgb, 128)
+    assert method(scene.xyz, flat, **run).stats["weights"] == "geometry.pt"
+
+
+def test_weights_path_prefers_what_the_caller_names(tmp_path: Path, monkeypatch) -> None:
+    from model.growth.grow import weights_path
+    from model.nn import network
+
+    shipped_geometry = tmp_path / "rt-geometry.pt"
+    monkeypatch.setitem(network.GEOMETRY_WEIGHTS, "region-transformer", shipped_geometry)
+    opts = {"weights": None, "colourless_weights": None}
+    shipped = network.DEFAULT_WEIGHTS["region-transformer"]
+    assert weights_path("region-transformer", opts, coloured=False) == shipped  # none shipped
+    shipped_geometry.write_bytes(b"")
+    assert weights_path("region-transformer", opts, coloured=False) == shipped_geometry
+    assert weights_path("region-transformer", opts, coloured=True) == shipped
+    mine = {"weights": "mine.pt", "colourless_weights": None}
+    assert weights_path("region-transformer", mine, coloured=False) == Path("mine.pt")
+    both = {"weights": "mine.pt", "colourless_weights": "geo.pt"}
+    assert weights_path("region-transformer", both, coloured=False) == Path("geo.pt")
+    assert weights_path("region-transformer", both, coloured=True) == Path("mine.pt")

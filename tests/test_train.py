@@ -17,9 +17,12 @@ import torch
 from model.nn.network import load_weights
 from model.training.shard_reader import SampleSource, ShardError, open_shard_dirs, open_shards
 from model.training.train import (
+    COLOUR_COLUMNS,
     DecisionCounts,
+    TrainError,
     augment,
     configure_parser,
+    drop_colour,
     region_loss,
     run_training,
 )
@@ -271,3 +274,36 @@ def test_resume_with_another_validation_set_restarts_the_best_loss(
     )
     assert state.best_val == state.history[-1]["val_loss"]  # measured on the new set only
     assert (tmp_path / "w.pt").stat().st_mtime_ns != first  # so epoch 2 was saved
+
+
+def test_drop_colour_zeroes_only_the_colour_columns_of_dropped_samples() -> None:
+    x = torch.randn(3, 5, 13)
+    out = drop_colour(x, torch.tensor([True, False, True]))
+    assert torch.equal(out[1], x[1])
+    for i in (0, 2):
+        assert not out[i, :, COLOUR_COLUMNS].any()
+        keep = [c for c in range(13) if c not in (6, 7, 8)]
+        assert torch.equal(out[i][:, keep], x[i][:, keep])
+    assert x[0, :, 6:9].any()  # the input is not changed in place
+
+
+def test_colour_dropout_hides_colour_from_the_network_and_marks_the_file(
+    shard_dirs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # The shards' labels are read from colour columns (add: red, remove: green), so a network
+    # that never sees colour cannot learn them while one that sees it does.
+    seen = run_training(train_args(*shard_dirs, tmp_path / "a", epochs=4))
+    blind = run_training(train_args(*shard_dirs, tmp_path / "b", epochs=4, colour_dropout=1.0))
+    assert seen.history[-1]["val_add_acc"] > 0.7
+    assert blind.history[-1]["val_add_acc"] < seen.history[-1]["val_add_acc"] - 0.1
+    _net, meta = load_weights(tmp_path / "b" / "w.pt", arch="region-transformer")
+    assert meta["colour"] is False and meta["training"]["colour_dropout"] == 1.0
+    _net, meta = load_weights(tmp_path / "a" / "w.pt", arch="region-transformer")
+    assert meta["colour"] is True
+
+
+def test_colour_dropout_out_of_range_is_refused(
+    shard_dirs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    with pytest.raises(TrainError, match="colour-dropout"):
+        run_training(train_args(*shard_dirs, tmp_path, colour_dropout=1.5))

@@ -437,6 +437,14 @@ class AutoVoxel:
 BASELINE_AUTO_VOXEL = AutoVoxel()
 
 
+def has_colour(rgb: np.ndarray | None) -> bool:
+    """Return whether `rgb` carries colour: present and not one constant value."""
+    if rgb is None or len(rgb) == 0:
+        return False
+    values = np.asarray(rgb)
+    return bool((values.max(axis=0) != values.min(axis=0)).any())
+
+
 def auto_voxel_size(xyz: np.ndarray, rule: AutoVoxel = BASELINE_AUTO_VOXEL) -> float:
     """Return a working voxel size for `xyz` by `rule` (default: 1% of its largest extent,
     within 5 mm..10 cm).

@@ -27,7 +27,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.geometry.features import AutoVoxel, Voxelization, auto_voxel_size, compute_features
+from model.geometry.features import (
+    AutoVoxel,
+    Voxelization,
+    auto_voxel_size,
+    compute_features,
+    has_colour,
+)
 from model.geometry.region import (
     FREE,
     REFERENCE_RULE,
@@ -913,12 +919,27 @@ def segment_with_network(
     return _segment_in_frame(arch, own_frame(xyz), rgb, **options)
 
 
-def _network_policy(arch: str, opts: dict, device: str) -> tuple[Policy, dict, Any, bool]:
-    """Return (policy, weights metadata, network config, on_gpu) of the `arch` network (the
-    `weights` option or the shipped file; loaded once per process)."""
-    from model.nn.network import DEFAULT_WEIGHTS, load_weights_cached, resolve_device
+def weights_path(arch: str, opts: dict, coloured: bool) -> Path:
+    """Return the weights file the `arch` network uses under the resolved options `opts` for
+    a cloud with (`coloured`) or without colour: `colourless_weights` for a cloud without
+    colour when given; else `weights` when given; else the shipped geometry-only file for a
+    cloud without colour when there is one; else the shipped file."""
+    from model.nn.network import DEFAULT_WEIGHTS, GEOMETRY_WEIGHTS
 
-    path = Path(opts["weights"] or DEFAULT_WEIGHTS[arch])
+    if not coloured and opts["colourless_weights"]:
+        return Path(opts["colourless_weights"])
+    if opts["weights"]:
+        return Path(opts["weights"])
+    if not coloured and GEOMETRY_WEIGHTS[arch].is_file():
+        return GEOMETRY_WEIGHTS[arch]
+    return DEFAULT_WEIGHTS[arch]
+
+
+def _network_policy(arch: str, path: Path, device: str) -> tuple[Policy, dict, Any, bool]:
+    """Return (policy, weights metadata, network config, on_gpu) of the `arch` network in
+    the file `path` (loaded once per process)."""
+    from model.nn.network import load_weights_cached, resolve_device
+
     dev = resolve_device(device)
     net, meta = load_weights_cached(path, device=dev, arch=arch)
     return NetworkPolicy(net, dev), meta, getattr(net, "cfg", None), dev.type == "cuda"
@@ -959,8 +980,12 @@ def _segment_in_frame(
     meta: dict = {}
     net_cfg = None
     on_gpu = False
+    path = None
     if policy is None:
-        policy, meta, net_cfg, on_gpu = _network_policy(arch, opts, device)
+        path = weights_path(arch, opts, has_colour(rgb))
+        policy, meta, net_cfg, on_gpu = _network_policy(arch, path, device)
+        if not meta.get("colour", True):
+            rgb = None  # a geometry-only file: its colour columns were always 0 in training
     _set_threads(opts, on_gpu)
     vs = _working_voxel(xyz, voxel_size)
     config = growth_config(meta, net_cfg, opts, on_gpu, min_region_points, vs)
@@ -975,6 +1000,7 @@ def _segment_in_frame(
     stats = {
         "working_points": len(prepared.features),
         "voxel_size": vs,
+        **({"weights": path.name} if path is not None else {}),
         "regions": result.regions,
         "instances": int(labels.max()) + 1,
         "network_calls": result.network_calls,

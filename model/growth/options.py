@@ -346,6 +346,9 @@ def _learned_options(unit_seeds: bool, seed_fragments: int, tile_extent: float) 
     return (
         Option("weights", "text", None, "run", "weights file; none: the shipped file",
                nullable=True),
+        Option("colourless_weights", "text", None, "run",
+               "weights file for a cloud without colour; none: the shipped geometry-only file "
+               "where there is one and `weights` is not given, else `weights`", nullable=True),
         Option("threads", "int", None, "run", "torch threads; none: 1 on CPU, torch's own on CUDA",
                minimum=1, nullable=True),
         Option("tile_extent", "number", tile_extent, "run",

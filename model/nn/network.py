@@ -24,6 +24,9 @@ FORMAT_VERSION = 1
 ARCHS = ("region-transformer", "lrgnet")
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 DEFAULT_WEIGHTS: dict[str, Path] = {arch: WEIGHTS_DIR / f"{arch}.pt" for arch in ARCHS}
+# Files trained with every sample's colour dropped (`regiontx train --colour-dropout 1`),
+# used by default for clouds without colour when they are shipped.
+GEOMETRY_WEIGHTS: dict[str, Path] = {arch: WEIGHTS_DIR / f"{arch}-geometry.pt" for arch in ARCHS}
 
 
 class WeightsError(ValueError):
