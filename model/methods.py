@@ -198,9 +198,18 @@ def tile_method(name: str) -> TileMethod:
 
 
 def segment_cloud(
-    cloud: PointCloud, method: str, *, tiling: Tiling | None = None, **options: Any
+    cloud: PointCloud,
+    method: str,
+    *,
+    tiling: Tiling | None = None,
+    intensity: str | None = None,
+    **options: Any,
 ) -> SegmentResult:
     """Run `method` on the finite points of `cloud`; returns labels for every input point.
+
+    `intensity` "grey" gives a cloud with an intensity field and no colour the grey of its
+    intensity as rgb (`model.io.intensity`, percentiles over the finite points), and
+    `stats["intensity_as_grey"]` is True; "ignore" or None (the default) leaves rgb alone.
 
     Points with non-finite coordinates are left out of processing, counted in
     `stats["invalid_points"]`, and get label -1, so the labels stay aligned with the input.
@@ -209,8 +218,10 @@ def segment_cloud(
     learned methods' `tile_extent` tiles) unless the options set it.
     """
     from model.growth.options import tiles_by_itself
+    from model.io.intensity import check_intensity_mode, intensity_grey
 
     fn = get_method(method)
+    intensity = check_intensity_mode(intensity)
     if tiling is not None and tiles_by_itself(method, options):
         options.setdefault("tile_workers", tiling.workers)  # methods that tile by themselves
     tiling = Tiling() if tiling is None else tiling
@@ -222,6 +233,9 @@ def segment_cloud(
     if n_valid:
         xyz = np.ascontiguousarray(cloud.xyz[valid], dtype=np.float64)
         rgb = None if cloud.rgb is None else np.ascontiguousarray(cloud.rgb[valid])
+        if rgb is None and intensity == "grey" and "intensity" in cloud.fields:
+            rgb = intensity_grey(cloud.fields["intensity"][valid])
+            stats["intensity_as_grey"] = True
         if tiling.above_points is not None and n_valid > tiling.above_points:
             from model.large.tiling import segment_large
 

@@ -45,7 +45,7 @@ class JobRecord(BaseModel):
     params: dict[str, Any] = Field(
         default_factory=dict,
         description="resolved JobParams: method, voxel_size, min_region_points, device, seed, "
-        "options, webhook_url",
+        "intensity, options, webhook_url",
     )
     input: dict[str, Any] = Field(
         default_factory=dict,

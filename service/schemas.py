@@ -19,7 +19,9 @@ LabelFormat = Literal["npy", "json", "csv"]
 ResultFormat = Literal["ply", "las", "laz", "json", "geojson", "csv"]
 RESULT_FORMATS: tuple[str, ...] = ("ply", "las", "laz", "json", "geojson", "csv")
 # Options that are separate params (or belong to the worker) and may not hide in `options`.
-RESERVED_OPTIONS = frozenset({"voxel_size", "min_region_points", "device", "progress", "seed"})
+RESERVED_OPTIONS = frozenset(
+    {"voxel_size", "min_region_points", "device", "progress", "seed", "intensity"}
+)
 # A lower_case identifier, or namespace.identifier (`unit.k`: option k of the unit method).
 _OPTION_NAME = re.compile(r"^[a-z_][a-z0-9_]{0,63}(\.[a-z_][a-z0-9_]{0,63})?$")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
@@ -43,6 +45,11 @@ class JobParams(BaseModel):
         default=None, description="auto | cpu | cuda | cuda:N; default REGIONTX_DEVICE"
     )
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    intensity: Literal["ignore", "grey"] = Field(
+        default="ignore",
+        description="grey: an input with an intensity field and no colour gets the grey of its "
+        "intensity as colour (opt-in: not measured on labelled intensity scans)",
+    )
     options: dict[str, OptionValue] = Field(
         default_factory=dict, description="method-specific options (names as the method takes)"
     )
@@ -116,6 +123,7 @@ class ResolvedParams(BaseModel):
     min_region_points: int | None = None
     device: str | None = None
     seed: int | None = None
+    intensity: str | None = None
     options: dict[str, Any] = Field(default_factory=dict)
     webhook_url: str | None = Field(default=None, description="credentials shown as ***")
 

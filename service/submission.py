@@ -206,6 +206,7 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
         "min_region_points": params.min_region_points,
         "device": params.device or settings.device,
         "seed": params.seed,
+        "intensity": params.intensity,
         "options": dict(params.options),
         "webhook_url": params.webhook_url,
     }

@@ -258,6 +258,8 @@ BAD_SUBMISSIONS: dict[str, tuple[int, str]] = {
     "params-reserved-option": (422, "invalid-params"),
     "params-bad-option-name": (422, "invalid-params"),
     "params-bad-webhook": (422, "invalid-params"),
+    "params-bad-intensity": (422, "invalid-params"),
+    "params-intensity-as-option": (422, "invalid-params"),
     "voxel-too-small": (422, "voxel-size-too-small"),
     "voxel-tiny-las": (422, "voxel-size-too-small"),
     "voxel-too-large": (422, "voxel-size-too-large"),
@@ -354,6 +356,10 @@ def test_bad_submissions_are_4xx_before_queueing(
         response = _submit(client, ply, params={"options": {"voxel_size": 0.1}})
     elif case == "params-bad-option-name":
         response = _submit(client, ply, params={"options": {"unit..k": 8}})
+    elif case == "params-bad-intensity":
+        response = _submit(client, ply, params={"intensity": "gray"})
+    elif case == "params-intensity-as-option":
+        response = _submit(client, ply, params={"options": {"intensity": "grey"}})
     elif case == "params-bad-webhook":
         response = _submit(client, ply, params={"webhook_url": "ftp://example.org/hook"})
     elif case == "voxel-too-small":
@@ -407,6 +413,11 @@ def test_bad_submissions_are_4xx_before_queueing(
         assert str(N_POINTS - 1) in body["detail"] and str(N_POINTS) in body["detail"]
     if case.startswith("webhook-"):
         assert body["field"] == "webhook_url" and "pw" not in body["detail"]
+    if case == "params-bad-intensity":
+        assert [e["loc"] for e in body["errors"]] == [["intensity"]]
+        assert body["detail"].startswith("intensity:") and "'ignore' or 'grey'" in body["detail"]
+    if case == "params-intensity-as-option":
+        assert "'intensity' is a top-level parameter" in body["detail"]
     if case.startswith("option-"):  # the options model names the option
         name = {"option-unknown": "epz", "option-bad-value": "k"}.get(case)
         name = name or {"option-without-effect": "seed_fragments"}.get(case, "unit.k")
@@ -420,6 +431,17 @@ def test_bad_submissions_are_4xx_before_queueing(
     assert api.queued_task_ids() == before_tasks
     assert api.ctx.jobs.count_by_status() == before_jobs
     assert not api.spool_files()
+
+
+def test_intensity_parameter_is_stored_and_shown(api: Api, files: dict[str, Path]) -> None:
+    client = api.client()
+    default = _submit(client, files["las"], params={"method": "dbscan"}).json()
+    assert default["params"]["intensity"] == "ignore"
+    response = _submit(client, files["las"], params={"method": "dbscan", "intensity": "grey"})
+    assert response.status_code == 202, response.text
+    job = response.json()
+    assert job["params"]["intensity"] == "grey"
+    assert api.ctx.jobs.get(job["id"]).params["intensity"] == "grey"
 
 
 def test_suggested_voxel_limits_are_accepted(api: Api, files: dict[str, Path]) -> None:

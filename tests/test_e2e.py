@@ -145,6 +145,26 @@ def test_metrics_from_a_ground_truth_field(alice: RegionTxClient, files: dict[st
     assert 0.0 < metrics["ari"] <= 1.0 and metrics["instances_true"] > 1
 
 
+def test_intensity_grey_job_colours_a_las_file_without_colour(
+    alice: RegionTxClient, tmp_path: Path
+) -> None:
+    from test_intensity import COLOUR_TEST, halves_split, two_tone_plane
+
+    cloud = two_tone_plane()
+    path, gt = tmp_path / "plane.las", tmp_path / "halves.npy"
+    mio.write_point_cloud(path, cloud, None)
+    np.save(gt, np.where(cloud.xyz[:, 0] < 1002.0, 1, 2))
+    params = {"voxel_size": COLOUR_TEST["voxel_size"], "intensity": "grey"}
+    params["options"] = {"color_threshold": COLOUR_TEST["color_threshold"]}
+    job = alice.submit(path, method="region-growing", params=params, ground_truth=gt)
+    job = alice.wait(job["id"], timeout_s=120)
+    assert job["status"] == "succeeded", job["error"]
+    assert job["params"]["intensity"] == "grey" and job["input"]["has_rgb"] is False
+    metrics = alice.metrics(job["id"])
+    assert metrics["stats"]["intensity_as_grey"] is True and metrics["ari"] > 0.9
+    assert halves_split(cloud, _labels(alice, job["id"], tmp_path))
+
+
 def test_cancel_of_a_running_and_a_queued_job(
     alice: RegionTxClient, files: dict[str, Path]
 ) -> None:

@@ -40,7 +40,7 @@ class WorkerContext:
 
 def method_kwargs(ctx: WorkerContext, params: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     """Return (method name, keyword options) for a job's `params`: its options plus
-    voxel_size, min_region_points, seed and device ("auto": the worker's device)."""
+    voxel_size, min_region_points, seed, intensity and device ("auto": the worker's device)."""
     method = params.get("method") or ctx.settings.default_method
     kwargs: dict[str, Any] = dict(params.get("options") or {})
     if params.get("voxel_size") is not None:
@@ -49,6 +49,8 @@ def method_kwargs(ctx: WorkerContext, params: dict[str, Any]) -> tuple[str, dict
         kwargs["min_region_points"] = int(params["min_region_points"])
     if params.get("seed") is not None:
         kwargs["seed"] = int(params["seed"])
+    if params.get("intensity") is not None:
+        kwargs["intensity"] = str(params["intensity"])
     device = params.get("device") or "auto"
     kwargs["device"] = ctx.settings.device if device == "auto" else device
     return method, kwargs

@@ -125,7 +125,7 @@ def split_job(
     Returns "running" once the chord is sent (its tasks finish the job), else the final
     status the job reached here (canceled, failed).
     """
-    from model.large.streaming import stream_working_set
+    from model.large.streaming import stream_working_set, working_rgb
     from model.large.tiling import plan_for, save_plan
     from model.methods import SegmentationCancelled, tile_method
 
@@ -133,6 +133,7 @@ def split_job(
     try:
         summary = record.input or {}
         method, kwargs = method_kwargs(ctx, record.params or {})
+        intensity = kwargs.pop("intensity", None)  # becomes the tiles' rgb, here
         tiled_method = tile_method(method)  # an unknown method fails before the input is read
         progress = _streaming_progress(
             ctx,
@@ -145,8 +146,13 @@ def split_job(
         with ctx.storage.local_path(summary["key"]) as path:
             voxel_size = _voxel_size(path, method, kwargs, summary.get("format"))
             working = stream_working_set(
-                path, voxel_size, format=summary.get("format"), progress=progress
+                path,
+                voxel_size,
+                format=summary.get("format"),
+                progress=progress,
+                keep_intensity=intensity == "grey",
             )
+        rgb = working_rgb(working, intensity)
         # the engine's plan: tiles no larger than a learned method's own tile extent
         plan = plan_for(
             working.xyz,
@@ -174,8 +180,8 @@ def split_job(
             ctx.storage.put_file(f"{tiles_prefix(job_id)}/plan.npz", plan_path, move=True)
         for tile in tiles:
             _put_npy(ctx, _tile_key(job_id, tile.index, "xyz"), working.xyz[tile.points])
-            if working.rgb is not None:
-                _put_npy(ctx, _tile_key(job_id, tile.index, "rgb"), working.rgb[tile.points])
+            if rgb is not None:
+                _put_npy(ctx, _tile_key(job_id, tile.index, "rgb"), rgb[tile.points])
         sizes = [len(t) for t in tiles]
         redis = store.redis
         pipe = redis.pipeline()
@@ -193,6 +199,7 @@ def split_job(
                 "voxel_size": working.voxel_size,
                 "tile_size": plan.tile_size,
                 "overlap": plan.overlap,
+                **({"intensity_as_grey": True} if rgb is not working.rgb else {}),
             },
         )
         if current.cancel_requested:
@@ -291,6 +298,7 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
     tiling = record.tiling or {}
     sizes = list(tiling.get("tile_points") or [])
     method, kwargs = method_kwargs(ctx, record.params or {})
+    kwargs.pop("intensity", None)  # split_job stored the tile's rgb with it applied
     tiled_method = tile_method(method)
     kwargs = tile_options(tiled_method, {**kwargs, "voxel_size": float(tiling["voxel_size"])})
     xyz = _load_npy(ctx, _tile_key(job_id, index, "xyz"))
@@ -560,6 +568,8 @@ def _write_merged(ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path)
         "voxel_size": working.voxel_size,
         "tiles": n_tiles,
     }
+    if (record.tiling or {}).get("intensity_as_grey"):
+        stats["intensity_as_grey"] = True
     return MergedJob(labels, table, results, ground_truth, stats)
 
 

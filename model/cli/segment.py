@@ -38,6 +38,7 @@ from model.io import (
     write_labels,
     write_point_cloud,
 )
+from model.io.intensity import DEFAULT_INTENSITY, INTENSITY_MODES
 from model.methods import (
     SegmentationCancelled,
     Tiling,
@@ -91,6 +92,14 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     pictures.add_argument("--preview-width", type=int, default=960, metavar="PX")
     pictures.add_argument("--preview-height", type=int, default=720, metavar="PX")
     add_method_arguments(parser, default_method())
+    parser.add_argument(
+        "--intensity",
+        default=DEFAULT_INTENSITY,
+        choices=INTENSITY_MODES,
+        help="grey: a cloud with an intensity field and no colour gets the grey of its "
+        "intensity (1st..99th percentile stretched to 0..255) as its colour; opt-in, not "
+        f"measured on labelled intensity scans (default {DEFAULT_INTENSITY})",
+    )
     tiles = parser.add_argument_group("large scenes")
     default = Tiling()
     tiles.add_argument(
@@ -209,6 +218,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     check_preview(args)
     get_method(args.method)  # unknown method: fail before reading a large file
     kwargs = method_kwargs(args)
+    kwargs["intensity"] = args.intensity
     tiling = tiling_policy(args)
     if tiles_by_itself(args.method, kwargs):  # the learned methods' own tiles
         kwargs.setdefault("tile_workers", tiling.workers)
@@ -254,6 +264,8 @@ def run_summary(args: argparse.Namespace, stats: dict[str, Any]) -> dict[str, An
     }
     if "tiles" in stats:
         summary["tiles"] = int(stats["tiles"])
+    if stats.get("intensity_as_grey"):
+        summary["intensity_as_grey"] = True
     return summary
 
 

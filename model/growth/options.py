@@ -30,7 +30,17 @@ UNIT_OPTION_PREFIX = "unit."
 UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
 LEARNED_METHODS = ("region-transformer", "lrgnet")
 # Keyword arguments every method takes besides its options (not part of an options model).
-COMMON_PARAMETERS = ("voxel_size", "min_region_points", "device", "seed", "progress", "policy")
+# `intensity` (model.io.intensity) is taken by the entry points (segment_cloud, segment_file,
+# the service's tiles), which turn it into the rgb the method gets: it never reaches a method.
+COMMON_PARAMETERS = (
+    "voxel_size",
+    "min_region_points",
+    "device",
+    "seed",
+    "progress",
+    "policy",
+    "intensity",
+)
 _TRUE = ("1", "true", "yes")
 
 

@@ -28,9 +28,11 @@ from model.io.errors import (
     ReadWarning,
     UnsupportedFormatError,
 )
+from model.io.intensity import INTENSITY_MODES, grey_from_intensity, intensity_grey
 from model.io.labels import read_labels, write_labels
 
 __all__ = [
+    "INTENSITY_MODES",
     "READ_EXTENSIONS",
     "READ_FORMATS",
     "WRITE_EXTENSIONS",
@@ -45,8 +47,10 @@ __all__ = [
     "UnsupportedFormatError",
     "detect_format",
     "detect_write_format",
+    "grey_from_intensity",
     "inspect_point_cloud",
     "instance_colors",
+    "intensity_grey",
     "iter_point_chunks",
     "read_labels",
     "read_point_cloud",

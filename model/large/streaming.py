@@ -29,6 +29,7 @@ import numpy as np
 
 from model.io import PointCloud, PointCloudError, iter_point_chunks
 from model.io.cloud import PathLike
+from model.io.intensity import check_intensity_mode, grey_from_intensity
 
 if TYPE_CHECKING:
     from model.geometry.features import AutoVoxel
@@ -70,6 +71,7 @@ class WorkingSet:
     invalid_points: int
     low: np.ndarray
     high: np.ndarray
+    intensity: np.ndarray | None = None  # the representatives' intensity, when asked for
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -166,8 +168,12 @@ def stream_working_set(
     chunk_points: int = DEFAULT_CHUNK_POINTS,
     format: str | None = None,
     progress: ChunkProgress | None = None,
+    keep_intensity: bool = False,
 ) -> WorkingSet:
     """Return the working set of the file at `path` (see WorkingSet), read chunk by chunk.
+
+    `keep_intensity` also keeps the representatives' `intensity` field (float64; None when
+    the file has none), for `model.io.intensity`.
 
     The representatives equal those of `model.geometry.features.voxelize` on the whole file's
     finite points; memory is the per-voxel tables plus one chunk. `progress` hears after
@@ -183,11 +189,12 @@ def stream_working_set(
     low = np.full(3, np.inf)
     high = np.full(3, -np.inf)
     total = invalid = 0
-    has_rgb = False
+    has_rgb = has_intensity = False
     for _, chunk, finite in _finite_chunks(path, chunk_points, format):
         total += len(chunk)
         invalid += int(len(chunk) - finite.sum())
         has_rgb = has_rgb or chunk.rgb is not None
+        has_intensity = has_intensity or (keep_intensity and "intensity" in chunk.fields)
         xyz = chunk.xyz[finite]
         if len(xyz):
             low = np.minimum(low, xyz.min(axis=0))
@@ -219,6 +226,7 @@ def stream_working_set(
     best = np.full(m, np.inf)
     rep_xyz = np.zeros((m, 3))
     rep_rgb = np.zeros((m, 3), dtype=np.uint8) if has_rgb else None
+    rep_intensity = np.full(m, np.nan) if has_intensity else None
     rep_index = np.full(m, -1, dtype=np.int64)
     corner = _key_corners(keys, origin, voxel_size)
     done = 0
@@ -242,6 +250,8 @@ def stream_working_set(
         rep_index[v] = start + index[pick]
         if rep_rgb is not None and chunk.rgb is not None:
             rep_rgb[v] = chunk.rgb[index[pick]]
+        if rep_intensity is not None and "intensity" in chunk.fields:
+            rep_intensity[v] = chunk.fields["intensity"][index[pick]]
         done += len(chunk)
         if progress is not None:
             progress(total + done, 2 * total)
@@ -259,6 +269,7 @@ def stream_working_set(
         invalid_points=invalid,
         low=low,
         high=high,
+        intensity=rep_intensity,
     )
 
 
@@ -508,6 +519,13 @@ def resolve_voxel_size(
     return _check_voxel_size(voxel_size)
 
 
+def working_rgb(working: WorkingSet, intensity: str | None) -> np.ndarray | None:
+    """Return the rgb the method gets for `working`: its colours, or with `intensity` "grey"
+    and no colours the grey of the representatives' intensity (`model.io.intensity`)."""
+    fields = {} if working.intensity is None else {"intensity": working.intensity}
+    return grey_from_intensity(working.rgb, fields, intensity)
+
+
 def segment_file(
     path: PathLike,
     method: str,
@@ -523,6 +541,7 @@ def segment_file(
     chunk_points: int = DEFAULT_CHUNK_POINTS,
     format: str | None = None,
     on_chunk: Callable[[PointCloud, np.ndarray], None] | None = None,
+    intensity: str | None = None,
     **options: Any,
 ) -> tuple[dict[str, Any], StreamedLabels]:
     """Segment a file too large to load: stream its working set, tile it, stream labels out.
@@ -532,7 +551,8 @@ def segment_file(
     (SegmentationCancelled). `on_chunk` goes to stream_labels. `options` go to the method
     (voxel_size resolved once here); the working set runs through the tiling engine
     (`model.large.tiling.segment_tiled`, `workers` local processes), so a method that tiles by
-    itself gets tiles of at most its own extent, not tiled again.
+    itself gets tiles of at most its own extent, not tiled again. `intensity` as in
+    `segment_cloud`, with the percentiles taken over the working set's representatives.
     """
     import time
 
@@ -545,6 +565,7 @@ def segment_file(
         if progress is not None and progress(fraction, info):
             raise SegmentationCancelled("cancelled")
 
+    intensity = check_intensity_mode(intensity)
     voxel_size = resolve_voxel_size(
         path, method, options.pop("voxel_size", None), chunk_points, format
     )
@@ -556,7 +577,9 @@ def segment_file(
         progress=lambda done, total: report(
             READ_SHARE * done / (2 * max(total or done, 1)), {"stage": "reading"}
         ),
+        keep_intensity=intensity == "grey",
     )
+    rgb = working_rgb(working, intensity)
 
     def tile_progress(fraction: float, info: dict) -> bool | None:
         if progress is None:
@@ -565,7 +588,7 @@ def segment_file(
 
     result = segment_tiled(
         working.xyz,
-        working.rgb,
+        rgb,
         tile_method(method),
         tile_size=tile_size,
         overlap=overlap,
@@ -597,6 +620,7 @@ def segment_file(
         **working_set_summary(working),
         "instances": written.instances,
         "streamed": True,
+        **({"intensity_as_grey": True} if rgb is not working.rgb else {}),
         "seconds": time.perf_counter() - started,
     }
     return stats, written
