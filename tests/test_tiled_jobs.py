@@ -68,16 +68,17 @@ def submit(stack: Stack, path: Path, method: str, options: dict | None = None, *
         "key": key,
         "filename": path.name,
         "format": "ply",
-        "points": N_POINTS,
+        "points": params.get("points", N_POINTS),
         "bytes": path.stat().st_size,
         "ground_truth_field": "gt",
     }
     job_params = {
         "method": method,
-        "voxel_size": None,
+        "voxel_size": params.get("voxel_size"),
         "min_region_points": params.get("min_region_points"),
         "device": None,
         "seed": 0,
+        "intensity": params.get("intensity"),
         "options": options or {},
         "webhook_url": None,
     }
@@ -150,6 +151,28 @@ def test_chord_over_two_workers_matches_the_in_process_tiled_run(
         assert png.startswith(b"\x89PNG")
     # the tile files are gone once the job is done
     assert not tile_stack.storage().list_keys(f"jobs/{job_id}/tiles")
+
+
+def test_intensity_grey_reaches_the_tiles_of_a_split_job(tile_stack: Stack, tmp_path: Path) -> None:
+    # a 24 x 2 m plane, 30,000 points, whose halves differ only in intensity: 3 tiles
+    x, y = np.meshgrid(np.arange(0, 24, 0.04), np.arange(0, 2, 0.04), indexing="ij")
+    xyz = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    left = xyz[:, 0] < 12.0
+    intensity = np.where(left, 200, 3000).astype(np.uint16)
+    path = tmp_path / "plane.ply"
+    fields = {"intensity": intensity, "gt": np.where(left, 1, 2).astype(np.int32)}
+    write_point_cloud(path, PointCloud(xyz, None, fields), None)
+    options = {"color_threshold": 0.3}
+    common = {"points": len(xyz), "voxel_size": 0.1, "min_region_points": 8}
+    job_id = submit(tile_stack, path, "region-growing", options, intensity="grey", **common)
+    record = tile_stack.wait_for_job(job_id, timeout_s=180)
+    assert record.status == "succeeded", record.error
+    assert record.tiling["tiles"] >= 3 and record.tiling["intensity_as_grey"] is True
+    assert record.metrics["stats"]["intensity_as_grey"] is True and record.metrics["ari"] > 0.9
+    job_id = submit(tile_stack, path, "region-growing", options, **common)  # ignore
+    record = tile_stack.wait_for_job(job_id, timeout_s=180)
+    assert record.status == "succeeded", record.error
+    assert "intensity_as_grey" not in record.tiling and record.instances == 1
 
 
 def test_tiles_run_on_both_workers_and_progress_sums_over_tiles(

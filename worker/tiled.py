@@ -113,6 +113,35 @@ def _voxel_size(path: Path, method: str, kwargs: dict[str, Any], fmt: str | None
     return resolve_voxel_size(path, method, kwargs.get("voxel_size"), format=fmt)
 
 
+def _store_split(
+    ctx: WorkerContext, job_id: str, working: Any, rgb: np.ndarray | None, tiles: list[Any]
+) -> None:
+    """Store the working set's voxel tables, the tile plan and each tile's points (and rgb:
+    the working set's colours, or the grey of its intensity)."""
+    from model.large.tiling import save_plan
+
+    _put_npz(
+        ctx,
+        f"{tiles_prefix(job_id)}/working.npz",
+        voxel_size=np.float64(working.voxel_size),
+        origin=working.origin,
+        keys=working.keys,
+        counts=working.counts,
+        points=np.int64(working.points),
+        invalid_points=np.int64(working.invalid_points),
+        low=working.low,
+        high=working.high,
+    )
+    with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
+        plan_path = Path(tmp) / "plan.npz"
+        save_plan(plan_path, tiles, len(working))
+        ctx.storage.put_file(f"{tiles_prefix(job_id)}/plan.npz", plan_path, move=True)
+    for tile in tiles:
+        _put_npy(ctx, _tile_key(job_id, tile.index, "xyz"), working.xyz[tile.points])
+        if rgb is not None:
+            _put_npy(ctx, _tile_key(job_id, tile.index, "rgb"), rgb[tile.points])
+
+
 def split_job(
     ctx: WorkerContext,
     job_id: str,
@@ -126,7 +155,7 @@ def split_job(
     status the job reached here (canceled, failed).
     """
     from model.large.streaming import stream_working_set, working_rgb
-    from model.large.tiling import plan_for, save_plan
+    from model.large.tiling import plan_for
     from model.methods import SegmentationCancelled, tile_method
 
     store = ctx.store
@@ -162,26 +191,7 @@ def split_job(
             {**kwargs, "voxel_size": working.voxel_size},
         )
         tiles = plan.tiles
-        _put_npz(
-            ctx,
-            f"{tiles_prefix(job_id)}/working.npz",
-            voxel_size=np.float64(working.voxel_size),
-            origin=working.origin,
-            keys=working.keys,
-            counts=working.counts,
-            points=np.int64(working.points),
-            invalid_points=np.int64(working.invalid_points),
-            low=working.low,
-            high=working.high,
-        )
-        with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
-            plan_path = Path(tmp) / "plan.npz"
-            save_plan(plan_path, tiles, len(working))
-            ctx.storage.put_file(f"{tiles_prefix(job_id)}/plan.npz", plan_path, move=True)
-        for tile in tiles:
-            _put_npy(ctx, _tile_key(job_id, tile.index, "xyz"), working.xyz[tile.points])
-            if rgb is not None:
-                _put_npy(ctx, _tile_key(job_id, tile.index, "rgb"), rgb[tile.points])
+        _store_split(ctx, job_id, working, rgb, tiles)
         sizes = [len(t) for t in tiles]
         redis = store.redis
         pipe = redis.pipeline()

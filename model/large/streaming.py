@@ -162,6 +162,16 @@ def _merge_sorted(
     return keys, tables
 
 
+def _voxel_sums(codes: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Return (sorted unique codes, per-code sums of `local` (V, 3), per-code counts)."""
+    unique, inverse = np.unique(codes, return_inverse=True)
+    sums = np.stack(
+        [np.bincount(inverse, weights=local[:, a], minlength=len(unique)) for a in range(3)],
+        axis=1,
+    )
+    return unique, sums, np.bincount(inverse, minlength=len(unique))
+
+
 def stream_working_set(
     path: PathLike,
     voxel_size: float,
@@ -203,16 +213,7 @@ def stream_working_set(
             if origin is None:
                 origin = point_keys.min(axis=0) - AXIS_SPAN // 2
             codes = _checked_codes(path, point_keys, origin, voxel_size)
-            unique, inverse = np.unique(codes, return_inverse=True)
-            local = xyz - point_keys * voxel_size
-            chunk_sums = np.stack(
-                [
-                    np.bincount(inverse, weights=local[:, a], minlength=len(unique))
-                    for a in range(3)
-                ],
-                axis=1,
-            )
-            chunk_counts = np.bincount(inverse, minlength=len(unique))
+            unique, chunk_sums, chunk_counts = _voxel_sums(codes, xyz - point_keys * voxel_size)
             keys, (sums, counts) = _merge_sorted(
                 keys, [sums, counts], unique, [chunk_sums, chunk_counts]
             )
