@@ -791,52 +791,102 @@ def _sample_surfaces(
     arrays: _SurfaceArrays, counts: np.ndarray, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
     """Place counts[i] uniform points on surface i; returns xyz float32 (M,3), instance (M,)."""
-    xyz_parts, inst_parts = [], []
-    f32 = np.float32
+    xyz, inst, _ = _surface_points(arrays, counts, rng, with_normals=False)
+    return xyz, inst
+
+
+def _surface_points(
+    arrays: _SurfaceArrays, counts: np.ndarray, rng: np.random.Generator, with_normals: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Place counts[i] uniform points on surface i; returns xyz float32 (M,3), instance (M,)
+    and, `with_normals`, the unit surface normals float32 (M,3) (else None). The normals
+    draw no random numbers, so both modes give the same points."""
+    xyz_parts, inst_parts, normal_parts = [], [], []
     for kind in arrays.kinds:
         p = arrays.params[kind]
         start = arrays.group_start[kind]
         k = len(p["inst"])
         idx = np.repeat(np.arange(k), counts[start : start + k])
-        m = len(idx)
-        if m == 0:
+        if len(idx) == 0:
             continue
-        if kind == "rect":
-            u = rng.random((m, 1), dtype=f32)
-            v = rng.random((m, 1), dtype=f32)
-            pts = p["o"][idx] + u * p["e1"][idx] + v * p["e2"][idx]
-        elif kind == "cyl":
-            theta = rng.random(m, dtype=f32) * f32(2 * np.pi)
-            t = rng.random(m, dtype=f32)
-            r = p["r"][idx]
-            pts = (
-                p["base"][idx]
-                + (r * np.cos(theta))[:, None] * p["b1"][idx]
-                + (r * np.sin(theta))[:, None] * p["b2"][idx]
-                + (t * p["h"][idx])[:, None] * p["axis"][idx]
-            )
-        elif kind == "disc":
-            theta = rng.random(m, dtype=f32) * f32(2 * np.pi)
-            rad = np.sqrt(rng.random(m, dtype=f32)) * p["r"][idx]
-            pts = (
-                p["c"][idx]
-                + (rad * np.cos(theta))[:, None] * p["b1"][idx]
-                + (rad * np.sin(theta))[:, None] * p["b2"][idx]
-            )
-        else:  # torus section; theta around the tube drawn with density ~ (R + r cos theta)
-            big, small = p["R"][idx], p["r"][idx]
-            theta = _torus_tube_angles(rng, big / small)
-            phi = rng.random(m, dtype=f32) * p["sweep"][idx]
-            ring = big + small * np.cos(theta)
-            pts = (
-                p["c"][idx]
-                + (ring * np.cos(phi))[:, None] * p["b1"][idx]
-                + (ring * np.sin(phi))[:, None] * p["b2"][idx]
-                + (small * np.sin(theta))[:, None] * p["n"][idx]
-            )
+        pts, normals = _POINTS_ON[kind](p, idx, rng, with_normals)
         xyz_parts.append(pts)
         inst_parts.append(p["inst"][idx])
-    return np.concatenate(xyz_parts), np.concatenate(inst_parts)
+        normal_parts.append(normals)
+    normals = np.concatenate(normal_parts) if with_normals else None
+    return np.concatenate(xyz_parts), np.concatenate(inst_parts), normals
+
+
+_Points = tuple[np.ndarray, np.ndarray | None]
+
+
+def _rect_points(p: dict, idx: np.ndarray, rng: np.random.Generator, normals: bool) -> _Points:
+    f32 = np.float32
+    u = rng.random((len(idx), 1), dtype=f32)
+    v = rng.random((len(idx), 1), dtype=f32)
+    pts = p["o"][idx] + u * p["e1"][idx] + v * p["e2"][idx]
+    if not normals:
+        return pts, None
+    n = np.cross(p["e1"], p["e2"])
+    return pts, (n / np.linalg.norm(n, axis=1, keepdims=True))[idx]
+
+
+def _cyl_points(p: dict, idx: np.ndarray, rng: np.random.Generator, normals: bool) -> _Points:
+    f32 = np.float32
+    theta = rng.random(len(idx), dtype=f32) * f32(2 * np.pi)
+    t = rng.random(len(idx), dtype=f32)
+    r = p["r"][idx]
+    cos, sin = np.cos(theta), np.sin(theta)
+    pts = (
+        p["base"][idx]
+        + (r * cos)[:, None] * p["b1"][idx]
+        + (r * sin)[:, None] * p["b2"][idx]
+        + (t * p["h"][idx])[:, None] * p["axis"][idx]
+    )
+    if not normals:
+        return pts, None
+    return pts, cos[:, None] * p["b1"][idx] + sin[:, None] * p["b2"][idx]
+
+
+def _disc_points(p: dict, idx: np.ndarray, rng: np.random.Generator, normals: bool) -> _Points:
+    f32 = np.float32
+    theta = rng.random(len(idx), dtype=f32) * f32(2 * np.pi)
+    rad = np.sqrt(rng.random(len(idx), dtype=f32)) * p["r"][idx]
+    pts = (
+        p["c"][idx]
+        + (rad * np.cos(theta))[:, None] * p["b1"][idx]
+        + (rad * np.sin(theta))[:, None] * p["b2"][idx]
+    )
+    if not normals:
+        return pts, None
+    return pts, np.cross(p["b1"], p["b2"])[idx]
+
+
+def _torus_points(p: dict, idx: np.ndarray, rng: np.random.Generator, normals: bool) -> _Points:
+    """Torus section points; theta around the tube drawn with density ~ (R + r cos theta)."""
+    big, small = p["R"][idx], p["r"][idx]
+    theta = _torus_tube_angles(rng, big / small)
+    phi = rng.random(len(idx), dtype=np.float32) * p["sweep"][idx]
+    ring = big + small * np.cos(theta)
+    cos_phi, sin_phi = np.cos(phi), np.sin(phi)
+    pts = (
+        p["c"][idx]
+        + (ring * cos_phi)[:, None] * p["b1"][idx]
+        + (ring * sin_phi)[:, None] * p["b2"][idx]
+        + (small * np.sin(theta))[:, None] * p["n"][idx]
+    )
+    if not normals:
+        return pts, None
+    radial = cos_phi[:, None] * p["b1"][idx] + sin_phi[:, None] * p["b2"][idx]
+    return pts, np.cos(theta)[:, None] * radial + np.sin(theta)[:, None] * p["n"][idx]
+
+
+_POINTS_ON = {
+    "rect": _rect_points,
+    "cyl": _cyl_points,
+    "disc": _disc_points,
+    "torus": _torus_points,
+}
 
 
 def _torus_tube_angles(rng: np.random.Generator, ratio: np.ndarray) -> np.ndarray:
@@ -896,11 +946,303 @@ def _color_points(colors: np.ndarray, inst: np.ndarray, rng: np.random.Generator
     return np.clip(noisy, 0, 255).astype(np.uint8)
 
 
-def _check_request(kind: str, n_points: int) -> None:
+# ----------------------------------------------------------------------------- laser sensor
+
+SENSORS = ("uniform", "laser")
+
+
+@dataclass(frozen=True)
+class _LaserSpec:
+    """How a kind of scene is scanned: how many stations (least, most), the range (m) inside
+    which a station samples at full candidate density, how many reference candidates build
+    each station's range images, and the range (m) at which the return intensity halves."""
+
+    stations: tuple[int, int]
+    full_range: float
+    reference: int
+    intensity_range: float
+
+
+_LASER_SPECS = {
+    "room": _LaserSpec((1, 2), 1.5, 1_000_000, 15.0),
+    "industrial": _LaserSpec((2, 4), 6.0, 2_000_000, 40.0),
+}
+_STATION_HEIGHT = (1.4, 1.7)  # tripod height range (m)
+_STATION_CLEARANCE = 0.4  # least xy distance (m) from a station to what stands under its head
+_STATION_TRIES = 256
+# Range bands (m) of a station's range images; a band's angular step is cell / its near edge,
+# so every band resolves about one cell on the surfaces it holds.
+_BAND_EDGES = np.array([0.0, *(2.0**k for k in range(11))])
+_STEP_LIMITS = (1e-3, 0.3)  # radians
+_CELL_CANDIDATES = 6.0  # reference candidates per cell on a surface facing the station
+_OCCLUSION_TOLERANCE = 0.01  # m in front of a point before a surface hides it
+
+
+@dataclass
+class _Scan:
+    """A laser scan of a layout: stations (S,3), per-instance reflectance (by id - 1), the
+    range noise and the spec of the scene kind."""
+
+    stations: np.ndarray
+    reflectance: np.ndarray
+    noise_sigma: float
+    spec: _LaserSpec
+
+
+@dataclass
+class _RangeImage:
+    """One range band of a station's view: for each cell of an angular grid of about `step`
+    radians (fewer azimuth cells per row towards the poles), the reference candidate nearest
+    to the station among those in the band, -1 where none is."""
+
+    near: float
+    step: float
+    row_start: np.ndarray  # (rows + 1,) first cell of each elevation row
+    nearest: np.ndarray  # (cells,) index into the reference candidates
+
+
+@dataclass
+class _StationView:
+    """A station with the reference candidates (xyz, unit normals, ranges) and its images."""
+
+    station: np.ndarray
+    ref_xyz: np.ndarray
+    ref_normals: np.ndarray
+    ref_range: np.ndarray
+    images: list[_RangeImage]
+
+
+def _primitive_boxes(arrays: _SurfaceArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return every primitive's axis-aligned box (lo (P,3), hi (P,3)) and instance id (P,)."""
+    lo, hi, inst = [], [], []
+    for kind in arrays.kinds:
+        p = arrays.params[kind]
+        if kind == "rect":
+            corners = np.stack([p["o"], p["o"] + p["e1"], p["o"] + p["e2"]])
+            corners = np.concatenate([corners, (p["o"] + p["e1"] + p["e2"])[None]])
+            low, high = corners.min(0), corners.max(0)
+        elif kind == "cyl":
+            ends = np.stack([p["base"], p["base"] + p["h"][:, None] * p["axis"]])
+            low, high = ends.min(0) - p["r"][:, None], ends.max(0) + p["r"][:, None]
+        else:
+            reach = p["r"] if kind == "disc" else p["R"] + p["r"]
+            low, high = p["c"] - reach[:, None], p["c"] + reach[:, None]
+        lo.append(low)
+        hi.append(high)
+        inst.append(p["inst"])
+    return np.concatenate(lo), np.concatenate(hi), np.concatenate(inst)
+
+
+def _laser_stations(
+    arrays: _SurfaceArrays, spec: _LaserSpec, rng: np.random.Generator
+) -> np.ndarray:
+    """Return (S,3) station positions at tripod height in the inner 70 % of the scene, clear
+    of everything that stands under a station's head (the floor, instance 1, excepted), and
+    spread apart; the first candidate is taken when no candidate is clear."""
+    lo, hi, inst = _primitive_boxes(arrays)
+    scene_lo, scene_hi = lo.min(0), hi.max(0)
+    count = int(rng.integers(spec.stations[0], spec.stations[1] + 1))
+    xy = scene_lo[:2] + rng.uniform(0.15, 0.85, (_STATION_TRIES, 2)) * (scene_hi - scene_lo)[:2]
+    z = rng.uniform(*_STATION_HEIGHT, _STATION_TRIES)
+    c = _STATION_CLEARANCE
+    blocked = (
+        (xy[:, None, 0] > lo[None, :, 0] - c)
+        & (xy[:, None, 0] < hi[None, :, 0] + c)
+        & (xy[:, None, 1] > lo[None, :, 1] - c)
+        & (xy[:, None, 1] < hi[None, :, 1] + c)
+        & (lo[None, :, 2] < z[:, None])
+        & (inst[None, :] != 1)
+    ).any(axis=1)
+    free = np.flatnonzero(~blocked) if (~blocked).any() else np.arange(1)
+    separation = 0.3 * float(np.min(scene_hi[:2] - scene_lo[:2]))
+    chosen = [int(free[0])]
+    for i in free[1:]:  # at most _STATION_TRIES candidates, not points
+        if len(chosen) == count:
+            break
+        if np.linalg.norm(xy[chosen] - xy[i], axis=1).min() >= separation:
+            chosen.append(int(i))
+    return np.column_stack([xy[chosen], z[chosen]])
+
+
+def _row_starts(step: float) -> np.ndarray:
+    """Return the first cell of each elevation row (and the cell count last) of a grid of
+    about `step` radians whose rows hold about 2 pi cos(elevation) / step azimuth cells."""
+    rows = max(1, int(np.ceil(np.pi / step)))
+    centre = -np.pi / 2 + (np.arange(rows) + 0.5) * np.pi / rows
+    width = np.maximum(1, np.ceil(2 * np.pi * np.cos(centre) / step)).astype(np.int64)
+    return np.concatenate([[0], np.cumsum(width)])
+
+
+def _angles(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return the elevation and azimuth (radians, float32) of unit directions (M,3)."""
+    elevation = np.arcsin(np.clip(direction[:, 2], -1.0, 1.0))
+    return elevation, np.arctan2(direction[:, 1], direction[:, 0])
+
+
+def _cells(elevation: np.ndarray, azimuth: np.ndarray, row_start: np.ndarray) -> np.ndarray:
+    """Return the grid cell (M,) of each direction on the grid of `row_start`."""
+    rows = len(row_start) - 1
+    row = np.minimum(((elevation + np.pi / 2) * (rows / np.pi)).astype(np.int64), rows - 1)
+    width = row_start[row + 1] - row_start[row]
+    col = np.minimum(((azimuth + np.pi) * (width / (2 * np.pi))).astype(np.int64), width - 1)
+    return row_start[row] + col
+
+
+def _station_view(
+    ref_xyz: np.ndarray, ref_normals: np.ndarray, station: np.ndarray, cell: float
+) -> _StationView:
+    """Return the station's view: per range band, the nearest reference candidate per cell."""
+    offset = ref_xyz - station.astype(np.float32)
+    ranges = np.linalg.norm(offset, axis=1)
+    elevation, azimuth = _angles(offset / np.maximum(ranges, 1e-6)[:, None])
+    band = np.searchsorted(_BAND_EDGES, ranges, side="right") - 1
+    images = []
+    for k in np.unique(band):  # range bands, not points
+        members = np.flatnonzero(band == k)
+        near = float(_BAND_EDGES[k])
+        step = float(np.clip(cell / max(near, 0.5), *_STEP_LIMITS))
+        row_start = _row_starts(step)
+        cell_of = _cells(elevation[members], azimuth[members], row_start)
+        best = np.full(row_start[-1], np.inf, dtype=np.float32)
+        np.minimum.at(best, cell_of, ranges[members])
+        is_min = ranges[members] == best[cell_of]
+        nearest = np.full(row_start[-1], -1, dtype=np.int64)
+        nearest[cell_of[is_min]] = members[is_min]
+        images.append(_RangeImage(near, step, row_start, nearest))
+    return _StationView(station, ref_xyz, ref_normals, ranges, images)
+
+
+def _visible(
+    view: _StationView, xyz: np.ndarray, ranges: np.ndarray, direction: np.ndarray
+) -> np.ndarray:
+    """Return a bool mask (M,): candidates no nearer reference surface hides from the station.
+
+    In each band up to the candidate's range, the cell's nearest reference candidate q stands
+    for a small patch of its tangent plane (about the cell's footprint). The candidate is
+    hidden when its ray meets that patch clearly before it: a point on q's own plane, or on
+    a convex surface behind q's tangent plane by less than half their distance, stays visible.
+    """
+    hidden = np.zeros(len(xyz), dtype=bool)
+    station = view.station.astype(np.float32)
+    elevation, azimuth = _angles(direction)
+    for image in view.images:  # range bands, not points
+        sel = np.flatnonzero(ranges >= image.near)
+        q = image.nearest[_cells(elevation[sel], azimuth[sel], image.row_start)]
+        sel, q = sel[q >= 0], q[q >= 0]
+        q_xyz, normal, ray = view.ref_xyz[q], view.ref_normals[q], direction[sel]
+        along = np.einsum("ij,ij->i", ray, normal)
+        safe = np.where(np.abs(along) < 1e-3, np.float32(1e-3), along)
+        hit = np.einsum("ij,ij->i", q_xyz - station, normal) / safe
+        footprint = 2.0 * view.ref_range[q] * image.step / np.maximum(np.abs(along), 0.2)
+        near_q = np.linalg.norm(station + hit[:, None] * ray - q_xyz, axis=1)
+        apart = np.linalg.norm(xyz[sel] - q_xyz, axis=1)
+        hidden[sel] |= (
+            (near_q < footprint)
+            & (hit > 0)
+            & (ranges[sel] - hit > _OCCLUSION_TOLERANCE + 0.5 * apart)
+        )
+    return ~hidden
+
+
+def _laser_keep(
+    candidates: tuple[np.ndarray, np.ndarray, np.ndarray],
+    views: list[_StationView],
+    full_range: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Thin uniform candidates (xyz, instance, normals) to what the stations measure.
+
+    A station measures a visible candidate at range r and incidence cosine c with probability
+    c * min(1, (full_range / r)^2): the density a fixed angular step gives. The stations'
+    probabilities add (at most 1). Returns the kept xyz, instance, the station that saw each
+    best (its index), the incidence cosine and the range from that station.
+    """
+    xyz, inst, normals = candidates
+    m, n_views = len(xyz), len(views)
+    weight = np.zeros((n_views, m), dtype=np.float32)
+    cosines = np.zeros((n_views, m), dtype=np.float32)
+    ranges = np.zeros((n_views, m), dtype=np.float32)
+    for s, view in enumerate(views):  # stations, not points
+        offset = xyz - view.station.astype(np.float32)
+        ranges[s] = np.linalg.norm(offset, axis=1)
+        direction = offset / np.maximum(ranges[s], 1e-6)[:, None]
+        cosines[s] = np.abs(np.einsum("ij,ij->i", direction, normals))
+        falloff = np.minimum(np.float32(1.0), np.float32(full_range**2) / ranges[s] ** 2)
+        weight[s] = _visible(view, xyz, ranges[s], direction) * cosines[s] * falloff
+    keep = np.flatnonzero(rng.random(m, dtype=np.float32) < weight.sum(axis=0))
+    best = weight[:, keep].argmax(axis=0)
+    return xyz[keep], inst[keep], best, cosines[best, keep], ranges[best, keep]
+
+
+def _laser_points(
+    arrays: _SurfaceArrays, scan: _Scan, n_points: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scan the surfaces from the stations; returns exactly `n_points` points: xyz float64
+    (with range noise along each ray), instance ids, intensity uint16.
+
+    The first candidates (a fixed count per kind, independent of `n_points`) build every
+    station's range images and are thinned like all later candidates, which are drawn until
+    enough survive; a random subset of the survivors is returned in random order.
+    """
+    spec = scan.spec
+    weights = arrays.areas / arrays.areas.sum()
+    cell = float(np.sqrt(_CELL_CANDIDATES * arrays.areas.sum() / spec.reference))
+    candidates = _surface_points(arrays, rng.multinomial(spec.reference, weights), rng, True)
+    views = [_station_view(candidates[0], candidates[2], s, cell) for s in scan.stations]
+    parts, kept, drawn = [], 0, 0
+    while True:
+        parts.append(_laser_keep(candidates, views, spec.full_range, rng))
+        kept, drawn = kept + len(parts[-1][0]), drawn + len(candidates[0])
+        if kept >= n_points:
+            break
+        rate = max(kept / drawn, 1e-4)
+        m = min(_CHUNK_POINTS, int(np.ceil((n_points - kept) / rate * 1.1)) + 64)
+        candidates = _surface_points(arrays, rng.multinomial(m, weights), rng, True)
+    xyz, inst, best, cosine, ranges = (np.concatenate(c) for c in zip(*parts, strict=True))
+    pick = rng.permutation(len(xyz))[:n_points]
+    xyz, inst, best, cosine, ranges = xyz[pick], inst[pick], best[pick], cosine[pick], ranges[pick]
+    xyz = xyz.astype(np.float64)
+    ray = xyz - scan.stations[best]
+    ray /= np.maximum(np.linalg.norm(ray, axis=1), 1e-9)[:, None]
+    xyz += rng.normal(0.0, scan.noise_sigma, (len(xyz), 1)) * ray
+    return xyz, inst, _intensity(scan, inst, cosine, ranges, rng)
+
+
+def _intensity(
+    scan: _Scan, inst: np.ndarray, cosine: np.ndarray, ranges: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Return uint16 return intensities: the instance's reflectance, brighter at normal
+    incidence, halved at the kind's intensity range, with 3 % speckle."""
+    falloff = 1.0 / (1.0 + (ranges.astype(np.float64) / scan.spec.intensity_range) ** 2)
+    value = scan.reflectance[inst - 1] * (0.25 + 0.75 * cosine) * falloff
+    value *= 1.0 + 0.03 * rng.standard_normal(len(inst))
+    return np.round(np.clip(value, 0.0, 1.0) * 65535).astype(np.uint16)
+
+
+def _laser_scan(kind: str, layout: _Layout, arrays: _SurfaceArrays, seed: int) -> _Scan:
+    """Return the seeded laser scan set-up (stations, reflectances) of a built layout."""
+    rng = np.random.default_rng([int(seed), 2, SCENE_KINDS.index(kind)])
+    spec = _LASER_SPECS[kind]
+    stations = _laser_stations(arrays, spec, rng)
+    reflectance = rng.uniform(0.15, 0.9, len(layout.surfaces.colors))
+    return _Scan(stations, reflectance, layout.noise_sigma, spec)
+
+
+def laser_stations(kind: str, seed: int = 0, *, ceiling: bool | None = None) -> np.ndarray:
+    """Return the (S,3) scanner stations of `generate_scene(kind, ..., seed, ceiling=...,
+    sensor="laser")` (they depend on the layout, so on the seed and ceiling only)."""
+    _check_request(kind, MIN_POINTS)
+    layout = _build_layout(kind, seed, ceiling)
+    return _laser_scan(kind, layout, _stack(layout.surfaces), seed).stations
+
+
+def _check_request(kind: str, n_points: int, sensor: str = "uniform") -> None:
     if kind not in SCENE_KINDS:
         raise SceneParameterError(
             f"unknown scene kind {kind!r}; choose one of: {', '.join(SCENE_KINDS)}"
         )
+    if sensor not in SENSORS:
+        raise SceneParameterError(f"unknown sensor {sensor!r}; choose one of: {', '.join(SENSORS)}")
     if isinstance(n_points, bool) or not isinstance(n_points, int | np.integer):
         raise SceneParameterError(f"the point count must be an integer, got {n_points!r}")
     if not MIN_POINTS <= n_points <= MAX_POINTS:
@@ -909,8 +1251,28 @@ def _check_request(kind: str, n_points: int) -> None:
         )
 
 
+def _build_layout(kind: str, seed: int, ceiling: bool | None) -> _Layout:
+    """Return the seeded layout of a scene kind (the same for every sensor and point count)."""
+    layout_rng = np.random.default_rng([int(seed), 0, SCENE_KINDS.index(kind)])
+    build = _room_layout if kind == "room" else _industrial_layout
+    return build(layout_rng, int(seed), ceiling)
+
+
+def _consecutive_ids(inst: np.ndarray, n_instances: int) -> np.ndarray:
+    """Return int64 ids 1..K over the ids present in `inst`, in creation order (an instance
+    can vanish in an occlusion gap or a scanner shadow)."""
+    present = np.bincount(inst, minlength=n_instances + 1) > 0
+    new_id = np.cumsum(present).astype(np.int64)  # old id -> 1..K over the present ids
+    return new_id[inst]
+
+
 def generate_scene(
-    kind: str, n_points: int, seed: int = 0, *, ceiling: bool | None = None
+    kind: str,
+    n_points: int,
+    seed: int = 0,
+    *,
+    ceiling: bool | None = None,
+    sensor: str = "uniform",
 ) -> Scene:
     """Return a seeded synthetic scene of exactly `n_points` points with instance ids 1..K.
 
@@ -918,15 +1280,28 @@ def generate_scene(
     boxes, bins) or "industrial" (20-60 m hall: floor, walls, optional roof, columns,
     beams, pipe runs with elbows, tanks, cable trays, machinery). `ceiling` forces the
     ceiling/roof on or off; by default the seed decides. Every point has an instance id
-    >= 1 (ids are consecutive in creation order: floor first), colours are uint8, and the
-    same (kind, n_points, seed) always gives the same scene.
+    >= 1 (ids are consecutive in creation order: floor first) and the same arguments always
+    give the same scene.
+
+    `sensor` "uniform" samples the surfaces with colour (uint8), thinned by distance to
+    virtual scanners and cut by occluder gaps. "laser" scans the same layout from 1-2 (room)
+    or 2-4 (hall) tripod stations: density falls with range and incidence as a fixed
+    angular step gives, only what a station sees is kept (shadows behind objects), range
+    noise lies along each ray, there is no colour (rgb None) and `fields["intensity"]`
+    (uint16) comes from each instance's reflectance, the incidence and the range.
     """
-    _check_request(kind, n_points)
-    layout_rng = np.random.default_rng([int(seed), 0, SCENE_KINDS.index(kind)])
-    point_rng = np.random.default_rng([int(seed), 1, SCENE_KINDS.index(kind)])
-    build = _room_layout if kind == "room" else _industrial_layout
-    layout = build(layout_rng, int(seed), ceiling)
+    _check_request(kind, n_points, sensor)
+    layout = _build_layout(kind, seed, ceiling)
     arrays = _stack(layout.surfaces)
+    n_instances = len(layout.surfaces.colors)
+    if sensor == "laser":
+        scan = _laser_scan(kind, layout, arrays, seed)
+        point_rng = np.random.default_rng([int(seed), 3, SCENE_KINDS.index(kind)])
+        xyz, inst, intensity = _laser_points(arrays, scan, n_points, point_rng)
+        ids = _consecutive_ids(inst, n_instances)
+        fields = {"intensity": intensity}
+        return Scene(f"{layout.name}-laser", xyz, None, ids, fields)
+    point_rng = np.random.default_rng([int(seed), 1, SCENE_KINDS.index(kind)])
     weights = arrays.areas / arrays.areas.sum()
     colors = np.array(layout.surfaces.colors)
 
@@ -954,10 +1329,7 @@ def generate_scene(
     rgb = _color_points(colors, inst, point_rng)
     xyz = xyz.astype(np.float64)
     xyz += point_rng.normal(0.0, layout.noise_sigma, xyz.shape)
-    # consecutive ids 1..K, in creation order (an instance can vanish in an occlusion gap)
-    present = np.bincount(inst, minlength=len(colors) + 1) > 0
-    new_id = np.cumsum(present).astype(np.int64)  # old id -> 1..K over the present ids
-    return Scene(name=layout.name, xyz=xyz, rgb=rgb, instances=new_id[inst])
+    return Scene(name=layout.name, xyz=xyz, rgb=rgb, instances=_consecutive_ids(inst, n_instances))
 
 
 # ----------------------------------------------------------------------------- CLI
