@@ -1341,6 +1341,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", type=int, default=100_000, help="number of points")
     parser.add_argument("--seed", type=int, default=0, help="random seed (same seed, same scene)")
     parser.add_argument(
+        "--sensor",
+        choices=SENSORS,
+        default="uniform",
+        help="uniform: coloured surface samples; laser: tripod stations, density falling "
+        "with range, shadows, no colour, an intensity field (same layout for a seed)",
+    )
+    parser.add_argument(
         "-o",
         "--output",
         required=True,
@@ -1373,21 +1380,26 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Generate a scene and write it (and optionally its ground truth); returns the exit code.
 
-    The point cloud keeps the scene's own colours and carries the ground truth (1..K) as its
-    `instance` field (PLY `scalar_instance`, LAS extra dimension, ...), so a viewer can show
-    the objects; `--labels` writes the same ids as an int64 .npy for evaluation.
+    The point cloud keeps the scene's own colours (none for `--sensor laser`, which writes
+    its `intensity` field instead: PLY `scalar_intensity`, LAS intensity) and carries the
+    ground truth (1..K) as its `instance` field (PLY `scalar_instance`, LAS extra dimension,
+    ...), so a viewer can show the objects; `--labels` writes the same ids as an int64 .npy
+    for evaluation.
     """
     started = time.perf_counter()
     try:
         if args.labels is not None and args.labels.suffix.lower() != ".npy":
             raise SceneParameterError(f"--labels must name a .npy file, got {args.labels}")
-        scene = generate_scene(args.kind, args.points, args.seed, ceiling=args.ceiling)
+        scene = generate_scene(
+            args.kind, args.points, args.seed, ceiling=args.ceiling, sensor=args.sensor
+        )
         from model.io import PointCloud, write_point_cloud
 
         # Ground truth travels as the `instance` field, not as `labels`: labelled writers
         # replace rgb by per-instance colours, which would hand the answer to any method
         # that reads colour.
-        cloud = PointCloud(xyz=scene.xyz, rgb=scene.rgb, fields={"instance": scene.instances})
+        fields = {**scene.fields, "instance": scene.instances}
+        cloud = PointCloud(xyz=scene.xyz, rgb=scene.rgb, fields=fields)
         write_point_cloud(args.output, cloud, labels=None)
         if args.labels is not None:
             np.save(args.labels, scene.instances.astype(np.int64))

@@ -1,6 +1,7 @@
 """The robustness suite: every method on every real labelled scan under the variants a user's
 scans come in (no colour, grey intensity, georeferenced offsets, rotation, density, noise,
-units), plus generated rooms and halls with seeds never used in training.
+units), plus generated rooms and halls (and laser-scanned halls) with seeds never used in
+training.
 
 `regiontx eval --suite robust --method M` runs it (`model/eval/evaluate.py`). One row per
 (source, scan, variant, seed); `summarize` reports each variant family and each source with
@@ -30,6 +31,7 @@ HIGH_DENSITY_COPIES = 4
 HIGH_DENSITY_JITTER_M = 0.002
 # Generated scenes: seeds far from the ones simulation and training use (0..99).
 GENERATED_SEEDS = (9001, 9002)
+LASER_SEEDS = (9003, 9004)  # laser-scanned halls (`generate_scene(..., sensor="laser")`)
 GENERATED_POINTS = {"room": 100_000, "industrial": 200_000}
 
 
@@ -142,6 +144,8 @@ class Source:
     folder: str | None = None  # under ../shared/data/raw; None: the dataset's own folder
     kind: str | None = None  # generated scenes: "room" | "industrial"
     full_resolution: bool = True
+    sensor: str = "uniform"  # generated scenes: "uniform" | "laser"
+    seeds: tuple[int, ...] = GENERATED_SEEDS  # generated scenes
 
     def directory(self) -> Path:
         """Return the folder of this source's scans (generated sources have none)."""
@@ -154,7 +158,8 @@ class Source:
         "train"/"val" keeps the scans of that side of `model.data.datasets.SPLITS` (generated
         scenes, never trained on, are always kept)."""
         if self.dataset == "generated":
-            return [f"{self.kind}-{seed}" for seed in GENERATED_SEEDS]
+            tag = "" if self.sensor == "uniform" else f"-{self.sensor}"
+            return [f"{self.kind}{tag}-{seed}" for seed in self.seeds]
         folder = self.directory()
         names = list_scenes(self.dataset, folder) if folder.is_dir() else []
         if split != "all":
@@ -167,8 +172,9 @@ class Source:
         if self.dataset == "generated":
             from model.data.synthetic import generate_scene
 
-            kind, seed = name.rsplit("-", 1)
-            scene = generate_scene(kind, GENERATED_POINTS[kind], int(seed))
+            seed = int(name.rsplit("-", 1)[1])
+            kind = str(self.kind)
+            scene = generate_scene(kind, GENERATED_POINTS[kind], seed, sensor=self.sensor)
             # Stored as a scan file stores it (float32), like the real scans here.
             return _with(scene, xyz=scene.xyz.astype(np.float32).astype(np.float64))
         return load_scene(self.dataset, self.directory(), name)
@@ -187,6 +193,14 @@ SOURCES: dict[str, Source] = {
         Source("mosd", "mosd"),
         Source("generated-room", "generated", kind="room", full_resolution=False),
         Source("generated-hall", "generated", kind="industrial", full_resolution=False),
+        Source(
+            "generated-hall-laser",
+            "generated",
+            kind="industrial",
+            full_resolution=False,
+            sensor="laser",
+            seeds=LASER_SEEDS,
+        ),
     )
 }
 

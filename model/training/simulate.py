@@ -45,7 +45,14 @@ STEP_CAP = 500
 DEFAULT_POINTS = 128
 DEFAULT_VOXEL = 0.1
 SHARD_SAMPLES = 4096
-SYNTHETIC_DATASETS = {"synthetic-room": "room", "synthetic-industrial": "industrial"}
+# Generated datasets: name -> (scene kind, sensor); "-laser" scenes are laser scans of the
+# same layouts (no colour, density falling with range, shadows).
+SYNTHETIC_DATASETS = {
+    "synthetic-room": ("room", "uniform"),
+    "synthetic-industrial": ("industrial", "uniform"),
+    "synthetic-room-laser": ("room", "laser"),
+    "synthetic-industrial-laser": ("industrial", "laser"),
+}
 # Rules drawn per simulated region: LRGNet's one-voxel rule and the fast inference rule,
 # so a network trained on the shards has seen the inputs of both growth loops.
 SIMULATION_RULES = (REFERENCE_RULE, StepRule(margin=2), FAST_RULE)
@@ -292,12 +299,15 @@ def _scene_sources(args: argparse.Namespace) -> tuple[list[str], callable]:
     if args.dataset in SYNTHETIC_DATASETS:
         from model.data.synthetic import generate_scene
 
-        kind = SYNTHETIC_DATASETS[args.dataset]
+        kind, sensor = SYNTHETIC_DATASETS[args.dataset]
         base = {"train": 0, "val": 100_000, "all": 0}[args.split]
         seeds = [base + i for i in range(args.scenes)]
-        names = [f"{kind}-{args.scene_points}-seed{s}" for s in seeds]
+        tag = "" if sensor == "uniform" else f"-{sensor}"
+        names = [f"{kind}{tag}-{args.scene_points}-seed{s}" for s in seeds]
         by_name = dict(zip(names, seeds, strict=True))
-        return names, lambda name: generate_scene(kind, args.scene_points, seed=by_name[name])
+        return names, lambda name: generate_scene(
+            kind, args.scene_points, seed=by_name[name], sensor=sensor
+        )
     try:
         from model.data import datasets
     except ImportError as exc:
@@ -328,7 +338,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--dataset",
         required=True,
-        help="dataset loader name or synthetic-room / synthetic-industrial",
+        help="dataset loader name or synthetic-room / synthetic-industrial (uniform "
+        "coloured samples) / synthetic-room-laser / synthetic-industrial-laser (laser scans "
+        "of the same layouts: no colour, shadows, density falling with range)",
     )
     parser.add_argument("--data-dir", help="dataset directory (default: ../shared/data/raw/...)")
     parser.add_argument("--split", choices=("train", "val", "all"), default="train")
