@@ -1195,7 +1195,9 @@ def _laser_points(
         kept, drawn = kept + len(parts[-1][0]), drawn + len(candidates[0])
         if kept >= n_points:
             break
-        rate = max(kept / drawn, 1e-4)
+        if kept == 0:
+            raise SceneParameterError("the laser stations see none of the scene's surfaces")
+        rate = kept / drawn
         m = min(_CHUNK_POINTS, int(np.ceil((n_points - kept) / rate * 1.1)) + 64)
         candidates = _surface_points(arrays, rng.multinomial(m, weights), rng, True)
     xyz, inst, best, cosine, ranges = (np.concatenate(c) for c in zip(*parts, strict=True))
