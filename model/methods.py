@@ -16,6 +16,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from model.geometry.coordinate_units import (
+    DEFAULT_UNITS,
+    CoordinateUnits,
+    CoordinateUnitsError,
+    check_units,
+    resolve_units,
+)
 from model.method_types import MethodFn, ProgressFn, SegmentationCancelled, SegmentResult
 
 if TYPE_CHECKING:
@@ -31,7 +38,9 @@ __all__ = [
     "Tiling",
     "UnknownMethodError",
     "auto_voxel_rule",
+    "cloud_units",
     "get_method",
+    "in_metres",
     "method_defaults",
     "method_in_given_frame",
     "method_names",
@@ -101,10 +110,70 @@ def own_frame(xyz: np.ndarray) -> np.ndarray:
     return array if not low.any() else array - low
 
 
+def in_metres(xyz: np.ndarray, units: CoordinateUnits) -> np.ndarray:
+    """Return `xyz` scaled by `units.factor` into metres (unchanged for metres, or when it is
+    not a non-empty finite (N, 3) array: the method then refuses it with its own message)."""
+    if units.factor == 1.0 or not _is_cloud(xyz):
+        return xyz
+    return np.asarray(xyz, dtype=np.float64) * units.factor
+
+
+def _is_cloud(xyz: np.ndarray) -> bool:
+    array = np.asarray(xyz)
+    return (
+        array.ndim == 2
+        and array.shape[1] == 3
+        and len(array) > 0
+        and np.issubdtype(array.dtype, np.number)
+        and bool(np.isfinite(array).all())
+    )
+
+
+def cloud_units(units: Any, xyz: np.ndarray) -> CoordinateUnits:
+    """Return the CoordinateUnits of cloud `xyz` for the `coordinate_units` parameter
+    (`model.geometry.coordinate_units.resolve_units`; "auto" on something that is not a
+    finite cloud is metres, and the method refuses it). CoordinateUnitsError for a bad name."""
+    if isinstance(units, CoordinateUnits):
+        return units
+    if check_units(units) == "auto" and not _is_cloud(xyz):
+        return CoordinateUnits("m", 1.0, "spacing")
+    return resolve_units(units, xyz)
+
+
 def _in_own_frame(fn: MethodFn) -> MethodFn:
     @functools.wraps(fn)
-    def run(xyz: np.ndarray, rgb: np.ndarray | None, **options: Any) -> SegmentResult:
-        return fn(own_frame(xyz), rgb, **options)
+    def run(
+        xyz: np.ndarray,
+        rgb: np.ndarray | None,
+        *,
+        coordinate_units: Any = DEFAULT_UNITS,
+        **options: Any,
+    ) -> SegmentResult:
+        framed = own_frame(xyz)
+        units = cloud_units(coordinate_units, framed)
+        result = fn(in_metres(framed, units), rgb, **options)
+        result.stats.update(units.stats())
+        return result
+
+    return run
+
+
+def _in_given_units(fn: MethodFn) -> MethodFn:
+    @functools.wraps(fn)
+    def run(
+        xyz: np.ndarray, rgb: np.ndarray | None, *, coordinate_units: Any = "m", **options: Any
+    ) -> SegmentResult:
+        if check_units(coordinate_units) == "auto":
+            # A tile or a piece of a cloud: its caller decides the units once for the cloud.
+            raise CoordinateUnitsError(
+                'a method run in a given frame takes explicit units, not "auto": '
+                "resolve them once on the whole cloud (model.methods.cloud_units)"
+            )
+        units = cloud_units(coordinate_units, xyz)
+        result = fn(in_metres(xyz, units), rgb, **options)
+        if units.factor != 1.0:
+            result.stats.update(units.stats())
+        return result
 
     return run
 
@@ -121,7 +190,7 @@ def register(
     def decorator(fn: MethodFn) -> MethodFn:
         wrapped = _in_own_frame(fn)
         _REGISTRY[name] = wrapped
-        _IN_GIVEN_FRAME[name] = fn
+        _IN_GIVEN_FRAME[name] = _in_given_units(fn)
         _DEFAULTS[name] = dict(defaults or {})
         if auto_voxel is not None:
             _AUTO_VOXEL[name] = auto_voxel
@@ -205,6 +274,8 @@ def segment_cloud(
     Points with non-finite coordinates are left out of processing, counted in
     `stats["invalid_points"]`, and get label -1, so the labels stay aligned with the input.
     Clouds larger than `tiling.above_points` (default `Tiling()`) are segmented in tiles.
+    `coordinate_units` (default "auto") are decided once on the finite points, also for
+    tiled clouds, whose tiles then get metres; stats record them (`units`, `unit_factor`).
     A `tiling` given also sets `tile_workers` of methods that tile by themselves (the
     learned methods' `tile_extent` tiles) unless the options set it.
     """
@@ -223,18 +294,7 @@ def segment_cloud(
         xyz = np.ascontiguousarray(cloud.xyz[valid], dtype=np.float64)
         rgb = None if cloud.rgb is None else np.ascontiguousarray(cloud.rgb[valid])
         if tiling.above_points is not None and n_valid > tiling.above_points:
-            from model.large.tiling import segment_large
-
-            result = segment_large(
-                xyz,
-                rgb,
-                tile_method(method),
-                tile_size=tiling.tile_size,
-                overlap=tiling.overlap,
-                workers=tiling.workers,
-                **options,
-            )
-            result.stats.pop("per_tile", None)
+            result = _segment_large_in_metres(xyz, rgb, method, tiling, options)
         else:
             result = fn(xyz, rgb, **options)
         labels[valid] = result.labels.astype(np.int32, copy=False)
@@ -242,3 +302,29 @@ def segment_cloud(
     stats["instances"] = int(np.unique(labels[labels >= 0]).size)
     stats["seconds"] = time.perf_counter() - started
     return SegmentResult(labels=labels, stats=stats)
+
+
+def _segment_large_in_metres(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    method: str,
+    tiling: Tiling,
+    options: dict[str, Any],
+) -> SegmentResult:
+    """Return `model.large.tiling.segment_large` of `xyz` converted to metres once for the
+    whole cloud (the tile size, overlap and voxel size are metres), units in the stats."""
+    from model.large.tiling import segment_large
+
+    units = cloud_units(options.pop("coordinate_units", DEFAULT_UNITS), xyz)
+    result = segment_large(
+        in_metres(xyz, units),
+        rgb,
+        tile_method(method),
+        tile_size=tiling.tile_size,
+        overlap=tiling.overlap,
+        workers=tiling.workers,
+        **options,
+    )
+    result.stats.pop("per_tile", None)
+    result.stats.update(units.stats())
+    return result

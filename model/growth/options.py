@@ -30,7 +30,17 @@ UNIT_OPTION_PREFIX = "unit."
 UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
 LEARNED_METHODS = ("region-transformer", "lrgnet")
 # Keyword arguments every method takes besides its options (not part of an options model).
-COMMON_PARAMETERS = ("voxel_size", "min_region_points", "device", "seed", "progress", "policy")
+# `coordinate_units` is the unit of the coordinates (model.geometry.coordinate_units), which
+# `regiontx segment --units` and the API's `units` set; not the learned methods' `units` option.
+COMMON_PARAMETERS = (
+    "voxel_size",
+    "min_region_points",
+    "device",
+    "seed",
+    "progress",
+    "policy",
+    "coordinate_units",
+)
 _TRUE = ("1", "true", "yes")
 
 

@@ -112,7 +112,9 @@ def surface_units(
         if surfaces and method == "region-growing":
             points, smooth = region_growing_with_surfaces(xyz, rgb, **settings)
         else:
-            points = get_method(method)(xyz, rgb, **settings).labels.astype(np.int64)
+            # The learned method's cloud is in metres already: no second unit decision.
+            run = get_method(method)
+            points = run(xyz, rgb, coordinate_units="m", **settings).labels.astype(np.int64)
     except ValueError as e:
         if not options:
             raise
