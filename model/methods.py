@@ -21,6 +21,8 @@ from model.geometry.coordinate_units import (
     CoordinateUnits,
     CoordinateUnitsError,
     check_units,
+    in_metres,
+    is_finite_cloud,
     resolve_units,
 )
 from model.method_types import MethodFn, ProgressFn, SegmentationCancelled, SegmentResult
@@ -40,7 +42,6 @@ __all__ = [
     "auto_voxel_rule",
     "cloud_units",
     "get_method",
-    "in_metres",
     "method_defaults",
     "method_in_given_frame",
     "method_names",
@@ -110,32 +111,13 @@ def own_frame(xyz: np.ndarray) -> np.ndarray:
     return array if not low.any() else array - low
 
 
-def in_metres(xyz: np.ndarray, units: CoordinateUnits) -> np.ndarray:
-    """Return `xyz` scaled by `units.factor` into metres (unchanged for metres, or when it is
-    not a non-empty finite (N, 3) array: the method then refuses it with its own message)."""
-    if units.factor == 1.0 or not _is_cloud(xyz):
-        return xyz
-    return np.asarray(xyz, dtype=np.float64) * units.factor
-
-
-def _is_cloud(xyz: np.ndarray) -> bool:
-    array = np.asarray(xyz)
-    return (
-        array.ndim == 2
-        and array.shape[1] == 3
-        and len(array) > 0
-        and np.issubdtype(array.dtype, np.number)
-        and bool(np.isfinite(array).all())
-    )
-
-
 def cloud_units(units: Any, xyz: np.ndarray) -> CoordinateUnits:
     """Return the CoordinateUnits of cloud `xyz` for the `coordinate_units` parameter
     (`model.geometry.coordinate_units.resolve_units`; "auto" on something that is not a
     finite cloud is metres, and the method refuses it). CoordinateUnitsError for a bad name."""
     if isinstance(units, CoordinateUnits):
         return units
-    if check_units(units) == "auto" and not _is_cloud(xyz):
+    if check_units(units) == "auto" and not is_finite_cloud(xyz):
         return CoordinateUnits("m", 1.0, "spacing")
     return resolve_units(units, xyz)
 

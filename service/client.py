@@ -172,7 +172,8 @@ class RegionTxClient:
     ) -> dict[str, Any]:
         """Submit a point cloud file; returns the queued job.
 
-        `params` may hold voxel_size, min_region_points, device, seed, options, webhook_url;
+        `params` may hold voxel_size, units, min_region_points, device, seed, options,
+        webhook_url;
         `method` overrides params["method"]. `stream` forces (or forbids) the two-step
         upload; by default files over STREAM_THRESHOLD are streamed.
         """
@@ -340,6 +341,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ground-truth-field", help="per-point field of FILE with instance ids")
     parser.add_argument("--format", help="input format when the extension does not say")
     parser.add_argument("--voxel-size", type=float, help="working voxel size in metres")
+    parser.add_argument(
+        "--units",
+        help="unit of the input coordinates: auto (default), m, cm, mm, ft, us-ft, in",
+    )
     parser.add_argument("--min-region-points", type=int, help="smallest instance kept")
     parser.add_argument("--device", help="auto | cpu | cuda | cuda:N")
     parser.add_argument(
@@ -368,6 +373,8 @@ def _params(args: argparse.Namespace) -> dict[str, Any]:
     params: dict[str, Any] = {}
     if args.voxel_size is not None:
         params["voxel_size"] = args.voxel_size
+    if args.units is not None:
+        params["units"] = args.units
     if args.min_region_points is not None:
         params["min_region_points"] = args.min_region_points
     if args.device:

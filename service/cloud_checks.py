@@ -92,11 +92,16 @@ def largest_voxel_size(extent: float) -> float:
     return extent / MIN_VOXELS_ALONG_EXTENT
 
 
-def check_voxel_size(summary: dict[str, Any], voxel_size: float | None) -> None:
-    """Raise a 422 problem when `voxel_size` is far too small or too large for the cloud.
+def check_voxel_size(summary: dict[str, Any], voxel_size: float | None, units: str = "m") -> None:
+    """Raise a 422 problem when `voxel_size` (metres) is far too small or too large for the
+    cloud, whose coordinates are in `units` (a model.geometry.coordinate_units name).
 
     Nothing is checked without a voxel size (the method picks one) or without known bounds.
+    "auto" units are decided by the worker on the points; here they are checked as metres
+    (the too-small problem then says to set `units` for a cloud in millimetres).
     """
+    from model.geometry.coordinate_units import UNIT_FACTORS
+
     bounds = summary.get("bounds")
     if voxel_size is None or bounds is None:
         return
@@ -104,23 +109,35 @@ def check_voxel_size(summary: dict[str, Any], voxel_size: float | None) -> None:
     extent = float((high - low).max())
     if not extent > 0:
         return
+    factor = 1.0 if units == "auto" else UNIT_FACTORS[units]
+    problem = _voxel_problem(summary, voxel_size, extent * factor, units == "auto")
+    if problem is not None:
+        raise problem
+
+
+def _voxel_problem(
+    summary: dict[str, Any], voxel_size: float, extent: float, hint_units: bool
+) -> Problem | None:
+    """Return the 422 problem of `voxel_size` for a cloud of largest extent `extent` metres,
+    or None when it fits; `hint_units` adds the advice to name millimetre units."""
     name, points = summary.get("filename", "the input"), int(summary.get("points") or 0)
     smallest = _round(smallest_voxel_size(extent, points), up=True)
     if voxel_size < smallest * (1 - 1e-9):
-        raise Problem(
+        return Problem(
             422,
             "voxel-size-too-small",
             "Voxel size too small for this cloud",
             f"voxel_size {voxel_size:g} m is too small for {name}: its largest extent is "
             f"{extent:.3g} m over {points:,} points, so nearly every point would be a voxel "
             f"and an instance of its own; use at least {smallest:g} m, or leave voxel_size "
-            "unset for the method's own choice",
+            "unset for the method's own choice"
+            + (" (if its coordinates are in millimetres, set units to mm)" if hint_units else ""),
             field="voxel_size",
             smallest_voxel_size=smallest,
         )
     largest = _round(largest_voxel_size(extent), up=False)
     if voxel_size > largest * (1 + 1e-9):
-        raise Problem(
+        return Problem(
             422,
             "voxel-size-too-large",
             "Voxel size too large for this cloud",
@@ -130,3 +147,4 @@ def check_voxel_size(summary: dict[str, Any], voxel_size: float | None) -> None:
             field="voxel_size",
             largest_voxel_size=largest,
         )
+    return None

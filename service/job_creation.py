@@ -215,7 +215,7 @@ def submit_form(
     if gt_field:
         check_ground_truth_field(summary, gt_field)
     params = resolve_params(parse_params(form.fields.get("params")), ctx.settings)
-    check_voxel_size(summary, params["voxel_size"])
+    check_voxel_size(summary, params["voxel_size"], params["units"])
 
     job_id = new_job_id()
     summary["key"] = f"jobs/{job_id}/input.{summary['format']}"
@@ -287,7 +287,7 @@ def submit_upload(
     upload, gt_upload = _uploads_of(ctx, owner, body)
     summary = _inspect_uploads(ctx, body, upload, gt_upload)
     params = resolve_params(body.params, ctx.settings)
-    check_voxel_size(summary, params["voxel_size"])
+    check_voxel_size(summary, params["voxel_size"], params["units"])
 
     claimed = [ctx.uploads.claim(upload["id"])]
     if gt_upload is not None:

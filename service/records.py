@@ -44,8 +44,8 @@ class JobRecord(BaseModel):
     finished_at: str | None = None
     params: dict[str, Any] = Field(
         default_factory=dict,
-        description="resolved JobParams: method, voxel_size, min_region_points, device, seed, "
-        "options, webhook_url",
+        description="resolved JobParams: method, voxel_size, units, min_region_points, device, "
+        "seed, options, webhook_url",
     )
     input: dict[str, Any] = Field(
         default_factory=dict,

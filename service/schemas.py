@@ -9,6 +9,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from model.geometry.coordinate_units import DEFAULT_UNITS, UNIT_CHOICES
 from service.instances_api import InstancesSummary
 from service.jobs import parse_time, utcnow
 from service.records import FINAL_STATUSES, JobRecord, JobStage, JobStatus
@@ -19,7 +20,9 @@ LabelFormat = Literal["npy", "json", "csv"]
 ResultFormat = Literal["ply", "las", "laz", "json", "geojson", "csv"]
 RESULT_FORMATS: tuple[str, ...] = ("ply", "las", "laz", "json", "geojson", "csv")
 # Options that are separate params (or belong to the worker) and may not hide in `options`.
-RESERVED_OPTIONS = frozenset({"voxel_size", "min_region_points", "device", "progress", "seed"})
+RESERVED_OPTIONS = frozenset(
+    {"voxel_size", "min_region_points", "device", "progress", "seed", "coordinate_units"}
+)
 # A lower_case identifier, or namespace.identifier (`unit.k`: option k of the unit method).
 _OPTION_NAME = re.compile(r"^[a-z_][a-z0-9_]{0,63}(\.[a-z_][a-z0-9_]{0,63})?$")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
@@ -37,6 +40,13 @@ class JobParams(BaseModel):
     )
     voxel_size: float | None = Field(
         default=None, gt=0, le=100, description="working voxel size in metres; default per method"
+    )
+    units: str = Field(
+        default=DEFAULT_UNITS,
+        description="unit of the input coordinates: auto (millimetres when the median point "
+        "spacing is above 0.4 units, else metres), m, cm, mm, ft, us-ft or in; voxel_size and "
+        "options stay in metres",
+        json_schema_extra={"enum": list(UNIT_CHOICES)},
     )
     min_region_points: int = Field(default=8, ge=1, le=1_000_000)
     device: str | None = Field(
@@ -113,6 +123,7 @@ class ResolvedParams(BaseModel):
 
     method: str | None = None
     voxel_size: float | None = None
+    units: str | None = Field(default=None, description="unit of the input coordinates")
     min_region_points: int | None = None
     device: str | None = None
     seed: int | None = None

@@ -168,6 +168,19 @@ def check_method_options(method: str, options: dict[str, Any]) -> None:
         ) from None
 
 
+def check_units_param(units: str) -> str:
+    """Return the job's coordinate unit name (`model.geometry.coordinate_units.check_units`);
+    raises a 422 invalid-params Problem with `field` "units" for an unknown unit."""
+    from model.geometry.coordinate_units import CoordinateUnitsError, check_units
+
+    try:
+        return check_units(units)
+    except CoordinateUnitsError as exc:
+        raise Problem(
+            422, "invalid-params", "Invalid parameters", str(exc), field="units"
+        ) from None
+
+
 def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
     """Return the job's stored params with defaults filled; raises a 422 unknown-method.
 
@@ -191,6 +204,7 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
             f"unknown method {method!r}; choose one of: {', '.join(known)}",
             methods=known,
         )
+    units = check_units_param(params.units)
     check_method_options(method, dict(params.options))
     if params.webhook_url is not None:
         allow = WebhookAllowList.parse(settings.webhook_allowed_hosts)
@@ -203,6 +217,7 @@ def resolve_params(params: JobParams, settings: Settings) -> dict[str, Any]:
     return {
         "method": method,
         "voxel_size": params.voxel_size,
+        "units": units,
         "min_region_points": params.min_region_points,
         "device": params.device or settings.device,
         "seed": params.seed,

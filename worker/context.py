@@ -40,11 +40,14 @@ class WorkerContext:
 
 def method_kwargs(ctx: WorkerContext, params: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     """Return (method name, keyword options) for a job's `params`: its options plus
-    voxel_size, min_region_points, seed and device ("auto": the worker's device)."""
+    voxel_size, coordinate_units (the job's `units`), min_region_points, seed and device
+    ("auto": the worker's device)."""
     method = params.get("method") or ctx.settings.default_method
     kwargs: dict[str, Any] = dict(params.get("options") or {})
     if params.get("voxel_size") is not None:
         kwargs["voxel_size"] = float(params["voxel_size"])
+    # a job stored before `units` existed gets the default
+    kwargs["coordinate_units"] = params.get("units") or "auto"
     if params.get("min_region_points") is not None:
         kwargs["min_region_points"] = int(params["min_region_points"])
     if params.get("seed") is not None:

@@ -107,10 +107,15 @@ def is_large(ctx: WorkerContext, record: JobRecord) -> bool:
     return above > 0 and points > above
 
 
-def _voxel_size(path: Path, method: str, kwargs: dict[str, Any], fmt: str | None) -> float:
-    from model.large.streaming import resolve_voxel_size
+def _units_and_voxel(
+    path: Path, method: str, kwargs: dict[str, Any], fmt: str | None
+) -> tuple[Any, float]:
+    """Return (the input's CoordinateUnits, the voxel size in metres), decided once on the
+    whole file; the tiles then get metres."""
+    from model.large.streaming import streamed_units_and_voxel
 
-    return resolve_voxel_size(path, method, kwargs.get("voxel_size"), format=fmt)
+    units = kwargs.pop("coordinate_units", None)
+    return streamed_units_and_voxel(path, method, units, kwargs.get("voxel_size"), format=fmt)
 
 
 def split_job(
@@ -125,6 +130,7 @@ def split_job(
     Returns "running" once the chord is sent (its tasks finish the job), else the final
     status the job reached here (canceled, failed).
     """
+    from model.geometry.coordinate_units import in_metres
     from model.large.streaming import stream_working_set
     from model.large.tiling import plan_for, save_plan
     from model.methods import SegmentationCancelled, tile_method
@@ -143,17 +149,19 @@ def split_job(
         )
 
         with ctx.storage.local_path(summary["key"]) as path:
-            voxel_size = _voxel_size(path, method, kwargs, summary.get("format"))
+            units, voxel_size = _units_and_voxel(path, method, kwargs, summary.get("format"))
+            # the working set's grid is in the file's units, the tiles' points in metres
             working = stream_working_set(
-                path, voxel_size, format=summary.get("format"), progress=progress
+                path, voxel_size / units.factor, format=summary.get("format"), progress=progress
             )
+        xyz = in_metres(working.xyz, units)
         # the engine's plan: tiles no larger than a learned method's own tile extent
         plan = plan_for(
-            working.xyz,
+            xyz,
             tiled_method,
             ctx.settings.tile_size,
             ctx.settings.tile_overlap,
-            {**kwargs, "voxel_size": working.voxel_size},
+            {**kwargs, "voxel_size": voxel_size},
         )
         tiles = plan.tiles
         _put_npz(
@@ -173,7 +181,7 @@ def split_job(
             save_plan(plan_path, tiles, len(working))
             ctx.storage.put_file(f"{tiles_prefix(job_id)}/plan.npz", plan_path, move=True)
         for tile in tiles:
-            _put_npy(ctx, _tile_key(job_id, tile.index, "xyz"), working.xyz[tile.points])
+            _put_npy(ctx, _tile_key(job_id, tile.index, "xyz"), xyz[tile.points])
             if working.rgb is not None:
                 _put_npy(ctx, _tile_key(job_id, tile.index, "rgb"), working.rgb[tile.points])
         sizes = [len(t) for t in tiles]
@@ -190,9 +198,10 @@ def split_job(
                 "tiles": len(tiles),
                 "tile_points": sizes,
                 "working_points": len(working),
-                "voxel_size": working.voxel_size,
+                "voxel_size": voxel_size,
                 "tile_size": plan.tile_size,
                 "overlap": plan.overlap,
+                **units.stats(),
             },
         )
         if current.cancel_requested:
@@ -292,6 +301,7 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
     sizes = list(tiling.get("tile_points") or [])
     method, kwargs = method_kwargs(ctx, record.params or {})
     tiled_method = tile_method(method)
+    kwargs.pop("coordinate_units", None)  # decided by split_job: the tile's points are metres
     kwargs = tile_options(tiled_method, {**kwargs, "voxel_size": float(tiling["voxel_size"])})
     xyz = _load_npy(ctx, _tile_key(job_id, index, "xyz"))
     rgb_key = _tile_key(job_id, index, "rgb")
@@ -557,8 +567,9 @@ def _write_merged(ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path)
         "points": written.points,
         "invalid_points": written.invalid_points,
         "working_points": len(working_labels),
-        "voxel_size": working.voxel_size,
+        "voxel_size": (record.tiling or {}).get("voxel_size", working.voxel_size),  # metres
         "tiles": n_tiles,
+        **{k: v for k, v in (record.tiling or {}).items() if k.startswith("unit")},
     }
     return MergedJob(labels, table, results, ground_truth, stats)
 

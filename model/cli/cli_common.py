@@ -9,6 +9,13 @@ from typing import Any
 
 from tqdm import tqdm
 
+from model.geometry.coordinate_units import (
+    DEFAULT_UNITS,
+    MM_SPACING_THRESHOLD,
+    UNIT_CHOICES,
+    CoordinateUnitsError,
+    check_units,
+)
 from model.growth.options import OptionError, method_options, option_methods, own_options
 from model.methods import ProgressFn, method_names
 
@@ -18,7 +25,7 @@ class CommandError(ValueError):
 
 
 def add_method_arguments(parser: argparse.ArgumentParser, default_method: str) -> None:
-    """Add --method, --voxel, --option, --device, --weights, --seed to `parser`."""
+    """Add --method, --voxel, --units, --option, --device, --weights, --seed to `parser`."""
     parser.add_argument(
         "--method",
         default=default_method,
@@ -28,6 +35,14 @@ def add_method_arguments(parser: argparse.ArgumentParser, default_method: str) -
         "--voxel",
         default=None,
         help="working voxel size in metres, or 'auto' (default: the method's own default)",
+    )
+    parser.add_argument(
+        "--units",
+        default=DEFAULT_UNITS,
+        metavar="UNIT",
+        help=f"unit of the input coordinates: {', '.join(UNIT_CHOICES)} (default "
+        f"{DEFAULT_UNITS}: millimetres when the median point spacing is above "
+        f"{MM_SPACING_THRESHOLD:g} units, else metres); --voxel and options stay in metres",
     )
     parser.add_argument(
         "--option",
@@ -77,6 +92,14 @@ def parse_voxel(value: str | None) -> float | str | None:
     return size
 
 
+def parse_units(value: str | None) -> str:
+    """Return the --units value as a unit name; CommandError for an unknown unit."""
+    try:
+        return check_units(value)
+    except CoordinateUnitsError as err:
+        raise CommandError(f"--units: {err}") from None
+
+
 def parse_options(items: list[str]) -> dict[str, Any]:
     """Return {key: value} from KEY=VALUE strings; values parse as JSON when they can."""
     options: dict[str, Any] = {}
@@ -102,6 +125,7 @@ def method_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         kwargs["weights"] = args.weights
     kwargs["device"] = args.device
     kwargs["seed"] = args.seed
+    kwargs["coordinate_units"] = parse_units(getattr(args, "units", DEFAULT_UNITS))
     check_options(getattr(args, "method", None), kwargs)
     return kwargs
 

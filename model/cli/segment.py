@@ -249,6 +249,8 @@ def run_summary(args: argparse.Namespace, stats: dict[str, Any]) -> dict[str, An
         "invalid_points": int(stats["invalid_points"]),
         "working_points": stats.get("working_points"),
         "voxel_size": stats.get("voxel_size"),
+        "units": stats.get("units"),
+        "unit_factor": stats.get("unit_factor"),
         "instances": int(stats["instances"]),
         "seconds": round(float(stats["seconds"]), 3),
     }

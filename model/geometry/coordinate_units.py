@@ -1,4 +1,4 @@
-"""Coordinate units: the factor that turns a cloud's coordinates into metres (numpy/scipy, no torch).
+"""Coordinate units: the factor that turns coordinates into metres (numpy, scipy; no torch).
 
 Every method, its voxel sizes and its thresholds work in metres. PLY, PCD and text files
 carry no unit, so a scan exported in millimetres reaches the methods 1000 times too large.
@@ -64,9 +64,7 @@ def check_units(value: object) -> str:
         return DEFAULT_UNITS
     name = str(value).strip().lower() if isinstance(value, str) else None
     if name not in UNIT_CHOICES:
-        raise CoordinateUnitsError(
-            f"units must be one of {', '.join(UNIT_CHOICES)}, got {value!r}"
-        )
+        raise CoordinateUnitsError(f"units must be one of {', '.join(UNIT_CHOICES)}, got {value!r}")
     return name
 
 
@@ -79,9 +77,39 @@ def unit_factor(name: str) -> float:
     return UNIT_FACTORS[unit]
 
 
-def median_spacing(xyz: np.ndarray, seed: int = SPACING_SEED) -> float:
-    """Return the estimated median nearest-neighbour distance of finite points `xyz` (N, 3)
-    in their own units (0.0 for fewer than two distinct points)."""
+def is_finite_cloud(xyz: object) -> bool:
+    """Return whether `xyz` is a non-empty numeric (N, 3) array of finite coordinates."""
+    array = np.asarray(xyz)
+    return (
+        array.ndim == 2
+        and array.shape[1] == 3
+        and len(array) > 0
+        and np.issubdtype(array.dtype, np.number)
+        and bool(np.isfinite(array).all())
+    )
+
+
+def in_metres(xyz: np.ndarray, units: CoordinateUnits) -> np.ndarray:
+    """Return `xyz` scaled by `units.factor` into metres (float64); `xyz` itself for metres,
+    or when it is not a finite cloud (the method then refuses it with its own message)."""
+    if units.factor == 1.0 or not is_finite_cloud(xyz):
+        return xyz
+    per_metre = 1.0 / units.factor
+    if per_metre == round(per_metre):
+        # mm, cm: dividing by the exact 1000 or 100 gives x back from x * 1000 in most cases
+        # where multiplying by the inexact 0.001 does not
+        return np.asarray(xyz, dtype=np.float64) / round(per_metre)
+    return np.asarray(xyz, dtype=np.float64) * units.factor
+
+
+def median_spacing(
+    xyz: np.ndarray, points_in_cloud: int | None = None, seed: int = SPACING_SEED
+) -> float:
+    """Return the estimated median nearest-neighbour distance of the cloud of finite points
+    `xyz` (N, 3), in their own units (0.0 for fewer than two distinct points).
+
+    `points_in_cloud`: the cloud's point count when `xyz` is an even sample of it (a
+    streamed file's strided sample); None: `xyz` is the whole cloud."""
     from scipy.spatial import cKDTree
 
     points = np.asarray(xyz, dtype=np.float64)
@@ -102,22 +130,26 @@ def median_spacing(xyz: np.ndarray, seed: int = SPACING_SEED) -> float:
     nearest = nearest[nearest > 0]
     if not len(nearest):
         return 0.0
-    return float(np.median(nearest) * np.sqrt(len(tree_points) / len(points)))
+    total = max(len(points), points_in_cloud or 0)
+    return float(np.median(nearest) * np.sqrt(len(tree_points) / total))
 
 
-def detect_units(xyz: np.ndarray) -> str:
-    """Return "mm" when the median spacing of `xyz` is above MM_SPACING_THRESHOLD units,
-    else "m"."""
-    return "mm" if median_spacing(xyz) > MM_SPACING_THRESHOLD else "m"
+def detect_units(xyz: np.ndarray, points_in_cloud: int | None = None) -> str:
+    """Return "mm" when the median spacing of `xyz` (`median_spacing`) is above
+    MM_SPACING_THRESHOLD units, else "m"."""
+    return "mm" if median_spacing(xyz, points_in_cloud) > MM_SPACING_THRESHOLD else "m"
 
 
-def resolve_units(units: object, xyz: np.ndarray) -> CoordinateUnits:
-    """Return the CoordinateUnits of cloud `xyz` for `units` (a UNIT_CHOICES name; "auto"
-    detects m or mm on `xyz`); CoordinateUnitsError for an unknown name."""
+def resolve_units(
+    units: object, xyz: np.ndarray, points_in_cloud: int | None = None
+) -> CoordinateUnits:
+    """Return the CoordinateUnits of cloud `xyz` (or of the cloud of `points_in_cloud` points
+    it evenly samples) for `units`: a UNIT_CHOICES name, "auto" detecting m or mm on `xyz`.
+    CoordinateUnitsError for an unknown name."""
     if isinstance(units, CoordinateUnits):
         return units
     name = check_units(units)
     if name != "auto":
         return CoordinateUnits(name, UNIT_FACTORS[name], "given")
-    detected = detect_units(xyz)
+    detected = detect_units(xyz, points_in_cloud)
     return CoordinateUnits(detected, UNIT_FACTORS[detected], "spacing")

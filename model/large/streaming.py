@@ -27,6 +27,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from model.geometry.coordinate_units import (
+    DEFAULT_UNITS,
+    CoordinateUnits,
+    check_units,
+    in_metres,
+    resolve_units,
+)
 from model.io import PointCloud, PointCloudError, iter_point_chunks
 from model.io.cloud import PathLike
 
@@ -125,6 +132,16 @@ def estimate_voxel_size(
     scaled so the whole sample stays bounded whatever the file size.
     """
     from model.geometry.features import BASELINE_AUTO_VOXEL, auto_voxel_size
+
+    sample, _ = file_sample(path, chunk_points, format)
+    return auto_voxel_size(sample, rule or BASELINE_AUTO_VOXEL)
+
+
+def file_sample(
+    path: PathLike, chunk_points: int = DEFAULT_CHUNK_POINTS, format: str | None = None
+) -> tuple[np.ndarray, int]:
+    """Return (an evenly strided sample of about AUTO_SAMPLE_POINTS of the file's finite
+    points, the file's point count); one pass. StreamingError when no point is finite."""
     from model.io import inspect_point_cloud
 
     total = inspect_point_cloud(path, format).points
@@ -136,7 +153,35 @@ def estimate_voxel_size(
     sample = np.concatenate(parts) if parts else np.empty((0, 3))
     if not len(sample):
         raise StreamingError(f"{path}: no point has finite coordinates")
-    return auto_voxel_size(sample, rule or BASELINE_AUTO_VOXEL)
+    return sample, int(total)
+
+
+def streamed_units_and_voxel(
+    path: PathLike,
+    method: str,
+    units: object,
+    voxel_size: float | str | None,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+) -> tuple[CoordinateUnits, float]:
+    """Return (the file's coordinate units, the voxel size in metres) for a streamed run of
+    `method`: "auto" units are decided once on a strided sample of the whole file (the pass
+    an "auto" voxel size needs too), never per chunk or tile. CoordinateUnitsError for a
+    bad unit."""
+    from model.geometry.features import auto_voxel_size
+    from model.methods import auto_voxel_rule, method_defaults
+
+    name = check_units(units)
+    if voxel_size is None:
+        voxel_size = method_defaults(method).get("voxel_size")
+    auto_voxel = voxel_size is None or voxel_size == "auto"
+    if name != "auto" and not auto_voxel:
+        return resolve_units(name, np.empty((0, 3))), _check_voxel_size(voxel_size)
+    sample, total = file_sample(path, chunk_points, format)
+    found = resolve_units(name, sample, points_in_cloud=total)
+    if not auto_voxel:
+        return found, _check_voxel_size(voxel_size)
+    return found, auto_voxel_size(in_metres(sample, found), auto_voxel_rule(method))
 
 
 def _merge_sorted(
@@ -545,12 +590,17 @@ def segment_file(
         if progress is not None and progress(fraction, info):
             raise SegmentationCancelled("cancelled")
 
-    voxel_size = resolve_voxel_size(
-        path, method, options.pop("voxel_size", None), chunk_points, format
+    units, voxel_size = streamed_units_and_voxel(
+        path,
+        method,
+        options.pop("coordinate_units", DEFAULT_UNITS),
+        options.pop("voxel_size", None),
+        chunk_points,
+        format,
     )
     working = stream_working_set(
         path,
-        voxel_size,
+        voxel_size / units.factor,  # the working set's grid is in the file's units
         chunk_points,
         format,
         progress=lambda done, total: report(
@@ -564,7 +614,7 @@ def segment_file(
         return progress(READ_SHARE + SEGMENT_SHARE * fraction, info)
 
     result = segment_tiled(
-        working.xyz,
+        in_metres(working.xyz, units),
         working.rgb,
         tile_method(method),
         tile_size=tile_size,
@@ -595,6 +645,8 @@ def segment_file(
     stats = {
         **{k: v for k, v in result.stats.items() if k != "per_tile"},
         **working_set_summary(working),
+        "voxel_size": voxel_size,  # metres (the working set's grid is in the file's units)
+        **units.stats(),
         "instances": written.instances,
         "streamed": True,
         "seconds": time.perf_counter() - started,
