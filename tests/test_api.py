@@ -584,6 +584,42 @@ def test_idempotency_key_gives_the_same_job(api: Api, files: dict[str, Path]) ->
     assert other.status_code == 202 and other.json()["id"] != first.json()["id"]
 
 
+@pytest.mark.parametrize("units", ["km", "", "metres", 3])
+def test_an_unknown_unit_is_a_422_naming_the_field(
+    api: Api, files: dict[str, Path], units: Any
+) -> None:
+    client = api.client("alice")
+    before_tasks = api.queued_task_ids()
+    response = _submit(client, files["ply"], params={"units": units})
+    body = _assert_problem(response, 422, "invalid-params")
+    if isinstance(units, str):  # a number is pydantic's to refuse (not a string)
+        assert body["field"] == "units"
+        assert "units must be one of auto, m, cm, mm, ft, us-ft, in" in body["detail"]
+    assert "units" in body["detail"]
+    assert api.queued_task_ids() == before_tasks
+
+
+def test_units_travel_with_the_job_and_scale_the_voxel_size_check(
+    api: Api, scene: Any, tmp_path: Path
+) -> None:
+    client = api.client("alice")
+    path = tmp_path / "room-mm.npy"
+    np.save(path, scene.xyz * 1000.0)  # a room in millimetres: about 5000 units across
+    default = _submit(client, path, params={"method": "dbscan"})
+    assert default.status_code == 202 and default.json()["params"]["units"] == "auto"
+    for units in ("mm", "MM"):
+        response = _submit(client, path, params={"voxel_size": 0.05, "units": units})
+        assert response.status_code == 202, response.text
+        job = response.json()
+        assert job["params"]["units"] == "mm" and job["params"]["voxel_size"] == 0.05
+        assert api.ctx.jobs.get(job["id"]).params["units"] == "mm"
+    # "auto" is checked as metres: 0.05 m voxels on a 5 km cloud, with a hint to say mm
+    body = _assert_problem(
+        _submit(client, path, params={"voxel_size": 0.05}), 422, "voxel-size-too-small"
+    )
+    assert "set units to mm" in body["detail"]
+
+
 def test_idempotency_key_with_a_different_request_is_422(api: Api, files: dict[str, Path]) -> None:
     alice = api.client("alice")
     key = {"Idempotency-Key": f"changed-{time.time_ns()}"}

@@ -87,6 +87,34 @@ def _labels(client: RegionTxClient, job_id: str, tmp_path: Path, fmt: str = "npy
     return np.asarray([int(row.split(",")[-1]) for row in rows], dtype=np.int64)
 
 
+def test_a_job_in_millimetres_gets_the_labels_of_the_same_scan_in_metres(
+    alice: RegionTxClient, scene: Any, files: dict[str, Path], tmp_path: Path
+) -> None:
+    # Stored as scanners store them (float32), the coordinates and their copy in mm give
+    # identical labels; float64 copies of a generated scene's exact planes need not (a
+    # relative change of 1e-15 flips points across voxel boundaries: ARI 0.997).
+    xyz = scene.xyz.astype(np.float32).astype(np.float64)
+    m, mm = tmp_path / "scene-m.ply", tmp_path / "scene-mm.ply"
+    mio.write_point_cloud(m, mio.PointCloud(xyz, scene.rgb), None)
+    mio.write_point_cloud(mm, mio.PointCloud(xyz * 1000.0, scene.rgb), None)
+    metres = alice.submit(m, method="region-growing", ground_truth=files["gt"])
+    jobs = {
+        units: alice.submit(
+            mm, method="region-growing", params={"units": units}, ground_truth=files["gt"]
+        )
+        for units in ("auto", "mm")
+    }
+    expected = _labels(alice, alice.wait(metres["id"], timeout_s=120)["id"], tmp_path)
+    for units, job in jobs.items():
+        assert job["params"]["units"] == units
+        job = alice.wait(job["id"], timeout_s=120)
+        assert job["status"] == "succeeded", job["error"]
+        stats = alice.metrics(job["id"])["stats"]
+        assert stats["units"] == "mm" and stats["unit_factor"] == 0.001
+        assert stats["units_source"] == ("spacing" if units == "auto" else "given")
+        np.testing.assert_array_equal(_labels(alice, job["id"], tmp_path), expected)
+
+
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_lifecycle_of_every_input_format(
     alice: RegionTxClient, files: dict[str, Path], tmp_path: Path, fmt: str

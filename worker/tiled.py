@@ -107,15 +107,20 @@ def is_large(ctx: WorkerContext, record: JobRecord) -> bool:
     return above > 0 and points > above
 
 
-def _units_and_voxel(
-    path: Path, method: str, kwargs: dict[str, Any], fmt: str | None
-) -> tuple[Any, float]:
-    """Return (the input's CoordinateUnits, the voxel size in metres), decided once on the
-    whole file; the tiles then get metres."""
-    from model.large.streaming import streamed_units_and_voxel
+def _working_set_in_metres(
+    path: Path, method: str, kwargs: dict[str, Any], fmt: str | None, progress: Any
+) -> tuple[Any, float, Any, np.ndarray]:
+    """Return (the input's CoordinateUnits, the voxel size in metres, the streamed working
+    set, its points in metres). The units are decided once on the whole file (and taken out
+    of `kwargs`): the working set's grid is in the file's units, the tiles' points in metres."""
+    from model.geometry.coordinate_units import in_metres
+    from model.large.streaming import stream_working_set, streamed_units_and_voxel
 
-    units = kwargs.pop("coordinate_units", None)
-    return streamed_units_and_voxel(path, method, units, kwargs.get("voxel_size"), format=fmt)
+    units, voxel_size = streamed_units_and_voxel(
+        path, method, kwargs.pop("coordinate_units", None), kwargs.get("voxel_size"), format=fmt
+    )
+    working = stream_working_set(path, voxel_size / units.factor, format=fmt, progress=progress)
+    return units, voxel_size, working, in_metres(working.xyz, units)
 
 
 def split_job(
@@ -130,8 +135,6 @@ def split_job(
     Returns "running" once the chord is sent (its tasks finish the job), else the final
     status the job reached here (canceled, failed).
     """
-    from model.geometry.coordinate_units import in_metres
-    from model.large.streaming import stream_working_set
     from model.large.tiling import plan_for, save_plan
     from model.methods import SegmentationCancelled, tile_method
 
@@ -149,12 +152,9 @@ def split_job(
         )
 
         with ctx.storage.local_path(summary["key"]) as path:
-            units, voxel_size = _units_and_voxel(path, method, kwargs, summary.get("format"))
-            # the working set's grid is in the file's units, the tiles' points in metres
-            working = stream_working_set(
-                path, voxel_size / units.factor, format=summary.get("format"), progress=progress
+            units, voxel_size, working, xyz = _working_set_in_metres(
+                path, method, kwargs, summary.get("format"), progress
             )
-        xyz = in_metres(working.xyz, units)
         # the engine's plan: tiles no larger than a learned method's own tile extent
         plan = plan_for(
             xyz,
