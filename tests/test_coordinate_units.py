@@ -157,6 +157,9 @@ def test_a_method_in_a_given_frame_takes_explicit_units_only(room) -> None:
     metres = run(room.xyz, room.rgb, voxel_size=0.05)
     in_mm = run(room.xyz * 1000.0, room.rgb, voxel_size=0.05, coordinate_units="mm")
     assert in_mm.stats["units"] == "mm" and "units" not in metres.stats
+    decided = resolve_units("auto", room.xyz * 1000.0)  # a caller's decision, passed down
+    again = run(room.xyz * 1000.0, room.rgb, voxel_size=0.05, coordinate_units=decided)
+    np.testing.assert_array_equal(again.labels, in_mm.labels)
     assert np.mean(in_mm.labels == metres.labels) > 0.999
 
 

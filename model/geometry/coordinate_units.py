@@ -58,10 +58,12 @@ class CoordinateUnits:
 
 
 def check_units(value: object) -> str:
-    """Return `value` as a unit name of UNIT_CHOICES (case-insensitive; None: the default);
-    CoordinateUnitsError otherwise."""
+    """Return `value` as a unit name of UNIT_CHOICES (case-insensitive; None: the default; a
+    CoordinateUnits: its name); CoordinateUnitsError otherwise."""
     if value is None:
         return DEFAULT_UNITS
+    if isinstance(value, CoordinateUnits):
+        return value.name
     name = str(value).strip().lower() if isinstance(value, str) else None
     if name not in UNIT_CHOICES:
         raise CoordinateUnitsError(f"units must be one of {', '.join(UNIT_CHOICES)}, got {value!r}")
