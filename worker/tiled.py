@@ -107,17 +107,43 @@ def is_large(ctx: WorkerContext, record: JobRecord) -> bool:
     return above > 0 and points > above
 
 
-def _voxel_size(path: Path, method: str, kwargs: dict[str, Any], fmt: str | None) -> float:
-    from model.large.streaming import resolve_voxel_size
+def _working_set_in_metres(
+    path: Path,
+    method: str,
+    kwargs: dict[str, Any],
+    fmt: str | None,
+    progress: Any,
+    keep_intensity: bool = False,
+) -> tuple[Any, float, Any, np.ndarray]:
+    """Return (the input's CoordinateUnits, the voxel size in metres, the streamed working
+    set, its points in metres). The units are decided once on the whole file (and taken out
+    of `kwargs`): the working set's grid is in the file's units, the tiles' points in metres."""
+    from model.geometry.coordinate_units import in_metres
+    from model.large.streaming import stream_working_set, streamed_units_and_voxel
 
-    return resolve_voxel_size(path, method, kwargs.get("voxel_size"), format=fmt)
+    units, voxel_size = streamed_units_and_voxel(
+        path, method, kwargs.pop("coordinate_units", None), kwargs.get("voxel_size"), format=fmt
+    )
+    working = stream_working_set(
+        path,
+        voxel_size / units.factor,
+        format=fmt,
+        progress=progress,
+        keep_intensity=keep_intensity,
+    )
+    return units, voxel_size, working, in_metres(working.xyz, units)
 
 
 def _store_split(
-    ctx: WorkerContext, job_id: str, working: Any, rgb: np.ndarray | None, tiles: list[Any]
+    ctx: WorkerContext,
+    job_id: str,
+    working: Any,
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    tiles: list[Any],
 ) -> None:
-    """Store the working set's voxel tables, the tile plan and each tile's points (and rgb:
-    the working set's colours, or the grey of its intensity)."""
+    """Store the working set's voxel tables, the tile plan and each tile's points (`xyz`, in
+    metres) and rgb (the working set's colours, or the grey of its intensity)."""
     from model.large.tiling import save_plan
 
     _put_npz(
@@ -137,7 +163,7 @@ def _store_split(
         save_plan(plan_path, tiles, len(working))
         ctx.storage.put_file(f"{tiles_prefix(job_id)}/plan.npz", plan_path, move=True)
     for tile in tiles:
-        _put_npy(ctx, _tile_key(job_id, tile.index, "xyz"), working.xyz[tile.points])
+        _put_npy(ctx, _tile_key(job_id, tile.index, "xyz"), xyz[tile.points])
         if rgb is not None:
             _put_npy(ctx, _tile_key(job_id, tile.index, "rgb"), rgb[tile.points])
 
@@ -154,7 +180,7 @@ def split_job(
     Returns "running" once the chord is sent (its tasks finish the job), else the final
     status the job reached here (canceled, failed).
     """
-    from model.large.streaming import stream_working_set, working_rgb
+    from model.large.streaming import working_rgb
     from model.large.tiling import plan_for
     from model.methods import SegmentationCancelled, tile_method
 
@@ -173,25 +199,20 @@ def split_job(
         )
 
         with ctx.storage.local_path(summary["key"]) as path:
-            voxel_size = _voxel_size(path, method, kwargs, summary.get("format"))
-            working = stream_working_set(
-                path,
-                voxel_size,
-                format=summary.get("format"),
-                progress=progress,
-                keep_intensity=intensity == "grey",
+            units, voxel_size, working, xyz = _working_set_in_metres(
+                path, method, kwargs, summary.get("format"), progress, intensity == "grey"
             )
         rgb = working_rgb(working, intensity)
         # the engine's plan: tiles no larger than a learned method's own tile extent
         plan = plan_for(
-            working.xyz,
+            xyz,
             tiled_method,
             ctx.settings.tile_size,
             ctx.settings.tile_overlap,
-            {**kwargs, "voxel_size": working.voxel_size},
+            {**kwargs, "voxel_size": voxel_size},
         )
         tiles = plan.tiles
-        _store_split(ctx, job_id, working, rgb, tiles)
+        _store_split(ctx, job_id, working, xyz, rgb, tiles)
         sizes = [len(t) for t in tiles]
         redis = store.redis
         pipe = redis.pipeline()
@@ -206,10 +227,11 @@ def split_job(
                 "tiles": len(tiles),
                 "tile_points": sizes,
                 "working_points": len(working),
-                "voxel_size": working.voxel_size,
+                "voxel_size": voxel_size,
                 "tile_size": plan.tile_size,
                 "overlap": plan.overlap,
                 **({"intensity_as_grey": True} if rgb is not working.rgb else {}),
+                **units.stats(),
             },
         )
         if current.cancel_requested:
@@ -310,6 +332,7 @@ def run_tile(ctx: WorkerContext, job_id: str, index: int, on_final: FinalHook | 
     method, kwargs = method_kwargs(ctx, record.params or {})
     kwargs.pop("intensity", None)  # split_job stored the tile's rgb with it applied
     tiled_method = tile_method(method)
+    kwargs.pop("coordinate_units", None)  # decided by split_job: the tile's points are metres
     kwargs = tile_options(tiled_method, {**kwargs, "voxel_size": float(tiling["voxel_size"])})
     xyz = _load_npy(ctx, _tile_key(job_id, index, "xyz"))
     rgb_key = _tile_key(job_id, index, "rgb")
@@ -575,8 +598,9 @@ def _write_merged(ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path)
         "points": written.points,
         "invalid_points": written.invalid_points,
         "working_points": len(working_labels),
-        "voxel_size": working.voxel_size,
+        "voxel_size": (record.tiling or {}).get("voxel_size", working.voxel_size),  # metres
         "tiles": n_tiles,
+        **{k: v for k, v in (record.tiling or {}).items() if k.startswith("unit")},
     }
     if (record.tiling or {}).get("intensity_as_grey"):
         stats["intensity_as_grey"] = True

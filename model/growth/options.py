@@ -32,6 +32,8 @@ LEARNED_METHODS = ("region-transformer", "lrgnet")
 # Keyword arguments every method takes besides its options (not part of an options model).
 # `intensity` (model.io.intensity) is taken by the entry points (segment_cloud, segment_file,
 # the service's tiles), which turn it into the rgb the method gets: it never reaches a method.
+# `coordinate_units` is the unit of the coordinates (model.geometry.coordinate_units), which
+# `regiontx segment --units` and the API's `units` set; not the learned methods' `units` option.
 COMMON_PARAMETERS = (
     "voxel_size",
     "min_region_points",
@@ -40,6 +42,7 @@ COMMON_PARAMETERS = (
     "progress",
     "policy",
     "intensity",
+    "coordinate_units",
 )
 _TRUE = ("1", "true", "yes")
 
