@@ -572,6 +572,41 @@ def working_rgb(working: WorkingSet, intensity: str | None) -> np.ndarray | None
     return grey_from_intensity(working.rgb, fields, intensity)
 
 
+def _streamed_input(
+    path: PathLike,
+    method: str,
+    options: dict[str, Any],
+    chunk_points: int,
+    format: str | None,
+    intensity: str | None,
+    report: Callable[[float, dict], None],
+) -> tuple[Any, float, WorkingSet, np.ndarray | None]:
+    """Return (the file's coordinate units, the voxel size in metres, its streamed working
+    set, the working set's rgb or intensity grey) for `segment_file`; takes
+    `coordinate_units` and `voxel_size` out of `options`."""
+    intensity = check_intensity_mode(intensity)
+    units, voxel_size = streamed_units_and_voxel(
+        path,
+        method,
+        options.pop("coordinate_units", DEFAULT_UNITS),
+        options.pop("voxel_size", None),
+        chunk_points,
+        format,
+    )
+    working = stream_working_set(
+        path,
+        voxel_size / units.factor,  # the working set's grid is in the file's units
+        chunk_points,
+        format,
+        progress=lambda done, total: report(
+            READ_SHARE * done / (2 * max(total or done, 1)), {"stage": "reading"}
+        ),
+        keep_intensity=intensity == "grey",
+    )
+    rgb = working_rgb(working, intensity)
+    return units, voxel_size, working, rgb
+
+
 def segment_file(
     path: PathLike,
     method: str,
@@ -611,26 +646,9 @@ def segment_file(
         if progress is not None and progress(fraction, info):
             raise SegmentationCancelled("cancelled")
 
-    intensity = check_intensity_mode(intensity)
-    units, voxel_size = streamed_units_and_voxel(
-        path,
-        method,
-        options.pop("coordinate_units", DEFAULT_UNITS),
-        options.pop("voxel_size", None),
-        chunk_points,
-        format,
+    units, voxel_size, working, rgb = _streamed_input(
+        path, method, options, chunk_points, format, intensity, report
     )
-    working = stream_working_set(
-        path,
-        voxel_size / units.factor,  # the working set's grid is in the file's units
-        chunk_points,
-        format,
-        progress=lambda done, total: report(
-            READ_SHARE * done / (2 * max(total or done, 1)), {"stage": "reading"}
-        ),
-        keep_intensity=intensity == "grey",
-    )
-    rgb = working_rgb(working, intensity)
 
     def tile_progress(fraction: float, info: dict) -> bool | None:
         if progress is None:
