@@ -8,7 +8,8 @@ A rule is NAME (a bool option, flipped) or NAME=VALUE (the value that turns a ru
 on by default off, e.g. seed_fragments=0); --rules defaults to every bool option of the
 seed, grow and post stages that is on by default. Runs go to --json as each finishes, and a
 second call with the same --json runs only what is missing (--adopt takes `regiontx eval
---suite robust --json` files as the runs they match).
+--suite robust --json` files as the runs they match; --no-run prints the table of what is
+there while a run goes on).
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="runs at once, one process each")
     p.add_argument("--json", required=True, type=Path, help="results; resumed when it exists")
     p.add_argument("--markdown", type=Path, default=None, help="also write the table here")
+    p.add_argument("--no-run", action="store_true",
+                   help="run nothing; table of the runs in --json (others: not run)")  # fmt: skip
     p.add_argument("--adopt", nargs="*", type=Path, default=[], metavar="EVAL_JSON",
                    help="`regiontx eval --suite robust --json` files to take as runs")  # fmt: skip
     return p
@@ -97,11 +100,13 @@ def run(args: argparse.Namespace) -> str:
         _save(args.json, store)
         print(f"run {name} done", file=sys.stderr, flush=True)
 
-    _save(args.json, store)
-    run_missing(spec, runs, store, args.jobs, on_done=done)
+    if not args.no_run:
+        _save(args.json, store)
+        run_missing(spec, runs, store, args.jobs, on_done=done)
     selection = select(runs, store, args.folds, args.tolerance)
-    store["selection"] = selection
-    _save(args.json, store)
+    if not args.no_run:
+        store["selection"] = selection
+        _save(args.json, store)
     table = markdown_table(selection)
     if args.markdown is not None:
         args.markdown.write_text(table + "\n")

@@ -199,6 +199,8 @@ def test_script_runs_resumes_and_writes_the_table(tmp_path: Path, monkeypatch, c
     text = table.read_text()
     assert "`surface_snap`" in text and "guest_surfaces off (needs it)" in text
     assert "Fold 1: generated-room:room-9001" in text
+    decided = stored["selection"]["rules"]["surface_snap"]
+    assert len(decided["folds"]) == 2 and isinstance(decided["keep"], bool)
 
     def no_more_runs(*args, **kwargs):
         raise AssertionError("a stored run was run again")
@@ -207,6 +209,9 @@ def test_script_runs_resumes_and_writes_the_table(tmp_path: Path, monkeypatch, c
     capsys.readouterr()
     assert rule_selection.main(argv) == 0  # resumed: nothing left to run
     assert capsys.readouterr().out.strip() == text.strip()
+    more = [a if a != "surface_snap" else "surface_snap,small_guests" for a in argv]
+    assert rule_selection.main([*more, "--no-run"]) == 0
+    assert "| `small_guests` | | not run |" in capsys.readouterr().out
 
 
 def test_script_bad_input_is_a_message_and_exit_2(tmp_path: Path, capsys) -> None:

@@ -423,5 +423,8 @@ def _table_row(rule: str, found: Mapping[str, Any]) -> str:
     for fold in found["folds"]:
         word = "keep" if fold["keep"] else "remove"
         cells.append(f"{word} ({_signed(fold['held_out']['mean'])})")
-    cells += ["**keep**" if found["keep"] else "**remove**", "yes" if found["agree"] else "no"]
+    decision = "**keep**" if found["keep"] else "**remove**"
+    if not any(overall["families"].values()):
+        decision += " (no effect)"
+    cells += [decision, "yes" if found["agree"] else "no"]
     return "| " + " | ".join(cells) + " |"
