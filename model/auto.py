@@ -2,10 +2,12 @@
 
 Chosen on the robustness suite's validation scans (docs/accuracy.md, "The default method:
 auto"; not by k-fold over rooms): with colour the region-transformer leads or matches region
-growing in every family of variants but rotated scans (-0.018, inside one standard error);
-without colour it trails it by 0.145 ARI, so a cloud without colour (or with one constant
-colour, such as an unset RGB field) goes to region-growing. `auto` takes no method options:
-name a method to set them.
+growing in every family of variants but rotated scans (-0.018, inside one standard error).
+Without colour (or with one constant colour, such as an unset RGB field) the
+region-transformer's geometry-only file is level with region growing on the real scans and
+the uniformly sampled generated scenes (-0.003 ARI) but far below it on the laser-like
+generated halls (0.574 against 0.959; model/weights/README.md), so such a cloud goes to
+region-growing. `auto` takes no method options: name a method to set them.
 """
 
 from __future__ import annotations
