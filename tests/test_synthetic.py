@@ -126,7 +126,8 @@ def test_bad_requests_give_a_clear_error(kind: str, n_points) -> None:
     assert "kind" in str(info.value) or "point count" in str(info.value)
 
 
-def _run_cli(*args: str) -> subprocess.CompletedProcess:
+def run_generate(*args: str) -> subprocess.CompletedProcess:
+    """Return the finished `regiontx generate ARGS` process (output captured)."""
     return subprocess.run(
         [sys.executable, "-m", "service.cli", "generate", *args],
         cwd=REPO,
@@ -141,7 +142,7 @@ def test_cli_writes_cloud_and_ground_truth(tmp_path: Path) -> None:
     if not hasattr(io, "write_point_cloud"):
         pytest.skip("model.io is not complete yet")
     out, gt = tmp_path / "scene.ply", tmp_path / "gt.npy"
-    proc = _run_cli(
+    proc = run_generate(
         "--kind", "room", "--points", "5000", "--seed", "7", "-o", str(out), "--labels", str(gt)
     )
     assert proc.returncode == 0, proc.stderr
@@ -158,10 +159,10 @@ def test_cli_writes_cloud_and_ground_truth(tmp_path: Path) -> None:
 
 
 def test_cli_rejects_bad_arguments(tmp_path: Path) -> None:
-    proc = _run_cli("--kind", "room", "--points", "0", "-o", str(tmp_path / "x.ply"))
+    proc = run_generate("--kind", "room", "--points", "0", "-o", str(tmp_path / "x.ply"))
     assert proc.returncode != 0
     assert "point count" in proc.stderr and "Traceback" not in proc.stderr
-    proc = _run_cli("--kind", "castle", "-o", str(tmp_path / "x.ply"))
+    proc = run_generate("--kind", "castle", "-o", str(tmp_path / "x.ply"))
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
 
 

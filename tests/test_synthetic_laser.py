@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from test_synthetic import run_generate
 
 from model.data.scene import Scene
 from model.data.synthetic import (
@@ -141,22 +140,12 @@ def test_a_tall_box_casts_a_shadow_on_the_floor_and_hides_its_back() -> None:
     assert np.abs(floor[:, 2]).max() < 0.03 and floor[:, 2].std() < 0.004
 
 
-def _run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "service.cli", "generate", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-
-
 @pytest.mark.parametrize("suffix", [".ply", ".las"])
 def test_cli_writes_a_laser_scene_with_intensity(tmp_path: Path, suffix: str) -> None:
     from model.io import read_point_cloud
 
     out, gt = tmp_path / f"scan{suffix}", tmp_path / "gt.npy"
-    proc = _run_cli(
+    proc = run_generate(
         *("--kind", "room", "--points", "3000", "--seed", "4", "--sensor", "laser"),
         *("-o", str(out), "--labels", str(gt)),
     )
@@ -172,7 +161,7 @@ def test_cli_writes_a_laser_scene_with_intensity(tmp_path: Path, suffix: str) ->
 
 
 def test_cli_and_api_reject_an_unknown_sensor(tmp_path: Path) -> None:
-    proc = _run_cli("--sensor", "sonar", "-o", str(tmp_path / "x.ply"))
+    proc = run_generate("--sensor", "sonar", "-o", str(tmp_path / "x.ply"))
     assert proc.returncode != 0 and "sonar" in proc.stderr and "Traceback" not in proc.stderr
     from model.data.synthetic import SceneParameterError
 
