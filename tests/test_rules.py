@@ -154,9 +154,12 @@ def test_assess_refuses_runs_over_different_scans() -> None:
 
 
 def test_toggling_a_prerequisite_off_turns_its_dependants_off() -> None:
-    toggle = plan_toggle("region-transformer", "surface_snap")
+    toggle = plan_toggle("lrgnet", "surface_snap")  # on by default there
     assert toggle.options == {"surface_snap": False, "guest_surfaces": False}
     assert toggle.implied == ("guest_surfaces",) and toggle.on_by_default
+    # off by default for the region-transformer: the toggle turns it on, nothing implied
+    toggle = plan_toggle("region-transformer", "surface_snap")
+    assert toggle.options == {"surface_snap": True} and not toggle.on_by_default
     votes = plan_toggle("region-transformer", "unit_votes")
     assert {"unit_seeds", "unit_settle", "skip_declined", "join_shared_units"} <= set(votes.implied)
 
@@ -183,23 +186,23 @@ def test_rules_that_cannot_be_toggled_are_errors() -> None:
 def test_script_runs_resumes_and_writes_the_table(tmp_path: Path, monkeypatch, capsys) -> None:
     monkeypatch.setitem(robust.GENERATED_POINTS, "room", 600)
     out, table = tmp_path / "rules.json", tmp_path / "rules.md"
-    argv = ["--method", "region-transformer", "--rules", "surface_snap", "--folds", "2"]
+    argv = ["--method", "region-transformer", "--rules", "detached_snap", "--folds", "2"]
     argv += ["--sources", "generated-room", "--variants", "as-is", "--option", "threads=1"]
     argv += ["--json", str(out), "--markdown", str(table)]
     assert rule_selection.main(argv) == 0
     stored = json.loads(out.read_text())
-    assert set(stored["runs"]) == {"default", "surface_snap"}
-    toggled = stored["runs"]["surface_snap"]
-    assert toggled["options"] == {"threads": 1, "surface_snap": False, "guest_surfaces": False}
+    assert set(stored["runs"]) == {"default", "detached_snap"}
+    toggled = stored["runs"]["detached_snap"]
+    assert toggled["options"] == {"threads": 1, "detached_snap": False, "small_guests": False}
     assert {(r["scan"], r["variant"]) for r in toggled["rows"]} == {
         ("room-9001", "as-is"),
         ("room-9002", "as-is"),
     }
     assert all(0.0 <= r["miou"] <= 1.0 for r in toggled["rows"])
     text = table.read_text()
-    assert "`surface_snap`" in text and "guest_surfaces off (needs it)" in text
+    assert "`detached_snap`" in text and "small_guests off (needs it)" in text
     assert "Fold 1: generated-room:room-9001" in text
-    decided = stored["selection"]["rules"]["surface_snap"]
+    decided = stored["selection"]["rules"]["detached_snap"]
     assert len(decided["folds"]) == 2 and isinstance(decided["keep"], bool)
 
     def no_more_runs(*args, **kwargs):
@@ -209,9 +212,9 @@ def test_script_runs_resumes_and_writes_the_table(tmp_path: Path, monkeypatch, c
     capsys.readouterr()
     assert rule_selection.main(argv) == 0  # resumed: nothing left to run
     assert capsys.readouterr().out.strip() == text.strip()
-    more = [a if a != "surface_snap" else "surface_snap,small_guests" for a in argv]
+    more = [a if a != "detached_snap" else "detached_snap,unit_snap" for a in argv]
     assert rule_selection.main([*more, "--no-run"]) == 0
-    assert "| `small_guests` | | not run |" in capsys.readouterr().out
+    assert "| `unit_snap` | | not run |" in capsys.readouterr().out
 
 
 def test_script_bad_input_is_a_message_and_exit_2(tmp_path: Path, capsys) -> None:

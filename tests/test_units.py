@@ -609,13 +609,14 @@ def test_guest_surfaces_go_to_the_smallest_host_on_a_real_scan(mosd_dir, arch, s
     # object) is split between the object and the table, and no region is built on it. On
     # the region-transformer's test51-54 the rule changes nothing (docs/accuracy.md).
     scene, labels, surfaces, voxel = _real_scan_runner("mosd", mosd_dir, scan, arch, 0.025)
-    on, off = labels(), labels(guest_surfaces="false")
+    # the rule runs inside the surface snap, which is off by default for the region-transformer
+    on, off = labels(surface_snap=True), labels(surface_snap=True, guest_surfaces="false")
     snapped = follow_surfaces(labels(surface_snap=False, detached_snap=False), surfaces)
     np.testing.assert_array_equal(on, join_detached_pieces(snapped, surfaces, scene.xyz, voxel))
     assert not np.array_equal(on, off)
     assert evaluate(on, scene.instances)["ari"] > evaluate(off, scene.instances)["ari"]
     with pytest.raises(GrowthError, match="guest_surfaces must be true or false"):
-        labels(guest_surfaces="perhaps")
+        labels(surface_snap=True, guest_surfaces="perhaps")
 
 
 @pytest.mark.parametrize("arch", ["region-transformer", "lrgnet"])
@@ -628,7 +629,9 @@ def test_surface_snap_follows_surfaces_after_growth_unless_switched_off(room, ar
         oracle = Oracle(room.instances[voxelize(room.xyz, 0.1).representative])
         return segment_with_network(arch, room.xyz, room.rgb, policy=oracle, **kw, **options).labels
 
-    on, off = labels(), labels(surface_snap="false")
+    on, off = labels(surface_snap=True), labels(surface_snap="false")
+    default = labels()  # off for the region-transformer (rule selection), on for lrgnet
+    np.testing.assert_array_equal(default, off if arch == "region-transformer" else on)
     _, vox = compute_features(room.xyz, room.rgb, 0.1)
     surfaces = surface_units(room.xyz, room.rgb, vox, "region-growing", surfaces=True)
     assert not np.array_equal(on, off)

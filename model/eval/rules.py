@@ -83,7 +83,7 @@ def plan_toggle(method: str, rule: str) -> Toggle:
     if not sep:
         value = not bool(base[option.name])
     given: dict[str, Any] = {option.name: value}
-    implied = _switch_off_dependants(model, given)
+    implied = _switch_off_dependants(model, given, base)
     resolved = model.parse(given)
     pinned = [
         o.name
@@ -100,9 +100,10 @@ def plan_toggle(method: str, rule: str) -> Toggle:
     return Toggle(rule, given, on, tuple(implied), tuple(pinned))
 
 
-def _switch_off_dependants(model: Any, given: dict[str, Any]) -> list[str]:
-    """Add False to `given` for every bool option left on whose prerequisite does not hold;
-    return their names."""
+def _switch_off_dependants(model: Any, given: dict[str, Any], base: dict[str, Any]) -> list[str]:
+    """Add False to `given` for every bool option left on whose prerequisite held under the
+    defaults `base` and does not hold now; return their names. (One whose prerequisite is
+    off by default does nothing either way and is left alone.)"""
     implied: list[str] = []
     while True:
         try:
@@ -113,6 +114,7 @@ def _switch_off_dependants(model: Any, given: dict[str, Any]) -> list[str]:
             o.name
             for o in model.options
             if o.kind == "bool" and o.name not in given and resolved[o.name] is True
+            if all(r.holds(base) for r in o.requires)
             if not all(r.holds(resolved) for r in o.requires)
         ]
         if not newly:

@@ -354,7 +354,9 @@ SEED_FRAGMENT_POINTS = 100
 DEFAULT_TILE_EXTENT = 10.0
 
 
-def _learned_options(unit_seeds: bool, seed_fragments: int, tile_extent: float) -> tuple:
+def _learned_options(
+    unit_seeds: bool, seed_fragments: int, tile_extent: float, surface_snap: bool
+) -> tuple:
     b, u, gu = (BATCHED,), (UNITS,), (GROW_UNITS,)
     return (
         Option("weights", "text", None, "run", "weights file; none: the shipped file",
@@ -433,7 +435,7 @@ def _learned_options(unit_seeds: bool, seed_fragments: int, tile_extent: float) 
                nullable=True, requires=(*b, *gu)),
         Option("unit_snap", "bool", True, "post", "every surface unit ends with one label",
                requires=u),
-        Option("surface_snap", "bool", True, "post",
+        Option("surface_snap", "bool", surface_snap, "post",
                "stray pieces of a smooth surface join the region holding most of it", requires=u),
         Option("guest_surfaces", "bool", True, "post",
                "in that snap, a surface no region is built on goes to the smallest region "
@@ -487,13 +489,19 @@ _METHODS: dict[str, MethodOptions] = {
     ),
     "region-transformer": MethodOptions(
         "region-transformer",
-        _learned_options(True, SEED_FRAGMENT_POINTS, DEFAULT_TILE_EXTENT),
+        # surface_snap off: it lowered the robustness suite's mean on the held-out rooms, all
+        # three folds agreeing (docs/accuracy.md, "Rule selection")
+        _learned_options(True, SEED_FRAGMENT_POINTS, DEFAULT_TILE_EXTENT, surface_snap=False),
         LEARNED_VOXEL_DOC,
         unit_options=True,
         derive=_derive_learned,
     ),
     "lrgnet": MethodOptions(
-        "lrgnet", _learned_options(False, 0, 0.0), LEARNED_VOXEL_DOC, True, _derive_learned
+        "lrgnet",
+        _learned_options(False, 0, 0.0, surface_snap=True),
+        LEARNED_VOXEL_DOC,
+        True,
+        _derive_learned,
     ),
     "region-growing": _baseline(
         "region-growing",
