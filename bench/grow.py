@@ -136,7 +136,7 @@ def run_one(scene_name: str, config: str, common: dict) -> dict:
         "feature_seconds": round(stats.get("feature_seconds", float("nan")), 3),
         "unit_seconds": round(stats.get("unit_seconds", float("nan")), 3),
         "growth_seconds": round(stats.get("growth_seconds", float("nan")), 3),
-        "units": stats.get("units"),
+        "units": stats.get("surface_units"),
         "working_points": stats.get("working_points"),
         "network_calls": stats.get("network_calls"),
         "steps": stats.get("steps"),

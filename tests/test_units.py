@@ -91,7 +91,7 @@ def test_snapped_labels_are_constant_on_every_unit(room) -> None:
         "region-transformer", room.xyz, room.rgb, voxel_size=0.1, policy=oracle,
         surface_snap=False, detached_snap=False,
     )  # fmt: skip
-    assert result.stats["units"] > 0 and result.stats["unit_seconds"] >= 0
+    assert result.stats["surface_units"] > 0 and result.stats["unit_seconds"] >= 0
     _, vox = compute_features(room.xyz, room.rgb, 0.1)
     units = surface_units(room.xyz, room.rgb, vox, "region-growing").points
     per_unit = np.unique(np.stack([units, result.labels], axis=1), axis=0)
@@ -107,13 +107,13 @@ def test_unit_votes_decide_each_unit_as_a_whole(room) -> None:
     kw = {"voxel_size": 0.1, "policy": ConstantAdd(0.6)}
     on = segment_with_network("region-transformer", room.xyz, room.rgb, **kw)
     off = segment_with_network("region-transformer", room.xyz, room.rgb, units="none", **kw)
-    assert on.stats["units"] > 0 and off.stats["units"] == 0
+    assert on.stats["surface_units"] > 0 and off.stats["surface_units"] == 0
     ref = segment_with_network("region-transformer", room.xyz, room.rgb, reference=True, **kw)
-    assert ref.stats["units"] == 0
+    assert ref.stats["surface_units"] == 0
     ref_units = segment_with_network(
         "region-transformer", room.xyz, room.rgb, reference=True, units="smoothness", **kw
     )
-    assert ref_units.stats["units"] > 0
+    assert ref_units.stats["surface_units"] > 0
 
 
 def test_unit_votes_overrule_a_minority_of_point_decisions() -> None:
@@ -295,8 +295,8 @@ def test_unit_options_reach_the_unit_method(room) -> None:
     strict = segment_with_network(
         "region-transformer", room.xyz, room.rgb, **{"unit.normal_threshold": 0.995}, **kw
     )
-    assert default.stats["units"] == coarse.points.max() + 1
-    assert strict.stats["units"] == fine.points.max() + 1
+    assert default.stats["surface_units"] == coarse.points.max() + 1
+    assert strict.stats["surface_units"] == fine.points.max() + 1
 
 
 def test_unit_seeds_start_each_region_as_its_whole_unit() -> None:

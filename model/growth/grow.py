@@ -1009,7 +1009,7 @@ def _segment_in_frame(
         "batch_regions": 1 if opts["reference"] else config.batch_regions,
         "feature_seconds": prepared.feature_seconds,
         "unit_seconds": prepared.unit_seconds,
-        "units": 0 if units is None else int(units.points.max()) + 1,
+        "surface_units": 0 if units is None else int(units.points.max()) + 1,
         "growth_seconds": t2 - t1,
         "seconds": time.perf_counter() - started,
     }
