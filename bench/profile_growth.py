@@ -139,12 +139,13 @@ def profile_scene(name: str, repeats: int, options: dict) -> dict:
                 "network_calls": result.stats["network_calls"],
                 "evaluations": result.stats["evaluations"],
                 "ari": evaluate(result.labels, scene.instances)["ari"],
+                "threads": result.stats.get("threads", {}),
             }
         )
         start = time.perf_counter()
         segment_cloud(cloud, "region-growing")
         baseline.append(time.perf_counter() - start)
-    keys = [k for k in rows[0] if k not in ("network_calls", "evaluations", "ari")]
+    keys = [k for k in rows[0] if k not in ("network_calls", "evaluations", "ari", "threads")]
     med = {k: round(statistics.median(r[k] for r in rows), 3) for k in keys}
     calls = rows[0]["network_calls"]
     same = all(r["network_calls"] == calls for r in rows)
@@ -158,6 +159,7 @@ def profile_scene(name: str, repeats: int, options: dict) -> dict:
         "evaluations": rows[0]["evaluations"],
         "ms_per_call": round(1000 * med["network"] / max(calls, 1), 1) if same else None,
         "ari": round(float(np.median([r["ari"] for r in rows])), 4),
+        "threads": [r["threads"] for r in rows],  # network calls per torch thread count
         "region_growing_seconds": round(statistics.median(baseline), 3),
         "ratio": round(med["seconds"] / statistics.median(baseline), 1),
     }
@@ -191,7 +193,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", default="scannet-val")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads set before the runs; without --option threads=N the growth's "
+        "ThreadTuner then picks per network call",
+    )
     parser.add_argument("--option", action="append", default=[], help="KEY=VALUE (JSON)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -211,13 +219,17 @@ def main(argv: list[str] | None = None) -> int:
         row = profile_scene(name, args.repeats, options)
         print(json.dumps(row), flush=True)
         out.append(row)
-    print("| scene | seconds | " + " | ".join(PARTS) + " | calls | ms/call | RG s | ratio |")
-    print("|---|" + "---|" * (len(PARTS) + 5))
+    print(
+        "| scene | seconds | " + " | ".join(PARTS) + " | calls | ms/call | threads (calls, "
+        "last run) | RG s | ratio |"
+    )
+    print("|---|" + "---|" * (len(PARTS) + 6))
     for r in out:
         parts = " | ".join(f"{r[p]:.3f}" for p in PARTS)
+        threads = ", ".join(f"{t}: {n}" for t, n in r["threads"][-1].items())
         print(
             f"| {r['scene']} | {r['seconds']:.3f} | {parts} | {r['network_calls']} "
-            f"| {r['ms_per_call']} | {r['region_growing_seconds']:.3f} | {r['ratio']} |"
+            f"| {r['ms_per_call']} | {threads} | {r['region_growing_seconds']:.3f} | {r['ratio']} |"
         )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ The methods `region-transformer` and `lrgnet` are registered at the bottom.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +53,7 @@ from model.growth.options import (
     method_options,
     parse_options,
 )
+from model.growth.threads import ThreadTuner, thread_choices
 from model.growth.units import (
     SMALL_GUEST_RATIO,
     SurfaceUnits,
@@ -70,8 +71,9 @@ from model.methods import ProgressFn, SegmentationCancelled, SegmentResult, own_
 Policy = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 SAMPLING_MODES = ("threshold", "bernoulli")
-# Measured on the shared 2-core machine: 2 intra-op threads made batched growth 3.7-11x
-# slower than 1 (docs/benchmarks.md), so CPU growth uses one thread unless told otherwise.
+# One intra-op thread where no ThreadTuner times the choices (one core, tile processes, a
+# policy that is not a NetworkPolicy, simulation): two were 3.7-11x slower than one with
+# the other core busy (docs/benchmarks.md).
 DEFAULT_CPU_THREADS = 1
 # "auto" voxel of the learned methods: the shipped weights were trained on rooms of 4.5-9 m
 # at 0.1 m and tabletops of ~1 m at 0.025 m, both about 40 voxels across the largest
@@ -174,9 +176,12 @@ class GrowthResult:
 class NetworkPolicy:
     """Growth policy of a trained network: sigmoid of its remove and add logits."""
 
-    def __init__(self, net: torch.nn.Module, device: torch.device) -> None:
+    def __init__(
+        self, net: torch.nn.Module, device: torch.device, tuner: ThreadTuner | None = None
+    ) -> None:
         self.net = net.eval()
         self.device = device
+        self.tuner = tuner  # CPU: times 1 thread against every core, call by call
 
     def __call__(
         self,
@@ -186,6 +191,19 @@ class NetworkPolicy:
         neighbour_index: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Return (p_remove (B,Ni), p_add (B,Nn)) as float32 numpy arrays."""
+        if self.tuner is None:
+            return self._forward(inliers, neighbours)
+        threads = self.tuner.next_threads()
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        started = time.perf_counter()
+        out = self._forward(inliers, neighbours)
+        self.tuner.record(threads, time.perf_counter() - started, len(inliers))
+        return out
+
+    def _forward(
+        self, inliers: np.ndarray, neighbours: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         with torch.inference_mode():
             inl = torch.from_numpy(np.ascontiguousarray(inliers, dtype=np.float32))
             nb = torch.from_numpy(np.ascontiguousarray(neighbours, dtype=np.float32))
@@ -945,12 +963,21 @@ def _network_policy(arch: str, path: Path, device: str) -> tuple[Policy, dict, A
     return NetworkPolicy(net, dev), meta, getattr(net, "cfg", None), dev.type == "cuda"
 
 
-def _set_threads(opts: dict, on_gpu: bool) -> None:
+def _set_threads(opts: dict, on_gpu: bool, policy: Policy) -> int | None:
+    """Set torch's threads for this run: the `threads` option, else on CPU one thread, or
+    a ThreadTuner on `policy` (a NetworkPolicy) where more cores are usable; returns the
+    fixed count, None where the tuner or CUDA decides."""
     threads = opts["threads"]
-    if threads is None and not on_gpu:
+    if threads is None and on_gpu:
+        return None
+    if threads is None:
+        choices = thread_choices()
+        if len(choices) > 1 and isinstance(policy, NetworkPolicy):
+            policy.tuner = ThreadTuner(choices)
+            return None
         threads = DEFAULT_CPU_THREADS
-    if threads:
-        torch.set_num_threads(int(threads))
+    torch.set_num_threads(int(threads))
+    return int(threads)
 
 
 def _segment_in_frame(
@@ -986,7 +1013,7 @@ def _segment_in_frame(
         policy, meta, net_cfg, on_gpu = _network_policy(arch, path, device)
         if not meta.get("colour", True):
             rgb = None  # a geometry-only file: its colour columns were always 0 in training
-    _set_threads(opts, on_gpu)
+    threads = _set_threads(opts, on_gpu, policy)
     vs = _working_voxel(xyz, voxel_size)
     config = growth_config(meta, net_cfg, opts, on_gpu, min_region_points, vs)
     prepared = prepare(xyz, rgb, vs, opts, config)
@@ -1010,10 +1037,19 @@ def _segment_in_frame(
         "feature_seconds": prepared.feature_seconds,
         "unit_seconds": prepared.unit_seconds,
         "surface_units": 0 if units is None else int(units.points.max()) + 1,
+        **_thread_stats(policy, threads, result.network_calls),
         "growth_seconds": t2 - t1,
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=labels, stats=stats)
+
+
+def _thread_stats(policy: Policy, threads: int | None, calls: int) -> dict:
+    """Return {"threads": {thread count: network calls}} of a CPU run, {} of a CUDA one."""
+    tuner = getattr(policy, "tuner", None)
+    if tuner is not None:
+        return {"threads": tuner.stats()}
+    return {} if threads is None or not calls else {"threads": {str(threads): calls}}
 
 
 def growth_tile_extent(opts: dict, xyz: np.ndarray) -> float:
@@ -1069,7 +1105,7 @@ def _grow_in_tiles(
         **{**kwargs, "tile_extent": tile},
     )
     per_tile = result.stats.pop("per_tile")
-    counters = ("regions", "network_calls", "steps", "evaluations", "units")
+    counters = ("regions", "network_calls", "steps", "evaluations", "surface_units")
     stats = {key: sum(int(t.get(key, 0)) for t in per_tile) for key in counters}
     stats["working_points"] = result.stats["working_points"]  # each counted once
     stats |= {
@@ -1084,9 +1120,19 @@ def _grow_in_tiles(
         "tile_workers": result.stats["workers"],
         "tile_size": tile,
         "joined_instances": result.stats["joined_instances"],
+        "threads": _summed_counts(t.get("threads", {}) for t in per_tile),
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=result.labels, stats=stats)
+
+
+def _summed_counts(counts: Iterable[dict[str, int]]) -> dict[str, int]:
+    """Return the key-wise sum of the count dictionaries `counts`, keys sorted."""
+    total: dict[str, int] = {}
+    for one in counts:
+        for key, n in one.items():
+            total[key] = total.get(key, 0) + int(n)
+    return dict(sorted(total.items(), key=lambda kv: int(kv[0])))
 
 
 def _tile_workers(options: dict) -> int:

@@ -364,8 +364,9 @@ def _learned_options(
         Option("colourless_weights", "text", None, "run",
                "weights file for a cloud without colour; none: the shipped geometry-only file "
                "where there is one and `weights` is not given, else `weights`", nullable=True),
-        Option("threads", "int", None, "run", "torch threads; none: 1 on CPU, torch's own on CUDA",
-               minimum=1, nullable=True),
+        Option("threads", "int", None, "run",
+               "torch threads; none: on CPU the faster of 1 and all usable cores, timed call by "
+               "call (1 in tile processes), torch's own on CUDA", minimum=1, nullable=True),
         Option("tile_extent", "number", tile_extent, "run",
                "grow clouds wider than 1.5 tiles in xy tiles of this many metres; 0: whole",
                minimum=0),

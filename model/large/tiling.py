@@ -37,6 +37,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from model.geometry.features import BASELINE_AUTO_VOXEL, AutoVoxel, auto_voxel_size, voxelize
+from model.growth.threads import TILE_PROCESS_ENV, in_tile_process, usable_cores
 from model.method_types import MethodFn, ProgressFn, SegmentationCancelled, SegmentResult
 
 # Defaults (metres / working points), from bench/large.py on a generated 1M-point
@@ -582,26 +583,18 @@ def local_executor(workers: int | None = 1) -> TileExecutor:
     return InProcessExecutor() if count == 1 else ProcessPoolTileExecutor(count)
 
 
-_TILE_PROCESS_ENV = "REGIONTX_TILE_PROCESS"  # set in tile pool processes: no pools inside
-
-
 def local_workers(requested: int | None = None) -> int:
     """Return how many tile processes to run here: `requested`, or (None) the usable cores;
     1 inside a daemonic process (a Celery prefork child may not start processes) and inside
     a tile process (its pool already holds the cores)."""
-    if current_process().daemon or os.environ.get(_TILE_PROCESS_ENV):
+    if current_process().daemon or in_tile_process():
         return 1
-    if requested is not None:
-        return requested
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
+    return usable_cores() if requested is None else requested
 
 
 def _limit_threads(threads: int) -> None:
     """Pool initializer: keep each tile process to its share of the cores."""
-    os.environ[_TILE_PROCESS_ENV] = "1"
+    os.environ[TILE_PROCESS_ENV] = "1"  # no pools inside, and one torch thread
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(threads)
     if "torch" in sys.modules:
