@@ -27,21 +27,36 @@ def _drive(tuner: ThreadTuner, cost: dict[int, float], calls: int) -> list[int]:
 
 def test_the_tuner_tries_each_choice_then_keeps_the_cheaper_and_probes_the_other() -> None:
     tuner = ThreadTuner((1, 2), probe_every=8)
-    picked = _drive(tuner, {1: 0.02, 2: 0.01}, 24)
-    assert picked[:3] == [1, 1, 2]  # warm-up (not counted), then one timed call each
-    assert picked[3:8] == [2] * 5
-    assert [i for i, t in enumerate(picked) if t == 1 and i > 2] == [8, 16]  # the probes
-    assert tuner.stats() == {"1": 4, "2": 20}
+    picked = _drive(tuner, {1: 0.02, 2: 0.01}, 40)
+    assert picked[:3] == [1, 1, 2]  # warm-up (not counted), one timed call each
+    assert picked[3:11] == [2] * 8
+    probes = [i for i, t in enumerate(picked) if t == 1 and i > 2]
+    assert probes == [11, 28]  # after 8 calls, then (the probe lost) after 16
+    assert tuner.stats() == {"1": 4, "2": 36}
 
 
-def test_the_tuner_moves_to_one_thread_when_the_other_core_gets_busy() -> None:
+def test_a_losing_probe_doubles_the_wait_and_a_winning_one_resets_it() -> None:
+    tuner = ThreadTuner((1, 2), probe_every=4, max_probe_every=16)
+    picked = _drive(tuner, {1: 0.01, 2: 0.05}, 60)  # two threads stay worse
+    probes = [i for i, t in enumerate(picked) if t == 2]
+    assert probes[:4] == [2, 11, 28, 45]  # waits of 8, 16, then capped at 16
+    assert tuner.next_threads() == 1
+
+
+def test_the_tuner_follows_a_core_taken_and_freed_by_another_process() -> None:
     tuner = ThreadTuner((1, 2), probe_every=4)
     _drive(tuner, {1: 0.02, 2: 0.01}, 10)
     assert tuner.next_threads() == 2
     picked = _drive(tuner, {1: 0.02, 2: 0.06}, 12)  # another process took a core
-    assert picked[-4:].count(1) >= 3
-    picked = _drive(tuner, {1: 0.02, 2: 0.01}, 20)  # and left it again
-    assert picked[-4:].count(2) >= 3
+    assert picked[-4:] == [1] * 4
+    picked = _drive(tuner, {1: 0.02, 2: 0.01}, 40)  # and left it again
+    assert picked[-4:] == [2] * 4
+
+
+def test_a_tuner_made_on_a_busy_machine_waits_before_timing_more_threads() -> None:
+    tuner = ThreadTuner((1, 2), probe_every=8, busy=True)
+    picked = _drive(tuner, {1: 0.02, 2: 0.01}, 12)
+    assert picked.index(2) == 9 and picked[-2:] == [2, 2]
 
 
 def test_thread_choices_are_one_thread_in_tile_processes_and_on_one_core(monkeypatch) -> None:
@@ -61,6 +76,8 @@ def test_labels_do_not_depend_on_the_thread_count(monkeypatch) -> None:
     here) give exactly the labels of one fixed thread, and the stats say what ran."""
     before = torch.get_num_threads()
     monkeypatch.setattr(grow_module, "thread_choices", lambda: (1, 2))
+    # a fresh tuner that probes often, whatever the load of the machine running the tests
+    monkeypatch.setattr(grow_module, "process_tuner", lambda c: ThreadTuner(c, probe_every=2))
     scene = generate_scene("room", 20_000, seed=3)
     method = get_method("region-transformer")
     try:

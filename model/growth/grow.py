@@ -53,7 +53,7 @@ from model.growth.options import (
     method_options,
     parse_options,
 )
-from model.growth.threads import ThreadTuner, thread_choices
+from model.growth.threads import ThreadTuner, process_tuner, thread_choices
 from model.growth.units import (
     SMALL_GUEST_RATIO,
     SurfaceUnits,
@@ -182,6 +182,7 @@ class NetworkPolicy:
         self.net = net.eval()
         self.device = device
         self.tuner = tuner  # CPU: times 1 thread against every core, call by call
+        self.thread_calls: dict[str, int] = {}  # this policy's calls per thread count
 
     def __call__(
         self,
@@ -199,6 +200,7 @@ class NetworkPolicy:
         started = time.perf_counter()
         out = self._forward(inliers, neighbours)
         self.tuner.record(threads, time.perf_counter() - started, len(inliers))
+        self.thread_calls[str(threads)] = self.thread_calls.get(str(threads), 0) + 1
         return out
 
     def _forward(
@@ -973,7 +975,7 @@ def _set_threads(opts: dict, on_gpu: bool, policy: Policy) -> int | None:
     if threads is None:
         choices = thread_choices()
         if len(choices) > 1 and isinstance(policy, NetworkPolicy):
-            policy.tuner = ThreadTuner(choices)
+            policy.tuner = process_tuner(choices)
             return None
         threads = DEFAULT_CPU_THREADS
     torch.set_num_threads(int(threads))
@@ -1048,7 +1050,7 @@ def _thread_stats(policy: Policy, threads: int | None, calls: int) -> dict:
     """Return {"threads": {thread count: network calls}} of a CPU run, {} of a CUDA one."""
     tuner = getattr(policy, "tuner", None)
     if tuner is not None:
-        return {"threads": tuner.stats()}
+        return {"threads": dict(sorted(policy.thread_calls.items(), key=lambda kv: int(kv[0])))}
     return {} if threads is None or not calls else {"threads": {str(threads): calls}}
 
 
