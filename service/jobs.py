@@ -186,6 +186,18 @@ class JobStore:
         """
         return self._transact(job_id, lambda record: self._apply(record, fields))
 
+    def raise_progress(self, job_id: str, progress: float) -> JobRecord:
+        """Atomically set the job's progress to `progress` unless it is already at least that
+        (or the job is final); returns the record. Tasks running side by side report through
+        it, so the progress a client sees never goes backwards. Raises JobNotFoundError."""
+
+        def change(record: JobRecord) -> JobRecord | None:
+            if record.status in FINAL_STATUSES or record.progress >= progress:
+                return None
+            return self._apply(record, {"progress": progress})
+
+        return self._transact(job_id, change)
+
     def request_cancel(self, job_id: str) -> JobRecord:
         """Ask a job to stop; returns the new record.
 

@@ -17,9 +17,10 @@ import worker_plugins  # noqa: F401 (registers the test methods in this process 
 from scipy.spatial import cKDTree
 from stack import Stack, start_stack
 
+from model.data.datasets import shared_data_dir
 from model.data.synthetic import generate_scene
 from model.io import PointCloud, read_point_cloud, write_point_cloud
-from model.large.streaming import resolve_voxel_size, stream_working_set
+from model.large.streaming import resolve_voxel_size, stream_labels, stream_working_set
 from model.large.tiling import plan_tiles
 from model.methods import Tiling, segment_cloud
 from model.results.display import decode_sample
@@ -95,19 +96,33 @@ def labels_of(stack: Stack, record: JobRecord) -> np.ndarray:
         return np.load(path)
 
 
-def tiles_run_by(stack: Stack) -> dict[str, int]:
-    """Return how many tile tasks each worker's log shows it finished."""
+def tiles_run_by(stack: Stack, task: str = "regiontx.segment_tile") -> dict[str, int]:
+    """Return how many `task` tasks (default: tile tasks) each worker's log shows it finished."""
     counts = {}
     for name in stack.processes:
         lines = (stack.logs / f"{name}.log").read_text().splitlines()
-        counts[name] = sum(
-            "regiontx.segment_tile[" in line and "succeeded" in line for line in lines
-        )
+        counts[name] = sum(f"{task}[" in line and "succeeded" in line for line in lines)
     return counts
 
 
+def assert_results_match_one_pass(stack: Stack, record: JobRecord, path: Path, tmp: Path) -> None:
+    """Assert the job's labels.npy and result clouds are byte for byte what one streaming
+    pass writing them all at once (`stream_labels(also=...)`) writes from the same labels."""
+    labels = labels_of(stack, record)
+    # the job's grid: its voxel size in metres over the file's coordinate units
+    grid = record.tiling["voxel_size"] / record.tiling.get("unit_factor", 1.0)
+    working = stream_working_set(path, grid)
+    outputs = {fmt: tmp / f"one-pass.{fmt}" for fmt in ("ply", "las", "laz")}
+    stream_labels(path, working, labels[working.source_index], tmp / "one-pass.npy", also=outputs)
+    expected = {"labels_npy": tmp / "one-pass.npy"}
+    expected.update({f"result_{fmt}": out for fmt, out in outputs.items()})
+    for name, one_pass in expected.items():
+        with stack.storage().local_path(record.results[name]) as got:
+            assert got.read_bytes() == one_pass.read_bytes(), name
+
+
 def test_chord_over_two_workers_matches_the_in_process_tiled_run(
-    tile_stack: Stack, hall: dict[str, Any]
+    tile_stack: Stack, hall: dict[str, Any], tmp_path: Path
 ) -> None:
     job_id = submit(tile_stack, hall["path"], "region-growing", min_region_points=8)
     record = tile_stack.wait_for_job(job_id, timeout_s=240)
@@ -151,6 +166,8 @@ def test_chord_over_two_workers_matches_the_in_process_tiled_run(
         assert png.startswith(b"\x89PNG")
     # the tile files are gone once the job is done
     assert not tile_stack.storage().list_keys(f"jobs/{job_id}/tiles")
+    # written side by side by the writer tasks, the same bytes as one pass writing them all
+    assert_results_match_one_pass(tile_stack, record, hall["path"], tmp_path)
 
 
 def test_intensity_grey_reaches_the_tiles_of_a_split_job(tile_stack: Stack, tmp_path: Path) -> None:
@@ -275,3 +292,92 @@ def test_cancel_while_tiles_run_stops_the_job(tile_stack: Stack, hall: dict[str,
     final = store.get(job_id)
     assert final.status == "canceled" and not final.results
     assert not tile_stack.storage().exists(f"jobs/{job_id}/labels.npy")
+
+
+REAL_SCAN = "scene0000_00_vh_clean_2.labels.ply"
+
+
+def test_a_real_scan_as_a_tiled_job_writes_what_one_pass_writes(
+    tile_stack: Stack, tmp_path: Path
+) -> None:
+    path = shared_data_dir("scannet-raw") / REAL_SCAN
+    if not path.is_file():
+        pytest.skip(f"real scan {REAL_SCAN} not available ($REGIONTX_SHARED_DATA)")
+    cloud = read_point_cloud(path)
+    local = tmp_path / "scan.ply"  # the scan's own `label` field as the `gt` ground truth
+    write_point_cloud(local, PointCloud(cloud.xyz, cloud.rgb, {"gt": cloud.fields["label"]}), None)
+    job_id = submit(tile_stack, local, "region-growing", points=len(cloud.xyz))
+    record = tile_stack.wait_for_job(job_id, timeout_s=240)
+    assert record.status == "succeeded", record.error
+    assert record.tiling["tiles"] >= 1 and record.points == len(cloud.xyz)
+    assert "ari" in record.metrics
+    assert_results_match_one_pass(tile_stack, record, local, tmp_path)
+    assert not tile_stack.storage().list_keys(f"jobs/{job_id}/tiles")
+
+
+def test_writers_run_on_both_workers_and_progress_never_goes_back(
+    tile_stack: Stack, hall: dict[str, Any]
+) -> None:
+    before = tiles_run_by(tile_stack, "regiontx.write_result")
+    job_id = submit(tile_stack, hall["path"], "test-slow-write")
+    store = tile_stack.store()
+    seen: list[tuple[str, float]] = []
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        record = store.get(job_id)
+        seen.append((record.stage, record.progress))
+        if record.status in ("succeeded", "failed", "canceled"):
+            break
+        time.sleep(0.05)
+    assert record.status == "succeeded", record.error
+    progress = [p for _, p in seen]
+    assert progress == sorted(progress), seen
+    assert any(stage == "writing" and 0.9 < p < 0.99 for stage, p in seen), seen
+    after = tiles_run_by(tile_stack, "regiontx.write_result")
+    ran = {name: after[name] - before.get(name, 0) for name in after}
+    assert sum(ran.values()) == 5, ran  # ply, las, laz, table, metrics
+    assert all(count >= 1 for count in ran.values()), ran
+    assert set(record.results) >= {"labels_npy", "result_ply", "result_las", "result_laz"}
+    assert not tile_stack.storage().list_keys(f"jobs/{job_id}/tiles")
+
+
+def test_cancel_while_results_are_written_ends_the_job_canceled_without_files(
+    tile_stack: Stack, hall: dict[str, Any]
+) -> None:
+    from stack import wait_until
+
+    job_id = submit(tile_stack, hall["path"], "test-slow-write")
+    store = tile_stack.store()
+
+    def writing() -> bool:
+        record = store.get(job_id)
+        return record.stage == "writing" and record.progress > 0.9
+
+    wait_until(writing, 120, "the writer tasks to report progress", interval_s=0.05)
+    store.request_cancel(job_id)
+    record = tile_stack.wait_for_job(job_id, timeout_s=60)
+    assert record.status == "canceled"
+    time.sleep(4)  # writers still running stop at their next step; nothing is published
+    final = store.get(job_id)
+    assert final.status == "canceled" and not final.results
+    storage = tile_stack.storage()
+    assert storage.list_keys(f"jobs/{job_id}") == [f"jobs/{job_id}/input.ply"]
+
+
+def test_a_writer_that_fails_for_good_fails_the_job_naming_it(
+    tile_stack: Stack, hall: dict[str, Any]
+) -> None:
+    job_id = submit(tile_stack, hall["path"], "test-write-fails")
+    record = tile_stack.wait_for_job(job_id, timeout_s=180)
+    assert record.status == "failed"
+    assert record.error["title"] == "Writing the results failed"
+    assert "result.las" in record.error["detail"]
+    assert "the LAS writer blew up on purpose" in record.error["detail"]
+    assert not record.results
+    logs = "".join((tile_stack.logs / f"{n}.log").read_text() for n in tile_stack.processes)
+    assert f"writer las of job {job_id} failed (attempt 1)" in logs  # retried first
+    time.sleep(3)  # the other writers and the chord's callback end; nothing is published
+    final = tile_stack.store().get(job_id)
+    assert final.status == "failed" and not final.results
+    storage = tile_stack.storage()
+    assert storage.list_keys(f"jobs/{job_id}") == [f"jobs/{job_id}/input.ply"]

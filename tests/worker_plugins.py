@@ -102,3 +102,50 @@ def own_tiles(
     if width > OWN_TILE_EXTENT + 2.0 + 1e-6:
         raise RuntimeError(f"test-own-tiles: a {width:.1f} m tile, wider than its own tiles")
     return SegmentResult(labels=grid_labels(xyz, cell), stats={"width": width})
+
+
+# Writer faults of tiled jobs: the result writers of worker/tiled.py, wrapped so that a job
+# of one of these methods writes slowly (cancel while writing, writers side by side) or has
+# its LAS writer fail every time (a writer failing for good). Their labels are grid labels.
+SLOW_WRITE_STEPS = 16
+SLOW_WRITE_STEP_S = 0.1
+
+
+@register("test-slow-write", defaults={"cell": 1.0})
+def slow_write(
+    xyz: np.ndarray, rgb: np.ndarray | None, *, cell: float = 1.0, **_: Any
+) -> SegmentResult:
+    """Grid labels; the job's result writers each take about 1.6 s (cancellable)."""
+    return SegmentResult(labels=grid_labels(xyz, cell))
+
+
+@register("test-write-fails", defaults={"cell": 1.0})
+def write_fails(
+    xyz: np.ndarray, rgb: np.ndarray | None, *, cell: float = 1.0, **_: Any
+) -> SegmentResult:
+    """Grid labels; the job's LAS writer raises on every attempt."""
+    return SegmentResult(labels=grid_labels(xyz, cell))
+
+
+def _faulty_writer(part: str, writer: Any) -> Any:
+    def write(ctx: Any, job_id: str, record: Any, tmp: Any, progress: Any) -> dict:
+        method = (record.params or {}).get("method")
+        if method == "test-slow-write":
+            for step in range(SLOW_WRITE_STEPS):
+                progress(step, SLOW_WRITE_STEPS)  # raises SegmentationCancelled on a cancel
+                time.sleep(SLOW_WRITE_STEP_S)
+        if method == "test-write-fails" and part == "las":
+            raise RuntimeError("test-write-fails: the LAS writer blew up on purpose")
+        return writer(ctx, job_id, record, tmp, progress)
+
+    return write
+
+
+def _wrap_writers() -> None:
+    from worker import tiled
+
+    for part, writer in list(tiled.PART_WRITERS.items()):
+        tiled.PART_WRITERS[part] = _faulty_writer(part, writer)
+
+
+_wrap_writers()

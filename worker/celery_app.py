@@ -31,6 +31,9 @@ from worker.queues import (
     TILES_FAILED_TASK,
     WEBHOOK_QUEUE,
     WEBHOOK_TASK,
+    WRITE_TASK,
+    WRITING_FAILED_TASK,
+    WRITTEN_TASK,
 )
 
 # Without REDIS_URL (e.g. the API started by hand) this is where a local Redis usually is.
@@ -72,6 +75,9 @@ def make_celery(settings: Settings | None = None) -> Celery:
             TILE_TASK: {"queue": SEGMENT_QUEUE},
             MERGE_TASK: {"queue": SEGMENT_QUEUE},
             TILES_FAILED_TASK: {"queue": SEGMENT_QUEUE},
+            WRITE_TASK: {"queue": SEGMENT_QUEUE},
+            WRITTEN_TASK: {"queue": SEGMENT_QUEUE},
+            WRITING_FAILED_TASK: {"queue": SEGMENT_QUEUE},
             SWEEP_TASK: {"queue": MAINTENANCE_QUEUE},
             WEBHOOK_TASK: {"queue": WEBHOOK_QUEUE},
         },

@@ -173,9 +173,11 @@ def client_detail(record: JobRecord, detail: str) -> str:
     return scrub_paths(detail, keys=keys)
 
 
-def store_instances(ctx: WorkerContext, job_id: str, table: Any) -> dict[str, str]:
-    """Write an InstanceTable as jobs/<id>/instances.{json,geojson,csv}; returns the
-    `results` entries (result_json, result_geojson, result_csv) naming their keys."""
+def store_instances(
+    ctx: WorkerContext, job_id: str, table: Any, prefix: str | None = None
+) -> dict[str, str]:
+    """Write an InstanceTable as <prefix>/instances.{json,geojson,csv} (prefix: jobs/<id>);
+    returns the `results` entries (result_json, result_geojson, result_csv) naming their keys."""
     from model.results.instances import write_instances
 
     results: dict[str, str] = {}
@@ -184,7 +186,7 @@ def store_instances(ctx: WorkerContext, job_id: str, table: Any) -> dict[str, st
         for fmt in INSTANCE_FORMATS:
             path = Path(tmp) / f"instances.{fmt}"
             write_instances(path, table, fmt)
-            key = f"jobs/{job_id}/instances.{fmt}"
+            key = f"{prefix or f'jobs/{job_id}'}/instances.{fmt}"
             ctx.storage.put_file(key, path, move=True)
             results[f"result_{fmt}"] = key
     return results
@@ -232,6 +234,31 @@ def finish_job(
         logger.exception("job %s failed while finishing", job_id)
         final = fail_job(ctx, job_id, error_for_exception(exc), on_final)
         return "failed" if final is None else str(final.status)
+    return succeed_job(
+        ctx,
+        job_id,
+        on_final,
+        points=len(labels),
+        instances_summary=table.summary(),
+        results=results,
+        metrics=metrics,
+    )
+
+
+def succeed_job(
+    ctx: WorkerContext,
+    job_id: str,
+    on_final: FinalHook | None,
+    *,
+    points: int,
+    instances_summary: dict[str, Any],
+    results: dict[str, str],
+    metrics: dict[str, Any],
+) -> str:
+    """Move a job whose every result (instance files included) is stored to succeeded;
+    returns its final status ("skipped" when it was deleted meanwhile: its files are then
+    removed). `finish_job` ends here, and so does a tiled job whose results were written by
+    tasks side by side (`worker.tiled.finish_written`)."""
     final = finish(
         ctx,
         job_id,
@@ -239,9 +266,9 @@ def finish_job(
         status="succeeded",
         stage="done",
         progress=1.0,
-        points=len(labels),
+        points=points,
         instances=metrics["instances"],
-        instances_summary=table.summary(),
+        instances_summary=instances_summary,
         results=results,
         metrics=metrics,
         error=None,

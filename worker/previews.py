@@ -32,9 +32,14 @@ def preview_result_name(view: str) -> str:
 
 
 def store_previews(
-    storage: Storage, job_id: str, make_sample: Callable[[], DisplaySample], tmp_dir: Path
+    storage: Storage,
+    job_id: str,
+    make_sample: Callable[[], DisplaySample],
+    tmp_dir: Path,
+    prefix: str | None = None,
 ) -> dict[str, str]:
-    """Store the display sample and a default-size PNG per view; returns their result keys.
+    """Store the display sample and a default-size PNG per view under `prefix` (default
+    jobs/<id>); returns their result keys.
 
     `make_sample` returns the job's `model.results.display.DisplaySample`. Returns {} (and logs why)
     when the pictures cannot be made.
@@ -43,6 +48,7 @@ def store_previews(
     from model.results.preview import VIEWS, render_preview
 
     results: dict[str, str] = {}
+    prefix = prefix or f"jobs/{job_id}"
     try:
         sample = make_sample()
         tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -50,13 +56,13 @@ def store_previews(
         with tempfile.TemporaryDirectory(prefix=f"job-{job_id}-preview-", dir=tmp_dir) as tmp:
             path = Path(tmp) / "display.bin"
             path.write_bytes(encode_sample(sample))
-            key = f"jobs/{job_id}/display.bin"
+            key = f"{prefix}/display.bin"
             storage.put_file(key, path, move=True)
             results[DISPLAY_KEY] = key
             for view in VIEWS:
                 path = Path(tmp) / f"preview-{view}.png"
                 path.write_bytes(render_preview(sample, view))
-                key = f"jobs/{job_id}/preview-{view}.png"
+                key = f"{prefix}/preview-{view}.png"
                 storage.put_file(key, path, move=True)
                 results[preview_result_name(view)] = key
     except Exception:

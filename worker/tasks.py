@@ -34,6 +34,9 @@ from worker.queues import (
     TILES_FAILED_TASK,
     WEBHOOK_QUEUE,
     WEBHOOK_TASK,
+    WRITE_TASK,
+    WRITING_FAILED_TASK,
+    WRITTEN_TASK,
 )
 from worker.tmp_cleanup import sweep_tmp
 
@@ -246,7 +249,8 @@ def _segment_tile_once(
 
 @app.task(name=MERGE_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
 def merge_tiles(self: Task, job_id: str) -> str:
-    """Chord callback: merge the tiles of job `job_id` and finish it; returns its status.
+    """Chord callback: merge the tiles of job `job_id`, write its labels and send its writer
+    tasks (`dispatch_writing`); returns "running", or the job's status when it ended here.
 
     When Redis goes away mid-merge, the job is not failed: the task waits up to
     REDIS_WAIT_S for Redis and merges again (a merge only reads the stored tiles).
@@ -254,7 +258,9 @@ def merge_tiles(self: Task, job_id: str) -> str:
     ctx = worker_context()
     while True:
         try:
-            status = tiled.merge_job(ctx, job_id, on_final=send_final_webhook)
+            status = tiled.merge_job(
+                ctx, job_id, on_final=send_final_webhook, dispatch_writing=dispatch_writing
+            )
             break
         except REDIS_ERRORS as exc:
             logger.warning("job %s: lost Redis while merging (%s); waiting", job_id, exc)
@@ -269,6 +275,128 @@ def tiles_failed(job_id: str) -> str:
     """Chord error callback: fail job `job_id` naming its failed tiles; returns its status."""
     record = tiled.fail_for_tiles(worker_context(), job_id, send_final_webhook, wait_s=5.0)
     return "skipped" if record is None else str(record.status)
+
+
+def write_task_id(job_id: str, part: str) -> str:
+    """Return the Celery task id of result part `part` of job `job_id` (fixed per job)."""
+    return f"{job_id}-write-{part}"
+
+
+def dispatch_writing(job_id: str, parts: list[str]) -> None:
+    """Send chord(group(one writer task per result part), finish_results) to `segment`.
+
+    The parts (worker.tiled.WRITE_PARTS: each labelled cloud, the instance table, the
+    metrics) each stream the input on their own, so the deployment's workers write them
+    side by side. Ids are fixed by the job id, as in `dispatch_tiles`: a merge run again
+    after Redis was lost sends the same chord. The error callback (`writing_failed`) ends
+    a job whose writer task died (hard time limit) so the chord never waits forever.
+    """
+    header = [
+        write_result.si(job_id, part).set(queue=SEGMENT_QUEUE, task_id=write_task_id(job_id, part))
+        for part in parts
+    ]
+    errback = writing_failed.si(job_id).set(queue=SEGMENT_QUEUE, retry_policy=PUBLISH_RETRY_POLICY)
+    body = (
+        finish_results.si(job_id)
+        .set(queue=SEGMENT_QUEUE, retry=True, retry_policy=PUBLISH_RETRY_POLICY)
+        .on_error(errback)
+    )
+    chord(header).set(task_id=f"{job_id}-writes")(body, task_id=f"{job_id}-finish")
+
+
+class WriteTask(Task):
+    """Base of the writer task: one killed by the hard time limit fails its job."""
+
+    def on_failure(self, exc: Exception, task_id: str, args: Any, kwargs: Any, einfo: Any) -> None:
+        """Fail the job naming the part that could not be written; returns nothing."""
+        job_id = args[0] if args else (kwargs or {}).get("job_id")
+        part = args[1] if len(args) > 1 else (kwargs or {}).get("part")
+        if job_id is None or part is None:
+            return
+        try:
+            reason = error_for_exception(exc)["detail"]
+            tiled.fail_writing(worker_context(), job_id, str(part), reason, send_final_webhook)
+        except Exception:
+            logger.exception("could not record the failure of writer %s of job %s", part, job_id)
+
+
+@app.task(name=WRITE_TASK, base=WriteTask, bind=True, queue=SEGMENT_QUEUE, max_retries=None)
+def write_result(self: Task, job_id: str, part: str) -> str:
+    """Write result part `part` of merged job `job_id`; returns "done", "skipped", "failed".
+
+    Like a tile task: a part already written is done; every other start counts an attempt,
+    an error is retried until REGIONTX_MAX_ATTEMPTS starts and then fails the job naming
+    the part (the task returns, so the chord's callback runs and removes the job's tile
+    files); when Redis goes away the task waits for it and writes the part again.
+    """
+    ctx = worker_context()
+    attempts: list[int] = []
+    while True:
+        try:
+            status = _write_result_once(self, ctx, job_id, part, attempts)
+            if wait_for_redis(ctx, REDIS_WAIT_S):
+                return status
+        except REDIS_ERRORS as exc:
+            logger.warning("writer %s of job %s: lost Redis (%s); waiting", part, job_id, exc)
+            if not wait_for_redis(ctx, REDIS_WAIT_S):
+                raise
+            continue
+        raise TimeoutError(f"Redis did not come back within {REDIS_WAIT_S:.0f} s")
+
+
+def _write_result_once(
+    task: Task, ctx: WorkerContext, job_id: str, part: str, attempts: list[int]
+) -> str:
+    """Write part `part` once (counting its start into `attempts` the first time); returns
+    its status. Raises REDIS_ERRORS when Redis is lost, Celery's Retry to try it again."""
+    if tiled.part_done(ctx, job_id, part):
+        return "done"
+    if not attempts:
+        attempts.append(tiled.count_part_attempt(ctx, job_id, part))
+    attempt, limit = attempts[0], ctx.settings.max_attempts
+    if attempt > limit:
+        reason = f"the worker writing it was lost on all {attempt - 1} attempts"
+        return tiled.fail_writing(ctx, job_id, part, reason, send_final_webhook)
+    try:
+        return tiled.write_part(ctx, job_id, part, on_final=send_final_webhook)
+    except REDIS_ERRORS:
+        raise
+    except (SoftTimeLimitExceeded, TimeLimitExceeded) as exc:
+        reason = error_for_exception(exc)["detail"]
+        return tiled.fail_writing(ctx, job_id, part, reason, send_final_webhook)
+    except Exception as exc:
+        reason = error_for_exception(exc)["detail"]
+        if attempt >= limit:
+            return tiled.fail_writing(ctx, job_id, part, reason, send_final_webhook)
+        logger.warning("writer %s of job %s failed (attempt %d): %s", part, job_id, attempt, reason)
+        raise task.retry(exc=exc, countdown=1.0, retry_policy=PUBLISH_RETRY_POLICY) from exc
+
+
+@app.task(name=WRITTEN_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
+def finish_results(self: Task, job_id: str) -> str:
+    """Chord callback of the writers: publish the results of job `job_id` and finish it;
+    returns its status. Waits for Redis when it goes away, then finishes again."""
+    ctx = worker_context()
+    while True:
+        try:
+            status = tiled.finish_written(ctx, job_id, on_final=send_final_webhook)
+            break
+        except REDIS_ERRORS as exc:
+            logger.warning("job %s: lost Redis while finishing (%s); waiting", job_id, exc)
+            if not wait_for_redis(ctx, REDIS_WAIT_S):
+                raise
+    logger.info("job %s: %s", job_id, status)
+    return status
+
+
+@app.task(name=WRITING_FAILED_TASK, ignore_result=True, queue=SEGMENT_QUEUE)
+def writing_failed(job_id: str) -> str:
+    """Writers' chord error callback: fail job `job_id` (unless it ended) and remove its
+    tile files; returns its status."""
+    status = tiled.fail_writing(
+        worker_context(), job_id, "result", "a writer task failed", send_final_webhook
+    )
+    return status
 
 
 @app.task(

@@ -10,12 +10,19 @@ tile's points in storage under `jobs/<id>/tiles/`, and dispatches
 deployment takes tiles. The chord is the engine's third executor: each tile task
 (`run_tile`) segments one tile through `model.large.tiling.run_tile` with the engine's
 `tile_options` (no tile is tiled again) and stores its labels; the merge task
-(`merge_job`) joins the tiles' instances (`merge_tile_labels`), streams labels to every
-input point and the result files, and finishes the job through `worker.finish.finish_job`,
-the success path whole jobs take too.
+(`merge_job`) joins the tiles' instances (`merge_tile_labels`), streams the labels of every
+input point once (labels.npy, the display sample and preview pictures, a ground-truth
+field) and sends a second chord: one writer task per result part (`WRITE_PARTS`: result.ply,
+result.las, result.laz, the instance table's files, the metrics), each streaming the input
+on its own, so the deployment's workers write them side by side. Everything is staged under
+the tile prefix; the writers' callback (`finish_written`) moves it to `jobs/<id>/` and
+finishes the job through `worker.finish.succeed_job`, the success path whole jobs take too.
+A writer that fails for good fails the job naming the part; a cancel stops the writers at
+their next chunk. Either way the staged files go with the tile files.
 
 Progress in the record: splitting 0-10 %, tiles 10-85 % (the size-weighted sum of the
-per-tile fractions, kept in a Redis hash), merging and writing 85-100 %.
+per-tile fractions, kept in a Redis hash), merging and labels 85-90 %, writers 90-99 % (the
+mean of their fractions, another hash), never lowered (`JobStore.raise_progress`).
 
 A tile that fails for good (its retries spent, a hard time limit, a worker lost on every
 attempt) records why in a Redis hash and fails the job naming every failed tile; the merge
@@ -26,12 +33,12 @@ holes.
 from __future__ import annotations
 
 import io
+import json
 import logging
 import tempfile
 import time
 from collections.abc import Callable
-from contextlib import closing, suppress
-from dataclasses import dataclass
+from contextlib import ExitStack, closing, suppress
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -48,7 +55,10 @@ from worker.finish import (
     error_info,
     fail_job,
     finish,
-    finish_job,
+    job_metrics,
+    json_scalars,
+    store_instances,
+    succeed_job,
 )
 from worker.previews import SampleTap, store_previews
 
@@ -260,7 +270,8 @@ def _cleanup(ctx: WorkerContext, job_id: str) -> None:
     """Remove a job's tile files and tile hashes (after it finished, whichever way)."""
     try:
         ctx.storage.delete_prefix(tiles_prefix(job_id))
-        ctx.store.redis.delete(*(_redis_key(job_id, w) for w in ("progress", "attempts")))
+        keys = (_redis_key(job_id, w) for w in ("progress", "attempts", "writing"))
+        ctx.store.redis.delete(*keys)
     except Exception:  # cleanup must never change a job's outcome
         logger.exception("could not clean up the tiles of job %s", job_id)
 
@@ -292,7 +303,8 @@ def _report_tile(
     ctx.store.redis.hset(_redis_key(job_id, "progress"), str(index), f"{fraction:.4f}")
     ctx.store.redis.expire(_redis_key(job_id, "progress"), ctx.settings.result_ttl)
     try:
-        record = ctx.store.update(job_id, progress=round(_job_progress(ctx, job_id, sizes), 4))
+        # tiles report side by side: the job's progress only rises
+        record = ctx.store.raise_progress(job_id, round(_job_progress(ctx, job_id, sizes), 4))
     except JobNotFoundError:
         return True
     return bool(record.cancel_requested) or record.status in FINAL_STATUSES
@@ -433,61 +445,86 @@ def fail_for_tiles(
 # ----------------------------------------------------------------------------- merge
 
 
-@dataclass
-class MergedJob:
-    """A tiled job's merged outputs, stored: what `finish_job` needs to finish it."""
-
-    labels: np.ndarray  # every input point's label (a memory map of the stored labels)
-    table: Any  # model.results.instances.InstanceTable
-    results: dict[str, str]
-    ground_truth: np.ndarray | None
-    stats: dict[str, Any]
+# Result parts written side by side after the merge, one task each (worker.tasks
+# dispatch_writing): the labelled clouds, the instance table's files, the metrics.
+WRITE_PARTS = ("ply", "las", "laz", "table", "metrics")
+# Called with (job id, part names) to send the chord of writer tasks; returns nothing.
+DispatchWriting = Callable[[str, list[str]], None]
 
 
-def merge_job(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
-    """Merge the tiles of job `job_id`, write its results and finish it; returns its status."""
+def _out_key(job_id: str, name: str) -> str:
+    """Return where a result waits (under the tile prefix) until the job succeeds."""
+    return f"{tiles_prefix(job_id)}/out/{name}"
+
+
+def _ground_truth_key(job_id: str) -> str:
+    return f"{tiles_prefix(job_id)}/ground_truth.npy"
+
+
+def _part_key(job_id: str, part: str) -> str:
+    return f"{tiles_prefix(job_id)}/parts/{part}.json"
+
+
+def _put_json(ctx: WorkerContext, key: str, value: Any) -> None:
+    def plain(item: Any) -> Any:  # numpy scalars and arrays in stats, metrics, summaries
+        return item.tolist() if isinstance(item, np.ndarray | np.generic) else str(item)
+
+    ctx.storage.put_bytes(key, json.dumps(value, default=plain).encode())
+
+
+def _load_json(ctx: WorkerContext, key: str) -> Any:
+    with closing(ctx.storage.open_read(key)) as handle:
+        return json.loads(handle.read())
+
+
+def merge_job(
+    ctx: WorkerContext,
+    job_id: str,
+    on_final: FinalHook | None = None,
+    dispatch_writing: DispatchWriting | None = None,
+) -> str:
+    """Merge the tiles of job `job_id`, write its labels and send the writer tasks
+    (`dispatch_writing`, one per WRITE_PARTS part); returns "running" once they are sent,
+    else the job's final status."""
     record = ctx.store.get(job_id)
     stopped = _stop_before_merge(ctx, job_id, record, on_final)
     if stopped is not None:
         return stopped
-    started = time.perf_counter()
+    started = time.time()
     try:
         failed = _fail_for_missing_tiles(ctx, job_id, record, on_final)
         if failed is not None:
             return failed
-        ctx.store.update(job_id, stage="writing", progress=TILES_END)
+        ctx.store.update(job_id, stage="writing")
+        ctx.store.raise_progress(job_id, TILES_END)
         with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
-            merged = _write_merged(ctx, job_id, record, Path(tmp))
-            merged.stats["merge_seconds"] = time.perf_counter() - started
-            status = finish_job(
-                ctx,
-                job_id,
-                on_final,
-                method=method_kwargs(ctx, record.params or {})[0],
-                labels=merged.labels,
-                table=merged.table,
-                results=merged.results,
-                ground_truth=merged.ground_truth,
-                stats=merged.stats,
-            )
+            _write_labels(ctx, job_id, record, Path(tmp), started)
+        stopped = _stop_before_merge(ctx, job_id, ctx.store.get(job_id), on_final)
+        if stopped is not None:
+            return stopped
+        if dispatch_writing is None:
+            raise RuntimeError("no way to send the writer tasks was given")
+        # Fixed task ids (worker.tasks.dispatch_writing): a merge run again after Redis was
+        # lost sends the same chord; a part already written returns at once.
+        dispatch_writing(job_id, list(WRITE_PARTS))
     except REDIS_ERRORS:
         raise  # Redis is down, not the job: the task waits for it and merges again
     except Exception as exc:  # SegmentationCancelled included
         return _end_early(ctx, job_id, on_final, exc, "merging its tiles")
-    _cleanup(ctx, job_id)
-    return status
+    logger.info("job %s: merged, %d writer tasks sent", job_id, len(WRITE_PARTS))
+    return "running"
 
 
 def _stop_before_merge(
     ctx: WorkerContext, job_id: str, record: JobRecord | None, on_final: FinalHook | None
 ) -> str | None:
-    """Return the status of a job that must not be merged (gone, final, cancel asked),
-    after removing its tile files; None when it is to be merged."""
+    """Return the status of a job that must not be merged or finished (gone, final, cancel
+    asked), after removing its tile files; None when it is to go on."""
     if record is None:
         _cleanup(ctx, job_id)
         return "skipped"
     if record.status in FINAL_STATUSES:
-        announce(ctx, record, on_final)  # a merge that lost Redis right after finishing
+        announce(ctx, record, on_final)  # a task that lost Redis right after finishing
         _cleanup(ctx, job_id)
         return str(record.status)
     if record.cancel_requested:
@@ -547,22 +584,22 @@ def _stored_working_set(ctx: WorkerContext, job_id: str) -> Any:
     )
 
 
-def _write_merged(ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path) -> MergedJob:
-    """Merge the tiles, stream the labels to every input point and the result files, store
-    them with the pictures; returns what finishing the job needs."""
-    from model.io import read_labels
+def _write_labels(
+    ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path, started: float
+) -> None:
+    """Merge the tiles and stream the labels of every input point (one pass, which also
+    samples the pictures and gathers a ground-truth field); store the labels, the merged
+    working labels, the pictures and what the writer tasks and `finish_written` need."""
     from model.large.streaming import stream_labels
-    from model.results.instances import instance_table_from_file
 
     working_labels, n_tiles = _merged_working_labels(ctx, job_id, tmp)
     working = _stored_working_set(ctx, job_id)
     summary = record.input or {}
-    outputs = {fmt: tmp / f"result.{fmt}" for fmt in RESULT_FORMATS}
     labels_path = tmp / "labels.npy"
     progress = _streaming_progress(
         ctx,
         job_id,
-        lambda done, total: TILES_END + (1 - TILES_END) * 0.9 * done / max(total or 1, 1),
+        lambda done, total: TILES_END + (WRITE_START - TILES_END) * done / max(total or 1, 1),
         lambda current: bool(current.cancel_requested),
         "writing",
     )
@@ -575,25 +612,23 @@ def _write_merged(ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path)
             labels_path,
             "npy",
             format=summary.get("format"),
-            also=outputs,
             collect_field=summary.get("ground_truth_field"),
             progress=progress,
             on_chunk=tap,
         )
-        labels = np.load(labels_path, mmap_mode="r")  # stays readable once the file is moved
-        table = instance_table_from_file(path, labels, format=summary.get("format"))
-    ground_truth = written.field
-    if summary.get("ground_truth_key"):
-        with ctx.storage.local_path(summary["ground_truth_key"]) as gt_path:
-            ground_truth = read_labels(gt_path, n_points=written.points)
-    pictures = store_previews(
-        ctx.storage, job_id, partial(tap.sample, written.instance_sizes), _tmp(ctx)
+    results = store_previews(
+        ctx.storage,
+        job_id,
+        partial(tap.sample, written.instance_sizes),
+        _tmp(ctx),
+        prefix=_out_key(job_id, "").rstrip("/"),
     )
-    results = {"labels_npy": f"jobs/{job_id}/labels.npy", **pictures}
+    results["labels_npy"] = _out_key(job_id, "labels.npy")
     ctx.storage.put_file(results["labels_npy"], labels_path, move=True)
-    for fmt, out in outputs.items():
-        results[f"result_{fmt}"] = f"jobs/{job_id}/result.{fmt}"
-        ctx.storage.put_file(results[f"result_{fmt}"], out, move=True)
+    _put_npy(ctx, f"{tiles_prefix(job_id)}/working_labels.npy", working_labels.astype(np.int32))
+    if written.field is not None:  # as big as the labels: saved to a file, not a buffer
+        np.save(tmp / "ground_truth.npy", written.field)
+        ctx.storage.put_file(_ground_truth_key(job_id), tmp / "ground_truth.npy", move=True)
     stats = {
         "points": written.points,
         "invalid_points": written.invalid_points,
@@ -604,7 +639,242 @@ def _write_merged(ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path)
     }
     if (record.tiling or {}).get("intensity_as_grey"):
         stats["intensity_as_grey"] = True
-    return MergedJob(labels, table, results, ground_truth, stats)
+    merged = {"points": written.points, "started": started, "results": results, "stats": stats}
+    _put_json(ctx, f"{tiles_prefix(job_id)}/merged.json", merged)
+    ctx.store.redis.delete(_redis_key(job_id, "writing"))
+
+
+# ----------------------------------------------------------------------------- writers
+
+WRITE_START = 0.90
+WRITE_END = 0.99
+
+# A part's writer: (ctx, job id, record, temporary folder, streaming progress) -> its
+# manifest: {"results": {result name: key under the tile prefix's out/}, ...what else
+# finish_written needs}.
+PartWriter = Callable[
+    [WorkerContext, str, JobRecord, Path, Callable[[int, int | None], None]], dict[str, Any]
+]
+
+
+def _write_cloud(fmt: str) -> PartWriter:
+    """Return the writer of result.<fmt>: streams the input with the merged working labels
+    through the same `stream_labels` writer the single pass used, so the bytes agree."""
+
+    def write(
+        ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path, progress: Any
+    ) -> dict[str, Any]:
+        from model.large.streaming import stream_labels
+
+        working = _stored_working_set(ctx, job_id)
+        working_labels = _load_npy(ctx, f"{tiles_prefix(job_id)}/working_labels.npy")
+        summary = record.input or {}
+        out = tmp / f"result.{fmt}"
+        with ctx.storage.local_path(summary["key"]) as path:
+            stream_labels(
+                path,
+                working,
+                working_labels,
+                out,
+                fmt,
+                format=summary.get("format"),
+                progress=progress,
+            )
+        key = _out_key(job_id, f"result.{fmt}")
+        ctx.storage.put_file(key, out, move=True)
+        return {"results": {f"result_{fmt}": key}}
+
+    return write
+
+
+def _write_table(
+    ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path, progress: Any
+) -> dict[str, Any]:
+    """Write the instance table's files (instances.json, .geojson, .csv) from the input and
+    the stored labels; the manifest carries the table's summary too."""
+    from model.results.instances import instance_table_from_file
+
+    summary = record.input or {}
+    with (
+        ctx.storage.local_path(_out_key(job_id, "labels.npy")) as labels_path,
+        ctx.storage.local_path(summary["key"]) as path,
+    ):
+        labels = np.load(labels_path, mmap_mode="r")
+        table = instance_table_from_file(path, labels, format=summary.get("format"))
+    results = store_instances(ctx, job_id, table, prefix=_out_key(job_id, "").rstrip("/"))
+    return {"results": results, "instances_summary": table.summary()}
+
+
+def _write_metrics(
+    ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path, progress: Any
+) -> dict[str, Any]:
+    """Compute the job's metrics (against the ground truth, if any) from the stored labels."""
+    from model.io import read_labels
+
+    summary = record.input or {}
+    method = method_kwargs(ctx, record.params or {})[0]
+    with ExitStack() as stack:
+        labels = np.load(
+            stack.enter_context(ctx.storage.local_path(_out_key(job_id, "labels.npy")))
+        )
+        ground_truth = None
+        if summary.get("ground_truth_key"):
+            gt_path = stack.enter_context(ctx.storage.local_path(summary["ground_truth_key"]))
+            ground_truth = read_labels(gt_path, n_points=len(labels))
+        elif ctx.storage.exists(_ground_truth_key(job_id)):
+            gt_path = stack.enter_context(ctx.storage.local_path(_ground_truth_key(job_id)))
+            ground_truth = np.load(gt_path)
+        metrics = job_metrics(labels, ground_truth, method, {})
+    return {"results": {}, "metrics": metrics}
+
+
+PART_WRITERS: dict[str, PartWriter] = {
+    "ply": _write_cloud("ply"),
+    "las": _write_cloud("las"),
+    "laz": _write_cloud("laz"),
+    "table": _write_table,
+    "metrics": _write_metrics,
+}
+
+
+def part_done(ctx: WorkerContext, job_id: str, part: str) -> bool:
+    """Return whether result part `part` of job `job_id` is written (its manifest stored)."""
+    return ctx.storage.exists(_part_key(job_id, part))
+
+
+def count_part_attempt(ctx: WorkerContext, job_id: str, part: str) -> int:
+    """Count one more start of writer `part`; returns the number of starts so far."""
+    key = _redis_key(job_id, "attempts")
+    attempts = int(ctx.store.redis.hincrby(key, f"write-{part}", 1))
+    ctx.store.redis.expire(key, ctx.settings.result_ttl)
+    return attempts
+
+
+def write_part(
+    ctx: WorkerContext, job_id: str, part: str, on_final: FinalHook | None = None
+) -> str:
+    """Write result part `part` (one of WRITE_PARTS) of a merged job; returns "done" or
+    "skipped" (the job ended or was canceled). Raises the writer's exception (the task
+    retries it or fails the job, `fail_writing`)."""
+    from model.methods import SegmentationCancelled
+
+    record = ctx.store.get(job_id)
+    if record is None or record.status in FINAL_STATUSES or record.cancel_requested:
+        _stop_before_merge(ctx, job_id, record, on_final)
+        return "skipped"
+    if part_done(ctx, job_id, part):
+        return "done"
+    progress = _part_progress(ctx, job_id, part)
+    try:
+        with tempfile.TemporaryDirectory(prefix=f"job-{job_id}-", dir=_tmp(ctx)) as tmp:
+            manifest = PART_WRITERS[part](ctx, job_id, record, Path(tmp), progress)
+    except SegmentationCancelled:
+        _stop_before_merge(ctx, job_id, ctx.store.get(job_id), on_final)
+        return "skipped"
+    _put_json(ctx, _part_key(job_id, part), manifest)
+    progress(1, 1, force=True)
+    current = ctx.store.get(job_id)
+    if current is None or current.status in FINAL_STATUSES:
+        _cleanup(ctx, job_id)  # ended meanwhile (a sibling failed): keep none of this part
+        return "skipped"
+    return "done"
+
+
+def _part_progress(ctx: WorkerContext, job_id: str, part: str) -> Callable[..., None]:
+    """Return the streaming progress `(done, total, force=False)` of writer `part`: its
+    fraction goes to the job's `writing` hash, the job's progress (the mean over the parts,
+    WRITE_START..WRITE_END) only ever rises; raises SegmentationCancelled when the job was
+    canceled or ended meanwhile."""
+    from model.methods import SegmentationCancelled
+
+    key = _redis_key(job_id, "writing")
+    last = [0.0]
+
+    def progress(done: int, total: int | None, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - last[0] < PROGRESS_INTERVAL_S:
+            return
+        last[0] = now
+        fraction = min(max(done / max(total or 1, 1), 0.0), 1.0)
+        ctx.store.redis.hset(key, part, f"{fraction:.4f}")
+        ctx.store.redis.expire(key, ctx.settings.result_ttl)
+        raw = ctx.store.redis.hgetall(key)
+        mean = sum(float(v) for v in raw.values()) / len(WRITE_PARTS)
+        current = ctx.store.raise_progress(
+            job_id, round(WRITE_START + (WRITE_END - WRITE_START) * min(mean, 1.0), 4)
+        )
+        if current.cancel_requested or current.status in FINAL_STATUSES:
+            raise SegmentationCancelled(f"canceled while writing {part}")
+
+    return progress
+
+
+def writing_error(part: str, reason: str) -> dict[str, str]:
+    """Return the job `error` of a result part that could not be written."""
+    name = f"result.{part}" if part in RESULT_FORMATS else f"the {part} part"
+    return error_info(
+        "segmentation-failed",
+        "Writing the results failed",
+        f"{name} could not be written: {reason}",
+    )
+
+
+def fail_writing(
+    ctx: WorkerContext, job_id: str, part: str, reason: str, on_final: FinalHook | None
+) -> str:
+    """Fail the job because writer `part` failed for good, remove its files; returns the
+    job's status."""
+    logger.error("job %s: writing %s failed for good: %s", job_id, part, reason)
+    final = fail_job(ctx, job_id, writing_error(part, reason), on_final)
+    _cleanup(ctx, job_id)
+    return "failed" if final is None else str(final.status)
+
+
+def finish_written(ctx: WorkerContext, job_id: str, on_final: FinalHook | None = None) -> str:
+    """Chord callback of the writers: publish every result under jobs/<id>/ and finish the
+    job as succeeded (`worker.finish.succeed_job`); returns its status. A missing part
+    fails the job naming it; a canceled or ended job only loses its tile files."""
+    record = ctx.store.get(job_id)
+    stopped = _stop_before_merge(ctx, job_id, record, on_final)
+    if stopped is not None:
+        return stopped
+    try:
+        missing = [part for part in WRITE_PARTS if not part_done(ctx, job_id, part)]
+        if missing:
+            return fail_writing(ctx, job_id, missing[0], "its task ended without it", on_final)
+        merged = _load_json(ctx, f"{tiles_prefix(job_id)}/merged.json")
+        manifests = {part: _load_json(ctx, _part_key(job_id, part)) for part in WRITE_PARTS}
+        staged = dict(merged["results"])
+        for manifest in manifests.values():
+            staged.update(manifest["results"])
+        results = {name: _publish(ctx, job_id, key) for name, key in staged.items()}
+        metrics = manifests["metrics"]["metrics"]
+        stats = {**merged["stats"], "merge_seconds": time.time() - float(merged["started"])}
+        metrics["stats"] = json_scalars(stats)
+        status = succeed_job(
+            ctx,
+            job_id,
+            on_final,
+            points=int(merged["points"]),
+            instances_summary=manifests["table"]["instances_summary"],
+            results=results,
+            metrics=metrics,
+        )
+    except REDIS_ERRORS:
+        raise  # Redis is down, not the job: the task waits for it and finishes again
+    except Exception as exc:
+        return _end_early(ctx, job_id, on_final, exc, "finishing its results")
+    _cleanup(ctx, job_id)
+    return status
+
+
+def _publish(ctx: WorkerContext, job_id: str, staged: str) -> str:
+    """Move a staged result to jobs/<id>/<its name>; returns the new key (already moved by
+    an earlier run of the callback: just the key)."""
+    target = f"jobs/{job_id}/{staged.rsplit('/', 1)[-1]}"
+    if ctx.storage.exists(staged) or not ctx.storage.exists(target):
+        ctx.storage.move(staged, target)
+    return target
 
 
 def _end_early(ctx: Any, job_id: str, on_final: Any, exc: Exception, during: str) -> str:
@@ -642,7 +912,7 @@ def _streaming_progress(
         if now - last[0] < PROGRESS_INTERVAL_S:
             return
         last[0] = now
-        current = ctx.store.update(job_id, progress=round(fraction_of(done, total), 4))
+        current = ctx.store.raise_progress(job_id, round(fraction_of(done, total), 4))
         if stop(current):
             raise SegmentationCancelled(f"canceled while {doing}")
 
