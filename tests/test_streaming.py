@@ -15,7 +15,12 @@ import pytest
 from model.data.synthetic import generate_scene
 from model.geometry.features import voxelize
 from model.io import PointCloud, read_labels, read_point_cloud, write_point_cloud
-from model.large.streaming import StreamingError, stream_labels, stream_working_set
+from model.large.streaming import (
+    StreamingError,
+    stream_labels,
+    stream_point_labels,
+    stream_working_set,
+)
 from model.large.tiling import segment_large, segment_tiled
 from model.methods import Tiling, segment_cloud, tile_method
 
@@ -92,6 +97,29 @@ def test_streamed_labels_equal_the_in_memory_tiled_path(hall_files, tmp_path: Pa
         np.testing.assert_array_equal(back.fields["instance"], expected)
     np.testing.assert_array_equal(read_labels(outputs["csv"]), expected)
     np.testing.assert_array_equal(read_labels(outputs["json"]), expected)
+
+
+@pytest.mark.parametrize("fmt", ["ply", "laz"])
+def test_clouds_written_from_stored_labels_are_the_one_pass_bytes(
+    hall_files, tmp_path: Path, fmt: str
+) -> None:
+    # what a tiled service job's writer tasks do: labels.npy first, each cloud on its own
+    _, paths = hall_files
+    working = stream_working_set(paths[fmt], 0.1, chunk_points=9_000)
+    working_labels = np.arange(len(working)) % 37 - 1  # some -1 too
+    one_pass = {out: tmp_path / f"one.{out}" for out in ("ply", "las", "laz")}
+    stream_labels(
+        paths[fmt], working, working_labels, tmp_path / "l.npy", chunk_points=9_000, also=one_pass
+    )
+    labels = np.load(tmp_path / "l.npy", mmap_mode="r")
+    for out, expected in one_pass.items():
+        target = tmp_path / f"apart.{out}"
+        # the same chunks (the LAS header takes a little from the first one), as in a job
+        written = stream_point_labels(paths[fmt], working, labels, {out: target}, 9_000)
+        assert written == len(labels)
+        assert target.read_bytes() == expected.read_bytes(), out
+    with pytest.raises(StreamingError, match="labels for a file"):
+        stream_point_labels(paths[fmt], working, labels[:-1], {"ply": tmp_path / "x.ply"})
 
 
 def test_streaming_rejects_what_it_cannot_do(hall_files, tmp_path: Path) -> None:

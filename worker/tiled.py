@@ -588,8 +588,8 @@ def _write_labels(
     ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path, started: float
 ) -> None:
     """Merge the tiles and stream the labels of every input point (one pass, which also
-    samples the pictures and gathers a ground-truth field); store the labels, the merged
-    working labels, the pictures and what the writer tasks and `finish_written` need."""
+    samples the pictures and gathers a ground-truth field); store the labels, the pictures
+    and what the writer tasks and `finish_written` need."""
     from model.large.streaming import stream_labels
 
     working_labels, n_tiles = _merged_working_labels(ctx, job_id, tmp)
@@ -625,7 +625,6 @@ def _write_labels(
     )
     results["labels_npy"] = _out_key(job_id, "labels.npy")
     ctx.storage.put_file(results["labels_npy"], labels_path, move=True)
-    _put_npy(ctx, f"{tiles_prefix(job_id)}/working_labels.npy", working_labels.astype(np.int32))
     if written.field is not None:  # as big as the labels: saved to a file, not a buffer
         np.save(tmp / "ground_truth.npy", written.field)
         ctx.storage.put_file(_ground_truth_key(job_id), tmp / "ground_truth.npy", move=True)
@@ -658,27 +657,24 @@ PartWriter = Callable[
 
 
 def _write_cloud(fmt: str) -> PartWriter:
-    """Return the writer of result.<fmt>: streams the input with the merged working labels
-    through the same `stream_labels` writer the single pass used, so the bytes agree."""
+    """Return the writer of result.<fmt>: streams the input with the stored labels.npy
+    through the writer the single pass used (`stream_point_labels`), so the bytes agree."""
 
     def write(
         ctx: WorkerContext, job_id: str, record: JobRecord, tmp: Path, progress: Any
     ) -> dict[str, Any]:
-        from model.large.streaming import stream_labels
+        from model.large.streaming import stream_point_labels
 
         working = _stored_working_set(ctx, job_id)
-        working_labels = _load_npy(ctx, f"{tiles_prefix(job_id)}/working_labels.npy")
         summary = record.input or {}
         out = tmp / f"result.{fmt}"
-        with ctx.storage.local_path(summary["key"]) as path:
-            stream_labels(
-                path,
-                working,
-                working_labels,
-                out,
-                fmt,
-                format=summary.get("format"),
-                progress=progress,
+        with (
+            ctx.storage.local_path(_out_key(job_id, "labels.npy")) as labels_path,
+            ctx.storage.local_path(summary["key"]) as path,
+        ):
+            labels = np.load(labels_path, mmap_mode="r")
+            stream_point_labels(
+                path, working, labels, {fmt: out}, format=summary.get("format"), progress=progress
             )
         key = _out_key(job_id, f"result.{fmt}")
         ctx.storage.put_file(key, out, move=True)

@@ -519,6 +519,51 @@ def stream_labels(
     return StreamedLabels(done, invalid, sizes, field, invalid_index)
 
 
+def stream_point_labels(
+    path: PathLike,
+    working: WorkingSet,
+    point_labels: np.ndarray,
+    outputs: Mapping[str, PathLike],
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+    progress: ChunkProgress | None = None,
+) -> int:
+    """Write `outputs` (format -> path, as `stream_labels`' `also`) of the file at `path`
+    labelled by `point_labels`, one label per input point (e.g. a memory map of the .npy
+    `stream_labels` wrote); returns the points written.
+
+    The same writers as `stream_labels`, so the same labels give the same bytes, without its
+    per-point voxel look-up: how a labelled cloud is written again, or in a process of its
+    own, once the labels are known. `working` gives the point count and the LAS bounds.
+    StreamingError when the file and `point_labels` disagree on the point count.
+    """
+    if len(point_labels) != working.points:
+        raise StreamingError(
+            f"{len(point_labels):,} labels for a file whose working set saw {working.points:,}"
+        )
+    done = 0
+    with ExitStack() as stack:
+        writers = []
+        for fmt, target in outputs.items():
+            writer = _LabelWriter(target, fmt.lower(), working.points, working)
+            stack.callback(writer.close)
+            writers.append(writer)
+        for chunk in iter_point_chunks(path, chunk_points, format):
+            if done + len(chunk) > working.points:
+                raise StreamingError(f"{path}: more points than when its working set was read")
+            labels = np.asarray(point_labels[done : done + len(chunk)], dtype=np.int32)
+            for writer in writers:
+                writer.write(chunk, labels)
+            done += len(chunk)
+            if progress is not None:
+                progress(done, working.points)
+    if done != working.points:
+        raise StreamingError(
+            f"{path}: read {done:,} points, its working set saw {working.points:,}"
+        )
+    return done
+
+
 def _integer_field(chunk: PointCloud, name: str) -> np.ndarray:
     values = np.asarray(chunk.fields[name])
     if values.dtype.kind == "f" and (
