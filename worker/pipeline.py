@@ -9,7 +9,8 @@ leaves it in a final state (succeeded, failed or canceled), never `running`.
 Progress in the record: reading 0-5 %, features and segmenting 5-90 % (the method's own
 fraction of working points labelled), writing 90-100 % (labels, result files, then the
 display sample and preview pictures of `worker.previews`). A succeeded job ends in
-`worker.finish.finish_job`, as a tiled job's merge (`worker.tiled.merge_job`) does.
+`worker.finish.finish_job`; a tiled job, whose results are written by tasks side by side,
+in the same `worker.finish.succeed_job` (`worker.tiled.finish_written`).
 """
 
 from __future__ import annotations

@@ -446,8 +446,10 @@ def fail_for_tiles(
 
 
 # Result parts written side by side after the merge, one task each (worker.tasks
-# dispatch_writing): the labelled clouds, the instance table's files, the metrics.
-WRITE_PARTS = ("ply", "las", "laz", "table", "metrics")
+# dispatch_writing): the labelled clouds, the instance table's files, the metrics. Sent
+# longest first (at 32M points, one process: LAZ 17 s, metrics 16 s, LAS 9 s, table 8 s,
+# PLY 4 s), so two workers end about together.
+WRITE_PARTS = ("laz", "metrics", "las", "table", "ply")
 # Called with (job id, part names) to send the chord of writer tasks; returns nothing.
 DispatchWriting = Callable[[str, list[str]], None]
 
