@@ -489,7 +489,7 @@ def merge_job(
     (`dispatch_writing`, one per WRITE_PARTS part); returns "running" once they are sent,
     else the job's final status."""
     record = ctx.store.get(job_id)
-    stopped = _stop_before_merge(ctx, job_id, record, on_final)
+    stopped = _stop_if_ended(ctx, job_id, record, on_final)
     if stopped is not None:
         return stopped
     started = time.time()
@@ -501,7 +501,7 @@ def merge_job(
         ctx.store.raise_progress(job_id, TILES_END)
         with tempfile.TemporaryDirectory(dir=_tmp(ctx)) as tmp:
             _write_labels(ctx, job_id, record, Path(tmp), started)
-        stopped = _stop_before_merge(ctx, job_id, ctx.store.get(job_id), on_final)
+        stopped = _stop_if_ended(ctx, job_id, ctx.store.get(job_id), on_final)
         if stopped is not None:
             return stopped
         if dispatch_writing is None:
@@ -517,7 +517,7 @@ def merge_job(
     return "running"
 
 
-def _stop_before_merge(
+def _stop_if_ended(
     ctx: WorkerContext, job_id: str, record: JobRecord | None, on_final: FinalHook | None
 ) -> str | None:
     """Return the status of a job that must not be merged or finished (gone, final, cancel
@@ -758,7 +758,7 @@ def write_part(
 
     record = ctx.store.get(job_id)
     if record is None or record.status in FINAL_STATUSES or record.cancel_requested:
-        _stop_before_merge(ctx, job_id, record, on_final)
+        _stop_if_ended(ctx, job_id, record, on_final)
         return "skipped"
     if part_done(ctx, job_id, part):
         return "done"
@@ -766,11 +766,11 @@ def write_part(
     try:
         with tempfile.TemporaryDirectory(prefix=f"job-{job_id}-", dir=_tmp(ctx)) as tmp:
             manifest = PART_WRITERS[part](ctx, job_id, record, Path(tmp), progress)
+        _put_json(ctx, _part_key(job_id, part), manifest)
+        progress(1, 1, force=True)
     except SegmentationCancelled:
-        _stop_before_merge(ctx, job_id, ctx.store.get(job_id), on_final)
+        _stop_if_ended(ctx, job_id, ctx.store.get(job_id), on_final)
         return "skipped"
-    _put_json(ctx, _part_key(job_id, part), manifest)
-    progress(1, 1, force=True)
     current = ctx.store.get(job_id)
     if current is None or current.status in FINAL_STATUSES:
         _cleanup(ctx, job_id)  # ended meanwhile (a sibling failed): keep none of this part
@@ -833,7 +833,7 @@ def finish_written(ctx: WorkerContext, job_id: str, on_final: FinalHook | None =
     job as succeeded (`worker.finish.succeed_job`); returns its status. A missing part
     fails the job naming it; a canceled or ended job only loses its tile files."""
     record = ctx.store.get(job_id)
-    stopped = _stop_before_merge(ctx, job_id, record, on_final)
+    stopped = _stop_if_ended(ctx, job_id, record, on_final)
     if stopped is not None:
         return stopped
     try:
