@@ -19,6 +19,7 @@ from stack import Stack, start_stack
 
 from model.data.datasets import shared_data_dir
 from model.data.synthetic import generate_scene
+from model.eval.metrics import evaluate
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.large.streaming import resolve_voxel_size, stream_labels, stream_working_set
 from model.large.tiling import plan_tiles
@@ -153,7 +154,11 @@ def test_chord_over_two_workers_matches_the_in_process_tiled_run(
     for fmt in ("ply", "las", "laz"):
         with tile_stack.storage().local_path(record.results[f"result_{fmt}"]) as path:
             np.testing.assert_array_equal(read_point_cloud(path).fields["instance"], labels)
-    assert record.metrics["ari"] > 0.5  # ground truth from the input's `gt` field
+    # ground truth from the input's `gt` field; the metrics task scores what was written
+    expected_metrics = evaluate(labels, hall["instances"])
+    assert record.metrics["ari"] > 0.5
+    for key in ("ari", "ami", "nmi", "precision", "recall", "miou"):
+        assert record.metrics[key] == pytest.approx(expected_metrics[key], abs=1e-12), key
     assert record.instances == len(np.unique(labels[labels >= 0]))
     # the pictures, sampled from the streamed input: every point with its true label
     sample = decode_sample(tile_stack.storage().path(record.results["display"]).read_bytes())
