@@ -8,6 +8,7 @@ pool children, so the model code is imported lazily inside the child, by the fir
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from celery import Task, chord
@@ -201,13 +202,23 @@ def segment_tile(self: Task, job_id: str, index: int) -> str:
     """
     ctx = worker_context()
     attempts: list[int] = []  # this start's count, once it was counted
+    return _run_through_redis_loss(
+        ctx,
+        lambda: _segment_tile_once(self, ctx, job_id, index, attempts),
+        f"tile {index} of job {job_id}",
+    )
+
+
+def _run_through_redis_loss(ctx: WorkerContext, once: Callable[[], str], what: str) -> str:
+    """Return the status of `once()` once Redis answers after it; while Redis is lost, wait
+    up to REDIS_WAIT_S for it and run `once` again. Raises when Redis does not come back."""
     while True:
         try:
-            status = _segment_tile_once(self, ctx, job_id, index, attempts)
+            status = once()
             if wait_for_redis(ctx, REDIS_WAIT_S):
                 return status
         except REDIS_ERRORS as exc:
-            logger.warning("tile %d of job %s: lost Redis (%s); waiting", index, job_id, exc)
+            logger.warning("%s: lost Redis (%s); waiting", what, exc)
             if not wait_for_redis(ctx, REDIS_WAIT_S):
                 raise
             continue
@@ -331,17 +342,11 @@ def write_result(self: Task, job_id: str, part: str) -> str:
     """
     ctx = worker_context()
     attempts: list[int] = []
-    while True:
-        try:
-            status = _write_result_once(self, ctx, job_id, part, attempts)
-            if wait_for_redis(ctx, REDIS_WAIT_S):
-                return status
-        except REDIS_ERRORS as exc:
-            logger.warning("writer %s of job %s: lost Redis (%s); waiting", part, job_id, exc)
-            if not wait_for_redis(ctx, REDIS_WAIT_S):
-                raise
-            continue
-        raise TimeoutError(f"Redis did not come back within {REDIS_WAIT_S:.0f} s")
+    return _run_through_redis_loss(
+        ctx,
+        lambda: _write_result_once(self, ctx, job_id, part, attempts),
+        f"writer {part} of job {job_id}",
+    )
 
 
 def _write_result_once(
