@@ -267,18 +267,27 @@ def merge_tiles(self: Task, job_id: str) -> str:
     REDIS_WAIT_S for Redis and merges again (a merge only reads the stored tiles).
     """
     ctx = worker_context()
-    while True:
-        try:
-            status = tiled.merge_job(
-                ctx, job_id, on_final=send_final_webhook, dispatch_writing=dispatch_writing
-            )
-            break
-        except REDIS_ERRORS as exc:
-            logger.warning("job %s: lost Redis while merging (%s); waiting", job_id, exc)
-            if not wait_for_redis(ctx, REDIS_WAIT_S):
-                raise
+    status = _again_after_redis_loss(
+        ctx,
+        lambda: tiled.merge_job(
+            ctx, job_id, on_final=send_final_webhook, dispatch_writing=dispatch_writing
+        ),
+        f"job {job_id}: lost Redis while merging",
+    )
     logger.info("job %s: %s", job_id, status)
     return status
+
+
+def _again_after_redis_loss(ctx: WorkerContext, once: Callable[[], str], what: str) -> str:
+    """Return the status of `once()`, run again each time Redis is lost and back within
+    REDIS_WAIT_S; raises the Redis error when it does not come back."""
+    while True:
+        try:
+            return once()
+        except REDIS_ERRORS as exc:
+            logger.warning("%s (%s); waiting", what, exc)
+            if not wait_for_redis(ctx, REDIS_WAIT_S):
+                raise
 
 
 @app.task(name=TILES_FAILED_TASK, ignore_result=True, queue=SEGMENT_QUEUE)
@@ -382,14 +391,11 @@ def finish_results(self: Task, job_id: str) -> str:
     """Chord callback of the writers: publish the results of job `job_id` and finish it;
     returns its status. Waits for Redis when it goes away, then finishes again."""
     ctx = worker_context()
-    while True:
-        try:
-            status = tiled.finish_written(ctx, job_id, on_final=send_final_webhook)
-            break
-        except REDIS_ERRORS as exc:
-            logger.warning("job %s: lost Redis while finishing (%s); waiting", job_id, exc)
-            if not wait_for_redis(ctx, REDIS_WAIT_S):
-                raise
+    status = _again_after_redis_loss(
+        ctx,
+        lambda: tiled.finish_written(ctx, job_id, on_final=send_final_webhook),
+        f"job {job_id}: lost Redis while finishing",
+    )
     logger.info("job %s: %s", job_id, status)
     return status
 
