@@ -15,6 +15,7 @@ from model.eval.rules import (
     RuleError,
     assess,
     compare,
+    default_rules,
     make_folds,
     passes,
     plan_toggle,
@@ -178,6 +179,16 @@ def test_rules_that_cannot_be_toggled_are_errors() -> None:
     with pytest.raises(RuleError, match="already the default"):
         plan_toggle("region-transformer", "seed_fragments=100")
     assert plan_toggle("region-transformer", "seed_fragments=0").options == {"seed_fragments": 0}
+
+
+def test_a_rule_without_effect_under_the_defaults_is_not_a_rule() -> None:
+    # surface_snap is off for the region-transformer, so guest_surfaces (which needs it)
+    # does nothing: toggling it would only run the defaults again under another name.
+    assert "guest_surfaces" not in default_rules("region-transformer")
+    assert "guest_surfaces" in default_rules("lrgnet")
+    with pytest.raises(RuleError, match=r"no effect under the defaults.*surface_snap true"):
+        plan_toggle("region-transformer", "guest_surfaces")
+    assert plan_toggle("lrgnet", "guest_surfaces").options == {"guest_surfaces": False}
 
 
 # --- the script, end to end --------------------------------------------------------------

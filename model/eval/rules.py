@@ -50,13 +50,15 @@ class Toggle:
 
 def default_rules(method: str) -> list[str]:
     """Return the method's bool options of the seed, grow and post stages that are on by
-    default (derived defaults resolved), in the options model's order."""
+    default (derived defaults resolved) and have an effect there (their prerequisites hold
+    under the defaults), in the options model's order."""
     model = method_options(method)
     base = model.parse({})
     return [
         o.name
         for o in model.options
         if o.kind == "bool" and o.stage in RULE_STAGES and base[o.name] is True
+        if all(r.holds(base) for r in o.requires)
     ]
 
 
@@ -78,6 +80,13 @@ def plan_toggle(method: str, rule: str) -> Toggle:
         raise RuleError(f"rule {rule}: {err}") from None
     if sep and value == base[option.name]:
         raise RuleError(f"rule {rule}: {value!r} is already the default of {option.name}")
+    idle = [r.text for r in option.requires if not r.holds(base)]
+    if idle:
+        # Toggling it would run the defaults again under another name.
+        raise RuleError(
+            f"rule {rule}: {option.name} has no effect under the defaults "
+            f"(it needs {', '.join(idle)})"
+        )
     if not sep and option.kind != "bool":
         raise RuleError(f"rule {rule}: not a bool option; give {option.name}=VALUE (its off value)")
     if not sep:
