@@ -53,6 +53,24 @@ def test_the_tuner_follows_a_core_taken_and_freed_by_another_process() -> None:
     assert picked[-4:] == [2] * 4
 
 
+def test_small_batches_neither_set_a_cost_nor_serve_as_a_probe() -> None:
+    """The last calls of a scan hold one or two regions, whose fixed cost per call weighs
+    more per region: timed, such a call made two threads look slower than one."""
+    tuner = ThreadTuner((1, 2), probe_every=4)
+    cost = {1: 0.02, 2: 0.01}
+    _drive(tuner, cost, 10)
+    assert tuner.next_threads(8) == 2
+    for _ in range(20):  # 1-region calls that cost 5x per region on two threads
+        t = tuner.next_threads(1)
+        assert t == 2  # never probed on a call this small
+        tuner.record(t, 0.05, 1)
+    assert tuner.cost[2] == pytest.approx(0.01)  # and not timed either
+    # the probe that came due during the small calls runs on the next full-sized one
+    assert tuner.next_threads(4) == 1
+    tuner.record(1, 4 * cost[1], 4)
+    assert tuner.next_threads(4) == 2
+
+
 def test_a_tuner_made_on_a_busy_machine_waits_before_timing_more_threads() -> None:
     tuner = ThreadTuner((1, 2), probe_every=8, busy=True)
     picked = _drive(tuner, {1: 0.02, 2: 0.01}, 12)

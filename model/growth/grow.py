@@ -194,7 +194,7 @@ class NetworkPolicy:
         """Return (p_remove (B,Ni), p_add (B,Nn)) as float32 numpy arrays."""
         if self.tuner is None:
             return self._forward(inliers, neighbours)
-        threads = self.tuner.next_threads()
+        threads = self.tuner.next_threads(len(inliers))
         if torch.get_num_threads() != threads:
             torch.set_num_threads(threads)
         started = time.perf_counter()

@@ -59,6 +59,10 @@ class ThreadTuner:
     that the cheapest choice runs and the runner-up is probed again after `probe_every`
     calls; each probe that loses doubles that wait (up to `max_probe_every`), so a choice
     that stays worse costs little, and a probe that wins resets it.
+
+    Only calls of at least half the largest batch seen are timed and probed: a call's fixed
+    cost weighs more per region in a small batch (the last regions of a scan), and such a
+    call once set the two-thread cost above the one-thread cost for the rest of the scan.
     """
 
     def __init__(
@@ -78,6 +82,7 @@ class ThreadTuner:
         self.cost: dict[int, float] = {}
         self.calls: dict[int, int] = dict.fromkeys(self.choices, 0)
         self._calls = 0
+        self._largest = 0  # the most regions of any call so far
         self._wait = probe_every
         self._until_probe = probe_every if busy else 0
 
@@ -85,22 +90,34 @@ class ThreadTuner:
         """Return the timed choices, cheapest first."""
         return sorted(self.cost, key=self.cost.__getitem__)
 
-    def next_threads(self) -> int:
-        """Return the thread count the next forward pass should use."""
+    def _timed(self, regions: int) -> bool:
+        """Return True when a call of `regions` regions is big enough to be timed."""
+        return 2 * regions >= self._largest
+
+    def next_threads(self, regions: int | None = None) -> int:
+        """Return the thread count the next forward pass (of `regions` regions, when known)
+        should use."""
         if self._calls < 2:
             return self.choices[0]
         untried = [c for c in self.choices if c not in self.cost]
         ranked = self._ranked()
-        if self._until_probe > 0 or len(self.choices) == 1:
-            return ranked[0]
+        if self._until_probe > 0 or len(self.choices) == 1 or not ranked:
+            return ranked[0] if ranked else self.choices[0]
+        if regions is not None and not self._timed(regions):
+            return ranked[0]  # probe on the next call big enough to compare
         return untried[0] if untried else ranked[1]
 
     def record(self, threads: int, seconds: float, regions: int) -> None:
         """Count one forward pass of `regions` regions that took `seconds` with `threads`."""
         self._calls += 1
         self.calls[threads] = self.calls.get(threads, 0) + 1
+        self._largest = max(self._largest, regions)
         if self._calls == 1:
             return  # the warm-up call
+        if not self._timed(regions):
+            if not self.cost or threads == self._ranked()[0]:
+                self._until_probe -= 1  # a call of the pick still counts towards the probe
+            return
         probed = bool(self.cost) and threads != self._ranked()[0]
         per_region = seconds / max(regions, 1)
         old = self.cost.get(threads)
