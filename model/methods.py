@@ -240,11 +240,15 @@ def tile_method(name: str) -> TileMethod:
 
     defaults = method_defaults(name)
     extent = defaults.get("tile_extent") if "tile_extent" in defaults else None
+    from model.growth.options import LEARNED_METHODS, carry_fraction
+
+    carry = functools.partial(carry_fraction, name) if name in LEARNED_METHODS else None
     return TileMethod(
         run=functools.partial(segment_in_given_frame, name),
         voxel_size=defaults.get("voxel_size"),
         auto_voxel=auto_voxel_rule(name),
         tile_extent=None if extent is None else float(extent),
+        carry=carry,
     )
 
 

@@ -475,8 +475,8 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     from functools import partial
 
     from model.growth.grow import TILE_ABOVE_FACTOR
-    from model.growth.options import DEFAULT_TILE_EXTENT
-    from model.large.tiling import segment_large
+    from model.growth.options import CARRY_FRACTION, DEFAULT_TILE_EXTENT
+    from model.large.tiling import TileMethod, segment_large
 
     plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 45 m
     kw = {"voxel_size": 0.1, "policy": ColourOracle()}
@@ -485,12 +485,14 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     )
     assert tiled.stats["tiles"] > 1 and tiled.stats["tile_size"] == DEFAULT_TILE_EXTENT
     assert (tiled.labels >= 0).all() and len(tiled.labels) == len(plant.xyz)
-    # The same as tiling the working set by hand: 10 m tiles, 1 m overlap, none tiled again.
+    # The same as tiling by hand: the cloud carried at a fifth of the voxel, 10 m tiles, 1 m
+    # overlap, none tiled again.
     in_frame = method_in_given_frame("region-transformer")  # tiles are not moved again
+    carried = TileMethod(run=partial(in_frame, tile_extent=0), carry=lambda options: CARRY_FRACTION)
     by_hand = segment_large(
-        plant.xyz, rgb, partial(in_frame, tile_extent=0),
-        tile_size=DEFAULT_TILE_EXTENT, overlap=1.0, **kw,
+        plant.xyz, rgb, carried, tile_size=DEFAULT_TILE_EXTENT, overlap=1.0, **kw,
     )  # fmt: skip
+    assert by_hand.stats["carried_voxel_size"] == pytest.approx(0.1 * CARRY_FRACTION)
     np.testing.assert_array_equal(tiled.labels, by_hand.labels)
     per_tile = by_hand.stats["per_tile"]
     assert tiled.stats["evaluations"] == sum(t["evaluations"] for t in per_tile)
@@ -509,6 +511,35 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     assert "tiles" not in small.stats
 
 
+def test_a_tile_of_a_real_scan_grows_as_well_as_the_whole_scan(scannet_dir: Path) -> None:
+    """Tiles carry the points under each working voxel, not one representative: the surface
+    units and features need them. Carried at the working voxel itself, one tile holding all
+    of scene0005_00 grew it at ARI 0.39 against 0.80 for the whole-cloud run."""
+    from model.data.datasets import load_scene
+    from model.large.tiling import segment_large
+    from model.methods import tile_method
+
+    scene = load_scene("scannet", scannet_dir, "scene0005_00")
+    whole = segment_with_network(
+        "region-transformer", scene.xyz, scene.rgb, voxel_size=0.1, threads=1
+    )
+    tile = segment_large(
+        scene.xyz, scene.rgb, tile_method("region-transformer"), voxel_size=0.1,
+        tile_size=100.0, threads=1,
+    )  # fmt: skip
+    assert tile.stats["tiles"] == 1 and tile.stats["carried_voxel_size"] < 0.1
+    assert tile.stats["working_points"] > 5 * whole.stats["working_points"]
+    ari_whole = evaluate(whole.labels, scene.instances)["ari"]
+    ari_tile = evaluate(tile.labels, scene.instances)["ari"]
+    assert ari_whole > 0.75 and ari_tile > ari_whole - 0.03
+    # Without surface units the tiles carry the working set itself.
+    plain = segment_large(
+        scene.xyz[:5000], scene.rgb[:5000], tile_method("region-transformer"), voxel_size=0.1,
+        tile_size=100.0, units="none", threads=1,
+    )  # fmt: skip
+    assert plain.stats["carried_voxel_size"] == 0.1
+
+
 def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not() -> None:
     from model.growth.options import DEFAULT_TILE_EXTENT
 
@@ -516,8 +547,10 @@ def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not
     xyz, truth, policy = plant.xyz, plant.instances, ColourOracle()
     assert np.ptp(xyz[:, :2], axis=0).max() > 2 * DEFAULT_TILE_EXTENT
     # The surface snap only moves an oracle's pieces where smooth surfaces run over two
-    # instances, as they do here (0.80 -> 0.79 whole); this test is about the tiles alone.
-    kw = {"voxel_size": 0.1, "policy": policy, "surface_snap": False}
+    # instances, as they do here (0.80 -> 0.79 whole); this test is about the tiles alone,
+    # so they carry the working set (tile_carry=1: on this sparse plant, nearly one point
+    # per voxel, the oracle's own units differ with the 10% more points of 0.2).
+    kw = {"voxel_size": 0.1, "policy": policy, "surface_snap": False, "tile_carry": 1.0}
     rt = segment_with_network("region-transformer", xyz, rgb, **kw)
     assert rt.stats["tiles"] > 1 and rt.stats["tile_size"] == DEFAULT_TILE_EXTENT
     whole = segment_with_network("region-transformer", xyz, rgb, tile_extent=0, **kw)

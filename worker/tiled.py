@@ -126,17 +126,21 @@ def _working_set_in_metres(
     keep_intensity: bool = False,
 ) -> tuple[Any, float, Any, np.ndarray]:
     """Return (the input's CoordinateUnits, the voxel size in metres, the streamed working
-    set, its points in metres). The units are decided once on the whole file (and taken out
-    of `kwargs`): the working set's grid is in the file's units, the tiles' points in metres."""
+    set at the voxel the tiles carry, its points in metres). The units are decided once on
+    the whole file (and taken out of `kwargs`): the working set's grid is in the file's
+    units, the tiles' points in metres."""
     from model.geometry.coordinate_units import in_metres
     from model.large.streaming import stream_working_set, streamed_units_and_voxel
+    from model.large.tiling import carried_voxel_size
+    from model.methods import tile_method
 
     units, voxel_size = streamed_units_and_voxel(
         path, method, kwargs.pop("coordinate_units", None), kwargs.get("voxel_size"), format=fmt
     )
+    options = {k: v for k, v in kwargs.items() if k != "voxel_size"}
     working = stream_working_set(
         path,
-        voxel_size / units.factor,
+        carried_voxel_size(tile_method(method), voxel_size, options) / units.factor,
         format=fmt,
         progress=progress,
         keep_intensity=keep_intensity,

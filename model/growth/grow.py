@@ -50,6 +50,7 @@ from model.growth.options import (
     DEFAULT_BATCH_GPU,
     LEARNED_METHODS,
     OptionError,
+    carry_fraction,
     method_options,
     parse_options,
 )
@@ -1094,7 +1095,9 @@ def _grow_in_tiles(
     kwargs.pop("tile_workers", None)  # the engine's executor runs the tiles
     # The engine cuts tiles of `tile` metres and grows each with tile_extent=0: the tiles
     # themselves are not tiled again.
-    method = TileMethod(run=partial(_segment_in_frame, arch), tile_extent=tile)
+    method = TileMethod(
+        run=partial(_segment_in_frame, arch), tile_extent=tile, carry=partial(carry_fraction, arch)
+    )
     result = segment_large(
         xyz,
         rgb,

@@ -352,6 +352,11 @@ SEED_FRAGMENT_POINTS = 100
 # points) and 0.676 to 0.918 (1M) (docs/benchmarks.md, tiles for wide scenes). lrgnet's file
 # grows the plants whole (200k plant 0.960), so its default is 0.
 DEFAULT_TILE_EXTENT = 10.0
+# Tiles of a learned method carry the cloud at this fraction of the working voxel: its
+# surface units (region-growing) and features are computed from every point under a working
+# voxel. Given one point per voxel, one tile grew ScanNet scene0005_00 at ARI 0.39 against
+# 0.80 whole; at a fifth of the voxel (0.02 m) at 0.84 (docs/accuracy.md, what tiles carry).
+CARRY_FRACTION = 0.2
 
 
 def _learned_options(
@@ -373,6 +378,9 @@ def _learned_options(
         Option("tile_workers", "int", None, "run",
                "tiles grown at once, one process each; none: the local cores", minimum=1,
                nullable=True, requires=(TILES,)),
+        Option("tile_carry", "number", CARRY_FRACTION, "run",
+               "tiles carry the cloud voxel-equalized at this fraction of the voxel size (with "
+               "surface units; 1: one point per working voxel)", minimum=0.01, maximum=1),
         Option("units", "choice", "auto", "prepare",
                "surface units voted over and snapped to; auto: region-growing, none when reference",
                choices=("auto", "none", *UNIT_METHODS)),
@@ -566,6 +574,15 @@ def method_options(method: str) -> MethodOptions:
 def parse_options(method: str, given: Mapping[str, Any]) -> dict[str, Any]:
     """Return `method`'s options resolved from `given` (see `MethodOptions.parse`)."""
     return method_options(method).parse(given)
+
+
+def carry_fraction(method: str, options: Mapping[str, Any]) -> float:
+    """Return the fraction of the working voxel at which the tiles of learned method
+    `method` under `options` (common parameters ignored) carry the cloud: its `tile_carry`
+    when it has surface units, else 1. OptionError as `parse_options`."""
+    given = {k: v for k, v in options.items() if k not in COMMON_PARAMETERS}
+    resolved = parse_options(method, given)
+    return float(resolved["tile_carry"]) if resolved["unit_source"] else 1.0
 
 
 def tiles_by_itself(method: str, given: Mapping[str, Any]) -> bool:

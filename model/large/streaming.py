@@ -627,8 +627,12 @@ def _streamed_input(
     report: Callable[[float, dict], None],
 ) -> tuple[Any, float, WorkingSet, np.ndarray | None]:
     """Return (the file's coordinate units, the voxel size in metres, its streamed working
-    set, the working set's rgb or intensity grey) for `segment_file`; takes
-    `coordinate_units` and `voxel_size` out of `options`."""
+    set at the voxel the tiles carry (`carried_voxel_size`), the working set's rgb or
+    intensity grey) for `segment_file`; takes `coordinate_units` and `voxel_size` out of
+    `options`."""
+    from model.large.tiling import carried_voxel_size
+    from model.methods import tile_method
+
     intensity = check_intensity_mode(intensity)
     units, voxel_size = streamed_units_and_voxel(
         path,
@@ -638,9 +642,10 @@ def _streamed_input(
         chunk_points,
         format,
     )
+    carried = carried_voxel_size(tile_method(method), voxel_size, options)
     working = stream_working_set(
         path,
-        voxel_size / units.factor,  # the working set's grid is in the file's units
+        carried / units.factor,  # the working set's grid is in the file's units
         chunk_points,
         format,
         progress=lambda done, total: report(
@@ -733,6 +738,7 @@ def segment_file(
         **{k: v for k, v in result.stats.items() if k != "per_tile"},
         **working_set_summary(working),
         "voxel_size": voxel_size,  # metres (the working set's grid is in the file's units)
+        "carried_voxel_size": working.voxel_size * units.factor,
         **units.stats(),
         "instances": written.instances,
         "streamed": True,

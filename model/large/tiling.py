@@ -364,6 +364,9 @@ class TileMethod:
     default voxel size (None, metres or "auto"), `auto_voxel` the rule "auto" follows (None:
     the baselines' `BASELINE_AUTO_VOXEL`), and `tile_extent` the default of the method's own
     `tile_extent` option (None: the method has no such option and never tiles by itself).
+    `carry(options)` is the fraction of the voxel size at which the tiles carry the cloud
+    (None: 1, the method's own working set): a learned method's surface units and features
+    are computed from the points under each working voxel, not from one representative.
     `model.methods.tile_method(name)` builds one for a registered method.
     """
 
@@ -371,6 +374,7 @@ class TileMethod:
     voxel_size: float | str | None = None
     auto_voxel: AutoVoxel | None = None
     tile_extent: float | None = None
+    carry: Callable[[dict[str, Any]], float] | None = None
 
 
 def as_tile_method(method: TileMethod | MethodFn) -> TileMethod:
@@ -429,6 +433,13 @@ def fixed_voxel_size(
     if options.get("voxel_size", method.voxel_size) != "auto":
         return options
     return {**options, "voxel_size": auto_voxel_size(xyz, _auto_rule(method))}
+
+
+def carried_voxel_size(method: TileMethod, voxel_size: float, options: dict[str, Any]) -> float:
+    """Return the voxel size (metres) of the points a tiled run of `method` at `voxel_size`
+    gives its tiles: `voxel_size` times `method.carry(options)`, or `voxel_size` itself."""
+    fraction = 1.0 if method.carry is None else float(method.carry(options))
+    return float(voxel_size) * min(max(fraction, 1e-3), 1.0)
 
 
 def _auto_rule(method: TileMethod) -> AutoVoxel:
@@ -697,14 +708,16 @@ def segment_large(
     executor: TileExecutor | None = None,
     **options: Any,
 ) -> SegmentResult:
-    """Segment a large cloud through its working set; returns int32 labels for every point.
+    """Segment a large cloud through a voxel-equalized copy; returns int32 labels for every
+    point.
 
-    The cloud is voxel-equalized once (`voxel_size` metres; None or "auto": the method's
-    numeric default if it has one, else its auto-voxel rule on the cloud), the working set
-    of voxel representatives is segmented tile by tile (`segment_tiled`, the method given
-    the same voxel size, so it keeps one point per voxel), and every input point takes
-    the label of its voxel's representative. Tiles then carry the working set, not the
-    raw points. stats: those of segment_tiled plus points, working_points, voxel_size.
+    The voxel size is `voxel_size` metres (None or "auto": the method's numeric default if
+    it has one, else its auto-voxel rule on the cloud). The cloud is voxel-equalized once at
+    `carried_voxel_size` (the voxel size itself for the baselines, a fraction of it for the
+    learned methods), that copy is segmented tile by tile (`segment_tiled`, the method given
+    the voxel size), and every input point takes the label of its carried voxel's
+    representative. stats: those of segment_tiled plus points, working_points (the carried
+    points), voxel_size and carried_voxel_size.
     """
     started = time.perf_counter()
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -713,7 +726,8 @@ def segment_large(
         voxel_size = method.voxel_size
     if voxel_size is None or voxel_size == "auto":
         voxel_size = auto_voxel_size(xyz, _auto_rule(method))
-    vox = voxelize(xyz, float(voxel_size))
+    carried = carried_voxel_size(method, float(voxel_size), options)
+    vox = voxelize(xyz, carried)
     rep = vox.representative
     result = segment_tiled(
         xyz[rep],
@@ -733,6 +747,7 @@ def segment_large(
         "points": len(xyz),
         "working_points": len(rep),
         "voxel_size": float(voxel_size),
+        "carried_voxel_size": carried,
         "seconds": time.perf_counter() - started,
     }
     return SegmentResult(labels=labels, stats=stats)

@@ -149,8 +149,9 @@ def onpolicy_scene(
         xyz = own_frame(augment_xyz(scene.xyz, copy % 8, angle))
         states: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         regions = 0
+        carry = voxel_size * (float(opts["tile_carry"]) if opts["unit_source"] else 1.0)
         for part_xyz, part_rgb, part_instances in _growth_parts(
-            xyz, scene, voxel_size, growth_tile_extent(opts, xyz)
+            xyz, scene, carry, growth_tile_extent(opts, xyz)
         ):
             # The pipeline's prepare and grow steps (model.growth.grow.PIPELINE), with a recorder.
             prepared = prepare(part_xyz, part_rgb, voxel_size, opts, config, for_labels=False)
@@ -169,18 +170,18 @@ def onpolicy_scene(
 
 
 def _growth_parts(
-    xyz: np.ndarray, scene: Scene, voxel_size: float, tile: float
+    xyz: np.ndarray, scene: Scene, carry: float, tile: float
 ) -> Iterator[tuple[np.ndarray, np.ndarray | None, np.ndarray]]:
     """Yield (xyz, rgb, instances) of every growth inference would run on `xyz` (one copy of
-    `scene`): the cloud itself, or with `tile` > 0 the xy tiles of its working set, as
-    `model.growth.grow._grow_in_tiles` cuts them (voxel representatives, 1 m overlap; each
-    representative carries its voxel's majority instance)."""
+    `scene`): the cloud itself, or with `tile` > 0 the xy tiles of it voxel-equalized at
+    `carry` metres, as `model.growth.grow._grow_in_tiles` cuts them (1 m overlap; each
+    carried representative has its voxel's majority instance)."""
     if tile <= 0:
         yield xyz, scene.rgb, scene.instances
         return
     from model.large.tiling import plan_tiles
 
-    vox = voxelize(xyz, voxel_size)
+    vox = voxelize(xyz, carry)
     rep = vox.representative
     instances = voxel_majority(vox.inverse, scene.instances, len(rep))
     for part in plan_tiles(xyz[rep], tile, TILE_OVERLAP):
