@@ -32,12 +32,15 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-def build(rooms: int, gap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return (xyz float64, rgb uint8, gt int64) of `rooms` ScanNet scans on a grid."""
+def build(
+    rooms: int, gap: float, names: list[str] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (xyz float64, rgb uint8, gt int64) of `rooms` ScanNet scans on a grid (the
+    scans `names`, default all of ../shared/data, in turn)."""
     from model.data import datasets
 
     data_dir = datasets.shared_data_dir("scannet")
-    names = datasets.list_scenes("scannet", data_dir)
+    names = names or datasets.list_scenes("scannet", data_dir)
     if not names:
         raise SystemExit(f"no ScanNet scans under {data_dir}")
     scans = [datasets.load_scene("scannet", data_dir, name) for name in names]
@@ -87,13 +90,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--runs",
         default="region-growing:2,region-transformer:2",
-        help="comma-separated METHOD:WORKERS",
+        help="comma-separated METHOD:WORKERS[:KEY=VALUE[;KEY=VALUE...]] (method options)",
+    )
+    parser.add_argument(
+        "--scans", default=None, help="comma-separated ScanNet scans (default: all of them)"
     )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     from model.io import PointCloud, write_point_cloud
 
-    xyz, rgb, gt = build(args.rooms, args.gap)
+    xyz, rgb, gt = build(args.rooms, args.gap, args.scans.split(",") if args.scans else None)
     rows = []
     with tempfile.TemporaryDirectory(prefix="regiontx-building-") as tmp:
         cloud_path, gt_path = Path(tmp) / "building.ply", Path(tmp) / "building_gt.npy"
@@ -111,14 +117,18 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         for spec in args.runs.split(","):
-            method, _, workers = spec.partition(":")
+            method, _, rest = spec.partition(":")
+            workers, _, given = rest.partition(":")
+            options = [o for o in given.split(";") if o]
             out_path = Path(tmp) / f"{method}.npy"
             wall, rss_kib, summary = run_cli(
                 ["segment", str(cloud_path), "-o", str(out_path), "--method", method,
-                 "--ground-truth", str(gt_path), "--workers", workers or "1", "--quiet"]
+                 "--ground-truth", str(gt_path), "--workers", workers or "1", "--quiet",
+                 *(arg for o in options for arg in ("--option", o))]
             )  # fmt: skip
             row = {
                 "method": method,
+                "options": ";".join(options),
                 "workers": int(workers or 1),
                 "points": len(xyz),
                 "wall_seconds": round(wall, 1),
@@ -129,12 +139,13 @@ def main(argv: list[str] | None = None) -> int:
             }
             print(json.dumps(row), flush=True)
             rows.append(row)
-    print("| method | workers | wall s | points/s | segment s | peak RSS MiB | tiles | ARI |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| method | options | workers | wall s | points/s | segment s | peak MiB | tiles | ARI |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['method']} | {r['workers']} | {r['wall_seconds']} | {r['points_per_second']:,}"
-            f" | {r['segment_seconds']} | {r['peak_rss_mib']} | {r['tiles'] or '-'} | {r['ari']} |"
+            f"| {r['method']} | {r['options'] or '-'} | {r['workers']} | {r['wall_seconds']}"
+            f" | {r['points_per_second']:,} | {r['segment_seconds']} | {r['peak_rss_mib']}"
+            f" | {r['tiles'] or '-'} | {r['ari']} |"
         )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
