@@ -488,7 +488,9 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     # The same as tiling by hand: the cloud carried at a fifth of the voxel, 10 m tiles, 1 m
     # overlap, none tiled again.
     in_frame = method_in_given_frame("region-transformer")  # tiles are not moved again
-    carried = TileMethod(run=partial(in_frame, tile_extent=0), carry=lambda options: CARRY_FRACTION)
+    carried = TileMethod(
+        run=partial(in_frame, tile_extent=0), carry=lambda options, colour: CARRY_FRACTION
+    )
     by_hand = segment_large(
         plant.xyz, rgb, carried, tile_size=DEFAULT_TILE_EXTENT, overlap=1.0, **kw,
     )  # fmt: skip
@@ -538,6 +540,18 @@ def test_a_tile_of_a_real_scan_grows_as_well_as_the_whole_scan(scannet_dir: Path
         tile_size=100.0, units="none", threads=1,
     )  # fmt: skip
     assert plain.stats["carried_voxel_size"] == 0.1
+    # Nor do they without colour (the geometry-only file was fine-tuned on such tiles), unless
+    # tile_carry says otherwise.
+    bare = segment_large(
+        scene.xyz[:5000], None, tile_method("region-transformer"), voxel_size=0.1,
+        tile_size=100.0, threads=1,
+    )  # fmt: skip
+    assert bare.stats["carried_voxel_size"] == 0.1
+    asked = segment_large(
+        scene.xyz[:5000], None, tile_method("region-transformer"), voxel_size=0.1,
+        tile_size=100.0, tile_carry=0.5, threads=1,
+    )  # fmt: skip
+    assert asked.stats["carried_voxel_size"] == pytest.approx(0.05)
 
 
 def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not() -> None:

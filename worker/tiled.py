@@ -130,7 +130,11 @@ def _working_set_in_metres(
     the whole file (and taken out of `kwargs`): the working set's grid is in the file's
     units, the tiles' points in metres."""
     from model.geometry.coordinate_units import in_metres
-    from model.large.streaming import stream_working_set, streamed_units_and_voxel
+    from model.large.streaming import (
+        stream_working_set,
+        streamed_colour,
+        streamed_units_and_voxel,
+    )
     from model.large.tiling import carried_voxel_size
     from model.methods import tile_method
 
@@ -138,9 +142,10 @@ def _working_set_in_metres(
         path, method, kwargs.pop("coordinate_units", None), kwargs.get("voxel_size"), format=fmt
     )
     options = {k: v for k, v in kwargs.items() if k != "voxel_size"}
+    colour = streamed_colour(path, fmt, "grey" if keep_intensity else None)
     working = stream_working_set(
         path,
-        carried_voxel_size(tile_method(method), voxel_size, options) / units.factor,
+        carried_voxel_size(tile_method(method), voxel_size, options, colour) / units.factor,
         format=fmt,
         progress=progress,
         keep_intensity=keep_intensity,

@@ -352,10 +352,12 @@ SEED_FRAGMENT_POINTS = 100
 # points) and 0.676 to 0.918 (1M) (docs/benchmarks.md, tiles for wide scenes). lrgnet's file
 # grows the plants whole (200k plant 0.960), so its default is 0.
 DEFAULT_TILE_EXTENT = 10.0
-# Tiles of a learned method carry the cloud at this fraction of the working voxel: its
-# surface units (region-growing) and features are computed from every point under a working
-# voxel. Given one point per voxel, one tile grew ScanNet scene0005_00 at ARI 0.39 against
-# 0.80 whole; at a fifth of the voxel (0.02 m) at 0.84 (docs/accuracy.md, what tiles carry).
+# Tiles of a learned method carry a cloud with colour at this fraction of the working voxel:
+# the colour file's surface units (region-growing) and features come from every point under
+# a working voxel. Given one point per voxel, one tile grew ScanNet scene0005_00 at ARI 0.39
+# against 0.80 whole; at a fifth of the voxel (0.02 m) at 0.84. A cloud without colour keeps
+# one point per voxel: the geometry-only file was fine-tuned on such tiles, and the laser-like
+# halls fell from 0.94 to 0.37 at 0.2 (docs/accuracy.md, "What tiles carry").
 CARRY_FRACTION = 0.2
 
 
@@ -378,9 +380,10 @@ def _learned_options(
         Option("tile_workers", "int", None, "run",
                "tiles grown at once, one process each; none: the local cores", minimum=1,
                nullable=True, requires=(TILES,)),
-        Option("tile_carry", "number", CARRY_FRACTION, "run",
+        Option("tile_carry", "number", None, "run",
                "tiles carry the cloud voxel-equalized at this fraction of the voxel size (with "
-               "surface units; 1: one point per working voxel)", minimum=0.01, maximum=1),
+               "surface units; 1: one point per working voxel); none: 0.2 for a cloud with "
+               "colour, 1 without", minimum=0.01, maximum=1, nullable=True),
         Option("units", "choice", "auto", "prepare",
                "surface units voted over and snapped to; auto: region-growing, none when reference",
                choices=("auto", "none", *UNIT_METHODS)),
@@ -576,13 +579,22 @@ def parse_options(method: str, given: Mapping[str, Any]) -> dict[str, Any]:
     return method_options(method).parse(given)
 
 
-def carry_fraction(method: str, options: Mapping[str, Any]) -> float:
-    """Return the fraction of the working voxel at which the tiles of learned method
-    `method` under `options` (common parameters ignored) carry the cloud: its `tile_carry`
-    when it has surface units, else 1. OptionError as `parse_options`."""
+def carry_of(resolved: Mapping[str, Any], colour: bool) -> float:
+    """Return the fraction of the working voxel at which tiles carry a cloud (with colour or
+    not) under a learned method's resolved options: `tile_carry`, or when it is none
+    CARRY_FRACTION with colour and 1 without; always 1 without surface units."""
+    if not resolved["unit_source"]:
+        return 1.0
+    if resolved["tile_carry"] is not None:
+        return float(resolved["tile_carry"])
+    return CARRY_FRACTION if colour else 1.0
+
+
+def carry_fraction(method: str, options: Mapping[str, Any], colour: bool) -> float:
+    """Return `carry_of` learned method `method` under `options` (common parameters
+    ignored) for a cloud with colour or not. OptionError as `parse_options`."""
     given = {k: v for k, v in options.items() if k not in COMMON_PARAMETERS}
-    resolved = parse_options(method, given)
-    return float(resolved["tile_carry"]) if resolved["unit_source"] else 1.0
+    return carry_of(parse_options(method, given), colour)
 
 
 def tiles_by_itself(method: str, given: Mapping[str, Any]) -> bool:

@@ -610,6 +610,15 @@ def resolve_voxel_size(
     return _check_voxel_size(voxel_size)
 
 
+def streamed_colour(path: PathLike, format: str | None, intensity: str | None) -> bool:
+    """Return whether the method will get colour for the file at `path`, by its header: rgb,
+    or with `intensity` "grey" an intensity field (what `working_rgb` turns into grey)."""
+    from model.io import inspect_point_cloud
+
+    info = inspect_point_cloud(path, format)
+    return info.has_rgb or (intensity == "grey" and "intensity" in info.fields)
+
+
 def working_rgb(working: WorkingSet, intensity: str | None) -> np.ndarray | None:
     """Return the rgb the method gets for `working`: its colours, or with `intensity` "grey"
     and no colours the grey of the representatives' intensity (`model.io.intensity`)."""
@@ -642,7 +651,9 @@ def _streamed_input(
         chunk_points,
         format,
     )
-    carried = carried_voxel_size(tile_method(method), voxel_size, options)
+    carried = carried_voxel_size(
+        tile_method(method), voxel_size, options, streamed_colour(path, format, intensity)
+    )
     working = stream_working_set(
         path,
         carried / units.factor,  # the working set's grid is in the file's units

@@ -364,9 +364,9 @@ class TileMethod:
     default voxel size (None, metres or "auto"), `auto_voxel` the rule "auto" follows (None:
     the baselines' `BASELINE_AUTO_VOXEL`), and `tile_extent` the default of the method's own
     `tile_extent` option (None: the method has no such option and never tiles by itself).
-    `carry(options)` is the fraction of the voxel size at which the tiles carry the cloud
-    (None: 1, the method's own working set): a learned method's surface units and features
-    are computed from the points under each working voxel, not from one representative.
+    `carry(options, colour)` is the fraction of the voxel size at which the tiles carry a
+    cloud with colour or without (None: 1, the method's own working set): a learned method's
+    surface units and features are computed from the points under each working voxel.
     `model.methods.tile_method(name)` builds one for a registered method.
     """
 
@@ -374,7 +374,7 @@ class TileMethod:
     voxel_size: float | str | None = None
     auto_voxel: AutoVoxel | None = None
     tile_extent: float | None = None
-    carry: Callable[[dict[str, Any]], float] | None = None
+    carry: Callable[[dict[str, Any], bool], float] | None = None
 
 
 def as_tile_method(method: TileMethod | MethodFn) -> TileMethod:
@@ -435,10 +435,13 @@ def fixed_voxel_size(
     return {**options, "voxel_size": auto_voxel_size(xyz, _auto_rule(method))}
 
 
-def carried_voxel_size(method: TileMethod, voxel_size: float, options: dict[str, Any]) -> float:
+def carried_voxel_size(
+    method: TileMethod, voxel_size: float, options: dict[str, Any], colour: bool
+) -> float:
     """Return the voxel size (metres) of the points a tiled run of `method` at `voxel_size`
-    gives its tiles: `voxel_size` times `method.carry(options)`, or `voxel_size` itself."""
-    fraction = 1.0 if method.carry is None else float(method.carry(options))
+    gives the tiles of a cloud with colour or without: `voxel_size` times
+    `method.carry(options, colour)`, or `voxel_size` itself."""
+    fraction = 1.0 if method.carry is None else float(method.carry(options, colour))
     return float(voxel_size) * min(max(fraction, 1e-3), 1.0)
 
 
@@ -714,10 +717,10 @@ def segment_large(
     The voxel size is `voxel_size` metres (None or "auto": the method's numeric default if
     it has one, else its auto-voxel rule on the cloud). The cloud is voxel-equalized once at
     `carried_voxel_size` (the voxel size itself for the baselines, a fraction of it for the
-    learned methods), that copy is segmented tile by tile (`segment_tiled`, the method given
-    the voxel size), and every input point takes the label of its carried voxel's
-    representative. stats: those of segment_tiled plus points, working_points (the carried
-    points), voxel_size and carried_voxel_size.
+    learned methods on a cloud with colour), that copy is segmented tile by tile
+    (`segment_tiled`, the method given the voxel size), and every input point takes the
+    label of its carried voxel's representative. stats: those of segment_tiled plus points,
+    working_points (the carried points), voxel_size and carried_voxel_size.
     """
     started = time.perf_counter()
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -726,7 +729,7 @@ def segment_large(
         voxel_size = method.voxel_size
     if voxel_size is None or voxel_size == "auto":
         voxel_size = auto_voxel_size(xyz, _auto_rule(method))
-    carried = carried_voxel_size(method, float(voxel_size), options)
+    carried = carried_voxel_size(method, float(voxel_size), options, rgb is not None)
     vox = voxelize(xyz, carried)
     rep = vox.representative
     result = segment_tiled(

@@ -31,6 +31,7 @@ from model.growth.grow import (
     learned_options,
     prepare,
 )
+from model.growth.options import carry_of
 from model.growth.units import majority_per_group
 from model.methods import own_frame
 from model.training.samples import augment_xyz, empty_samples
@@ -149,7 +150,7 @@ def onpolicy_scene(
         xyz = own_frame(augment_xyz(scene.xyz, copy % 8, angle))
         states: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         regions = 0
-        carry = voxel_size * (float(opts["tile_carry"]) if opts["unit_source"] else 1.0)
+        carry = voxel_size * carry_of(opts, scene.rgb is not None)
         for part_xyz, part_rgb, part_instances in _growth_parts(
             xyz, scene, carry, growth_tile_extent(opts, xyz)
         ):
