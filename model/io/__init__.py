@@ -18,6 +18,7 @@ from model.io.dispatch import (
     inspect_point_cloud,
     iter_point_chunks,
     read_point_cloud,
+    reads_ranges,
     write_point_cloud,
 )
 from model.io.errors import (
@@ -54,6 +55,7 @@ __all__ = [
     "iter_point_chunks",
     "read_labels",
     "read_point_cloud",
+    "reads_ranges",
     "write_labels",
     "write_point_cloud",
 ]

@@ -109,27 +109,73 @@ def read_point_cloud(path: PathLike, format: str | None = None) -> PointCloud:
 
 
 def iter_point_chunks(
-    path: PathLike, chunk_points: int = DEFAULT_CHUNK_POINTS, format: str | None = None
+    path: PathLike,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+    start: int = 0,
+    stop: int | None = None,
 ) -> Iterator[PointCloud]:
-    """Yield the file's points in order as PointClouds of at most `chunk_points` points.
+    """Yield the file's points [start, stop) (stop None: to the end) in order as
+    PointClouds of at most `chunk_points` points, cut on multiples of `chunk_points`: a
+    range's chunks are the whole file's chunks, cut at `start` and `stop`.
 
-    LAS/LAZ decode chunk by chunk, binary PLY slices a memory map, text files parse
-    `chunk_points` lines at a time; other formats are read whole and then sliced.
+    LAS/LAZ decode chunk by chunk (seeking to `start`), binary PLY slices a memory map,
+    text files parse `chunk_points` lines at a time (a whole text file comes in those
+    blocks, which hold fewer points where comment lines are; a range is parsed from the
+    first line and cut on multiples); other formats are read whole and then sliced.
+    `reads_ranges` tells for which files a range costs only its own points.
     """
     if chunk_points < 1:
         raise ValueError("chunk_points must be at least 1")
+    if start < 0 or (stop is not None and stop < start):
+        raise ValueError(f"bad point range [{start}, {stop})")
     fmt = detect_format(path, format)
     checked_file(path)
     if fmt in ("las", "laz"):
-        yield from las.iter_chunks(path, chunk_points)
+        yield from las.iter_chunks(path, chunk_points, start, stop)
     elif fmt == "ply":
-        yield from ply.iter_chunks(path, chunk_points)
+        yield from ply.iter_chunks(path, chunk_points, start, stop)
+    elif fmt == "xyz" and start == 0 and stop is None:
+        yield from text.iter_chunks(path, chunk_points)  # blocks of lines, as ever
     elif fmt == "xyz":
-        yield from text.iter_chunks(path, chunk_points)
+        yield from _cut(text.iter_chunks(path, chunk_points), chunk_points, start, stop)
     else:
         cloud = _READ[fmt](path)
-        for start in range(0, len(cloud), chunk_points):
-            yield cloud.subset(np.arange(start, min(start + chunk_points, len(cloud))))
+        end = len(cloud) if stop is None else min(stop, len(cloud))
+        first = start
+        while first < end:
+            last = min(end, (first // chunk_points + 1) * chunk_points)
+            yield cloud.subset(np.arange(first, last))
+            first = last
+
+
+def _cut(
+    chunks: Iterator[PointCloud], chunk_points: int, start: int, stop: int | None
+) -> Iterator[PointCloud]:
+    """Yield the points [start, stop) of the whole-file `chunks`, cut on multiples of
+    `chunk_points` (a text file's blocks can hold fewer points than lines)."""
+    done = 0
+    for chunk in chunks:
+        first, last = max(start, done), len(chunk) + done
+        if stop is not None:
+            last = min(last, stop)
+        while first < last:
+            cut = min(last, (first // chunk_points + 1) * chunk_points)
+            yield chunk.subset(np.arange(first - done, cut - done))
+            first = cut
+        done += len(chunk)
+        if stop is not None and done >= stop:
+            return
+
+
+def reads_ranges(path: PathLike, format: str | None = None) -> bool:
+    """Return whether `iter_point_chunks` reads a range of the file without decoding the
+    points before it: LAS and LAZ (a seek), PLY without list properties (a memory-map slice
+    of a binary body, lines skipped unparsed in an ascii one); not text, PCD, npy/npz, E57."""
+    fmt = detect_format(path, format)
+    if fmt in ("las", "laz"):
+        return True
+    return fmt == "ply" and ply.reads_ranges(path)
 
 
 def write_point_cloud(

@@ -28,7 +28,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -302,33 +302,60 @@ def inspect(path: PathLike) -> CloudInfo:
     return CloudInfo(fmt, count, "red" in names, fields, bounds)  # type: ignore[arg-type]
 
 
-def _chunks(path: PathLike, chunk_points: int) -> Iterator[tuple[int, object]]:
-    """Yield (first point index, laspy points) chunk by chunk.
+def _chunks(
+    path: PathLike, chunk_points: int, start: int = 0, stop: int | None = None
+) -> Iterator[tuple[int, object]]:
+    """Yield (first point index, laspy points) chunk by chunk over points [start, stop)
+    (stop None: to the end), each chunk ending on a multiple of `chunk_points` (or at
+    `stop`), so a range's chunks are the whole file's chunks cut at `start` and `stop`.
 
-    A LAZ body that one backend cannot decode (a lazrs panic on a LASzip 1.x pointwise file,
-    an item version it lacks) is decoded again with the next backend (the laszip package),
-    skipping the points already yielded. When every backend fails the first error is raised.
+    The reader seeks to `start` (a LAZ reader to the compressed chunk holding it). A LAZ
+    body that one backend cannot decode (a lazrs panic on a LASzip 1.x pointwise file, an
+    item version it lacks) is decoded again with the next backend from the first point not
+    yet yielded. When every backend fails the first error is raised.
     """
-    done = 0
+    done = start
     first_error: CorruptFileError | None = None
     for backend in _backends(read_layout(path)):
-        start = 0
         try:
             with (
                 _open(path, backend) as reader,
                 library_errors(path, "LAS/LAZ point data is corrupt"),
             ):
-                for points in reader.chunk_iterator(chunk_points):
-                    stop = start + len(points)
-                    if stop > done:
-                        yield done, points[done - start :]
-                        done = stop
-                    start = stop
+                end = int(reader.header.point_count) if stop is None else stop
+                _seek_point(reader, done, end)
+                while done < end:
+                    points = reader.read_points(min(end, _next_boundary(done, chunk_points)) - done)
+                    if len(points) == 0:
+                        break
+                    yield done, points
+                    done += len(points)
             return
         except CorruptFileError as err:
             first_error = first_error or err
     if first_error is not None:
         raise first_error
+
+
+def _next_boundary(index: int, chunk_points: int) -> int:
+    """Return the first multiple of `chunk_points` after point `index`."""
+    return (index // chunk_points + 1) * chunk_points
+
+
+def _seek_point(reader: Any, index: int, end: int) -> None:
+    """Move `reader` to point `index` (nothing to do at 0 or at/after `end`): a seek, or for
+    a body laspy cannot seek in (pointwise LAZ) reading and dropping the points before it."""
+    if index <= 0 or index >= min(end, int(reader.header.point_count)):
+        return
+    try:
+        reader.seek(index)
+    except (OSError, ValueError, NotImplementedError, RuntimeError):
+        skipped = 0
+        while skipped < index:
+            read = len(reader.read_points(min(CHUNK_POINTS, index - skipped)))
+            if read == 0:
+                break
+            skipped += read
 
 
 def _fields_of(points, extra: list[str]) -> dict[str, np.ndarray]:
@@ -386,12 +413,15 @@ def read(path: PathLike, chunk_points: int = CHUNK_POINTS) -> PointCloud:
     return PointCloud(xyz=xyz, rgb=rgb, fields=_finish_fields(fields))
 
 
-def iter_chunks(path: PathLike, chunk_points: int) -> Iterator[PointCloud]:
-    """Yield the points of a LAS/LAZ file as consecutive PointClouds of chunk_points each."""
+def iter_chunks(
+    path: PathLike, chunk_points: int, start: int = 0, stop: int | None = None
+) -> Iterator[PointCloud]:
+    """Yield the points [start, stop) of a LAS/LAZ file (stop None: to the end) as
+    consecutive PointClouds of at most chunk_points, cut on multiples of chunk_points."""
     inspect(path)
     with _open(path) as reader:
         extra = list(reader.header.point_format.extra_dimension_names)
-    for _, points in _chunks(path, chunk_points):
+    for _, points in _chunks(path, chunk_points, start, stop):
         xyz = np.stack([points.x, points.y, points.z], axis=1).astype(np.float64)
         rgb = None
         if "red" in points.point_format.dimension_names:

@@ -280,13 +280,28 @@ def read(path: PathLike) -> PointCloud:
     return _cloud_from_rows(_vertex_rows(path, header, 0, info.points))
 
 
-def iter_chunks(path: PathLike, chunk_points: int) -> Iterator[PointCloud]:
-    """Yield the vertices of a PLY file in consecutive PointClouds of at most chunk_points."""
+def iter_chunks(
+    path: PathLike, chunk_points: int, start: int = 0, stop: int | None = None
+) -> Iterator[PointCloud]:
+    """Yield the vertices [start, stop) of a PLY file (stop None: to the end) in consecutive
+    PointClouds of at most chunk_points, cut on multiples of chunk_points."""
     info = inspect(path)
     header = parse_header(path)
-    for start in range(0, info.points, chunk_points):
-        count = min(chunk_points, info.points - start)
-        yield _cloud_from_rows(_vertex_rows(path, header, start, count))
+    end = info.points if stop is None else min(stop, info.points)
+    first = start
+    while first < end:
+        last = min(end, (first // chunk_points + 1) * chunk_points)
+        yield _cloud_from_rows(_vertex_rows(path, header, first, last - first))
+        first = last
+
+
+def reads_ranges(path: PathLike) -> bool:
+    """Return whether a range of the file's vertices is read without the vertices before it
+    (a memory-map slice of a binary body; an ascii body skips lines without parsing them)."""
+    header = parse_header(path)
+    if header.vertex().has_lists:
+        return False
+    return header.encoding == "ascii" or _vertex_offset(header) is not None
 
 
 def _ply_storable(values: np.ndarray) -> np.ndarray:

@@ -106,11 +106,15 @@ def pack(keys: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 def _finite_chunks(
-    path: PathLike, chunk_points: int, format: str | None
+    path: PathLike,
+    chunk_points: int,
+    format: str | None,
+    start: int = 0,
+    stop: int | None = None,
 ) -> Iterator[tuple[int, PointCloud, np.ndarray]]:
-    """Yield (index of the chunk's first point, chunk, finite mask) over the file."""
-    start = 0
-    for chunk in iter_point_chunks(path, chunk_points, format):
+    """Yield (index of the chunk's first point, chunk, finite mask) over the file's points
+    [start, stop) (stop None: to the end)."""
+    for chunk in iter_point_chunks(path, chunk_points, format, start, stop):
         yield start, chunk, chunk.finite_mask()
         start += len(chunk)
 
@@ -254,11 +258,11 @@ def stream_working_set(
         if len(xyz):
             low = np.minimum(low, xyz.min(axis=0))
             high = np.maximum(high, xyz.max(axis=0))
-            point_keys = voxel_keys(xyz, voxel_size)
             if origin is None:
-                origin = point_keys.min(axis=0) - AXIS_SPAN // 2
-            codes = _checked_codes(path, point_keys, origin, voxel_size)
-            unique, chunk_sums, chunk_counts = _voxel_sums(codes, xyz - point_keys * voxel_size)
+                origin = _origin_of(xyz, voxel_size)
+            unique, chunk_sums, chunk_counts = _voxel_sums(
+                *_codes_and_offsets(path, xyz, voxel_size, origin)
+            )
             keys, (sums, counts) = _merge_sorted(
                 keys, [sums, counts], unique, [chunk_sums, chunk_counts]
             )
@@ -268,15 +272,76 @@ def stream_working_set(
         raise StreamingError(f"{path}: none of its {total:,} points has finite coordinates")
     centroid = sums / counts[:, None].astype(np.float64)
     del sums
-    m = len(keys)
-    best = np.full(m, np.inf)
-    rep_xyz = np.zeros((m, 3))
-    rep_rgb = np.zeros((m, 3), dtype=np.uint8) if has_rgb else None
-    rep_intensity = np.full(m, np.nan) if has_intensity else None
-    rep_index = np.full(m, -1, dtype=np.int64)
+    picks = _Picks.empty(len(keys), has_rgb, has_intensity)
     corner = _key_corners(keys, origin, voxel_size)
     done = 0
     for start, chunk, finite in _finite_chunks(path, chunk_points, format):
+        picks.add(chunk, start, finite, keys, origin, voxel_size, corner, centroid)
+        done += len(chunk)
+        if progress is not None:
+            progress(total + done, 2 * total)
+    if done != total:
+        raise StreamingError(f"{path}: the second read gave {done:,} points, the first {total:,}")
+    return WorkingSet(
+        voxel_size=voxel_size,
+        origin=origin,
+        keys=keys,
+        xyz=picks.xyz,
+        rgb=picks.rgb,
+        counts=counts,
+        source_index=picks.index,
+        points=total,
+        invalid_points=invalid,
+        low=low,
+        high=high,
+        intensity=picks.intensity,
+    )
+
+
+def _codes_and_offsets(
+    path: PathLike, xyz: np.ndarray, voxel_size: float, origin: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (the packed voxel codes of finite points `xyz`, their offsets from their voxel's
+    corner); StreamingError when a key falls outside the packable range."""
+    point_keys = voxel_keys(xyz, voxel_size)
+    return _checked_codes(path, point_keys, origin, voxel_size), xyz - point_keys * voxel_size
+
+
+@dataclass
+class _Picks:
+    """The point nearest its voxel's centroid so far, per voxel (pass 2 of the working set):
+    squared distance (inf: none yet), coordinates, colour, intensity, index in the file."""
+
+    best: np.ndarray
+    xyz: np.ndarray
+    rgb: np.ndarray | None
+    intensity: np.ndarray | None
+    index: np.ndarray
+
+    @classmethod
+    def empty(cls, m: int, has_rgb: bool, has_intensity: bool) -> _Picks:
+        """Return the picks of `m` voxels before any point was seen."""
+        return cls(
+            best=np.full(m, np.inf),
+            xyz=np.zeros((m, 3)),
+            rgb=np.zeros((m, 3), dtype=np.uint8) if has_rgb else None,
+            intensity=np.full(m, np.nan) if has_intensity else None,
+            index=np.full(m, -1, dtype=np.int64),
+        )
+
+    def add(
+        self,
+        chunk: PointCloud,
+        start: int,
+        finite: np.ndarray,
+        keys: np.ndarray,
+        origin: np.ndarray,
+        voxel_size: float,
+        corner: np.ndarray,
+        centroid: np.ndarray,
+    ) -> None:
+        """Take the chunk's points (the first at index `start` of the file) nearer their
+        voxel's centroid than the picks so far; a tie keeps the earlier pick."""
         index = np.flatnonzero(finite)
         xyz = chunk.xyz[index]
         voxel = np.searchsorted(keys, pack(voxel_keys(xyz, voxel_size), origin))
@@ -289,33 +354,371 @@ def stream_working_set(
         first[1:] = voxel[order[1:]] != voxel[order[:-1]]
         pick = order[first]
         v = voxel[pick]
-        better = dist[pick] < best[v]  # strict: an earlier chunk's point wins a tie
+        better = dist[pick] < self.best[v]  # strict: an earlier chunk's point wins a tie
         v, pick = v[better], pick[better]
-        best[v] = dist[pick]
-        rep_xyz[v] = xyz[pick]
-        rep_index[v] = start + index[pick]
-        if rep_rgb is not None and chunk.rgb is not None:
-            rep_rgb[v] = chunk.rgb[index[pick]]
-        if rep_intensity is not None and "intensity" in chunk.fields:
-            rep_intensity[v] = chunk.fields["intensity"][index[pick]]
+        self.best[v] = dist[pick]
+        self.xyz[v] = xyz[pick]
+        self.index[v] = start + index[pick]
+        if self.rgb is not None and chunk.rgb is not None:
+            self.rgb[v] = chunk.rgb[index[pick]]
+        if self.intensity is not None and "intensity" in chunk.fields:
+            self.intensity[v] = chunk.fields["intensity"][index[pick]]
+
+
+def _origin_of(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Return the packing origin the working set takes from its first finite points: their
+    smallest voxel key less half the packable span on each axis."""
+    return voxel_keys(xyz, voxel_size).min(axis=0) - AXIS_SPAN // 2
+
+
+# ----------------------------------------------------------------------------- in parts
+#
+# The working set of a file in parts, for workers side by side: pass 1 per point range
+# (`voxel_sums_of_range`), merged (`merge_voxel_sums`), pass 2 per range
+# (`nearest_of_range`), merged (`working_set_from_parts`), equal field by field to
+# `stream_working_set` of the whole file with the same chunk_points. The sums are floating
+# point, so they are added in the whole stream's order: each of the file's chunks (points
+# [k * chunk_points, (k + 1) * chunk_points)) is summed on its own and the chunks' tables
+# are folded in file order; a range keeps the tables of the chunks it holds whole and the
+# raw codes and offsets of the chunks it cuts, which the merge joins before summing. The
+# nearest points need no order: the nearest to the centroid wins, the earliest in the file
+# among equals, in a part as across parts.
+
+
+def stream_origin(
+    path: PathLike,
+    voxel_size: float,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+) -> np.ndarray:
+    """Return the packing origin `stream_working_set` gives the file (from its first chunk
+    with a finite point), reading only up to that chunk. StreamingError when no point is
+    finite."""
+    voxel_size = _check_voxel_size(voxel_size)
+    total = 0
+    for _, chunk, finite in _finite_chunks(path, chunk_points, format):
+        total += len(chunk)
+        if finite.any():
+            return _origin_of(chunk.xyz[finite], voxel_size)
+    raise StreamingError(f"{path}: none of its {total:,} points has finite coordinates")
+
+
+@dataclass
+class VoxelSums:
+    """Pass 1 of the working set over the points [start, start + points) of a file.
+
+    `chunks` are the file's chunks the range holds whole, their per-voxel tables stacked in
+    `keys`/`sums`/`counts` (chunk j's rows at bounds[j]:bounds[j + 1], `sums` of the
+    points' offsets from their voxel corner); `piece_chunks` the chunks it holds only part
+    of, their finite points' codes and offsets stacked likewise (`piece_bounds`).
+    """
+
+    start: int
+    points: int
+    invalid_points: int
+    low: np.ndarray
+    high: np.ndarray
+    has_rgb: bool
+    has_intensity: bool
+    chunks: np.ndarray
+    bounds: np.ndarray
+    keys: np.ndarray
+    sums: np.ndarray
+    counts: np.ndarray
+    piece_chunks: np.ndarray
+    piece_bounds: np.ndarray
+    piece_codes: np.ndarray
+    piece_offsets: np.ndarray
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Return the fields as numpy arrays (for np.savez)."""
+        return {name: np.asarray(value) for name, value in vars(self).items()}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> VoxelSums:
+        """Return the VoxelSums that `arrays()` gave `arrays`."""
+        return cls(**_fields_from(cls, arrays))
+
+
+def _fields_from(cls: type, arrays: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """Return a dataclass's fields from their arrays: 0-d arrays become Python scalars."""
+    out: dict[str, Any] = {}
+    for name in cls.__dataclass_fields__:
+        value = np.asarray(arrays[name])
+        out[name] = value.item() if value.ndim == 0 and value.dtype != object else value
+    return out
+
+
+def voxel_sums_of_range(
+    path: PathLike,
+    voxel_size: float,
+    origin: np.ndarray,
+    start: int,
+    stop: int | None,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+    progress: ChunkProgress | None = None,
+    keep_intensity: bool = False,
+) -> VoxelSums:
+    """Return pass 1 of the working set over the file's points [start, stop) (stop None: to
+    the end) on the grid of `voxel_size` packed around `origin` (`stream_origin`).
+
+    `progress` hears (points done, points in the range or None) after each chunk.
+    StreamingError when a point falls outside the packable range.
+    """
+    voxel_size = _check_voxel_size(voxel_size)
+    tables: list[tuple[int, tuple[np.ndarray, ...]]] = []
+    pieces: list[tuple[int, np.ndarray, np.ndarray]] = []
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
+    done = invalid = 0
+    has_rgb = has_intensity = False
+    for first, chunk, finite in _finite_chunks(path, chunk_points, format, start, stop):
         done += len(chunk)
+        invalid += int(len(chunk) - finite.sum())
+        has_rgb = has_rgb or chunk.rgb is not None
+        has_intensity = has_intensity or (keep_intensity and "intensity" in chunk.fields)
+        xyz = chunk.xyz[finite]
+        index, last = divmod(first, chunk_points)[0], first + len(chunk)
+        # whole: from the chunk's first point to its last, or to the file's end
+        whole = first % chunk_points == 0 and (
+            last % chunk_points == 0 or stop is None or last < stop
+        )
+        if len(xyz):
+            low, high = np.minimum(low, xyz.min(axis=0)), np.maximum(high, xyz.max(axis=0))
+            codes, offsets = _codes_and_offsets(path, xyz, voxel_size, origin)
+            if whole:
+                tables.append((index, _voxel_sums(codes, offsets)))
+            else:
+                pieces.append((index, codes, offsets))
         if progress is not None:
-            progress(total + done, 2 * total)
-    if done != total:
-        raise StreamingError(f"{path}: the second read gave {done:,} points, the first {total:,}")
-    return WorkingSet(
-        voxel_size=voxel_size,
-        origin=origin,
-        keys=keys,
-        xyz=rep_xyz,
-        rgb=rep_rgb,
-        counts=counts,
-        source_index=rep_index,
-        points=total,
+            progress(done, None if stop is None else stop - start)
+    return VoxelSums(
+        start=start,
+        points=done,
         invalid_points=invalid,
         low=low,
         high=high,
-        intensity=rep_intensity,
+        has_rgb=has_rgb,
+        has_intensity=has_intensity,
+        chunks=np.array([i for i, _ in tables], dtype=np.int64),
+        bounds=_bounds([len(t[0]) for _, t in tables]),
+        keys=_stack([t[0] for _, t in tables], (0,), np.int64),
+        sums=_stack([t[1] for _, t in tables], (0, 3), np.float64),
+        counts=_stack([t[2] for _, t in tables], (0,), np.int64),
+        piece_chunks=np.array([i for i, _, _ in pieces], dtype=np.int64),
+        piece_bounds=_bounds([len(c) for _, c, _ in pieces]),
+        piece_codes=_stack([c for _, c, _ in pieces], (0,), np.int64),
+        piece_offsets=_stack([o for _, _, o in pieces], (0, 3), np.float64),
+    )
+
+
+def _bounds(lengths: list[int]) -> np.ndarray:
+    """Return the (len + 1,) offsets of consecutive blocks of `lengths` rows."""
+    return np.concatenate([[0], np.cumsum(lengths, dtype=np.int64)]).astype(np.int64)
+
+
+def _stack(blocks: list[np.ndarray], empty: tuple[int, ...], dtype: type) -> np.ndarray:
+    """Return `blocks` stacked along their first axis (an empty `empty`-shaped array if none)."""
+    return np.concatenate(blocks).astype(dtype, copy=False) if blocks else np.empty(empty, dtype)
+
+
+@dataclass
+class VoxelCentroids:
+    """Pass 1 of a whole file merged from its parts: the sorted voxel codes, each voxel's
+    centroid (as offsets from its corner) and point count, and the file's totals."""
+
+    voxel_size: float
+    origin: np.ndarray
+    keys: np.ndarray
+    centroid: np.ndarray
+    counts: np.ndarray
+    points: int
+    invalid_points: int
+    low: np.ndarray
+    high: np.ndarray
+    has_rgb: bool
+    has_intensity: bool
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Return the fields as numpy arrays (for np.savez)."""
+        return {name: np.asarray(value) for name, value in vars(self).items()}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> VoxelCentroids:
+        """Return the VoxelCentroids that `arrays()` gave `arrays`."""
+        return cls(**_fields_from(cls, arrays))
+
+
+def _check_covering(parts: list[Any], what: str) -> list[Any]:
+    """Return `parts` by start; StreamingError unless they cover the file's points from 0
+    without a gap or an overlap."""
+    parts = sorted(parts, key=lambda part: part.start)
+    expected = 0
+    for part in parts:
+        if part.start != expected:
+            raise StreamingError(
+                f"{what} do not cover the file: a part starts at point {part.start:,}, "
+                f"the parts before it end at {expected:,}"
+            )
+        expected = part.start + part.points
+    return parts
+
+
+def merge_voxel_sums(
+    parts: list[VoxelSums], voxel_size: float, origin: np.ndarray, source: PathLike = "the file"
+) -> VoxelCentroids:
+    """Return the file's voxel centroids from the pass-1 `parts` of consecutive ranges that
+    cover it: the chunks' tables folded in file order, as `stream_working_set` folds them.
+    StreamingError when the parts leave a gap or no point is finite."""
+    parts = _check_covering(parts, "the pass-1 parts")
+    blocks: dict[int, list[tuple[np.ndarray, ...]]] = {}
+    for part in parts:  # in file order, so a cut chunk's pieces join in order
+        for j, index in enumerate(part.chunks.tolist()):
+            rows = slice(part.bounds[j], part.bounds[j + 1])
+            blocks.setdefault(index, []).append(
+                (part.keys[rows], part.sums[rows], part.counts[rows])
+            )
+        for j, index in enumerate(part.piece_chunks.tolist()):
+            rows = slice(part.piece_bounds[j], part.piece_bounds[j + 1])
+            blocks.setdefault(index, []).append((part.piece_codes[rows], part.piece_offsets[rows]))
+    keys = np.empty(0, dtype=np.int64)
+    sums = np.empty((0, 3), dtype=np.float64)
+    counts = np.empty(0, dtype=np.int64)
+    for index in sorted(blocks):
+        found = blocks[index]
+        if len(found[0]) == 3:  # a chunk one part held whole
+            unique, chunk_sums, chunk_counts = found[0]
+        else:  # a chunk cut between parts: its points joined, then summed
+            unique, chunk_sums, chunk_counts = _voxel_sums(
+                np.concatenate([codes for codes, _ in found]),
+                np.concatenate([offsets for _, offsets in found]),
+            )
+        keys, (sums, counts) = _merge_sorted(
+            keys, [sums, counts], unique, [chunk_sums, chunk_counts]
+        )
+    total = sum(part.points for part in parts)
+    if not len(keys):
+        raise StreamingError(f"{source}: none of its {total:,} points has finite coordinates")
+    return VoxelCentroids(
+        voxel_size=float(voxel_size),
+        origin=np.asarray(origin),
+        keys=keys,
+        centroid=sums / counts[:, None].astype(np.float64),
+        counts=counts,
+        points=total,
+        invalid_points=sum(part.invalid_points for part in parts),
+        low=np.min([part.low for part in parts], axis=0),
+        high=np.max([part.high for part in parts], axis=0),
+        has_rgb=any(part.has_rgb for part in parts),
+        has_intensity=any(part.has_intensity for part in parts),
+    )
+
+
+@dataclass
+class VoxelPicks:
+    """Pass 2 of the working set over the points [start, start + points) of a file: for
+    each voxel the range touches (`voxel`, indices into the file's sorted keys), its point
+    nearest the centroid: squared distance, coordinates, colour, intensity, file index."""
+
+    start: int
+    points: int
+    voxel: np.ndarray
+    dist: np.ndarray
+    xyz: np.ndarray
+    rgb: np.ndarray
+    intensity: np.ndarray
+    index: np.ndarray
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Return the fields as numpy arrays (for np.savez)."""
+        return {name: np.asarray(value) for name, value in vars(self).items()}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> VoxelPicks:
+        """Return the VoxelPicks that `arrays()` gave `arrays`."""
+        return cls(**_fields_from(cls, arrays))
+
+
+def nearest_of_range(
+    path: PathLike,
+    grid: VoxelCentroids,
+    start: int,
+    stop: int | None,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+    progress: ChunkProgress | None = None,
+) -> VoxelPicks:
+    """Return pass 2 of the working set over the file's points [start, stop) (stop None: to
+    the end): per voxel of `grid` the range touches, its point nearest the voxel centroid
+    (the earliest among equals). `rgb`/`intensity` are empty (0 rows) when `grid` has none.
+    `progress` hears (points done, points in the range or None) after each chunk."""
+    picks = _Picks.empty(len(grid), grid.has_rgb, grid.has_intensity)
+    corner = _key_corners(grid.keys, grid.origin, grid.voxel_size)
+    done = 0
+    for first, chunk, finite in _finite_chunks(path, chunk_points, format, start, stop):
+        picks.add(
+            chunk, first, finite, grid.keys, grid.origin, grid.voxel_size, corner, grid.centroid
+        )
+        done += len(chunk)
+        if progress is not None:
+            progress(done, None if stop is None else stop - start)
+    voxel = np.flatnonzero(picks.index >= 0)
+    return VoxelPicks(
+        start=start,
+        points=done,
+        voxel=voxel,
+        dist=picks.best[voxel],
+        xyz=picks.xyz[voxel],
+        rgb=np.empty((0, 3), np.uint8) if picks.rgb is None else picks.rgb[voxel],
+        intensity=np.empty(0) if picks.intensity is None else picks.intensity[voxel],
+        index=picks.index[voxel],
+    )
+
+
+def working_set_from_parts(
+    grid: VoxelCentroids, parts: list[VoxelPicks], source: PathLike = "the file"
+) -> WorkingSet:
+    """Return the WorkingSet of the file from its merged pass 1 (`grid`) and the pass-2
+    `parts` of consecutive ranges covering it: per voxel the nearest pick, the earliest in
+    the file among equals. Equal field by field to `stream_working_set` of the whole file.
+    StreamingError when the parts leave a gap, read another number of points than pass 1,
+    or leave a voxel without a point."""
+    parts = _check_covering(parts, "the pass-2 parts")
+    done = sum(part.points for part in parts)
+    if done != grid.points:
+        raise StreamingError(
+            f"{source}: the second read gave {done:,} points, the first {grid.points:,}"
+        )
+    voxel = np.concatenate([part.voxel for part in parts])
+    dist = np.concatenate([part.dist for part in parts])
+    index = np.concatenate([part.index for part in parts])
+    order = np.lexsort((index, dist, voxel))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = voxel[order[1:]] != voxel[order[:-1]]
+    pick = order[first]
+    if not np.array_equal(voxel[pick], np.arange(len(grid))):
+        raise StreamingError(f"{source}: the second read left voxels without a point")
+    rgb = intensity = None
+    if grid.has_rgb:
+        rgb = np.concatenate([part.rgb for part in parts])[pick]
+    if grid.has_intensity:
+        intensity = np.concatenate([part.intensity for part in parts])[pick]
+    return WorkingSet(
+        voxel_size=grid.voxel_size,
+        origin=grid.origin,
+        keys=grid.keys,
+        xyz=np.concatenate([part.xyz for part in parts])[pick],
+        rgb=rgb,
+        counts=grid.counts,
+        source_index=index[pick],
+        points=grid.points,
+        invalid_points=grid.invalid_points,
+        low=grid.low,
+        high=grid.high,
+        intensity=intensity,
     )
 
 
