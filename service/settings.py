@@ -84,6 +84,12 @@ class Settings(BaseSettings):
     )
     tile_size: float = Field(default=20.0, gt=0, description="tile core width in metres")
     tile_overlap: float = Field(default=1.0, ge=0, description="metres added around each core")
+    split_part_points: int = Field(
+        default=4_000_000,
+        ge=0,
+        description="points per part task of a tiled job's split (LAS, LAZ, PLY inputs of at "
+        "least two parts are read side by side, at most 32 parts); 0 = split in one task",
+    )
 
     @field_validator("api_keys", "extra_methods", "webhook_allowed_hosts", mode="before")
     @classmethod

@@ -149,3 +149,52 @@ def _wrap_writers() -> None:
 
 
 _wrap_writers()
+
+
+# Split faults of tiled jobs split by parts (worker/tiled.py run_split_part), wrapped so
+# that a job of one of these methods reads its parts slowly (parts side by side, cancel
+# while splitting) or has part 2 of its first pass fail every time. Grid labels.
+SLOW_SPLIT_STEPS = 10
+SLOW_SPLIT_STEP_S = 0.06
+
+
+@register("test-slow-split", defaults={"cell": 1.0})
+def slow_split(
+    xyz: np.ndarray, rgb: np.ndarray | None, *, cell: float = 1.0, **_: Any
+) -> SegmentResult:
+    """Grid labels; each part task of the job's split waits about 0.6 s before it reads
+    (a cancel asked meanwhile stops it at the next step)."""
+    return SegmentResult(labels=grid_labels(xyz, cell))
+
+
+@register("test-split-fails", defaults={"cell": 1.0})
+def split_fails(
+    xyz: np.ndarray, rgb: np.ndarray | None, *, cell: float = 1.0, **_: Any
+) -> SegmentResult:
+    """Grid labels; part 2 of the first pass of the job's split raises on every attempt."""
+    return SegmentResult(labels=grid_labels(xyz, cell))
+
+
+def _faulty_split_part(run: Any) -> Any:
+    def run_part(ctx: Any, job_id: str, stage: str, index: int, on_final: Any = None) -> str:
+        record = ctx.store.get(job_id)
+        method = (record.params or {}).get("method") if record is not None else None
+        if method == "test-slow-split":
+            for _ in range(SLOW_SPLIT_STEPS):
+                if ctx.store.get(job_id).cancel_requested:
+                    break  # the real part sees the cancel and ends the job canceled
+                time.sleep(SLOW_SPLIT_STEP_S)
+        if method == "test-split-fails" and stage == "sums" and index == 1:
+            raise RuntimeError("test-split-fails: the part reader blew up on purpose")
+        return run(ctx, job_id, stage, index, on_final)
+
+    return run_part
+
+
+def _wrap_split_parts() -> None:
+    from worker import tiled
+
+    tiled.run_split_part = _faulty_split_part(tiled.run_split_part)
+
+
+_wrap_split_parts()

@@ -182,12 +182,15 @@ def run_job(
     job_id: str,
     on_final: FinalHook | None = None,
     dispatch_tiles: Callable[[str, int], None] | None = None,
+    dispatch_split: Callable[[str, str, int], None] | None = None,
 ) -> str:
     """Run job `job_id` to a final state; returns its final status ("skipped" if not run).
 
     With `dispatch_tiles`, an input above REGIONTX_TILE_ABOVE_POINTS is split into tiles
     (worker.tiled) and handed to that callable (which sends the chord); the job is then
-    still "running" when this returns, and the chord's tasks finish it.
+    still "running" when this returns, and the chord's tasks finish it. With
+    `dispatch_split` too, a large input that reads ranges is split by part tasks side by
+    side (`worker.tiled.start_split_parts`), whose chords send the tiles.
     """
     from worker import tiled
     from worker.tmp_cleanup import remove_job_tmp
@@ -198,16 +201,16 @@ def run_job(
     if (
         current is not None
         and current.status == "running"
-        and (current.tiling or {}).get("dispatched")
+        and {"dispatched", "split_dispatched"} & set(current.tiling or {})
     ):
-        logger.info("job %s: its tiles were already sent; not splitting it again", job_id)
+        logger.info("job %s: its tiles or split parts were sent; not splitting again", job_id)
         return "running"
     record = _start(ctx, job_id, on_final)
     if record is None:
         current = ctx.store.get(job_id)
         return "skipped" if current is None else str(current.status)
     if dispatch_tiles is not None and tiled.is_large(ctx, record):
-        return tiled.split_job(ctx, job_id, record, on_final, dispatch_tiles)
+        return tiled.split_job(ctx, job_id, record, on_final, dispatch_tiles, dispatch_split)
     status = _run_started(ctx, job_id, record, on_final)
     if ctx.store.get(job_id) is None:
         # Deleted while it ran: drop whatever this run wrote after the API cleaned up.

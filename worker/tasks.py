@@ -30,6 +30,10 @@ from worker.queues import (
     MERGE_TASK,
     SEGMENT_QUEUE,
     SEGMENT_TASK,
+    SPLIT_DONE_TASK,
+    SPLIT_FAILED_TASK,
+    SPLIT_PART_TASK,
+    SPLIT_SUMS_TASK,
     SWEEP_TASK,
     TILE_TASK,
     TILES_FAILED_TASK,
@@ -155,7 +159,11 @@ def segment(self: Task, job_id: str) -> str:
     while True:
         try:
             status = run_job(
-                ctx, job_id, on_final=send_final_webhook, dispatch_tiles=dispatch_tiles
+                ctx,
+                job_id,
+                on_final=send_final_webhook,
+                dispatch_tiles=dispatch_tiles,
+                dispatch_split=dispatch_split,
             )
             break
         except REDIS_ERRORS as exc:
@@ -408,6 +416,156 @@ def writing_failed(job_id: str) -> str:
         worker_context(), job_id, "result", "a writer task failed", send_final_webhook
     )
     return status
+
+
+def split_task_id(job_id: str, stage: str, index: int) -> str:
+    """Return the Celery task id of part `index` of split pass `stage` of job `job_id`."""
+    return f"{job_id}-split-{stage}-{index:03d}"
+
+
+def dispatch_split(job_id: str, stage: str, parts: int) -> None:
+    """Send chord(group(one part task per point range), the pass's callback) to `segment`.
+
+    Pass "sums" ends in `merge_split_sums` (which sends pass "picks"), pass "picks" in
+    `finish_split` (which sends the tiles, `dispatch_tiles`). Ids are fixed by the job id
+    as in `dispatch_tiles`: a split sent again after Redis was lost is the same chord. The
+    error callback (`split_failed`) ends a job whose part task died (hard time limit), so
+    the chord never waits forever.
+    """
+    header = [
+        split_part.si(job_id, stage, index).set(
+            queue=SEGMENT_QUEUE, task_id=split_task_id(job_id, stage, index)
+        )
+        for index in range(parts)
+    ]
+    callback = merge_split_sums if stage == "sums" else finish_split
+    errback = split_failed.si(job_id, stage).set(
+        queue=SEGMENT_QUEUE, retry_policy=PUBLISH_RETRY_POLICY
+    )
+    body = (
+        callback.si(job_id)
+        .set(queue=SEGMENT_QUEUE, retry=True, retry_policy=PUBLISH_RETRY_POLICY)
+        .on_error(errback)
+    )
+    chord(header).set(task_id=f"{job_id}-split-{stage}")(
+        body, task_id=f"{job_id}-split-{stage}-done"
+    )
+
+
+class SplitPartTask(Task):
+    """Base of the split part task: one killed by the hard time limit fails its job."""
+
+    def on_failure(self, exc: Exception, task_id: str, args: Any, kwargs: Any, einfo: Any) -> None:
+        """Fail the job naming the part that could not be read; returns nothing."""
+        job_id = args[0] if args else (kwargs or {}).get("job_id")
+        stage = args[1] if len(args) > 1 else (kwargs or {}).get("stage")
+        index = args[2] if len(args) > 2 else (kwargs or {}).get("index")
+        if job_id is None or stage is None or index is None:
+            return
+        try:
+            reason = error_for_exception(exc)["detail"]
+            ctx = worker_context()
+            tiled.fail_splitting(ctx, job_id, str(stage), int(index), reason, send_final_webhook)
+        except Exception:
+            logger.exception("could not record the failure of split part %s of %s", index, job_id)
+
+
+@app.task(
+    name=SPLIT_PART_TASK, base=SplitPartTask, bind=True, queue=SEGMENT_QUEUE, max_retries=None
+)
+def split_part(self: Task, job_id: str, stage: str, index: int) -> str:
+    """Read part `index` of split pass `stage` of job `job_id`; returns "done", "skipped" or
+    "failed".
+
+    Like a writer task: a part already stored is done; every other start counts an attempt,
+    an error is retried until REGIONTX_MAX_ATTEMPTS starts and then fails the job naming
+    the part (the task returns, so the chord's callback runs and removes the job's tile
+    files); when Redis goes away the task waits for it and reads the part again.
+    """
+    ctx = worker_context()
+    attempts: list[int] = []
+    return _run_through_redis_loss(
+        ctx,
+        lambda: _split_part_once(self, ctx, job_id, stage, index, attempts),
+        f"split part {stage}-{index} of job {job_id}",
+    )
+
+
+def _split_part_once(
+    task: Task, ctx: WorkerContext, job_id: str, stage: str, index: int, attempts: list[int]
+) -> str:
+    """Read split part `index` of pass `stage` once (counting its start into `attempts` the
+    first time); returns its status. Raises REDIS_ERRORS when Redis is lost, Celery's Retry
+    to try it again."""
+    if tiled.split_part_done(ctx, job_id, stage, index):
+        return "done"
+    if not attempts:
+        attempts.append(tiled.count_split_attempt(ctx, job_id, stage, index))
+    attempt, limit = attempts[0], ctx.settings.max_attempts
+
+    def fail(reason: str) -> str:
+        return tiled.fail_splitting(ctx, job_id, stage, index, reason, send_final_webhook)
+
+    if attempt > limit:
+        return fail(f"the worker reading it was lost on all {attempt - 1} attempts")
+    try:
+        return tiled.run_split_part(ctx, job_id, stage, index, on_final=send_final_webhook)
+    except REDIS_ERRORS:
+        raise
+    except (SoftTimeLimitExceeded, TimeLimitExceeded) as exc:
+        return fail(error_for_exception(exc)["detail"])
+    except Exception as exc:
+        reason = error_for_exception(exc)["detail"]
+        if attempt >= limit:
+            return fail(reason)
+        logger.warning(
+            "split part %s-%d of job %s failed (attempt %d): %s",
+            stage, index, job_id, attempt, reason,
+        )  # fmt: skip
+        raise task.retry(exc=exc, countdown=1.0, retry_policy=PUBLISH_RETRY_POLICY) from exc
+
+
+@app.task(name=SPLIT_SUMS_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
+def merge_split_sums(self: Task, job_id: str) -> str:
+    """Chord callback of the split's first pass: merge the voxel sums of job `job_id` and
+    send the second pass; returns "running", or the job's status when it ended here. Waits
+    for Redis when it goes away, then merges again."""
+    ctx = worker_context()
+    status = _again_after_redis_loss(
+        ctx,
+        lambda: tiled.merge_split_sums(
+            ctx, job_id, on_final=send_final_webhook, dispatch_split=dispatch_split
+        ),
+        f"job {job_id}: lost Redis while merging the split's sums",
+    )
+    logger.info("job %s: %s", job_id, status)
+    return status
+
+
+@app.task(name=SPLIT_DONE_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
+def finish_split(self: Task, job_id: str) -> str:
+    """Chord callback of the split's second pass: build the working set of job `job_id`
+    from its parts and send its tiles; returns "running", or the job's status when it ended
+    here. Waits for Redis when it goes away, then finishes the split again."""
+    ctx = worker_context()
+    status = _again_after_redis_loss(
+        ctx,
+        lambda: tiled.finish_split(
+            ctx, job_id, on_final=send_final_webhook, dispatch=dispatch_tiles
+        ),
+        f"job {job_id}: lost Redis while finishing the split",
+    )
+    logger.info("job %s: %s", job_id, status)
+    return status
+
+
+@app.task(name=SPLIT_FAILED_TASK, ignore_result=True, queue=SEGMENT_QUEUE)
+def split_failed(job_id: str, stage: str) -> str:
+    """Split chord error callback: fail job `job_id` (unless it ended) and remove its tile
+    files; returns its status."""
+    return tiled.fail_splitting(
+        worker_context(), job_id, stage, -1, "a split part task failed", send_final_webhook
+    )
 
 
 @app.task(

@@ -7,7 +7,15 @@ overlapping xy tiles (`model.large.tiling.plan_for`, the tiling engine's plan: t
 than a learned method's own tile extent), stores the working set, the plan and each
 tile's points in storage under `jobs/<id>/tiles/`, and dispatches
 `chord(group(tile tasks), merge task)` on the `segment` queue, so every worker of the
-deployment takes tiles. The chord is the engine's third executor: each tile task
+deployment takes tiles. An input that reads point ranges (LAS, LAZ, PLY) and holds at least
+two parts of `REGIONTX_SPLIT_PART_POINTS` is split by part tasks instead (`split_ranges`):
+the segment task fixes the grid (units, voxel size, packing origin) and sends a chord of
+one task per point range summing its voxels (`run_split_part`, pass "sums"), whose callback
+(`merge_split_sums`) merges the centroids and sends a second chord, each part picking its
+points nearest them (pass "picks"); that one's callback (`finish_split`) joins the picks into
+the working set, equal field by field to the streamed one, and plans, stores and sends the
+tiles as a one-task split does. A part that fails for good fails the job naming its range.
+The chord is the engine's third executor: each tile task
 (`run_tile`) segments one tile through `model.large.tiling.run_tile` with the engine's
 `tile_options` (no tile is tiled again) and stores its labels; the merge task
 (`merge_job`) joins the tiles' instances (`merge_tile_labels`), streams the labels of every
@@ -20,7 +28,8 @@ finishes the job through `worker.finish.succeed_job`, the success path whole job
 A writer that fails for good fails the job naming the part; a cancel stops the writers at
 their next chunk. Either way the staged files go with the tile files.
 
-Progress in the record: splitting 0-10 %, tiles 10-85 % (the size-weighted sum of the
+Progress in the record: splitting 0-10 % (split by parts: the mean of the parts' fractions
+over both passes, a hash), tiles 10-85 % (the size-weighted sum of the
 per-tile fractions, kept in a Redis hash), merging and labels 85-90 %, writers 90-99 % (the
 mean of their fractions, another hash), never lowered (`JobStore.raise_progress`).
 
@@ -70,6 +79,9 @@ PROGRESS_INTERVAL_S = 0.5
 
 # Called with (job id, number of tiles) to send the chord; returns nothing.
 Dispatch = Callable[[str, int], None]
+# Called with (job id, split pass: "sums" or "picks", number of parts) to send the chord of
+# that pass's part tasks; returns nothing.
+DispatchSplit = Callable[[str, str, int], None]
 
 
 def tiles_prefix(job_id: str) -> str:
@@ -188,17 +200,18 @@ def split_job(
     record: JobRecord,
     on_final: FinalHook | None,
     dispatch: Dispatch,
+    dispatch_split: DispatchSplit | None = None,
 ) -> str:
     """Stream the working set, store it with the tile plan and tile inputs, send the chord.
 
-    Returns "running" once the chord is sent (its tasks finish the job), else the final
+    With `dispatch_split`, an input that reads ranges and holds at least two parts of
+    REGIONTX_SPLIT_PART_POINTS is split by part tasks side by side instead (`split_ranges`,
+    `start_split_parts`): this task only fixes the grid and sends the first pass's chord.
+    Returns "running" once a chord is sent (its tasks finish the job), else the final
     status the job reached here (canceled, failed).
     """
-    from model.large.streaming import working_rgb
-    from model.large.tiling import plan_for
-    from model.methods import SegmentationCancelled, tile_method
+    from model.methods import tile_method
 
-    store = ctx.store
     try:
         summary = record.input or {}
         method, kwargs = method_kwargs(ctx, record.params or {})
@@ -211,57 +224,415 @@ def split_job(
             lambda current: bool(current.cancel_requested) or current.status in FINAL_STATUSES,
             "reading",
         )
-
         with ctx.storage.local_path(summary["key"]) as path:
+            ranges = split_ranges(ctx, record, path) if dispatch_split is not None else []
+            if ranges and dispatch_split is not None:
+                start_split_parts(ctx, job_id, path, record, ranges, dispatch_split)
+                return "running"
             units, voxel_size, working, xyz = _working_set_in_metres(
                 path, method, kwargs, summary.get("format"), progress, intensity == "grey"
             )
-        rgb = working_rgb(working, intensity)
-        # the engine's plan: tiles no larger than a learned method's own tile extent
-        plan = plan_for(
-            xyz,
-            tiled_method,
-            ctx.settings.tile_size,
-            ctx.settings.tile_overlap,
-            {**kwargs, "voxel_size": voxel_size},
-        )
-        tiles = plan.tiles
-        _store_split(ctx, job_id, working, xyz, rgb, tiles)
-        sizes = [len(t) for t in tiles]
-        redis = store.redis
-        pipe = redis.pipeline()
-        for what in ("progress", "errors", "attempts"):
-            pipe.delete(_redis_key(job_id, what))
-        pipe.execute()
-        current = store.update(
+        n_tiles = _plan_and_send(
+            ctx,
             job_id,
-            stage="segmenting",
-            progress=SPLIT_END,
-            tiling={
-                "tiles": len(tiles),
-                "tile_points": sizes,
-                "working_points": len(working),
-                "voxel_size": voxel_size,
-                "tile_size": plan.tile_size,
-                "overlap": plan.overlap,
-                **({"intensity_as_grey": True} if rgb is not working.rgb else {}),
-                **units.stats(),
-            },
+            tiled_method,
+            (units, voxel_size),
+            working,
+            xyz,
+            intensity,
+            kwargs,
+            dispatch,
         )
-        if current.cancel_requested:
-            raise SegmentationCancelled("canceled before the tiles were sent")
-        if not tiles:
-            raise ValueError("the input has no finite points to tile")
-        # Sent with fixed task ids (worker.tasks.dispatch_tiles): when Redis goes away before
-        # `dispatched` is recorded, the job is split and sent again, and Celery's chord counts
-        # each tile once however often it ran.
-        dispatch(job_id, len(tiles))
-        store.update(job_id, tiling={**(current.tiling or {}), "dispatched": True})
     except REDIS_ERRORS:
         raise  # Redis is down, not the job: the task waits for it and splits the job again
     except Exception as exc:  # SegmentationCancelled included
         return _end_early(ctx, job_id, on_final, exc, "splitting")
-    logger.info("job %s: %d tiles sent", job_id, len(tiles))
+    logger.info("job %s: %d tiles sent", job_id, n_tiles)
+    return "running"
+
+
+def _plan_and_send(
+    ctx: WorkerContext,
+    job_id: str,
+    tiled_method: Any,
+    grid: tuple[Any, float],
+    working: Any,
+    xyz: np.ndarray,
+    intensity: str | None,
+    kwargs: dict[str, Any],
+    dispatch: Dispatch,
+    extra: dict[str, Any] | None = None,
+) -> int:
+    """Plan the tiles of `working` for `tiled_method` (its points `xyz` in metres; `grid`:
+    the input's CoordinateUnits and the voxel size in metres), store them, record the tiling
+    (with `extra`) and send the tile chord; returns the number of tiles.
+    SegmentationCancelled when a cancel was asked meanwhile, ValueError when there is
+    nothing to tile."""
+    from model.large.streaming import working_rgb
+    from model.large.tiling import plan_for
+    from model.methods import SegmentationCancelled
+
+    store = ctx.store
+    units, voxel_size = grid
+    rgb = working_rgb(working, intensity)
+    # the engine's plan: tiles no larger than a learned method's own tile extent
+    plan = plan_for(
+        xyz,
+        tiled_method,
+        ctx.settings.tile_size,
+        ctx.settings.tile_overlap,
+        {**kwargs, "voxel_size": voxel_size},
+    )
+    tiles = plan.tiles
+    _store_split(ctx, job_id, working, xyz, rgb, tiles)
+    pipe = store.redis.pipeline()
+    for what in ("progress", "errors", "attempts"):
+        pipe.delete(_redis_key(job_id, what))
+    pipe.execute()
+    current = store.update(
+        job_id,
+        stage="segmenting",
+        progress=SPLIT_END,
+        tiling={
+            "tiles": len(tiles),
+            "tile_points": [len(t) for t in tiles],
+            "working_points": len(working),
+            "voxel_size": voxel_size,
+            "tile_size": plan.tile_size,
+            "overlap": plan.overlap,
+            **({"intensity_as_grey": True} if rgb is not working.rgb else {}),
+            **units.stats(),
+            **(extra or {}),
+        },
+    )
+    if current.cancel_requested:
+        raise SegmentationCancelled("canceled before the tiles were sent")
+    if not tiles:
+        raise ValueError("the input has no finite points to tile")
+    # Sent with fixed task ids (worker.tasks.dispatch_tiles): when Redis goes away before
+    # `dispatched` is recorded, the job is split and sent again, and Celery's chord counts
+    # each tile once however often it ran.
+    dispatch(job_id, len(tiles))
+    store.update(job_id, tiling={**(current.tiling or {}), "dispatched": True})
+    return len(tiles)
+
+
+# ----------------------------------------------------------------------------- split parts
+
+# At most this many part tasks per pass of a split side by side.
+SPLIT_MAX_PARTS = 32
+# The two passes of a split by parts (model.large.streaming): each one's part tasks share
+# half of the split's 0-10 % of progress.
+SPLIT_PASSES = ("sums", "picks")
+
+
+def split_ranges(ctx: WorkerContext, record: JobRecord, path: Path) -> list[list[int | None]]:
+    """Return the point ranges [start, stop) (the last one's stop None: to the end) of a
+    split by part tasks, or [] for a split in one task: an input of fewer than two parts of
+    REGIONTX_SPLIT_PART_POINTS, or one whose format reads no ranges (`reads_ranges`).
+    Parts of at least a read chunk start on chunk boundaries (no chunk is cut)."""
+    from model.io import reads_ranges
+    from model.large.streaming import DEFAULT_CHUNK_POINTS
+
+    part = ctx.settings.split_part_points
+    points = int((record.input or {}).get("points") or 0)
+    if part <= 0 or points < 2 * part:
+        return []
+    size = -(-points // min(-(-points // part), SPLIT_MAX_PARTS))
+    if size >= DEFAULT_CHUNK_POINTS:
+        size = -(-size // DEFAULT_CHUNK_POINTS) * DEFAULT_CHUNK_POINTS
+    starts = list(range(0, points, size))
+    if len(starts) < 2 or not reads_ranges(path, (record.input or {}).get("format")):
+        return []
+    return [[a, b] for a, b in zip(starts, [*starts[1:], None], strict=True)]
+
+
+def _split_key(job_id: str, name: str) -> str:
+    """Return where the split by parts keeps `name` (under the job's tile prefix)."""
+    return f"{tiles_prefix(job_id)}/split/{name}"
+
+
+def _split_part_key(job_id: str, stage: str, index: int) -> str:
+    return _split_key(job_id, f"{stage}-{index:03d}.npz")
+
+
+def start_split_parts(
+    ctx: WorkerContext,
+    job_id: str,
+    path: Path,
+    record: JobRecord,
+    ranges: list[list[int | None]],
+    dispatch_split: DispatchSplit,
+) -> None:
+    """Fix the split's grid (coordinate units, voxel size, the packing origin the whole
+    stream would take), store it with the part ranges and send the first pass's part tasks.
+    SegmentationCancelled when a cancel was asked meanwhile."""
+    from model.large.streaming import stream_origin, streamed_units_and_voxel
+    from model.methods import SegmentationCancelled
+
+    summary = record.input or {}
+    method, kwargs = method_kwargs(ctx, record.params or {})
+    units, voxel_size = streamed_units_and_voxel(
+        path, method, kwargs.get("coordinate_units"), kwargs.get("voxel_size"),
+        format=summary.get("format"),
+    )  # fmt: skip
+    grid = voxel_size / units.factor  # the working set's grid is in the file's units
+    meta = {
+        "ranges": ranges,
+        "voxel_size": voxel_size,
+        "grid": grid,
+        "origin": stream_origin(path, grid, format=summary.get("format")).tolist(),
+        "units": [units.name, units.factor, units.source],
+        "keep_intensity": kwargs.get("intensity") == "grey",
+    }
+    _put_json(ctx, _split_key(job_id, "meta.json"), meta)
+    pipe = ctx.store.redis.pipeline()
+    for what in ("progress", "errors", "attempts", "splitting"):
+        pipe.delete(_redis_key(job_id, what))
+    pipe.execute()
+    current = ctx.store.update(job_id, tiling={"split_parts": len(ranges)})
+    if current.cancel_requested:
+        raise SegmentationCancelled("canceled before the split's parts were sent")
+    # Fixed task ids (worker.tasks.dispatch_split): a split sent again after Redis was lost
+    # is the same chord; a part already stored returns at once.
+    dispatch_split(job_id, SPLIT_PASSES[0], len(ranges))
+    ctx.store.update(job_id, tiling={**(current.tiling or {}), "split_dispatched": True})
+    logger.info("job %s: split into %d parts side by side", job_id, len(ranges))
+
+
+def split_part_done(ctx: WorkerContext, job_id: str, stage: str, index: int) -> bool:
+    """Return whether part `index` of split pass `stage` of job `job_id` is stored."""
+    return ctx.storage.exists(_split_part_key(job_id, stage, index))
+
+
+def count_split_attempt(ctx: WorkerContext, job_id: str, stage: str, index: int) -> int:
+    """Count one more start of part `index` of split pass `stage`; returns the starts so far."""
+    key = _redis_key(job_id, "attempts")
+    attempts = int(ctx.store.redis.hincrby(key, f"split-{stage}-{index}", 1))
+    ctx.store.redis.expire(key, ctx.settings.result_ttl)
+    return attempts
+
+
+def run_split_part(
+    ctx: WorkerContext, job_id: str, stage: str, index: int, on_final: FinalHook | None = None
+) -> str:
+    """Read part `index` of split pass `stage` ("sums": the voxel sums of its point range,
+    "picks": its points nearest the merged centroids) and store it; returns "done" or
+    "skipped" (the job ended or was canceled). Raises the reader's exception (the task
+    retries it or fails the job, `fail_splitting`)."""
+    from model.large.streaming import (
+        VoxelCentroids,
+        nearest_of_range,
+        voxel_sums_of_range,
+    )
+    from model.methods import SegmentationCancelled
+
+    record = ctx.store.get(job_id)
+    if record is None or record.status in FINAL_STATUSES or record.cancel_requested:
+        _stop_if_ended(ctx, job_id, record, on_final)
+        return "skipped"
+    if split_part_done(ctx, job_id, stage, index):
+        return "done"
+    meta = _load_json(ctx, _split_key(job_id, "meta.json"))
+    start, stop = meta["ranges"][index]
+    summary = record.input or {}
+    size = (int(summary.get("points") or 0) if stop is None else stop) - start
+    progress = _split_progress(ctx, job_id, stage, index, len(meta["ranges"]), size)
+    try:
+        with ctx.storage.local_path(summary["key"]) as path:
+            if stage == "sums":
+                origin = np.asarray(meta["origin"], dtype=np.int64)
+                part: Any = voxel_sums_of_range(
+                    path, meta["grid"], origin, start, stop, format=summary.get("format"),
+                    progress=progress, keep_intensity=meta["keep_intensity"],
+                )  # fmt: skip
+            else:
+                grid = VoxelCentroids.from_arrays(_load_npz(ctx, _split_key(job_id, "grid.npz")))
+                part = nearest_of_range(
+                    path, grid, start, stop, format=summary.get("format"), progress=progress
+                )
+        _put_npz(ctx, _split_part_key(job_id, stage, index), **part.arrays())
+        progress(1, 1, force=True)
+    except SegmentationCancelled:
+        _stop_if_ended(ctx, job_id, ctx.store.get(job_id), on_final)
+        return "skipped"
+    current = ctx.store.get(job_id)
+    if current is None or current.status in FINAL_STATUSES:
+        _cleanup(ctx, job_id)  # ended meanwhile (a sibling failed): keep none of this part
+        return "skipped"
+    return "done"
+
+
+def _split_progress(
+    ctx: WorkerContext, job_id: str, stage: str, index: int, parts: int, size: int
+) -> Callable[..., None]:
+    """Return the streaming progress `(done, total, force=False)` of a split part of `size`
+    points (`total` is ignored but for the final (1, 1)): its fraction goes to the job's
+    `splitting` hash, the job's progress (0..SPLIT_END over both passes of every part) only
+    ever rises; raises SegmentationCancelled when the job was canceled or ended meanwhile."""
+    from model.methods import SegmentationCancelled
+
+    key = _redis_key(job_id, "splitting")
+    last = [0.0]
+
+    def progress(done: int, total: int | None, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - last[0] < PROGRESS_INTERVAL_S:
+            return
+        last[0] = now
+        fraction = 1.0 if force else min(max(done / max(size, 1), 0.0), 1.0)
+        ctx.store.redis.hset(key, f"{stage}-{index}", f"{fraction:.4f}")
+        ctx.store.redis.expire(key, ctx.settings.result_ttl)
+        done_parts = sum(float(v) for v in ctx.store.redis.hgetall(key).values())
+        share = min(done_parts / (len(SPLIT_PASSES) * parts), 1.0)
+        current = ctx.store.raise_progress(job_id, round(SPLIT_END * share, 4))
+        if current.cancel_requested or current.status in FINAL_STATUSES:
+            raise SegmentationCancelled(f"canceled while reading split part {index}")
+
+    return progress
+
+
+def splitting_error(stage: str, index: int, ranges: list[Any], reason: str) -> dict[str, str]:
+    """Return the job `error` of a split part that could not be read."""
+    which = "the voxel sums" if stage == "sums" else "the nearest points"
+    start, stop = ranges[index] if 0 <= index < len(ranges) else (None, None)
+    points = f"points {start:,} to {'the end' if stop is None else f'{stop:,}'}"
+    return error_info(
+        "segmentation-failed",
+        "Splitting the input failed",
+        f"part {index + 1} of {len(ranges)} ({points}) could not be read for {which}: {reason}",
+    )
+
+
+def fail_splitting(
+    ctx: WorkerContext,
+    job_id: str,
+    stage: str,
+    index: int,
+    reason: str,
+    on_final: FinalHook | None,
+) -> str:
+    """Fail the job because part `index` of split pass `stage` failed for good, remove its
+    tile files; returns the job's status."""
+    logger.error("job %s: split part %s-%d failed for good: %s", job_id, stage, index, reason)
+    try:
+        ranges = _load_json(ctx, _split_key(job_id, "meta.json"))["ranges"]
+    except Exception:  # the meta file is gone (cleaned up meanwhile): name the part alone
+        ranges = []
+    if 0 <= index < len(ranges):
+        error = splitting_error(stage, index, ranges, reason)
+    else:
+        error = error_info(
+            "segmentation-failed",
+            "Splitting the input failed",
+            f"a part of the split could not be read: {reason}",
+        )
+    final = fail_job(ctx, job_id, error, on_final)
+    _cleanup(ctx, job_id)
+    return "failed" if final is None else str(final.status)
+
+
+def _missing_split_part(ctx: WorkerContext, job_id: str, stage: str, parts: int) -> int | None:
+    """Return the first part of split pass `stage` that is not stored, None if all are."""
+    return next((i for i in range(parts) if not split_part_done(ctx, job_id, stage, i)), None)
+
+
+def merge_split_sums(
+    ctx: WorkerContext,
+    job_id: str,
+    on_final: FinalHook | None = None,
+    dispatch_split: DispatchSplit | None = None,
+) -> str:
+    """Chord callback of the split's first pass: merge the parts' voxel sums into the
+    centroids, store them and send the second pass's part tasks; returns "running" once
+    they are sent, else the job's final status. A missing part fails the job naming it."""
+    from model.large.streaming import VoxelSums, merge_voxel_sums
+
+    record = ctx.store.get(job_id)
+    stopped = _stop_if_ended(ctx, job_id, record, on_final)
+    if stopped is not None:
+        return stopped
+    try:
+        meta = _load_json(ctx, _split_key(job_id, "meta.json"))
+        parts = len(meta["ranges"])
+        missing = _missing_split_part(ctx, job_id, "sums", parts)
+        if missing is not None:
+            reason = "its task ended without it"
+            return fail_splitting(ctx, job_id, "sums", missing, reason, on_final)
+        grid_key = _split_key(job_id, "grid.npz")
+        if not ctx.storage.exists(grid_key):  # merged by an earlier run (Redis was lost)
+            sums = [
+                VoxelSums.from_arrays(_load_npz(ctx, _split_part_key(job_id, "sums", i)))
+                for i in range(parts)
+            ]
+            origin = np.asarray(meta["origin"], dtype=np.int64)
+            grid = merge_voxel_sums(
+                sums, meta["grid"], origin, (record.input or {}).get("filename", "the input")
+            )
+            del sums
+            _put_npz(ctx, grid_key, **grid.arrays())
+        if dispatch_split is None:
+            raise RuntimeError("no way to send the split's part tasks was given")
+        dispatch_split(job_id, SPLIT_PASSES[1], parts)
+    except REDIS_ERRORS:
+        raise  # Redis is down, not the job: the task waits for it and merges again
+    except Exception as exc:  # SegmentationCancelled included
+        return _end_early(ctx, job_id, on_final, exc, "splitting")
+    return "running"
+
+
+def finish_split(
+    ctx: WorkerContext,
+    job_id: str,
+    on_final: FinalHook | None = None,
+    dispatch: Dispatch | None = None,
+) -> str:
+    """Chord callback of the split's second pass: the working set from the parts' picks,
+    then the tiles planned, stored and sent as a one-task split sends them; returns
+    "running" once they are sent, else the job's final status."""
+    from model.geometry.coordinate_units import CoordinateUnits, in_metres
+    from model.large.streaming import VoxelCentroids, VoxelPicks, working_set_from_parts
+    from model.methods import tile_method
+
+    record = ctx.store.get(job_id)
+    stopped = _stop_if_ended(ctx, job_id, record, on_final)
+    if stopped is not None:
+        return stopped
+    if (record.tiling or {}).get("dispatched"):
+        return "running"  # run again after Redis was lost: the tiles were sent already
+    try:
+        meta = _load_json(ctx, _split_key(job_id, "meta.json"))
+        parts = len(meta["ranges"])
+        missing = _missing_split_part(ctx, job_id, "picks", parts)
+        if missing is not None:
+            reason = "its task ended without it"
+            return fail_splitting(ctx, job_id, "picks", missing, reason, on_final)
+        grid = VoxelCentroids.from_arrays(_load_npz(ctx, _split_key(job_id, "grid.npz")))
+        picks = [
+            VoxelPicks.from_arrays(_load_npz(ctx, _split_part_key(job_id, "picks", i)))
+            for i in range(parts)
+        ]
+        working = working_set_from_parts(
+            grid, picks, (record.input or {}).get("filename", "the input")
+        )
+        del picks, grid
+        ctx.storage.delete_prefix(_split_key(job_id, "").rstrip("/"))
+        method, kwargs = method_kwargs(ctx, record.params or {})
+        intensity = kwargs.pop("intensity", None)
+        kwargs.pop("coordinate_units", None)  # decided for the whole file: in `meta`
+        units = CoordinateUnits(*meta["units"])
+        if dispatch is None:
+            raise RuntimeError("no way to send the tile tasks was given")
+        n_tiles = _plan_and_send(
+            ctx, job_id, tile_method(method), (units, float(meta["voxel_size"])), working,
+            in_metres(working.xyz, units), intensity, kwargs, dispatch,
+            extra={"split_parts": parts},
+        )  # fmt: skip
+    except REDIS_ERRORS:
+        raise  # Redis is down, not the job: the task waits for it and finishes the split again
+    except Exception as exc:  # SegmentationCancelled included
+        return _end_early(ctx, job_id, on_final, exc, "splitting")
+    logger.info("job %s: split by %d parts, %d tiles sent", job_id, parts, n_tiles)
     return "running"
 
 
@@ -274,7 +645,8 @@ def _cleanup(ctx: WorkerContext, job_id: str) -> None:
     """Remove a job's tile files and tile hashes (after it finished, whichever way)."""
     try:
         ctx.storage.delete_prefix(tiles_prefix(job_id))
-        keys = (_redis_key(job_id, w) for w in ("progress", "attempts", "writing"))
+        hashes = ("progress", "attempts", "writing", "splitting")
+        keys = (_redis_key(job_id, w) for w in hashes)
         ctx.store.redis.delete(*keys)
     except Exception:  # cleanup must never change a job's outcome
         logger.exception("could not clean up the tiles of job %s", job_id)
