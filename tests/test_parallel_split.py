@@ -110,7 +110,7 @@ def test_a_split_by_parts_writes_what_a_one_task_split_writes(
     assert one.status == "succeeded", one.error
     assert parts.tiling["split_parts"] == PARTS and "split_parts" not in one.tiling
     after = tiles_run_by(split_stack, "regiontx.split_part")
-    assert sum(after.values()) - sum(before.values()) == 2 * PARTS  # two passes
+    assert sum(after.values()) - sum(before.values()) == 3 * PARTS  # passes sample, sums, picks
     assert "split_parts" not in one.tiling
     assert {k: v for k, v in parts.tiling.items() if k != "split_parts"} == one.tiling
     assert result_bytes(split_stack, parts) == result_bytes(split_stack, one)
@@ -128,6 +128,27 @@ def test_a_split_by_parts_writes_what_a_one_task_split_writes(
     tiles_gone(split_stack, parts_job)
 
 
+def test_given_units_and_voxel_size_skip_the_sample_pass_as_laz(
+    split_stack: Stack, hall: dict[str, Any], tmp_path: Path
+) -> None:
+    cloud = hall["cloud"]
+    path = tmp_path / "hall.laz"
+    write_point_cloud(path, PointCloud(cloud.xyz, cloud.rgb, {}), None)
+    given = {"units": "m", "voxel_size": 0.1}
+    before = tiles_run_by(split_stack, "regiontx.split_part")
+    parts_job = submit_as(split_stack, path, "laz", **given)
+    one_job = submit_as(split_stack, path, "laz", points=ONE_TASK_POINTS, **given)
+    parts = split_stack.wait_for_job(parts_job, timeout_s=240)
+    one = split_stack.wait_for_job(one_job, timeout_s=240)
+    assert parts.status == "succeeded", parts.error
+    assert one.status == "succeeded", one.error
+    after = tiles_run_by(split_stack, "regiontx.split_part")
+    assert sum(after.values()) - sum(before.values()) == 2 * PARTS  # passes sums, picks
+    assert parts.tiling["split_parts"] == PARTS and parts.tiling["voxel_size"] == 0.1
+    assert {k: v for k, v in parts.tiling.items() if k != "split_parts"} == one.tiling
+    assert result_bytes(split_stack, parts) == result_bytes(split_stack, one)
+
+
 def test_split_parts_run_on_both_workers_and_progress_never_goes_back(
     split_stack: Stack, hall: dict[str, Any]
 ) -> None:
@@ -140,7 +161,7 @@ def test_split_parts_run_on_both_workers_and_progress_never_goes_back(
     assert any(stage == "reading" and 0.0 < p < 0.1 for stage, p in seen), seen
     after = tiles_run_by(split_stack, "regiontx.split_part")
     ran = {name: after[name] - before.get(name, 0) for name in after}
-    assert sum(ran.values()) == 2 * PARTS, ran
+    assert sum(ran.values()) == 3 * PARTS, ran  # passes sample, sums, picks
     assert all(count >= 1 for count in ran.values()), ran
     assert record.tiling["split_parts"] == PARTS
     tiles_gone(split_stack, job_id)
@@ -201,8 +222,9 @@ def test_a_text_input_is_split_in_one_task(
     assert "split_parts" not in record.tiling and record.tiling["tiles"] >= 4
 
 
-def submit_as(stack: Stack, path: Path, fmt: str) -> str:
-    """Submit `path` (format `fmt`, no ground truth) as a region-growing job; returns its id."""
+def submit_as(stack: Stack, path: Path, fmt: str, points: int = N_POINTS, **params: Any) -> str:
+    """Submit `path` (format `fmt`, declaring `points`, no ground truth) as a region-growing
+    job with `params` (units, voxel_size); returns its id."""
     store, storage = stack.store(), stack.storage()
     job_id = new_job_id()
     key = f"jobs/{job_id}/input{path.suffix}"
@@ -211,11 +233,13 @@ def submit_as(stack: Stack, path: Path, fmt: str) -> str:
         "key": key,
         "filename": path.name,
         "format": fmt,
-        "points": N_POINTS,
+        "points": points,
         "bytes": path.stat().st_size,
     }
-    params = {"method": "region-growing", "seed": 0, "options": {}, "webhook_url": None}
-    store.create(new_record("tests", store.ttl, id=job_id, input=summary, params=params))
+    job_params = {"method": "region-growing", "seed": 0, "options": {}, "webhook_url": None}
+    store.create(
+        new_record("tests", store.ttl, id=job_id, input=summary, params=job_params | params)
+    )
     stack.celery.send_task(
         SEGMENT_TASK, args=[job_id], queue=SEGMENT_QUEUE, task_id=job_id, ignore_result=True
     )

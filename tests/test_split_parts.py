@@ -24,8 +24,10 @@ from model.large.streaming import (
     VoxelPicks,
     VoxelSums,
     WorkingSet,
+    file_sample,
     merge_voxel_sums,
     nearest_of_range,
+    sample_of_range,
     stream_origin,
     stream_working_set,
     voxel_sums_of_range,
@@ -185,3 +187,19 @@ def test_parts_with_a_gap_are_refused(scene_files: dict[str, Path]) -> None:
     assert isinstance(sums[0], VoxelSums)
     with pytest.raises(StreamingError, match="do not cover"):
         merge_voxel_sums(sums, 0.07, origin)
+
+
+@pytest.mark.parametrize("fmt", ["ply", "laz"])
+def test_the_samples_of_ranges_joined_are_the_file_sample(
+    scene_files: dict[str, Path], fmt: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import model.large.streaming as streaming
+
+    monkeypatch.setattr(streaming, "AUTO_SAMPLE_POINTS", 1000)  # a stride of 12
+    path = scene_files[fmt]
+    expected, total = file_sample(path, CHUNK)
+    assert total == N_POINTS and len(expected) < N_POINTS // 10
+    for cuts in CUTS:
+        ranges = zip(cuts, [*cuts[1:], None], strict=True)
+        got = np.concatenate([sample_of_range(path, 12, a, b, CHUNK) for a, b in ranges])
+        np.testing.assert_array_equal(got, expected)

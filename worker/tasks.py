@@ -33,6 +33,7 @@ from worker.queues import (
     SPLIT_DONE_TASK,
     SPLIT_FAILED_TASK,
     SPLIT_PART_TASK,
+    SPLIT_SAMPLE_TASK,
     SPLIT_SUMS_TASK,
     SWEEP_TASK,
     TILE_TASK,
@@ -426,11 +427,12 @@ def split_task_id(job_id: str, stage: str, index: int) -> str:
 def dispatch_split(job_id: str, stage: str, parts: int) -> None:
     """Send chord(group(one part task per point range), the pass's callback) to `segment`.
 
-    Pass "sums" ends in `merge_split_sums` (which sends pass "picks"), pass "picks" in
-    `finish_split` (which sends the tiles, `dispatch_tiles`). Ids are fixed by the job id
-    as in `dispatch_tiles`: a split sent again after Redis was lost is the same chord. The
-    error callback (`split_failed`) ends a job whose part task died (hard time limit), so
-    the chord never waits forever.
+    Pass "sample" (only for "auto" units or voxel size) ends in `merge_split_sample`
+    (which sends pass "sums"), pass "sums" in `merge_split_sums` (which sends pass "picks"),
+    pass "picks" in `finish_split` (which sends the tiles, `dispatch_tiles`). Ids are fixed
+    by the job id as in `dispatch_tiles`: a split sent again after Redis was lost is the
+    same chord. The error callback (`split_failed`) ends a job whose part task died (hard
+    time limit), so the chord never waits forever.
     """
     header = [
         split_part.si(job_id, stage, index).set(
@@ -438,7 +440,7 @@ def dispatch_split(job_id: str, stage: str, parts: int) -> None:
         )
         for index in range(parts)
     ]
-    callback = merge_split_sums if stage == "sums" else finish_split
+    callback = {"sample": merge_split_sample, "sums": merge_split_sums}.get(stage, finish_split)
     errback = split_failed.si(job_id, stage).set(
         queue=SEGMENT_QUEUE, retry_policy=PUBLISH_RETRY_POLICY
     )
@@ -523,6 +525,23 @@ def _split_part_once(
             stage, index, job_id, attempt, reason,
         )  # fmt: skip
         raise task.retry(exc=exc, countdown=1.0, retry_policy=PUBLISH_RETRY_POLICY) from exc
+
+
+@app.task(name=SPLIT_SAMPLE_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)
+def merge_split_sample(self: Task, job_id: str) -> str:
+    """Chord callback of the split's sample pass: decide the units and voxel size of job
+    `job_id` and send the voxel sums; returns "running", or the job's status when it ended
+    here. Waits for Redis when it goes away, then merges again."""
+    ctx = worker_context()
+    status = _again_after_redis_loss(
+        ctx,
+        lambda: tiled.merge_split_sample(
+            ctx, job_id, on_final=send_final_webhook, dispatch_split=dispatch_split
+        ),
+        f"job {job_id}: lost Redis while merging the split's sample",
+    )
+    logger.info("job %s: %s", job_id, status)
+    return status
 
 
 @app.task(name=SPLIT_SUMS_TASK, base=JobTask, bind=True, ignore_result=True, queue=SEGMENT_QUEUE)

@@ -9,12 +9,14 @@ tile's points in storage under `jobs/<id>/tiles/`, and dispatches
 `chord(group(tile tasks), merge task)` on the `segment` queue, so every worker of the
 deployment takes tiles. An input that reads point ranges (LAS, LAZ, PLY) and holds at least
 two parts of `REGIONTX_SPLIT_PART_POINTS` is split by part tasks instead (`split_ranges`):
-the segment task fixes the grid (units, voxel size, packing origin) and sends a chord of
-one task per point range summing its voxels (`run_split_part`, pass "sums"), whose callback
-(`merge_split_sums`) merges the centroids and sends a second chord, each part picking its
-points nearest them (pass "picks"); that one's callback (`finish_split`) joins the picks into
-the working set, equal field by field to the streamed one, and plans, stores and sends the
-tiles as a one-task split does. A part that fails for good fails the job naming its range.
+one task per point range and pass (`run_split_part`) reads its range: the strided sample
+"auto" units and voxel sizes are decided on (pass "sample", its callback
+`merge_split_sample` fixes the grid: units, voxel size, packing origin), the voxel sums
+(pass "sums", `merge_split_sums` merges the centroids), the points nearest them (pass
+"picks"; `finish_split` joins the picks into the working set, equal field by field to the
+streamed one, and plans, stores and sends the tiles as a one-task split does). Each
+callback sends the next pass's chord. A part that fails for good fails the job naming its
+range.
 The chord is the engine's third executor: each tile task
 (`run_tile`) segments one tile through `model.large.tiling.run_tile` with the engine's
 `tile_options` (no tile is tiled again) and stores its labels; the merge task
@@ -29,7 +31,7 @@ A writer that fails for good fails the job naming the part; a cancel stops the w
 their next chunk. Either way the staged files go with the tile files.
 
 Progress in the record: splitting 0-10 % (split by parts: the mean of the parts' fractions
-over both passes, a hash), tiles 10-85 % (the size-weighted sum of the
+over its passes, a hash), tiles 10-85 % (the size-weighted sum of the
 per-tile fractions, kept in a Redis hash), merging and labels 85-90 %, writers 90-99 % (the
 mean of their fractions, another hash), never lowered (`JobStore.raise_progress`).
 
@@ -48,6 +50,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from contextlib import ExitStack, closing, suppress
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -321,9 +324,10 @@ def _plan_and_send(
 
 # At most this many part tasks per pass of a split side by side.
 SPLIT_MAX_PARTS = 32
-# The two passes of a split by parts (model.large.streaming): each one's part tasks share
-# half of the split's 0-10 % of progress.
-SPLIT_PASSES = ("sums", "picks")
+# The passes of a split by parts (model.large.streaming): the strided sample (only for "auto"
+# units or voxel size), the voxel sums, the nearest points; each one's part tasks share an
+# equal slice of the split's 0-10 % of progress.
+SPLIT_PASSES = ("sample", "sums", "picks")
 
 
 def split_ranges(ctx: WorkerContext, record: JobRecord, path: Path) -> list[list[int | None]]:
@@ -364,28 +368,17 @@ def start_split_parts(
     ranges: list[list[int | None]],
     dispatch_split: DispatchSplit,
 ) -> None:
-    """Fix the split's grid (coordinate units, voxel size, the packing origin the whole
-    stream would take), store it with the part ranges and send the first pass's part tasks.
-    SegmentationCancelled when a cancel was asked meanwhile."""
-    from model.large.streaming import stream_origin, streamed_units_and_voxel
+    """Store the part ranges and send the split's first pass: the strided sample that
+    "auto" units or voxel size are decided on (pass "sample"), else the voxel sums on the
+    grid fixed here (`_send_sums`). SegmentationCancelled when a cancel was asked."""
+    from model.io import inspect_point_cloud
+    from model.large.streaming import needs_sample, sample_stride, units_and_voxel
     from model.methods import SegmentationCancelled
 
     summary = record.input or {}
     method, kwargs = method_kwargs(ctx, record.params or {})
-    units, voxel_size = streamed_units_and_voxel(
-        path, method, kwargs.get("coordinate_units"), kwargs.get("voxel_size"),
-        format=summary.get("format"),
-    )  # fmt: skip
-    grid = voxel_size / units.factor  # the working set's grid is in the file's units
-    meta = {
-        "ranges": ranges,
-        "voxel_size": voxel_size,
-        "grid": grid,
-        "origin": stream_origin(path, grid, format=summary.get("format")).tolist(),
-        "units": [units.name, units.factor, units.source],
-        "keep_intensity": kwargs.get("intensity") == "grey",
-    }
-    _put_json(ctx, _split_key(job_id, "meta.json"), meta)
+    units, voxel_size = kwargs.get("coordinate_units"), kwargs.get("voxel_size")
+    meta: dict[str, Any] = {"ranges": ranges, "keep_intensity": kwargs.get("intensity") == "grey"}
     pipe = ctx.store.redis.pipeline()
     for what in ("progress", "errors", "attempts", "splitting"):
         pipe.delete(_redis_key(job_id, what))
@@ -393,11 +386,45 @@ def start_split_parts(
     current = ctx.store.update(job_id, tiling={"split_parts": len(ranges)})
     if current.cancel_requested:
         raise SegmentationCancelled("canceled before the split's parts were sent")
-    # Fixed task ids (worker.tasks.dispatch_split): a split sent again after Redis was lost
-    # is the same chord; a part already stored returns at once.
-    dispatch_split(job_id, SPLIT_PASSES[0], len(ranges))
+    if needs_sample(method, units, voxel_size):
+        total = inspect_point_cloud(path, summary.get("format")).points
+        meta.update(passes=list(SPLIT_PASSES), stride=sample_stride(total), total=total)
+        _put_json(ctx, _split_key(job_id, "meta.json"), meta)
+        # Fixed task ids (worker.tasks.dispatch_split): a split sent again after Redis was
+        # lost is the same chord; a part already stored returns at once.
+        dispatch_split(job_id, "sample", len(ranges))
+    else:
+        meta["passes"] = list(SPLIT_PASSES[1:])
+        found = units_and_voxel(method, units, voxel_size)
+        _send_sums(ctx, job_id, meta, path, summary.get("format"), found, dispatch_split)
     ctx.store.update(job_id, tiling={**(current.tiling or {}), "split_dispatched": True})
     logger.info("job %s: split into %d parts side by side", job_id, len(ranges))
+
+
+def _send_sums(
+    ctx: WorkerContext,
+    job_id: str,
+    meta: dict[str, Any],
+    path: Path,
+    fmt: str | None,
+    found: tuple[Any, float],
+    dispatch_split: DispatchSplit,
+) -> None:
+    """Fix the split's grid in `meta` (the coordinate units and voxel size in metres of
+    `found`, the packing origin the whole stream would take), store it and send the voxel
+    sums' part tasks."""
+    from model.large.streaming import stream_origin
+
+    units, voxel_size = found
+    grid = voxel_size / units.factor  # the working set's grid is in the file's units
+    meta.update(
+        voxel_size=voxel_size,
+        grid=grid,
+        origin=stream_origin(path, grid, format=fmt).tolist(),
+        units=[units.name, units.factor, units.source],
+    )
+    _put_json(ctx, _split_key(job_id, "meta.json"), meta)
+    dispatch_split(job_id, "sums", len(meta["ranges"]))
 
 
 def split_part_done(ctx: WorkerContext, job_id: str, stage: str, index: int) -> bool:
@@ -423,6 +450,7 @@ def run_split_part(
     from model.large.streaming import (
         VoxelCentroids,
         nearest_of_range,
+        sample_of_range,
         voxel_sums_of_range,
     )
     from model.methods import SegmentationCancelled
@@ -437,12 +465,18 @@ def run_split_part(
     start, stop = meta["ranges"][index]
     summary = record.input or {}
     size = (int(summary.get("points") or 0) if stop is None else stop) - start
-    progress = _split_progress(ctx, job_id, stage, index, len(meta["ranges"]), size)
+    slices = len(meta["ranges"]) * len(meta["passes"])
+    progress = _split_progress(ctx, job_id, stage, index, slices, size)
     try:
         with ctx.storage.local_path(summary["key"]) as path:
-            if stage == "sums":
+            if stage == "sample":
+                sample = sample_of_range(
+                    path, meta["stride"], start, stop, format=summary.get("format")
+                )
+                part: Any = PointSample(start, sample)
+            elif stage == "sums":
                 origin = np.asarray(meta["origin"], dtype=np.int64)
-                part: Any = voxel_sums_of_range(
+                part = voxel_sums_of_range(
                     path, meta["grid"], origin, start, stop, format=summary.get("format"),
                     progress=progress, keep_intensity=meta["keep_intensity"],
                 )  # fmt: skip
@@ -464,12 +498,13 @@ def run_split_part(
 
 
 def _split_progress(
-    ctx: WorkerContext, job_id: str, stage: str, index: int, parts: int, size: int
+    ctx: WorkerContext, job_id: str, stage: str, index: int, slices: int, size: int
 ) -> Callable[..., None]:
     """Return the streaming progress `(done, total, force=False)` of a split part of `size`
-    points (`total` is ignored but for the final (1, 1)): its fraction goes to the job's
-    `splitting` hash, the job's progress (0..SPLIT_END over both passes of every part) only
-    ever rises; raises SegmentationCancelled when the job was canceled or ended meanwhile."""
+    points (`total` is ignored; `force`: the part is done): its fraction goes to the job's
+    `splitting` hash, the job's progress (0..SPLIT_END over the `slices` parts of every
+    pass) only ever rises; raises SegmentationCancelled when the job was canceled or ended
+    meanwhile."""
     from model.methods import SegmentationCancelled
 
     key = _redis_key(job_id, "splitting")
@@ -484,7 +519,7 @@ def _split_progress(
         ctx.store.redis.hset(key, f"{stage}-{index}", f"{fraction:.4f}")
         ctx.store.redis.expire(key, ctx.settings.result_ttl)
         done_parts = sum(float(v) for v in ctx.store.redis.hgetall(key).values())
-        share = min(done_parts / (len(SPLIT_PASSES) * parts), 1.0)
+        share = min(done_parts / max(slices, 1), 1.0)
         current = ctx.store.raise_progress(job_id, round(SPLIT_END * share, 4))
         if current.cancel_requested or current.status in FINAL_STATUSES:
             raise SegmentationCancelled(f"canceled while reading split part {index}")
@@ -494,7 +529,7 @@ def _split_progress(
 
 def splitting_error(stage: str, index: int, ranges: list[Any], reason: str) -> dict[str, str]:
     """Return the job `error` of a split part that could not be read."""
-    which = "the voxel sums" if stage == "sums" else "the nearest points"
+    which = {"sample": "the sample", "sums": "the voxel sums"}.get(stage, "the nearest points")
     start, stop = ranges[index] if 0 <= index < len(ranges) else (None, None)
     points = f"points {start:,} to {'the end' if stop is None else f'{stop:,}'}"
     return error_info(
@@ -537,6 +572,63 @@ def _missing_split_part(ctx: WorkerContext, job_id: str, stage: str, parts: int)
     return next((i for i in range(parts) if not split_part_done(ctx, job_id, stage, i)), None)
 
 
+@dataclass
+class PointSample:
+    """The strided sample of a split part's point range (pass "sample")."""
+
+    start: int
+    xyz: np.ndarray
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Return the fields as numpy arrays (for np.savez)."""
+        return {"start": np.int64(self.start), "xyz": self.xyz}
+
+
+def merge_split_sample(
+    ctx: WorkerContext,
+    job_id: str,
+    on_final: FinalHook | None = None,
+    dispatch_split: DispatchSplit | None = None,
+) -> str:
+    """Chord callback of the split's sample pass: decide the input's coordinate units and
+    voxel size on the parts' samples joined (`file_sample`'s sample), fix the grid and send
+    the voxel sums' part tasks; returns "running" once sent, else the job's final status."""
+    from model.large.streaming import StreamingError, units_and_voxel
+
+    record = ctx.store.get(job_id)
+    stopped = _stop_if_ended(ctx, job_id, record, on_final)
+    if stopped is not None:
+        return stopped
+    try:
+        meta = _load_json(ctx, _split_key(job_id, "meta.json"))
+        parts = len(meta["ranges"])
+        missing = _missing_split_part(ctx, job_id, "sample", parts)
+        if missing is not None:
+            reason = "its task ended without it"
+            return fail_splitting(ctx, job_id, "sample", missing, reason, on_final)
+        sample = np.concatenate(
+            [_load_npz(ctx, _split_part_key(job_id, "sample", i))["xyz"] for i in range(parts)]
+        )
+        summary = record.input or {}
+        if not len(sample):
+            name = summary.get("filename", "the input")
+            raise StreamingError(f"{name}: no point has finite coordinates")
+        method, kwargs = method_kwargs(ctx, record.params or {})
+        found = units_and_voxel(
+            method, kwargs.get("coordinate_units"), kwargs.get("voxel_size"), sample,
+            meta["total"],
+        )  # fmt: skip
+        if dispatch_split is None:
+            raise RuntimeError("no way to send the split's part tasks was given")
+        with ctx.storage.local_path(summary["key"]) as path:
+            _send_sums(ctx, job_id, meta, path, summary.get("format"), found, dispatch_split)
+    except REDIS_ERRORS:
+        raise  # Redis is down, not the job: the task waits for it and merges again
+    except Exception as exc:  # SegmentationCancelled included
+        return _end_early(ctx, job_id, on_final, exc, "splitting")
+    return "running"
+
+
 def merge_split_sums(
     ctx: WorkerContext,
     job_id: str,
@@ -573,7 +665,7 @@ def merge_split_sums(
             _put_npz(ctx, grid_key, **grid.arrays())
         if dispatch_split is None:
             raise RuntimeError("no way to send the split's part tasks was given")
-        dispatch_split(job_id, SPLIT_PASSES[1], parts)
+        dispatch_split(job_id, "picks", parts)
     except REDIS_ERRORS:
         raise  # Redis is down, not the job: the task waits for it and merges again
     except Exception as exc:  # SegmentationCancelled included

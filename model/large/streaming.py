@@ -151,15 +151,70 @@ def file_sample(
     from model.io import inspect_point_cloud
 
     total = inspect_point_cloud(path, format).points
-    stride = max(1, total // AUTO_SAMPLE_POINTS)
-    parts = []
-    for start, chunk, finite in _finite_chunks(path, chunk_points, format):
-        take = finite & ((np.arange(len(chunk)) + start) % stride == 0)
-        parts.append(chunk.xyz[take])
-    sample = np.concatenate(parts) if parts else np.empty((0, 3))
+    sample = sample_of_range(path, sample_stride(total), 0, None, chunk_points, format)
     if not len(sample):
         raise StreamingError(f"{path}: no point has finite coordinates")
     return sample, int(total)
+
+
+def sample_stride(total: int) -> int:
+    """Return the stride of `file_sample` for a file of `total` points (by its header)."""
+    return max(1, total // AUTO_SAMPLE_POINTS)
+
+
+def sample_of_range(
+    path: PathLike,
+    stride: int,
+    start: int,
+    stop: int | None,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    format: str | None = None,
+) -> np.ndarray:
+    """Return the (K, 3) finite points of the file's range [start, stop) (stop None: to the
+    end) whose index in the file is a multiple of `stride`, in file order: the ranges'
+    samples of consecutive ranges, joined, are `file_sample`'s sample."""
+    parts = [np.empty((0, 3))]
+    for first, chunk, finite in _finite_chunks(path, chunk_points, format, start, stop):
+        take = finite & ((np.arange(len(chunk)) + first) % stride == 0)
+        parts.append(chunk.xyz[take])
+    return np.concatenate(parts)
+
+
+def needs_sample(method: str, units: object, voxel_size: float | str | None) -> bool:
+    """Return whether the file's units or voxel size for `method` are decided on a sample
+    ("auto" units, or an "auto" voxel size, the method's default one included)."""
+    from model.methods import method_defaults
+
+    if voxel_size is None:
+        voxel_size = method_defaults(method).get("voxel_size")
+    return check_units(units) == "auto" or voxel_size is None or voxel_size == "auto"
+
+
+def units_and_voxel(
+    method: str,
+    units: object,
+    voxel_size: float | str | None,
+    sample: np.ndarray | None = None,
+    total: int | None = None,
+) -> tuple[CoordinateUnits, float]:
+    """Return (the coordinate units, the voxel size in metres) of a file of `total` points
+    for `method`, "auto" ones decided on `sample` (`file_sample`'s; needed only where
+    `needs_sample`). CoordinateUnitsError for a bad unit."""
+    from model.geometry.features import auto_voxel_size
+    from model.methods import auto_voxel_rule, method_defaults
+
+    name = check_units(units)
+    if voxel_size is None:
+        voxel_size = method_defaults(method).get("voxel_size")
+    auto_voxel = voxel_size is None or voxel_size == "auto"
+    if name != "auto" and not auto_voxel:
+        return resolve_units(name, np.empty((0, 3))), _check_voxel_size(voxel_size)
+    if sample is None:
+        raise ValueError("auto units or an auto voxel size need the file's sample")
+    found = resolve_units(name, sample, points_in_cloud=total)
+    if not auto_voxel:
+        return found, _check_voxel_size(voxel_size)
+    return found, auto_voxel_size(in_metres(sample, found), auto_voxel_rule(method))
 
 
 def streamed_units_and_voxel(
@@ -174,20 +229,10 @@ def streamed_units_and_voxel(
     `method`: "auto" units are decided once on a strided sample of the whole file (the pass
     an "auto" voxel size needs too), never per chunk or tile. CoordinateUnitsError for a
     bad unit."""
-    from model.geometry.features import auto_voxel_size
-    from model.methods import auto_voxel_rule, method_defaults
-
-    name = check_units(units)
-    if voxel_size is None:
-        voxel_size = method_defaults(method).get("voxel_size")
-    auto_voxel = voxel_size is None or voxel_size == "auto"
-    if name != "auto" and not auto_voxel:
-        return resolve_units(name, np.empty((0, 3))), _check_voxel_size(voxel_size)
+    if not needs_sample(method, units, voxel_size):
+        return units_and_voxel(method, units, voxel_size)
     sample, total = file_sample(path, chunk_points, format)
-    found = resolve_units(name, sample, points_in_cloud=total)
-    if not auto_voxel:
-        return found, _check_voxel_size(voxel_size)
-    return found, auto_voxel_size(in_metres(sample, found), auto_voxel_rule(method))
+    return units_and_voxel(method, units, voxel_size, sample, total)
 
 
 def _merge_sorted(
