@@ -109,7 +109,8 @@ def working_set_in_parts(
     path: Path, voxel_size: float, cuts: list[int], chunk_points: int, keep_intensity: bool
 ) -> WorkingSet:
     """Return the working set of `path` from parts [cuts[i], cuts[i + 1]) (the last to the
-    end), each pass's parts stored and loaded, merged in a shuffled order."""
+    end), each pass's parts stored and loaded; the sums merged from a generator in file
+    order, the picks in a shuffled order."""
     origin = stream_origin(path, voxel_size, chunk_points)
     ranges = list(zip(cuts, [*cuts[1:], None], strict=True))
     sums = [
@@ -120,7 +121,7 @@ def working_set_in_parts(
         )
         for a, b in ranges
     ]
-    grid = _stored(merge_voxel_sums(sums[::-1], voxel_size, origin))
+    grid = _stored(merge_voxel_sums(iter(sums), voxel_size, origin))
     assert isinstance(grid, VoxelCentroids)
     picks = [_stored(nearest_of_range(path, grid, a, b, chunk_points)) for a, b in ranges]
     assert all(isinstance(p, VoxelPicks) for p in picks)
@@ -187,6 +188,9 @@ def test_parts_with_a_gap_are_refused(scene_files: dict[str, Path]) -> None:
     assert isinstance(sums[0], VoxelSums)
     with pytest.raises(StreamingError, match="do not cover"):
         merge_voxel_sums(sums, 0.07, origin)
+    sums = [voxel_sums_of_range(path, 0.07, origin, a, b, CHUNK) for a, b in [(0, 10), (10, None)]]
+    with pytest.raises(StreamingError, match="in order"):
+        merge_voxel_sums(sums[::-1], 0.07, origin)
 
 
 @pytest.mark.parametrize("fmt", ["ply", "laz"])

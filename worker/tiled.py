@@ -653,15 +653,13 @@ def merge_split_sums(
             return fail_splitting(ctx, job_id, "sums", missing, reason, on_final)
         grid_key = _split_key(job_id, "grid.npz")
         if not ctx.storage.exists(grid_key):  # merged by an earlier run (Redis was lost)
-            sums = [
+            sums = (  # one part at a time, in file order
                 VoxelSums.from_arrays(_load_npz(ctx, _split_part_key(job_id, "sums", i)))
                 for i in range(parts)
-            ]
-            origin = np.asarray(meta["origin"], dtype=np.int64)
-            grid = merge_voxel_sums(
-                sums, meta["grid"], origin, (record.input or {}).get("filename", "the input")
             )
-            del sums
+            origin = np.asarray(meta["origin"], dtype=np.int64)
+            name = (record.input or {}).get("filename", "the input")
+            grid = merge_voxel_sums(sums, meta["grid"], origin, name)
             _put_npz(ctx, grid_key, **grid.arrays())
         if dispatch_split is None:
             raise RuntimeError("no way to send the split's part tasks was given")

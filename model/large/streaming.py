@@ -19,7 +19,7 @@ points come out in the same order as `xyz[voxelize(xyz).representative]`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -612,53 +612,88 @@ def _check_covering(parts: list[Any], what: str) -> list[Any]:
     return parts
 
 
+def _blocks(part: VoxelSums) -> list[tuple[int, tuple[np.ndarray, ...]]]:
+    """Return the part's blocks by chunk index: (index, (keys, sums, counts)) for a chunk it
+    holds whole, (index, (codes, offsets)) for one it holds a piece of."""
+    blocks: list[tuple[int, tuple[np.ndarray, ...]]] = []
+    for j, index in enumerate(part.chunks.tolist()):
+        rows = slice(part.bounds[j], part.bounds[j + 1])
+        blocks.append((index, (part.keys[rows], part.sums[rows], part.counts[rows])))
+    for j, index in enumerate(part.piece_chunks.tolist()):
+        rows = slice(part.piece_bounds[j], part.piece_bounds[j + 1])
+        blocks.append((index, (part.piece_codes[rows], part.piece_offsets[rows])))
+    return sorted(blocks, key=lambda block: block[0])
+
+
+class _Fold:
+    """The running per-voxel tables of pass 1, folded chunk by chunk in file order."""
+
+    def __init__(self) -> None:
+        self.keys = np.empty(0, dtype=np.int64)
+        self.sums = np.empty((0, 3), dtype=np.float64)
+        self.counts = np.empty(0, dtype=np.int64)
+
+    def add(self, block: tuple[np.ndarray, ...]) -> None:
+        """Fold one chunk's table in: (keys, sums, counts) or its raw (codes, offsets)."""
+        unique, chunk_sums, chunk_counts = block if len(block) == 3 else _voxel_sums(*block)
+        self.keys, (self.sums, self.counts) = _merge_sorted(
+            self.keys, [self.sums, self.counts], unique, [chunk_sums, chunk_counts]
+        )
+
+    def add_pieces(self, pieces: list[tuple[np.ndarray, ...]]) -> None:
+        """Fold in a chunk cut between parts: its pieces' points joined, then summed."""
+        self.add(tuple(np.concatenate(column) for column in zip(*pieces, strict=True)))
+
+
 def merge_voxel_sums(
-    parts: list[VoxelSums], voxel_size: float, origin: np.ndarray, source: PathLike = "the file"
+    parts: Iterable[VoxelSums],
+    voxel_size: float,
+    origin: np.ndarray,
+    source: PathLike = "the file",
 ) -> VoxelCentroids:
     """Return the file's voxel centroids from the pass-1 `parts` of consecutive ranges that
-    cover it: the chunks' tables folded in file order, as `stream_working_set` folds them.
-    StreamingError when the parts leave a gap or no point is finite."""
-    parts = _check_covering(parts, "the pass-1 parts")
-    blocks: dict[int, list[tuple[np.ndarray, ...]]] = {}
-    for part in parts:  # in file order, so a cut chunk's pieces join in order
-        for j, index in enumerate(part.chunks.tolist()):
-            rows = slice(part.bounds[j], part.bounds[j + 1])
-            blocks.setdefault(index, []).append(
-                (part.keys[rows], part.sums[rows], part.counts[rows])
+    cover it, given in file order (a generator loading one part at a time holds only that
+    part and the running tables): the chunks' tables folded in file order, as
+    `stream_working_set` folds them. StreamingError when a part is out of order or leaves
+    a gap, or when no point is finite."""
+    fold = _Fold()
+    pending: dict[int, list[tuple[np.ndarray, ...]]] = {}  # pieces of chunks cut so far
+    total = invalid = 0
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
+    has_rgb = has_intensity = False
+    for part in parts:
+        if part.start != total:
+            raise StreamingError(
+                f"the pass-1 parts do not cover {source} in order: a part starts at point "
+                f"{part.start:,}, the parts before it end at {total:,}"
             )
-        for j, index in enumerate(part.piece_chunks.tolist()):
-            rows = slice(part.piece_bounds[j], part.piece_bounds[j + 1])
-            blocks.setdefault(index, []).append((part.piece_codes[rows], part.piece_offsets[rows]))
-    keys = np.empty(0, dtype=np.int64)
-    sums = np.empty((0, 3), dtype=np.float64)
-    counts = np.empty(0, dtype=np.int64)
-    for index in sorted(blocks):
-        found = blocks[index]
-        if len(found[0]) == 3:  # a chunk one part held whole
-            unique, chunk_sums, chunk_counts = found[0]
-        else:  # a chunk cut between parts: its points joined, then summed
-            unique, chunk_sums, chunk_counts = _voxel_sums(
-                np.concatenate([codes for codes, _ in found]),
-                np.concatenate([offsets for _, offsets in found]),
-            )
-        keys, (sums, counts) = _merge_sorted(
-            keys, [sums, counts], unique, [chunk_sums, chunk_counts]
-        )
-    total = sum(part.points for part in parts)
-    if not len(keys):
+        total += part.points
+        invalid += part.invalid_points
+        low, high = np.minimum(low, part.low), np.maximum(high, part.high)
+        has_rgb, has_intensity = has_rgb or part.has_rgb, has_intensity or part.has_intensity
+        for index, block in _blocks(part):
+            for done in sorted(c for c in pending if c < index):  # no later part holds it
+                fold.add_pieces(pending.pop(done))
+            if len(block) == 3:
+                fold.add(block)
+            else:
+                pending.setdefault(index, []).append(block)
+    for done in sorted(pending):
+        fold.add_pieces(pending.pop(done))
+    if not len(fold.keys):
         raise StreamingError(f"{source}: none of its {total:,} points has finite coordinates")
     return VoxelCentroids(
         voxel_size=float(voxel_size),
         origin=np.asarray(origin),
-        keys=keys,
-        centroid=sums / counts[:, None].astype(np.float64),
-        counts=counts,
+        keys=fold.keys,
+        centroid=fold.sums / fold.counts[:, None].astype(np.float64),
+        counts=fold.counts,
         points=total,
-        invalid_points=sum(part.invalid_points for part in parts),
-        low=np.min([part.low for part in parts], axis=0),
-        high=np.max([part.high for part in parts], axis=0),
-        has_rgb=any(part.has_rgb for part in parts),
-        has_intensity=any(part.has_intensity for part in parts),
+        invalid_points=invalid,
+        low=low,
+        high=high,
+        has_rgb=has_rgb,
+        has_intensity=has_intensity,
     )
 
 
