@@ -706,7 +706,6 @@ def finish_split(
             grid, picks, (record.input or {}).get("filename", "the input")
         )
         del picks, grid
-        ctx.storage.delete_prefix(_split_key(job_id, "").rstrip("/"))
         method, kwargs = method_kwargs(ctx, record.params or {})
         intensity = kwargs.pop("intensity", None)
         kwargs.pop("coordinate_units", None)  # decided for the whole file: in `meta`
@@ -718,6 +717,8 @@ def finish_split(
             in_metres(working.xyz, units), intensity, kwargs, dispatch,
             extra={"split_parts": parts},
         )  # fmt: skip
+        # kept until the tiles are sent: a run again after Redis was lost reads them again
+        ctx.storage.delete_prefix(_split_key(job_id, "").rstrip("/"))
     except REDIS_ERRORS:
         raise  # Redis is down, not the job: the task waits for it and finishes the split again
     except Exception as exc:  # SegmentationCancelled included
