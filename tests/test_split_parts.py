@@ -27,6 +27,7 @@ from model.large.streaming import (
     file_sample,
     merge_voxel_sums,
     nearest_of_range,
+    nearest_per_voxel,
     sample_of_range,
     stream_origin,
     stream_working_set,
@@ -207,3 +208,16 @@ def test_the_samples_of_ranges_joined_are_the_file_sample(
         ranges = zip(cuts, [*cuts[1:], None], strict=True)
         got = np.concatenate([sample_of_range(path, 12, a, b, CHUNK) for a, b in ranges])
         np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("m", [50, 3_000, 1_000_000])  # dense tables, and distinct voxels
+def test_nearest_per_voxel_is_the_sorted_pick(m: int) -> None:
+    rng = np.random.default_rng(m)
+    voxel = rng.integers(0, m, 20_000)
+    dist = rng.integers(0, 40, 20_000) / 8.0  # many ties
+    order = np.lexsort((np.arange(len(voxel)), dist, voxel))  # what the stream did before
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = voxel[order[1:]] != voxel[order[:-1]]
+    v, pick = nearest_per_voxel(voxel, dist, m)
+    np.testing.assert_array_equal(v, voxel[order[first]])
+    np.testing.assert_array_equal(pick, order[first])

@@ -394,11 +394,7 @@ class _Picks:
         local -= centroid[voxel]
         dist = np.einsum("ij,ij->i", local, local)
         # per voxel of this chunk: the nearest point, the earliest among equals
-        order = np.lexsort((index, dist, voxel))
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = voxel[order[1:]] != voxel[order[:-1]]
-        pick = order[first]
-        v = voxel[pick]
+        v, pick = nearest_per_voxel(voxel, dist, len(self.best))
         better = dist[pick] < self.best[v]  # strict: an earlier chunk's point wins a tie
         v, pick = v[better], pick[better]
         self.best[v] = dist[pick]
@@ -408,6 +404,29 @@ class _Picks:
             self.rgb[v] = chunk.rgb[index[pick]]
         if self.intensity is not None and "intensity" in chunk.fields:
             self.intensity[v] = chunk.fields["intensity"][index[pick]]
+
+
+def nearest_per_voxel(voxel: np.ndarray, dist: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (the sorted distinct values of `voxel`, each one's position in `voxel` of its
+    smallest `dist`, the first position among equal ones), for voxel indices in [0, m).
+
+    Two unbuffered minimums (`np.minimum.at`) instead of a sort: over dense (m,) tables
+    when m is at most four times the points, else over the distinct voxels."""
+    n = len(voxel)
+    if m <= 4 * n:
+        slot, slots = voxel, m
+    else:
+        distinct, slot = np.unique(voxel, return_inverse=True)
+        slots = len(distinct)
+    best = np.full(slots, np.inf)
+    np.minimum.at(best, slot, dist)
+    candidate = np.flatnonzero(dist == best[slot])
+    first = np.full(slots, n, dtype=np.int64)
+    np.minimum.at(first, slot[candidate], candidate)
+    if m <= 4 * n:
+        v = np.flatnonzero(first < n)
+        return v, first[v]
+    return distinct, first
 
 
 def _origin_of(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
