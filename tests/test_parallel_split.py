@@ -27,6 +27,7 @@ from test_tiled_jobs import (
     tiles_run_by,
 )
 
+from model.data.datasets import shared_data_dir
 from model.data.synthetic import generate_scene
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.methods import Tiling, segment_cloud
@@ -145,6 +146,30 @@ def test_given_units_and_voxel_size_skip_the_sample_pass_as_laz(
     after = tiles_run_by(split_stack, "regiontx.split_part")
     assert sum(after.values()) - sum(before.values()) == 2 * PARTS  # passes sums, picks
     assert parts.tiling["split_parts"] == PARTS and parts.tiling["voxel_size"] == 0.1
+    assert {k: v for k, v in parts.tiling.items() if k != "split_parts"} == one.tiling
+    assert result_bytes(split_stack, parts) == result_bytes(split_stack, one)
+
+
+REAL_SCAN = "scene0000_00_vh_clean_2.labels.ply"
+
+
+def test_a_real_scan_as_laz_split_by_parts_writes_what_a_one_task_split_writes(
+    split_stack: Stack, tmp_path: Path
+) -> None:
+    source = shared_data_dir("scannet-raw") / REAL_SCAN
+    if not source.is_file():
+        pytest.skip(f"real scan {REAL_SCAN} not available ($REGIONTX_SHARED_DATA)")
+    cloud = read_point_cloud(source)
+    path = tmp_path / "scan.laz"
+    write_point_cloud(path, PointCloud(cloud.xyz, cloud.rgb, {}), None)
+    n = len(cloud.xyz)  # about 81k points: 7 parts of 12,000
+    parts_job = submit_as(split_stack, path, "laz", points=n)
+    one_job = submit_as(split_stack, path, "laz", points=ONE_TASK_POINTS)
+    parts = split_stack.wait_for_job(parts_job, timeout_s=240)
+    one = split_stack.wait_for_job(one_job, timeout_s=240)
+    assert parts.status == "succeeded", parts.error
+    assert one.status == "succeeded", one.error
+    assert parts.tiling["split_parts"] == -(-n // PART_POINTS) and parts.points == n
     assert {k: v for k, v in parts.tiling.items() if k != "split_parts"} == one.tiling
     assert result_bytes(split_stack, parts) == result_bytes(split_stack, one)
 

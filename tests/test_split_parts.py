@@ -88,6 +88,26 @@ def test_a_range_read_is_the_slice_of_the_whole_read(
         np.testing.assert_array_equal(got.fields[name], whole.fields[name][start:end])
 
 
+def test_an_ascii_ply_range_read_is_the_slice_of_the_whole_read(tmp_path: Path) -> None:
+    from plyfile import PlyData, PlyElement
+
+    rng = np.random.default_rng(3)
+    rows = np.empty(2_500, dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("intensity", "u2")])
+    for axis in "xyz":
+        rows[axis] = rng.random(len(rows)) * 10
+    rows["intensity"] = np.arange(len(rows))
+    path = tmp_path / "ascii.ply"
+    PlyData([PlyElement.describe(rows, "vertex")], text=True).write(str(path))
+    assert reads_ranges(path)
+    whole = read_point_cloud(path)
+    for start, stop in [(0, 1000), (999, 2001), (1500, None)]:
+        got = _joined(list(iter_point_chunks(path, CHUNK, start=start, stop=stop)))
+        np.testing.assert_array_equal(got.xyz, whole.xyz[start:stop])
+        np.testing.assert_array_equal(
+            got.fields["intensity"], whole.fields["intensity"][start:stop]
+        )
+
+
 def test_which_files_read_ranges(scene_files: dict[str, Path]) -> None:
     assert reads_ranges(scene_files["las"]) and reads_ranges(scene_files["laz"])
     assert reads_ranges(scene_files["ply"])
