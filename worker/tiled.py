@@ -395,10 +395,23 @@ def start_split_parts(
         dispatch_split(job_id, "sample", len(ranges))
     else:
         meta["passes"] = list(SPLIT_PASSES[1:])
-        found = units_and_voxel(method, units, voxel_size)
+        found = _carried(method, kwargs, units_and_voxel(method, units, voxel_size))
         _send_sums(ctx, job_id, meta, path, summary.get("format"), found, dispatch_split)
     ctx.store.update(job_id, tiling={**(current.tiling or {}), "split_dispatched": True})
     logger.info("job %s: split into %d parts side by side", job_id, len(ranges))
+
+
+def _carried(method: str, kwargs: dict[str, Any], found: tuple[Any, float]) -> tuple[Any, ...]:
+    """Return (the coordinate units, the voxel size in metres, the voxel size the tiles
+    carry the cloud at) for `method` with the job's `kwargs` and the units and voxel size
+    `found`, the carried size as `_working_set_in_metres` takes it (`carried_voxel_size`)."""
+    from model.large.tiling import carried_voxel_size
+    from model.methods import tile_method
+
+    ignored = ("voxel_size", "coordinate_units", "intensity")
+    options = {k: v for k, v in kwargs.items() if k not in ignored}
+    units, voxel_size = found
+    return units, voxel_size, carried_voxel_size(tile_method(method), voxel_size, options)
 
 
 def _send_sums(
@@ -407,16 +420,16 @@ def _send_sums(
     meta: dict[str, Any],
     path: Path,
     fmt: str | None,
-    found: tuple[Any, float],
+    found: tuple[Any, ...],
     dispatch_split: DispatchSplit,
 ) -> None:
-    """Fix the split's grid in `meta` (the coordinate units and voxel size in metres of
-    `found`, the packing origin the whole stream would take), store it and send the voxel
-    sums' part tasks."""
+    """Fix the split's grid in `meta` (`found`: the coordinate units, the voxel size in
+    metres and the carried one, `_carried`; the packing origin the whole stream would
+    take), store it and send the voxel sums' part tasks."""
     from model.large.streaming import stream_origin
 
-    units, voxel_size = found
-    grid = voxel_size / units.factor  # the working set's grid is in the file's units
+    units, voxel_size, carried = found
+    grid = carried / units.factor  # the working set's grid is in the file's units
     meta.update(
         voxel_size=voxel_size,
         grid=grid,
@@ -618,6 +631,7 @@ def merge_split_sample(
             method, kwargs.get("coordinate_units"), kwargs.get("voxel_size"), sample,
             meta["total"],
         )  # fmt: skip
+        found = _carried(method, kwargs, found)
         if dispatch_split is None:
             raise RuntimeError("no way to send the split's part tasks was given")
         with ctx.storage.local_path(summary["key"]) as path:
