@@ -456,8 +456,9 @@ def count_split_attempt(ctx: WorkerContext, job_id: str, stage: str, index: int)
 def run_split_part(
     ctx: WorkerContext, job_id: str, stage: str, index: int, on_final: FinalHook | None = None
 ) -> str:
-    """Read part `index` of split pass `stage` ("sums": the voxel sums of its point range,
-    "picks": its points nearest the merged centroids) and store it; returns "done" or
+    """Read part `index` of split pass `stage` ("sample": the strided sample of its point
+    range, "sums": its voxel sums, "picks": its points nearest the merged centroids) and
+    store it; returns "done" or
     "skipped" (the job ended or was canceled). Raises the reader's exception (the task
     retries it or fails the job, `fail_splitting`)."""
     from model.large.streaming import (
@@ -484,8 +485,9 @@ def run_split_part(
         with ctx.storage.local_path(summary["key"]) as path:
             if stage == "sample":
                 sample = sample_of_range(
-                    path, meta["stride"], start, stop, format=summary.get("format")
-                )
+                    path, meta["stride"], start, stop, format=summary.get("format"),
+                    progress=progress,
+                )  # fmt: skip
                 part: Any = PointSample(start, sample)
             elif stage == "sums":
                 origin = np.asarray(meta["origin"], dtype=np.int64)

@@ -169,14 +169,20 @@ def sample_of_range(
     stop: int | None,
     chunk_points: int = DEFAULT_CHUNK_POINTS,
     format: str | None = None,
+    progress: ChunkProgress | None = None,
 ) -> np.ndarray:
     """Return the (K, 3) finite points of the file's range [start, stop) (stop None: to the
     end) whose index in the file is a multiple of `stride`, in file order: the ranges'
-    samples of consecutive ranges, joined, are `file_sample`'s sample."""
+    samples of consecutive ranges, joined, are `file_sample`'s sample. `progress` hears
+    (points done, points in the range or None) after each chunk."""
     parts = [np.empty((0, 3))]
+    done = 0
     for first, chunk, finite in _finite_chunks(path, chunk_points, format, start, stop):
         take = finite & ((np.arange(len(chunk)) + first) % stride == 0)
         parts.append(chunk.xyz[take])
+        done += len(chunk)
+        if progress is not None:
+            progress(done, None if stop is None else stop - start)
     return np.concatenate(parts)
 
 
