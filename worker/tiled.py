@@ -400,23 +400,29 @@ def start_split_parts(
         dispatch_split(job_id, "sample", len(ranges))
     else:
         meta["passes"] = list(SPLIT_PASSES[1:])
-        found = _carried(method, kwargs, units_and_voxel(method, units, voxel_size))
+        found = units_and_voxel(method, units, voxel_size)
+        found = _carried(method, kwargs, found, path, summary.get("format"))
         _send_sums(ctx, job_id, meta, path, summary.get("format"), found, dispatch_split)
     ctx.store.update(job_id, tiling={**(current.tiling or {}), "split_dispatched": True})
     logger.info("job %s: split into %d parts side by side", job_id, len(ranges))
 
 
-def _carried(method: str, kwargs: dict[str, Any], found: tuple[Any, float]) -> tuple[Any, ...]:
+def _carried(
+    method: str, kwargs: dict[str, Any], found: tuple[Any, float], path: Path, fmt: str | None
+) -> tuple[Any, ...]:
     """Return (the coordinate units, the voxel size in metres, the voxel size the tiles
     carry the cloud at) for `method` with the job's `kwargs` and the units and voxel size
-    `found`, the carried size as `_working_set_in_metres` takes it (`carried_voxel_size`)."""
+    `found`, the carried size as `_working_set_in_metres` takes it (`carried_voxel_size`,
+    with colour as the header of the input at `path` says)."""
+    from model.large.streaming import streamed_colour
     from model.large.tiling import carried_voxel_size
     from model.methods import tile_method
 
     ignored = ("voxel_size", "coordinate_units", "intensity")
     options = {k: v for k, v in kwargs.items() if k not in ignored}
     units, voxel_size = found
-    return units, voxel_size, carried_voxel_size(tile_method(method), voxel_size, options)
+    colour = streamed_colour(path, fmt, kwargs.get("intensity"))
+    return units, voxel_size, carried_voxel_size(tile_method(method), voxel_size, options, colour)
 
 
 def _send_sums(
@@ -638,10 +644,10 @@ def merge_split_sample(
             method, kwargs.get("coordinate_units"), kwargs.get("voxel_size"), sample,
             meta["total"],
         )  # fmt: skip
-        found = _carried(method, kwargs, found)
         if dispatch_split is None:
             raise RuntimeError("no way to send the split's part tasks was given")
         with ctx.storage.local_path(summary["key"]) as path:
+            found = _carried(method, kwargs, found, path, summary.get("format"))
             _send_sums(ctx, job_id, meta, path, summary.get("format"), found, dispatch_split)
     except REDIS_ERRORS:
         raise  # Redis is down, not the job: the task waits for it and merges again
