@@ -89,3 +89,16 @@ def service_stack(worker_stack):
     if worker_stack.api_url is None:
         worker_stack.start_api(extra_env={"REGIONTX_API_KEYS": ",".join(API_KEYS.values())})
     return worker_stack
+
+
+@pytest.fixture(scope="session")
+def hall(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A generated 50k-point hall (seed 5) as binary PLY with its ground truth as the `gt`
+    field: the input of the tiled-job tests (test_tiled_jobs.py, test_parallel_split.py)."""
+    from model.data.synthetic import generate_scene
+    from model.io import PointCloud, read_point_cloud, write_point_cloud
+
+    scene = generate_scene("industrial", 50_000, seed=5)
+    path = tmp_path_factory.mktemp("hall") / "hall.ply"
+    write_point_cloud(path, PointCloud(scene.xyz, scene.rgb, {"gt": scene.instances}), None)
+    return {"path": path, "cloud": read_point_cloud(path), "instances": scene.instances}

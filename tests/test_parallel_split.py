@@ -28,7 +28,6 @@ from test_tiled_jobs import (
 )
 
 from model.data.datasets import shared_data_dir
-from model.data.synthetic import generate_scene
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.methods import Tiling, segment_cloud
 from service.jobs import new_job_id, new_record
@@ -55,16 +54,6 @@ def split_stack(tmp_path_factory: pytest.TempPathFactory):
     )
     yield stack
     stack.stop()
-
-
-@pytest.fixture(scope="module")
-def hall(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """The generated 50k-point hall of tests/test_tiled_jobs.py as binary PLY (ground truth
-    in its `gt` field)."""
-    scene = generate_scene("industrial", N_POINTS, seed=5)
-    path = tmp_path_factory.mktemp("hall") / "hall.ply"
-    write_point_cloud(path, PointCloud(scene.xyz, scene.rgb, {"gt": scene.instances}), None)
-    return {"path": path, "cloud": read_point_cloud(path)}
 
 
 def result_bytes(stack: Stack, record: Any) -> dict[str, bytes]:

@@ -18,7 +18,6 @@ from scipy.spatial import cKDTree
 from stack import Stack, start_stack
 
 from model.data.datasets import shared_data_dir
-from model.data.synthetic import generate_scene
 from model.eval.metrics import evaluate
 from model.io import PointCloud, read_point_cloud, write_point_cloud
 from model.large.streaming import resolve_voxel_size, stream_labels, stream_working_set
@@ -49,15 +48,6 @@ def tile_stack(tmp_path_factory: pytest.TempPathFactory):
     )
     yield stack
     stack.stop()
-
-
-@pytest.fixture(scope="module")
-def hall(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """A generated 50k-point hall as binary PLY with its ground truth as the `gt` field."""
-    scene = generate_scene("industrial", N_POINTS, seed=5)
-    path = tmp_path_factory.mktemp("hall") / "hall.ply"
-    write_point_cloud(path, PointCloud(scene.xyz, scene.rgb, {"gt": scene.instances}), None)
-    return {"path": path, "cloud": read_point_cloud(path), "instances": scene.instances}
 
 
 def submit(stack: Stack, path: Path, method: str, options: dict | None = None, **params) -> str:

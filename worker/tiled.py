@@ -610,6 +610,39 @@ class PointSample:
         return {"start": np.int64(self.start), "xyz": self.xyz}
 
 
+def _after_split_pass(
+    ctx: WorkerContext,
+    job_id: str,
+    stage: str,
+    on_final: FinalHook | None,
+    then: Callable[[JobRecord, dict[str, Any], int], str],
+    done: Callable[[JobRecord], bool] | None = None,
+) -> str:
+    """Return the status of the chord callback of the split's pass `stage`: the job's final
+    status when it has ended, or fails here because a part of `stage` is missing (named);
+    "running" when `done(record)` says an earlier run of it finished its work; else what
+    `then(record, meta, parts)` returns. An error in it ends the job; a Redis loss is
+    raised, so the task waits for Redis and runs the callback again."""
+    record = ctx.store.get(job_id)
+    stopped = _stop_if_ended(ctx, job_id, record, on_final)
+    if stopped is not None:
+        return stopped
+    if done is not None and done(record):
+        return "running"
+    try:
+        meta = _load_json(ctx, _split_key(job_id, "meta.json"))
+        parts = len(meta["ranges"])
+        missing = _missing_split_part(ctx, job_id, stage, parts)
+        if missing is not None:
+            reason = "its task ended without it"
+            return fail_splitting(ctx, job_id, stage, missing, reason, on_final)
+        return then(record, meta, parts)
+    except REDIS_ERRORS:
+        raise
+    except Exception as exc:  # SegmentationCancelled included
+        return _end_early(ctx, job_id, on_final, exc, "splitting")
+
+
 def merge_split_sample(
     ctx: WorkerContext,
     job_id: str,
@@ -621,17 +654,7 @@ def merge_split_sample(
     the voxel sums' part tasks; returns "running" once sent, else the job's final status."""
     from model.large.streaming import StreamingError, units_and_voxel
 
-    record = ctx.store.get(job_id)
-    stopped = _stop_if_ended(ctx, job_id, record, on_final)
-    if stopped is not None:
-        return stopped
-    try:
-        meta = _load_json(ctx, _split_key(job_id, "meta.json"))
-        parts = len(meta["ranges"])
-        missing = _missing_split_part(ctx, job_id, "sample", parts)
-        if missing is not None:
-            reason = "its task ended without it"
-            return fail_splitting(ctx, job_id, "sample", missing, reason, on_final)
+    def then(record: JobRecord, meta: dict[str, Any], parts: int) -> str:
         sample = np.concatenate(
             [_load_npz(ctx, _split_part_key(job_id, "sample", i))["xyz"] for i in range(parts)]
         )
@@ -649,11 +672,9 @@ def merge_split_sample(
         with ctx.storage.local_path(summary["key"]) as path:
             found = _carried(method, kwargs, found, path, summary.get("format"))
             _send_sums(ctx, job_id, meta, path, summary.get("format"), found, dispatch_split)
-    except REDIS_ERRORS:
-        raise  # Redis is down, not the job: the task waits for it and merges again
-    except Exception as exc:  # SegmentationCancelled included
-        return _end_early(ctx, job_id, on_final, exc, "splitting")
-    return "running"
+        return "running"
+
+    return _after_split_pass(ctx, job_id, "sample", on_final, then)
 
 
 def merge_split_sums(
@@ -667,17 +688,7 @@ def merge_split_sums(
     they are sent, else the job's final status. A missing part fails the job naming it."""
     from model.large.streaming import VoxelSums, merge_voxel_sums
 
-    record = ctx.store.get(job_id)
-    stopped = _stop_if_ended(ctx, job_id, record, on_final)
-    if stopped is not None:
-        return stopped
-    try:
-        meta = _load_json(ctx, _split_key(job_id, "meta.json"))
-        parts = len(meta["ranges"])
-        missing = _missing_split_part(ctx, job_id, "sums", parts)
-        if missing is not None:
-            reason = "its task ended without it"
-            return fail_splitting(ctx, job_id, "sums", missing, reason, on_final)
+    def then(record: JobRecord, meta: dict[str, Any], parts: int) -> str:
         grid_key = _split_key(job_id, "grid.npz")
         if not ctx.storage.exists(grid_key):  # merged by an earlier run (Redis was lost)
             sums = (  # one part at a time, in file order
@@ -691,11 +702,9 @@ def merge_split_sums(
         if dispatch_split is None:
             raise RuntimeError("no way to send the split's part tasks was given")
         dispatch_split(job_id, "picks", parts)
-    except REDIS_ERRORS:
-        raise  # Redis is down, not the job: the task waits for it and merges again
-    except Exception as exc:  # SegmentationCancelled included
-        return _end_early(ctx, job_id, on_final, exc, "splitting")
-    return "running"
+        return "running"
+
+    return _after_split_pass(ctx, job_id, "sums", on_final, then)
 
 
 def finish_split(
@@ -711,19 +720,7 @@ def finish_split(
     from model.large.streaming import VoxelCentroids, VoxelPicks, working_set_from_parts
     from model.methods import tile_method
 
-    record = ctx.store.get(job_id)
-    stopped = _stop_if_ended(ctx, job_id, record, on_final)
-    if stopped is not None:
-        return stopped
-    if (record.tiling or {}).get("dispatched"):
-        return "running"  # run again after Redis was lost: the tiles were sent already
-    try:
-        meta = _load_json(ctx, _split_key(job_id, "meta.json"))
-        parts = len(meta["ranges"])
-        missing = _missing_split_part(ctx, job_id, "picks", parts)
-        if missing is not None:
-            reason = "its task ended without it"
-            return fail_splitting(ctx, job_id, "picks", missing, reason, on_final)
+    def then(record: JobRecord, meta: dict[str, Any], parts: int) -> str:
         grid = VoxelCentroids.from_arrays(_load_npz(ctx, _split_key(job_id, "grid.npz")))
         picks = [
             VoxelPicks.from_arrays(_load_npz(ctx, _split_part_key(job_id, "picks", i)))
@@ -746,12 +743,13 @@ def finish_split(
         )  # fmt: skip
         # kept until the tiles are sent: a run again after Redis was lost reads them again
         ctx.storage.delete_prefix(_split_key(job_id, "").rstrip("/"))
-    except REDIS_ERRORS:
-        raise  # Redis is down, not the job: the task waits for it and finishes the split again
-    except Exception as exc:  # SegmentationCancelled included
-        return _end_early(ctx, job_id, on_final, exc, "splitting")
-    logger.info("job %s: split by %d parts, %d tiles sent", job_id, parts, n_tiles)
-    return "running"
+        logger.info("job %s: split by %d parts, %d tiles sent", job_id, parts, n_tiles)
+        return "running"
+
+    def sent(record: JobRecord) -> bool:  # run again after Redis was lost: tiles were sent
+        return bool((record.tiling or {}).get("dispatched"))
+
+    return _after_split_pass(ctx, job_id, "picks", on_final, then, done=sent)
 
 
 def _tmp(ctx: WorkerContext) -> Path:

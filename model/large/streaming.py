@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Self
 
 import numpy as np
 
@@ -473,8 +473,25 @@ def stream_origin(
     raise StreamingError(f"{path}: none of its {total:,} points has finite coordinates")
 
 
+class _SavedArrays:
+    """A dataclass of a split part's results, stored as an .npz and read back."""
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Return the fields as numpy arrays (for np.savez)."""
+        return {name: np.asarray(value) for name, value in vars(self).items()}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> Self:
+        """Return the instance whose `arrays()` gave `arrays` (0-d arrays become scalars)."""
+        fields: dict[str, Any] = {}
+        for name in cls.__dataclass_fields__:  # type: ignore[attr-defined]
+            value = np.asarray(arrays[name])
+            fields[name] = value.item() if value.ndim == 0 and value.dtype != object else value
+        return cls(**fields)
+
+
 @dataclass
-class VoxelSums:
+class VoxelSums(_SavedArrays):
     """Pass 1 of the working set over the points [start, start + points) of a file.
 
     `chunks` are the file's chunks the range holds whole, their per-voxel tables stacked in
@@ -499,24 +516,6 @@ class VoxelSums:
     piece_bounds: np.ndarray
     piece_codes: np.ndarray
     piece_offsets: np.ndarray
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Return the fields as numpy arrays (for np.savez)."""
-        return {name: np.asarray(value) for name, value in vars(self).items()}
-
-    @classmethod
-    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> VoxelSums:
-        """Return the VoxelSums that `arrays()` gave `arrays`."""
-        return cls(**_fields_from(cls, arrays))
-
-
-def _fields_from(cls: type, arrays: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """Return a dataclass's fields from their arrays: 0-d arrays become Python scalars."""
-    out: dict[str, Any] = {}
-    for name in cls.__dataclass_fields__:
-        value = np.asarray(arrays[name])
-        out[name] = value.item() if value.ndim == 0 and value.dtype != object else value
-    return out
 
 
 def voxel_sums_of_range(
@@ -593,7 +592,7 @@ def _stack(blocks: list[np.ndarray], empty: tuple[int, ...], dtype: type) -> np.
 
 
 @dataclass
-class VoxelCentroids:
+class VoxelCentroids(_SavedArrays):
     """Pass 1 of a whole file merged from its parts: the sorted voxel codes, each voxel's
     centroid (as offsets from its corner) and point count, and the file's totals."""
 
@@ -611,15 +610,6 @@ class VoxelCentroids:
 
     def __len__(self) -> int:
         return len(self.keys)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Return the fields as numpy arrays (for np.savez)."""
-        return {name: np.asarray(value) for name, value in vars(self).items()}
-
-    @classmethod
-    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> VoxelCentroids:
-        """Return the VoxelCentroids that `arrays()` gave `arrays`."""
-        return cls(**_fields_from(cls, arrays))
 
 
 def _check_covering(parts: list[Any], what: str) -> list[Any]:
@@ -723,7 +713,7 @@ def merge_voxel_sums(
 
 
 @dataclass
-class VoxelPicks:
+class VoxelPicks(_SavedArrays):
     """Pass 2 of the working set over the points [start, start + points) of a file: for
     each voxel the range touches (`voxel`, indices into the file's sorted keys), its point
     nearest the centroid: squared distance, coordinates, colour, intensity, file index."""
@@ -736,15 +726,6 @@ class VoxelPicks:
     rgb: np.ndarray
     intensity: np.ndarray
     index: np.ndarray
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Return the fields as numpy arrays (for np.savez)."""
-        return {name: np.asarray(value) for name, value in vars(self).items()}
-
-    @classmethod
-    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> VoxelPicks:
-        """Return the VoxelPicks that `arrays()` gave `arrays`."""
-        return cls(**_fields_from(cls, arrays))
 
 
 def nearest_of_range(
