@@ -475,15 +475,15 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     from functools import partial
 
     from model.growth.grow import TILE_ABOVE_FACTOR
-    from model.growth.options import CARRY_FRACTION, WIDE_SCENE_TILE_EXTENT
+    from model.growth.options import CARRY_FRACTION, DEFAULT_TILE_EXTENT
     from model.large.tiling import TileMethod, segment_large
 
     plant, rgb = _colour_coded("industrial", 200_000, seed=2)  # 38 x 45 m
     kw = {"voxel_size": 0.1, "policy": ColourOracle()}
     tiled = segment_with_network(
-        "region-transformer", plant.xyz, rgb, tile_extent=WIDE_SCENE_TILE_EXTENT, **kw
+        "region-transformer", plant.xyz, rgb, tile_extent=DEFAULT_TILE_EXTENT, **kw
     )
-    assert tiled.stats["tiles"] > 1 and tiled.stats["tile_size"] == WIDE_SCENE_TILE_EXTENT
+    assert tiled.stats["tiles"] > 1 and tiled.stats["tile_size"] == DEFAULT_TILE_EXTENT
     assert (tiled.labels >= 0).all() and len(tiled.labels) == len(plant.xyz)
     # The same as tiling by hand: the cloud carried at a fifth of the voxel, 10 m tiles, 1 m
     # overlap, none tiled again.
@@ -492,7 +492,7 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
         run=partial(in_frame, tile_extent=0), carry=lambda options, colour: CARRY_FRACTION
     )
     by_hand = segment_large(
-        plant.xyz, rgb, carried, tile_size=WIDE_SCENE_TILE_EXTENT, overlap=1.0, **kw,
+        plant.xyz, rgb, carried, tile_size=DEFAULT_TILE_EXTENT, overlap=1.0, **kw,
     )  # fmt: skip
     assert by_hand.stats["carried_voxel_size"] == pytest.approx(0.1 * CARRY_FRACTION)
     np.testing.assert_array_equal(tiled.labels, by_hand.labels)
@@ -506,9 +506,9 @@ def test_wide_clouds_grow_in_tiles_stitched_into_whole_instances() -> None:
     assert ari_tiled > 0.9 and ari_tiled > evaluate(whole.labels, plant.instances)["ari"] - 0.05
     # Clouds narrower than TILE_ABOVE_FACTOR tiles are grown whole even when tiles are asked.
     room, room_rgb = _colour_coded("room", 20_000, seed=2)
-    assert np.ptp(room.xyz[:, :2], axis=0).max() < TILE_ABOVE_FACTOR * WIDE_SCENE_TILE_EXTENT
+    assert np.ptp(room.xyz[:, :2], axis=0).max() < TILE_ABOVE_FACTOR * DEFAULT_TILE_EXTENT
     small = segment_with_network(
-        "region-transformer", room.xyz, room_rgb, tile_extent=WIDE_SCENE_TILE_EXTENT, **kw
+        "region-transformer", room.xyz, room_rgb, tile_extent=DEFAULT_TILE_EXTENT, **kw
     )
     assert "tiles" not in small.stats
 
@@ -554,22 +554,20 @@ def test_a_tile_of_a_real_scan_grows_as_well_as_the_whole_scan(scannet_dir: Path
     assert asked.stats["carried_voxel_size"] == pytest.approx(0.05)
 
 
-def test_learned_methods_grow_wide_clouds_whole_by_default_and_in_tiles_when_asked() -> None:
-    from model.growth.options import WIDE_SCENE_TILE_EXTENT
+def test_the_region_transformer_tiles_wide_clouds_by_default_and_lrgnet_does_not() -> None:
+    from model.growth.options import DEFAULT_TILE_EXTENT
 
     plant, rgb = _colour_coded("industrial", 30_000, seed=4)
     xyz, truth, policy = plant.xyz, plant.instances, ColourOracle()
-    assert np.ptp(xyz[:, :2], axis=0).max() > 2 * WIDE_SCENE_TILE_EXTENT
+    assert np.ptp(xyz[:, :2], axis=0).max() > 2 * DEFAULT_TILE_EXTENT
     # The surface snap only moves an oracle's pieces where smooth surfaces run over two
     # instances, as they do here (0.80 -> 0.79 whole); this test is about the tiles alone,
     # so they carry the working set (tile_carry=1: on this sparse plant, nearly one point
     # per voxel, the oracle's own units differ with the 10% more points of 0.2).
     kw = {"voxel_size": 0.1, "policy": policy, "surface_snap": False, "tile_carry": 1.0}
-    rt = segment_with_network(
-        "region-transformer", xyz, rgb, tile_extent=WIDE_SCENE_TILE_EXTENT, **kw
-    )
-    assert rt.stats["tiles"] > 1 and rt.stats["tile_size"] == WIDE_SCENE_TILE_EXTENT
-    whole = segment_with_network("region-transformer", xyz, rgb, **kw)
+    rt = segment_with_network("region-transformer", xyz, rgb, **kw)
+    assert rt.stats["tiles"] > 1 and rt.stats["tile_size"] == DEFAULT_TILE_EXTENT
+    whole = segment_with_network("region-transformer", xyz, rgb, tile_extent=0, **kw)
     assert "tiles" not in whole.stats
     # This sparse plant is hard even for the oracle (ARI 0.80 whole); tiles must not cost.
     tiled_ari = evaluate(rt.labels, truth)["ari"]
@@ -587,7 +585,7 @@ def test_tiled_runs_of_a_learned_method_are_its_own_tiles_not_tiled_again() -> N
     # service's tiled paths) are cut at the region-transformer's own 10 m and grown with
     # tile_extent=0: the same tiles, so the same labels, as the method tiling it by itself.
     plant, rgb = _colour_coded("industrial", 6_000, seed=4)  # 29 x 22 m
-    kw = {"voxel_size": 0.2, "policy": ColourOracle(), "tile_extent": 10.0}
+    kw = {"voxel_size": 0.2, "policy": ColourOracle()}
     own = get_method("region-transformer")(plant.xyz, rgb, **kw)
     assert own.stats["tiles"] > 2 and own.stats["tile_size"] == 10.0
     outer = segment_large(plant.xyz, rgb, tile_method("region-transformer"), tile_size=20.0, **kw)
@@ -632,14 +630,14 @@ def test_tiles_grow_in_parallel_processes_with_the_serial_labels() -> None:
 
 
 def test_tiled_growth_reports_progress_over_all_tiles_and_can_be_cancelled() -> None:
-    plant, rgb = _colour_coded("industrial", 30_000, seed=4)  # 29 x 22 m: 10 m tiles
+    plant, rgb = _colour_coded("industrial", 30_000, seed=4)  # 29 x 22 m: tiled by default
     reports: list[tuple[float, dict]] = []
 
     def record(fraction: float, info: dict) -> bool:
         reports.append((fraction, info))
         return False
 
-    kw = {"voxel_size": 0.1, "policy": ColourOracle(), "tile_extent": 10.0}
+    kw = {"voxel_size": 0.1, "policy": ColourOracle()}
     result = segment_with_network("region-transformer", plant.xyz, rgb, progress=record, **kw)
     fractions = [f for f, _ in reports]
     assert result.stats["tiles"] > 1

@@ -217,7 +217,7 @@ def test_onpolicy_recording_tiles_a_wide_cloud_as_inference_does() -> None:
     sets = {"inlier_points": 32, "neighbour_points": 32}
     recorded = {}
     inferred = {}
-    for name, options in (("tiled", {"tile_extent": 10.0}), ("whole", {})):
+    for name, options in (("tiled", {}), ("whole", {"tile_extent": 0})):
         [(inl, _nb, _remove, _add, regions)] = list(
             onpolicy_scene(
                 scene, 0.1, 1, np.random.default_rng(0), _AddAll(), meta, rotate=False,

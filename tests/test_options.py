@@ -105,8 +105,8 @@ def test_switching_off_what_is_off_is_not_an_error() -> None:
 
 
 def test_tiles_by_itself_reads_the_resolved_tile_extent() -> None:
-    assert tiles_by_itself("region-transformer", {"voxel_size": 0.1, "tile_extent": 10})
-    assert not tiles_by_itself("region-transformer", {"voxel_size": 0.1, "seed": 0})
+    assert tiles_by_itself("region-transformer", {"voxel_size": 0.1, "seed": 0})
+    assert not tiles_by_itself("region-transformer", {"tile_extent": 0})
     assert not tiles_by_itself("lrgnet", {})
     assert tiles_by_itself("lrgnet", {"tile_extent": 12})
     assert not tiles_by_itself("region-growing", {})

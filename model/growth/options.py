@@ -347,12 +347,11 @@ UNIT_SEED_RADIUS = 8
 # to join them one by one; a door or a board flush with a wall is a large unit and stays out.
 # Over seeds 0-2, 100 and 200 tied for best of 32-200 (docs/accuracy.md, seed fragments).
 SEED_FRAGMENT_POINTS = 100
-# The tile size the `tile_extent` option was measured at: 10 m tiles once lifted the
-# region-transformer on a 38 x 30 m generated plant from ARI 0.559 to 0.903 (docs/benchmarks.md,
-# tiles for wide scenes). Both learned methods now grow wide clouds whole by default: on the
-# robustness suite the tiles lowered the density-0.25 family by 0.013 (the laser-like halls
-# and the real-room buildings grow better whole; docs/accuracy.md, "Rule selection").
-WIDE_SCENE_TILE_EXTENT = 10.0
+# The region-transformer's file merges columns and pipes into the floor of a 38 x 30 m
+# generated plant when it grows it whole; 10 m tiles lift it from ARI 0.559 to 0.903 (200k
+# points) and 0.676 to 0.918 (1M) (docs/benchmarks.md, tiles for wide scenes). lrgnet's file
+# grows the plants whole (200k plant 0.960), so its default is 0.
+DEFAULT_TILE_EXTENT = 10.0
 # Tiles of a learned method carry a cloud with colour at this fraction of the working voxel:
 # the colour file's surface units (region-growing) and features come from every point under
 # a working voxel. Given one point per voxel, one tile grew ScanNet scene0005_00 at ARI 0.39
@@ -504,7 +503,7 @@ _METHODS: dict[str, MethodOptions] = {
         "region-transformer",
         # surface_snap off: it lowered the robustness suite's mean on the held-out rooms, all
         # three folds agreeing (docs/accuracy.md, "Rule selection")
-        _learned_options(True, SEED_FRAGMENT_POINTS, 0.0, surface_snap=False),
+        _learned_options(True, SEED_FRAGMENT_POINTS, DEFAULT_TILE_EXTENT, surface_snap=False),
         LEARNED_VOXEL_DOC,
         unit_options=True,
         derive=_derive_learned,
