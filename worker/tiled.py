@@ -145,22 +145,15 @@ def _working_set_in_metres(
     the whole file (and taken out of `kwargs`): the working set's grid is in the file's
     units, the tiles' points in metres."""
     from model.geometry.coordinate_units import in_metres
-    from model.large.streaming import (
-        stream_working_set,
-        streamed_colour,
-        streamed_units_and_voxel,
-    )
-    from model.large.tiling import carried_voxel_size
-    from model.methods import tile_method
+    from model.large.streaming import stream_working_set, streamed_carry, streamed_units_and_voxel
 
     units, voxel_size = streamed_units_and_voxel(
         path, method, kwargs.pop("coordinate_units", None), kwargs.get("voxel_size"), format=fmt
     )
-    options = {k: v for k, v in kwargs.items() if k != "voxel_size"}
-    colour = streamed_colour(path, fmt, "grey" if keep_intensity else None)
+    intensity = "grey" if keep_intensity else None
     working = stream_working_set(
         path,
-        carried_voxel_size(tile_method(method), voxel_size, options, colour) / units.factor,
+        streamed_carry(path, method, voxel_size, kwargs, fmt, intensity) / units.factor,
         format=fmt,
         progress=progress,
         keep_intensity=keep_intensity,
@@ -412,17 +405,12 @@ def _carried(
 ) -> tuple[Any, ...]:
     """Return (the coordinate units, the voxel size in metres, the voxel size the tiles
     carry the cloud at) for `method` with the job's `kwargs` and the units and voxel size
-    `found`, the carried size as `_working_set_in_metres` takes it (`carried_voxel_size`,
-    with colour as the header of the input at `path` says)."""
-    from model.large.streaming import streamed_colour
-    from model.large.tiling import carried_voxel_size
-    from model.methods import tile_method
+    `found`, the carried size as `_working_set_in_metres` takes it (`streamed_carry`)."""
+    from model.large.streaming import streamed_carry
 
-    ignored = ("voxel_size", "coordinate_units", "intensity")
-    options = {k: v for k, v in kwargs.items() if k not in ignored}
     units, voxel_size = found
-    colour = streamed_colour(path, fmt, kwargs.get("intensity"))
-    return units, voxel_size, carried_voxel_size(tile_method(method), voxel_size, options, colour)
+    carried = streamed_carry(path, method, voxel_size, kwargs, fmt, kwargs.get("intensity"))
+    return units, voxel_size, carried
 
 
 def _send_sums(

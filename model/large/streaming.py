@@ -1099,13 +1099,25 @@ def resolve_voxel_size(
     return _check_voxel_size(voxel_size)
 
 
-def streamed_colour(path: PathLike, format: str | None, intensity: str | None) -> bool:
-    """Return whether the method will get colour for the file at `path`, by its header: rgb,
-    or with `intensity` "grey" an intensity field (what `working_rgb` turns into grey)."""
+def streamed_carry(
+    path: PathLike,
+    method: str,
+    voxel_size: float,
+    options: Mapping[str, Any],
+    format: str | None,
+    intensity: str | None,
+) -> float:
+    """Return the voxel size (metres) at which a streamed, tiled run of `method` at
+    `voxel_size` under `options` carries the file at `path` (`carried_voxel_size`), with
+    colour as its header says: rgb, or with `intensity` "grey" an intensity field (what
+    `working_rgb` turns into grey)."""
     from model.io import inspect_point_cloud
+    from model.large.tiling import carried_voxel_size
+    from model.methods import tile_method
 
     info = inspect_point_cloud(path, format)
-    return info.has_rgb or (intensity == "grey" and "intensity" in info.fields)
+    colour = info.has_rgb or (intensity == "grey" and "intensity" in info.fields)
+    return carried_voxel_size(tile_method(method), voxel_size, dict(options), colour)
 
 
 def working_rgb(working: WorkingSet, intensity: str | None) -> np.ndarray | None:
@@ -1128,9 +1140,6 @@ def _streamed_input(
     set at the voxel the tiles carry (`carried_voxel_size`), the working set's rgb or
     intensity grey) for `segment_file`; takes `coordinate_units` and `voxel_size` out of
     `options`."""
-    from model.large.tiling import carried_voxel_size
-    from model.methods import tile_method
-
     intensity = check_intensity_mode(intensity)
     units, voxel_size = streamed_units_and_voxel(
         path,
@@ -1140,9 +1149,7 @@ def _streamed_input(
         chunk_points,
         format,
     )
-    carried = carried_voxel_size(
-        tile_method(method), voxel_size, options, streamed_colour(path, format, intensity)
-    )
+    carried = streamed_carry(path, method, voxel_size, options, format, intensity)
     working = stream_working_set(
         path,
         carried / units.factor,  # the working set's grid is in the file's units
