@@ -10,9 +10,10 @@ from policies import ColourOracle, Oracle, framed
 
 from model.data.synthetic import generate_scene
 from model.eval.metrics import evaluate
-from model.geometry.features import compute_features, voxelize
+from model.geometry.features import auto_voxel_size, compute_features, voxelize
 from model.growth.grow import GrowthError, segment_with_network
 from model.growth.units import (
+    NOISY_FLATNESS,
     UnitError,
     follow_surfaces,
     join_detached_pieces,
@@ -460,13 +461,16 @@ def test_region_growing_with_surfaces_equals_two_region_growing_runs(room) -> No
     from model.methods import get_method
 
     grow_rg = get_method("region-growing")
-    units, surfaces = region_growing_with_surfaces(room.xyz, room.rgb, color_threshold=0.1)
+    units, surfaces, flatness = region_growing_with_surfaces(
+        room.xyz, room.rgb, color_threshold=0.1
+    )
+    assert 0 <= flatness < NOISY_FLATNESS  # a clean cloud: most of it lies on surfaces
     np.testing.assert_array_equal(units, grow_rg(room.xyz, room.rgb, color_threshold=0.1).labels)
     np.testing.assert_array_equal(surfaces, grow_rg(room.xyz, room.rgb).labels)
     assert not np.array_equal(units, surfaces)  # the colour test cuts some surfaces
     # Without a colour test (or without colours) both labellings are plain region growing.
     for rgb, options in ((room.rgb, {}), (None, {"color_threshold": 0.1})):
-        first, second = region_growing_with_surfaces(room.xyz, rgb, **options)
+        first, second, _ = region_growing_with_surfaces(room.xyz, rgb, **options)
         np.testing.assert_array_equal(first, grow_rg(room.xyz, None).labels)
         np.testing.assert_array_equal(second, first)
 
@@ -777,3 +781,84 @@ def test_detached_snap_runs_after_the_surface_snap_unless_switched_off(arch) -> 
     for units in ("auto", "none"):
         with pytest.raises(GrowthError, match="detached_snap must be true or false"):
             labels(units=units, detached_snap="maybe")
+
+
+@pytest.fixture(scope="module")
+def noisy_room():
+    """A 60k-point generated room with Gaussian noise as large as region-growing's voxel."""
+    room = framed(generate_scene("room", 60_000, seed=3))
+    sigma = auto_voxel_size(room.xyz)
+    noisy = room.xyz + np.random.default_rng(0).normal(0.0, sigma, room.xyz.shape)
+    return framed(replace(room, xyz=noisy))
+
+
+def test_a_cloud_noisy_at_region_growings_scale_takes_the_noisy_units(room, noisy_room) -> None:
+    from model.methods import get_method
+
+    _, vox = compute_features(noisy_room.xyz, noisy_room.rgb, 0.1)
+    noisy = surface_units(
+        noisy_room.xyz, noisy_room.rgb, vox, "region-growing", surfaces=True,
+        noisy_units="smoothness",
+    )  # fmt: skip
+    assert noisy.flatness is not None and noisy.flatness >= NOISY_FLATNESS
+    assert noisy.method == "smoothness"
+    expected = get_method("smoothness")(noisy_room.xyz, noisy_room.rgb, coordinate_units="m")
+    np.testing.assert_array_equal(noisy.points, expected.labels)
+    np.testing.assert_array_equal(noisy.point_surfaces, noisy.points)  # no colour test
+    plain = surface_units(noisy_room.xyz, noisy_room.rgb, vox, "region-growing")
+    assert plain.method == "region-growing" and plain.flatness is None  # not asked: not measured
+    # A clean cloud keeps region growing's units, with and without surfaces.
+    _, vox = compute_features(room.xyz, room.rgb, 0.1)
+    for surfaces in (False, True):
+        clean = surface_units(
+            room.xyz, room.rgb, vox, "region-growing", surfaces=surfaces, noisy_units="smoothness"
+        )
+        again = surface_units(room.xyz, room.rgb, vox, "region-growing", surfaces=surfaces)
+        assert clean.method == "region-growing" and clean.flatness < NOISY_FLATNESS
+        np.testing.assert_array_equal(clean.points, again.points)
+        np.testing.assert_array_equal(clean.working, again.working)
+    with pytest.raises(UnitError, match="units must be one of"):
+        surface_units(room.xyz, room.rgb, vox, "region-growing", noisy_units="dbscan")
+
+
+def test_auto_units_fall_back_on_a_noisy_cloud_and_named_units_stay(room, noisy_room) -> None:
+    kw = {"voxel_size": 0.1, "policy": ConstantAdd(0.6)}
+
+    def unit_method(scene, **options) -> str:
+        result = segment_with_network("region-transformer", scene.xyz, scene.rgb, **kw, **options)
+        return result.stats["unit_method"]
+
+    assert unit_method(noisy_room) == "smoothness"
+    assert unit_method(room) == "region-growing"
+    # Units the caller chose, or tuned, are theirs whatever the noise.
+    assert unit_method(noisy_room, units="region-growing") == "region-growing"
+    assert unit_method(noisy_room, **{"unit.normal_threshold": 0.9}) == "region-growing"
+    assert unit_method(noisy_room, units="fpfh") == "fpfh"
+    off = segment_with_network("region-transformer", noisy_room.xyz, None, units="none", **kw)
+    assert "unit_method" not in off.stats
+
+
+def test_real_mosd_scan_with_5mm_noise_grows_over_smoothness_units(mosd_dir) -> None:
+    from model.data.datasets import load_scene
+    from model.eval.robust import VARIANTS
+
+    scene = load_scene("mosd", mosd_dir, "test52")
+    noisy = VARIANTS["noise-5mm"].apply(scene, np.random.default_rng(0))
+
+    def purity(labels: np.ndarray, truth: np.ndarray) -> float:
+        """Share of points in their unit's most frequent true instance."""
+        pairs, count = np.unique(labels * (int(truth.max()) + 1) + truth, return_counts=True)
+        best = np.zeros(int(labels.max()) + 1)
+        np.maximum.at(best, pairs // (int(truth.max()) + 1), count)
+        return float(best.sum() / len(labels))
+
+    for cloud, expected in ((scene, "region-growing"), (noisy, "smoothness")):
+        xyz = framed(cloud).xyz
+        _, vox = compute_features(xyz, cloud.rgb, 0.025)
+        chosen = surface_units(
+            xyz, cloud.rgb, vox, "region-growing", surfaces=True, noisy_units="smoothness"
+        )
+        assert chosen.method == expected
+    rg = surface_units(xyz, noisy.rgb, vox, "region-growing")
+    # Why: under the noise region growing's units cross objects, smoothness's do not.
+    assert purity(rg.points, noisy.instances) < 0.8 < purity(chosen.points, noisy.instances)

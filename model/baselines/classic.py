@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -39,6 +39,8 @@ REGION_GROWING_DEFAULTS: dict[str, Any] = method_options("region-growing").regis
 SMOOTHNESS_DEFAULTS: dict[str, Any] = method_options("smoothness").registry_defaults()
 FPFH_DEFAULTS: dict[str, Any] = method_options("fpfh").registry_defaults()
 DBSCAN_DEFAULTS: dict[str, Any] = method_options("dbscan").registry_defaults()
+# The share of working voxels `GrownSurfaces.flatness` speaks for: the flattest quarter.
+FLATNESS_QUANTILE = 0.25
 
 _GRAPHS = ("voxel", "knn")
 
@@ -258,6 +260,14 @@ def region_growing(
     return work.finish(labels, min_region_points, started, opts["voxel_size"], progress)
 
 
+class GrownSurfaces(NamedTuple):
+    """`region_growing_with_surfaces`' output: labels of every point, and how flat the cloud is."""
+
+    segments: np.ndarray  # int64, region growing with its colour test
+    surfaces: np.ndarray  # int64, the same growth without the colour test
+    flatness: float  # FLATNESS_QUANTILE of the working voxels' raw curvature (0 flat .. 1/3)
+
+
 def region_growing_with_surfaces(
     xyz: np.ndarray,
     rgb: np.ndarray | None,
@@ -265,17 +275,24 @@ def region_growing_with_surfaces(
     voxel_size: float | str | None = None,
     min_region_points: int = 8,
     **options: Any,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Return int64 labels for every point of `xyz`: (region growing with `options`, the
-    same growth without its colour test), from one working set and neighbour graph.
+) -> GrownSurfaces:
+    """Return GrownSurfaces of `xyz`: int64 labels for every point of region growing with
+    `options` and of the same growth without its colour test, from one working set and
+    neighbour graph, and the `flatness` of that working set.
 
     The second labelling is the smooth surfaces that the colour test cuts into segments;
     when no colour test applies (no colour_threshold, or no colours) both are one array.
+    `flatness` is the FLATNESS_QUANTILE-th quantile of the voxels' raw curvature
+    (l_min / (l0 + l1 + l2) of their 3x3x3 blocks, over the blocks with enough points for a
+    plane; 0 when none has): near 0 where most of the cloud lies on surfaces at this voxel
+    size, near 1/3 where noise is as large as the voxels.
     Like the registered methods, it works in the cloud's own frame (`methods.own_frame`), so
     its first labelling is the `region-growing` method's.
     """
     xyz = own_frame(xyz)
     opts, work, i, j, normal_ok, colour_ok = _region_growing_graph(xyz, rgb, voxel_size, options)
+    measured = work.curvature[~work.shape.degenerate]  # blocks of too few points say nothing
+    flatness = float(np.quantile(measured, FLATNESS_QUANTILE)) if len(measured) else 0.0
 
     def per_point(ok: np.ndarray) -> np.ndarray:
         merged = merge_small_segments(work.points, _grown(work, opts, i, j, ok), min_region_points)
@@ -283,8 +300,8 @@ def region_growing_with_surfaces(
 
     smooth = per_point(normal_ok)
     if colour_ok is None:
-        return smooth, smooth
-    return per_point(normal_ok & colour_ok), smooth
+        return GrownSurfaces(smooth, smooth, flatness)
+    return GrownSurfaces(per_point(normal_ok & colour_ok), smooth, flatness)
 
 
 @register("smoothness", defaults=SMOOTHNESS_DEFAULTS)

@@ -49,6 +49,7 @@ from model.growth.options import (
     DEFAULT_BATCH_CPU,
     DEFAULT_BATCH_GPU,
     LEARNED_METHODS,
+    NOISY_UNIT_METHOD,
     OptionError,
     carry_fraction,
     method_options,
@@ -871,7 +872,14 @@ def prepare(
     if source is not None:
         snaps = for_labels and (opts["surface_snap"] or opts["detached_snap"])
         surfaces = wants_surfaces(config) or snaps
-        units = surface_units(xyz, rgb, vox, source, opts["unit_options"], surfaces=surfaces)
+        # "auto" units fall back to smoothness's on a cloud too noisy for region growing's;
+        # units the caller named, or tuned with unit.NAME options, are kept whatever the noise.
+        named = opts["units"] != "auto" or bool(opts["unit_options"])
+        fallback = source == "region-growing" and not named
+        units = surface_units(
+            xyz, rgb, vox, source, opts["unit_options"], surfaces=surfaces,
+            noisy_units=NOISY_UNIT_METHOD if fallback else None,
+        )  # fmt: skip
     return Prepared(features, vox, units, t1 - t0, time.perf_counter() - t1)
 
 
@@ -1040,6 +1048,7 @@ def _segment_in_frame(
         "feature_seconds": prepared.feature_seconds,
         "unit_seconds": prepared.unit_seconds,
         "surface_units": 0 if units is None else int(units.points.max()) + 1,
+        **({} if units is None else {"unit_method": units.method}),
         **_thread_stats(policy, threads, result.network_calls),
         "growth_seconds": t2 - t1,
         "seconds": time.perf_counter() - started,

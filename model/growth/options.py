@@ -28,6 +28,8 @@ DEFAULT_METHOD = "auto"
 # Learned-method options named "unit.NAME" go to the unit method as its option NAME.
 UNIT_OPTION_PREFIX = "unit."
 UNIT_METHODS = ("region-growing", "smoothness", "fpfh")
+# The units of `units` "auto" for a cloud too noisy for region growing's (model.growth.units).
+NOISY_UNIT_METHOD = "smoothness"
 LEARNED_METHODS = ("region-transformer", "lrgnet")
 # Keyword arguments every method takes besides its options (not part of an options model).
 # `intensity` (model.io.intensity) is taken by the entry points (segment_cloud, segment_file,
@@ -385,7 +387,8 @@ def _learned_options(
                "surface units; 1: one point per working voxel); none: 0.2 for a cloud with "
                "colour, 1 without", minimum=0.01, maximum=1, nullable=True),
         Option("units", "choice", "auto", "prepare",
-               "surface units voted over and snapped to; auto: region-growing, none when reference",
+               "surface units voted over and snapped to; auto: region-growing (smoothness for a "
+               "cloud whose noise is as large as region-growing's voxels), none when reference",
                choices=("auto", "none", *UNIT_METHODS)),
         Option("inlier_points", "int", None, "prepare",
                "points sampled from a region per step; none: the trained size", minimum=1,

@@ -44,6 +44,13 @@ SMALL_GUEST_RATIO = 30.0
 # share of it. From 0.1 to 0.4 the four real sets move by under 0.003 (docs/accuracy.md); 0
 # lets a few stray points decide, which costs ScanNet train 0.014.
 GUEST_SHARE = 0.25
+# Region-growing units of a cloud whose flattest quarter of region-growing voxels is at least
+# this curved (raw curvature; 1/3 is isotropic noise) cross object boundaries, because noise
+# as large as the voxels leaves no normals to grow on. Such a cloud takes `noisy_units`. Over
+# the suite's scans the clean variants stay at or under 0.027 and mOSD with 5 mm noise is
+# 0.093-0.119; 0.05 lies between them
+# (docs/accuracy.md, "Units for noisy clouds").
+NOISY_FLATNESS = 0.05
 
 
 class UnitError(ValueError):
@@ -58,12 +65,16 @@ class SurfaceUnits:
     `surfaces` (M,), when asked for: per working point the smooth surface (region-growing
     segment without the colour test) that holds it, int64; None otherwise.
     `point_surfaces` (N,): the same for every input point, given with `surfaces`.
+    `method`: the unit method that made them; `flatness`: region growing's
+    `GrownSurfaces.flatness` of the cloud where it was measured, else None.
     """
 
     points: np.ndarray
     working: np.ndarray
     surfaces: np.ndarray | None = None
     point_surfaces: np.ndarray | None = None
+    method: str = "region-growing"
+    flatness: float | None = None
 
 
 def majority_per_group(groups: np.ndarray, values: np.ndarray, n_groups: int) -> np.ndarray:
@@ -92,6 +103,7 @@ def surface_units(
     options: dict | None = None,
     *,
     surfaces: bool = False,
+    noisy_units: str | None = None,
 ) -> SurfaceUnits:
     """Return the units of `method` (one of UNIT_METHODS, run on the full cloud with its own
     defaults, then UNIT_DEFAULTS, then `options`) for every input point and every working
@@ -99,33 +111,49 @@ def surface_units(
 
     With `surfaces`, region-growing units also come with their smooth surfaces (the same
     growth without its colour test, from the same neighbour graph); other unit methods have
-    no colour test, so their surfaces are the units themselves.
+    no colour test, so their surfaces are the units themselves. With `noisy_units` (another
+    unit method), region-growing units of a cloud whose flatness is at least NOISY_FLATNESS
+    are replaced by that method's units, run with its own defaults.
     """
-    if method not in UNIT_METHODS:
-        raise UnitError(f"units must be one of {', '.join(UNIT_METHODS)} or none, got {method!r}")
+    for name in (method, noisy_units or method):
+        if name not in UNIT_METHODS:
+            raise UnitError(f"units must be one of {', '.join(UNIT_METHODS)} or none, got {name!r}")
     from model.baselines.classic import region_growing_with_surfaces
-    from model.methods import get_method
 
     settings = {**UNIT_DEFAULTS.get(method, {}), **(options or {})}
     smooth = None
+    flatness = None
     try:
-        if surfaces and method == "region-growing":
-            points, smooth = region_growing_with_surfaces(xyz, rgb, **settings)
+        if method == "region-growing" and (surfaces or noisy_units):
+            points, smooth, flatness = region_growing_with_surfaces(xyz, rgb, **settings)
+            if noisy_units and flatness >= NOISY_FLATNESS:
+                method, smooth, settings = noisy_units, None, UNIT_DEFAULTS.get(noisy_units, {})
+                points = _unit_labels(method, xyz, rgb, settings)
         else:
-            # The learned method's cloud is in metres already: no second unit decision.
-            run = get_method(method)
-            points = run(xyz, rgb, coordinate_units="m", **settings).labels.astype(np.int64)
+            points = _unit_labels(method, xyz, rgb, settings)
     except ValueError as e:
         if not options:
             raise
         raise UnitError(f"surface units ({method}, options {UNIT_OPTION_PREFIX}NAME): {e}") from e
     working = majority_per_group(vox.inverse, points, len(vox.keys))
+    found = {"method": method, "flatness": flatness}
     if not surfaces:
-        return SurfaceUnits(points=points, working=working)
+        return SurfaceUnits(points=points, working=working, **found)
     if smooth is None or smooth is points:  # no colour test: the surfaces are the units
-        return SurfaceUnits(points, working, surfaces=working, point_surfaces=points)
+        return SurfaceUnits(points, working, surfaces=working, point_surfaces=points, **found)
     smooth_working = majority_per_group(vox.inverse, smooth, len(vox.keys))
-    return SurfaceUnits(points, working, surfaces=smooth_working, point_surfaces=smooth)
+    return SurfaceUnits(points, working, smooth_working, smooth, **found)
+
+
+def _unit_labels(
+    method: str, xyz: np.ndarray, rgb: np.ndarray | None, settings: dict
+) -> np.ndarray:
+    """Return int64 labels of unit method `method` for every point of `xyz` (in metres)."""
+    from model.methods import get_method
+
+    # The learned method's cloud is in metres already: no second unit decision.
+    run = get_method(method)
+    return run(xyz, rgb, coordinate_units="m", **settings).labels.astype(np.int64)
 
 
 def unit_method_options(options: dict) -> dict:
