@@ -1,8 +1,9 @@
 """The `auto` method: the region-transformer for clouds with colour, region-growing without.
 
 Chosen on the robustness suite's validation scans (docs/accuracy.md, "The default method:
-auto"; not by k-fold over rooms): with colour the region-transformer leads or matches region
-growing in every family of variants but rotated scans (-0.018, inside one standard error).
+auto"; not by k-fold over rooms): with colour the region-transformer led or matched region
+growing in every family of variants but rotated scans (-0.018, inside one standard error),
+and it now leads or matches both baselines in every family (+0.002 rotated).
 Without colour (or with one constant colour, such as an unset RGB field) the
 region-transformer's geometry-only file is level with region growing on the real scans and
 the uniformly sampled generated scenes (-0.003 ARI) but far below it on the laser-like
