@@ -8,10 +8,14 @@ Every (method, workers) configuration then runs `regiontx segment` in a fresh pr
 per run: wall seconds (process start to exit: reading, segmentation, writing, metrics),
 points per second, the method's own seconds, the peak resident memory of that process
 (wait4 ru_maxrss), instances, tiles, and the metrics of the summary line (ARI...).
+`--hall N` runs the same configurations on a generated industrial hall of N points
+(`model.data.synthetic`, seed 0, the halls of bench/large.py) instead of the building.
 
     REGIONTX_SHARED_DATA=/work/shared/data/raw OMP_NUM_THREADS=1 .venv/bin/python \\
         bench/building.py --rooms 40 --runs region-growing:2,region-transformer:2 \\
         --json runs/bench_building_2m.json
+    OMP_NUM_THREADS=1 .venv/bin/python bench/building.py --hall 8000000 \\
+        --runs region-growing:1,region-growing:2 --json runs/bench_cli_hall_8m.json
 """
 
 from __future__ import annotations
@@ -95,11 +99,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--scans", default=None, help="comma-separated ScanNet scans (default: all of them)"
     )
+    parser.add_argument(
+        "--hall", type=int, default=None, help="a generated hall of this many points instead"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     from model.io import PointCloud, write_point_cloud
 
-    xyz, rgb, gt = build(args.rooms, args.gap, args.scans.split(",") if args.scans else None)
+    if args.hall:
+        from model.data.synthetic import generate_scene
+
+        hall = generate_scene("industrial", args.hall, 0)
+        xyz, rgb, gt = hall.xyz, hall.rgb, hall.instances
+        del hall
+    else:
+        xyz, rgb, gt = build(args.rooms, args.gap, args.scans.split(",") if args.scans else None)
     rows = []
     with tempfile.TemporaryDirectory(prefix="regiontx-building-") as tmp:
         cloud_path, gt_path = Path(tmp) / "building.ply", Path(tmp) / "building_gt.npy"
