@@ -872,10 +872,9 @@ def prepare(
     if source is not None:
         snaps = for_labels and (opts["surface_snap"] or opts["detached_snap"])
         surfaces = wants_surfaces(config) or snaps
-        # "auto" units fall back to smoothness's on a cloud too noisy for region growing's;
-        # units the caller named, or tuned with unit.NAME options, are kept whatever the noise.
-        named = opts["units"] != "auto" or bool(opts["unit_options"])
-        fallback = source == "region-growing" and not named
+        # "auto" units (region growing's) fall back to smoothness's on a cloud too noisy for
+        # them; units the caller named, or tuned with unit.NAME options, are kept as they are.
+        fallback = opts["units"] == "auto" and not opts["unit_options"]
         units = surface_units(
             xyz, rgb, vox, source, opts["unit_options"], surfaces=surfaces,
             noisy_units=NOISY_UNIT_METHOD if fallback else None,

@@ -48,8 +48,7 @@ GUEST_SHARE = 0.25
 # this curved (raw curvature; 1/3 is isotropic noise) cross object boundaries, because noise
 # as large as the voxels leaves no normals to grow on. Such a cloud takes `noisy_units`. Over
 # the suite's scans the clean variants stay at or under 0.027 and mOSD with 5 mm noise is
-# 0.093-0.119; 0.05 lies between them
-# (docs/accuracy.md, "Units for noisy clouds").
+# 0.093-0.119; 0.05 lies between them (docs/accuracy.md, "Units for noisy clouds").
 NOISY_FLATNESS = 0.05
 
 
