@@ -4,12 +4,12 @@ and once per rule toggled, then keep/remove per fold and on all rooms (model/eva
     python scripts/rule_selection.py --method region-transformer --split val --seeds 0 \
         --option threads=1 --json runs/rules/rt.json --markdown runs/rules/rt.md
 
-A rule is NAME (a bool option, flipped) or NAME=VALUE (the value that turns a rule that is
-on by default off, e.g. seed_fragments=0); --rules defaults to every bool option of the
-seed, grow and post stages that is on by default. Runs go to --json as each finishes, and a
-second call with the same --json runs only what is missing (--adopt takes `regiontx eval
---suite robust --json` files as the runs they match; --no-run prints the table of what is
-there while a run goes on).
+A rule is NAME (a bool option, flipped) or NAME=VALUE (another value: seed_fragments=0 turns
+a rule that is on by default off, seed_fragments=100 turns one that is off on); --rules
+defaults to every bool option of the seed, grow and post stages that is on by default. Runs
+go to --json as each finishes, and a second call with the same --json runs only what is
+missing (--adopt takes `regiontx eval --suite robust --json` files as the runs they match;
+--no-run prints the table of what is there while a run goes on).
 """
 
 from __future__ import annotations

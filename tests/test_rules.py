@@ -177,8 +177,11 @@ def test_rules_that_cannot_be_toggled_are_errors() -> None:
     with pytest.raises(RuleError, match="not a bool"):
         plan_toggle("region-transformer", "seed_fragments")
     with pytest.raises(RuleError, match="already the default"):
-        plan_toggle("region-transformer", "seed_fragments=100")
-    assert plan_toggle("region-transformer", "seed_fragments=0").options == {"seed_fragments": 0}
+        plan_toggle("region-transformer", "seed_fragments=0")
+    # A rule that is off by default is toggled on by its value: the default run is the one
+    # without it.
+    toggle = plan_toggle("region-transformer", "seed_fragments=100")
+    assert toggle.options == {"seed_fragments": 100} and not toggle.on_by_default
 
 
 def test_a_rule_without_effect_under_the_defaults_is_not_a_rule() -> None:

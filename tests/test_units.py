@@ -525,12 +525,15 @@ def test_seed_fragments_join_the_small_units_of_the_seed_surface() -> None:
     assert off.regions == 4
 
 
-def test_seed_fragments_are_the_region_transformers_default() -> None:
+def test_seed_fragments_are_off_by_default_and_can_be_turned_on() -> None:
     from model.growth.grow import growth_config, learned_options
     from model.growth.options import SEED_FRAGMENT_POINTS
 
-    assert learned_options("region-transformer", {})["seed_fragments"] == SEED_FRAGMENT_POINTS
+    # Off for both learned methods: the rule failed the room-fold selection (docs/accuracy.md).
+    assert learned_options("region-transformer", {})["seed_fragments"] == 0
     assert learned_options("lrgnet", {})["seed_fragments"] == 0
+    turned_on = learned_options("region-transformer", {"seed_fragments": SEED_FRAGMENT_POINTS})
+    assert growth_config({}, None, turned_on, False, 8).seed_fragments == SEED_FRAGMENT_POINTS
     assert growth_config({}, None, learned_options("lrgnet", {}), False, 8).seed_fragments == 0
     given = {"unit_seeds": True, "seed_fragments": "50"}
     assert growth_config({}, None, learned_options("lrgnet", given), False, 8).seed_fragments == 50

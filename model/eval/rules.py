@@ -64,7 +64,8 @@ def default_rules(method: str) -> list[str]:
 
 def plan_toggle(method: str, rule: str) -> Toggle:
     """Return how `rule` is toggled for `method`: NAME flips a bool option; NAME=VALUE sets
-    the value that turns a rule that is on by default off (e.g. seed_fragments=0).
+    another value (seed_fragments=0 turns a rule that is on by default off; seed_fragments=100
+    turns one that is off by default on).
     Dependants whose prerequisite the toggle turns off are turned off with it; derived
     options that would follow the rule are pinned at their defaults. RuleError if the rule
     is unknown or cannot be toggled."""
@@ -105,8 +106,9 @@ def plan_toggle(method: str, rule: str) -> Toggle:
         model.parse(given)
     except OptionError as err:
         raise RuleError(f"rule {rule} cannot be toggled: {err}") from None
-    on = bool(sep) or bool(base[option.name])
-    return Toggle(rule, given, on, tuple(implied), tuple(pinned))
+    # A rule is on where its option is true or non-zero: seed_fragments=0 turns one off,
+    # seed_fragments=100 turns one on when the default is 0.
+    return Toggle(rule, given, bool(base[option.name]), tuple(implied), tuple(pinned))
 
 
 def _switch_off_dependants(model: Any, given: dict[str, Any], base: dict[str, Any]) -> list[str]:

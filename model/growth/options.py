@@ -347,7 +347,9 @@ UNIT_SEED_RADIUS = 8
 # A unit seed also takes the colour units of at most this many working points on its smooth
 # surface. Colour edges cut a smooth object into small colour units, and the network declines
 # to join them one by one; a door or a board flush with a wall is a large unit and stays out.
-# Over seeds 0-2, 100 and 200 tied for best of 32-200 (docs/accuracy.md, seed fragments).
+# Over seeds 0-2, 100 and 200 tied for best of 32-200 (docs/accuracy.md, seed fragments), so
+# 100 is the value to give when turning the rule on. It is off by default: over the robustness
+# suite's room folds it raised the mean by 0.0015 ARI but lowered noise-5mm by 0.0067.
 SEED_FRAGMENT_POINTS = 100
 # The region-transformer's file merges columns and pipes into the floor of a 38 x 30 m
 # generated plant when it grows it whole; 10 m tiles lift it from ARI 0.559 to 0.903 (200k
@@ -505,8 +507,9 @@ _METHODS: dict[str, MethodOptions] = {
     "region-transformer": MethodOptions(
         "region-transformer",
         # surface_snap off: it lowered the robustness suite's mean on the held-out rooms, all
-        # three folds agreeing (docs/accuracy.md, "Rule selection")
-        _learned_options(True, SEED_FRAGMENT_POINTS, DEFAULT_TILE_EXTENT, surface_snap=False),
+        # three folds agreeing; seed_fragments off: it lowered two families by more than 0.005
+        # (docs/accuracy.md, "Rule selection")
+        _learned_options(True, 0, DEFAULT_TILE_EXTENT, surface_snap=False),
         LEARNED_VOXEL_DOC,
         unit_options=True,
         derive=_derive_learned,
