@@ -65,6 +65,22 @@ def test_an_inexact_offset_is_within_rounding_of_the_frame():
     assert 0 < np.abs(difference).max() < 1e-8
 
 
+@pytest.mark.parametrize("source", ["generated-room", "generated-hall"])
+def test_the_suites_generated_scenes_are_moved_exactly_by_both_offsets(source):
+    # The translated variants must be the same cloud, bit for bit, once framed; a generated
+    # hall stored as plain float32 was not (thousands of points within 1.6 cm of zero). The
+    # laser-like halls load through the same code (their simulation takes a minute here).
+    from model.eval.robust import SOURCES
+
+    scans = SOURCES[source].scans()
+    xyz = SOURCES[source].load(scans[0]).xyz
+    assert np.array_equal(xyz.astype(np.float32).astype(np.float64), xyz)
+    for name, offset in OFFSETS.items():
+        assert np.array_equal(own_frame(xyz + offset), own_frame(xyz)), name
+    raw = generate_scene("industrial", 20_000, seed=9001).xyz.astype(np.float32).astype(float)
+    assert not np.array_equal(own_frame(raw + ECEF_OFFSET), own_frame(raw))
+
+
 def test_segment_cloud_keeps_non_finite_points_out_and_stays_invariant():
     scene = generate_scene("room", 20_000, seed=5)
     xyz = (scene.xyz - scene.xyz.min(axis=0) + 1.0).astype(np.float32).astype(np.float64)

@@ -33,6 +33,11 @@ HIGH_DENSITY_JITTER_M = 0.002
 GENERATED_SEEDS = (9001, 9002)
 LASER_SEEDS = (9003, 9004)  # laser-scanned halls (`generate_scene(..., sensor="laser")`)
 GENERATED_POINTS = {"room": 100_000, "industrial": 200_000}
+# Generated scenes are stored on a grid of 2^-16 m (15 um), as a fixed-point scan file stores
+# its points. A float32 coordinate within 1.6 cm of zero has bits below the 2^-30 m that
+# float64 keeps next to a 5,000,000 m offset, so without the grid the translated variants
+# would not be the same cloud; on it both offsets are added exactly.
+GENERATED_GRID_M = 2.0**-16
 
 
 class SuiteError(ValueError):
@@ -175,9 +180,14 @@ class Source:
             seed = int(name.rsplit("-", 1)[1])
             kind = str(self.kind)
             scene = generate_scene(kind, GENERATED_POINTS[kind], seed, sensor=self.sensor)
-            # Stored as a scan file stores it (float32), like the real scans here.
-            return _with(scene, xyz=scene.xyz.astype(np.float32).astype(np.float64))
+            return _with(scene, xyz=on_scan_grid(scene.xyz))
         return load_scene(self.dataset, self.directory(), name)
+
+
+def on_scan_grid(xyz: np.ndarray) -> np.ndarray:
+    """Return float64 `xyz` rounded to the GENERATED_GRID_M grid: values a float32 file
+    holds exactly (below 256 m) and that the suite's offsets keep exactly."""
+    return np.round(np.asarray(xyz, dtype=np.float64) / GENERATED_GRID_M) * GENERATED_GRID_M
 
 
 SOURCES: dict[str, Source] = {
