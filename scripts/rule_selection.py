@@ -9,7 +9,9 @@ a rule that is on by default off, seed_fragments=100 turns one that is off on); 
 defaults to every bool option of the seed, grow and post stages that is on by default. Runs
 go to --json as each finishes, and a second call with the same --json runs only what is
 missing (--adopt takes `regiontx eval --suite robust --json` files as the runs they match;
---no-run prints the table of what is there while a run goes on).
+--no-run prints the table of what is there while a run goes on). --join takes the JSONs of
+runs made one seed each (say --seeds 0 and --seeds 1, as two processes) and judges the
+rules over all of them: give --seeds 0,1 and the runs present in every file are joined.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from model.eval.rules import (  # noqa: E402
     SuiteSpec,
     adopt,
     default_rules,
+    join_seeds,
     markdown_table,
     plan_runs,
     run_missing,
@@ -63,6 +66,8 @@ def parser() -> argparse.ArgumentParser:
                    help="run nothing; table of the runs in --json (others: not run)")  # fmt: skip
     p.add_argument("--adopt", nargs="*", type=Path, default=[], metavar="EVAL_JSON",
                    help="`regiontx eval --suite robust --json` files to take as runs")  # fmt: skip
+    p.add_argument("--join", nargs="*", type=Path, default=[], metavar="RULES_JSON",
+                   help="this command's JSONs of other seeds, joined (see above)")  # fmt: skip
     return p
 
 
@@ -95,6 +100,9 @@ def run(args: argparse.Namespace) -> str:
     store |= {"method": spec.method, "seeds": list(seeds), "split": spec.split}
     for path in args.adopt:
         print(f"adopted {path} as run {adopt(spec, runs, store, path)}", file=sys.stderr)
+    if args.join:
+        joined = join_seeds(spec, runs, store, args.join)
+        print(f"joined {', '.join(joined) or 'no run'} over seeds {args.seeds}", file=sys.stderr)
 
     def done(name: str) -> None:
         _save(args.json, store)
@@ -121,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         print(run(args))
-    except (RuleError, OptionError, SuiteError, CommandError, json.JSONDecodeError) as err:
+    except (RuleError, OptionError, SuiteError, CommandError, ValueError, OSError) as err:
         print(f"rule_selection: {err}", file=sys.stderr)
         return 2
     return 0

@@ -231,6 +231,42 @@ def test_script_runs_resumes_and_writes_the_table(tmp_path: Path, monkeypatch, c
     assert "| `unit_snap` | | not run |" in capsys.readouterr().out
 
 
+def test_runs_of_one_seed_each_are_joined_into_one_selection(
+    tmp_path: Path, monkeypatch, capsys
+) -> None:
+    monkeypatch.setitem(robust.GENERATED_POINTS, "room", 600)
+    base = ["--method", "region-transformer", "--rules", "detached_snap", "--folds", "2"]
+    base += ["--sources", "generated-room", "--variants", "as-is", "--option", "threads=1"]
+    per_seed = [tmp_path / "s0.json", tmp_path / "s1.json"]
+    for seed, path in enumerate(per_seed):
+        assert rule_selection.main([*base, "--seeds", str(seed), "--json", str(path)]) == 0
+
+    def no_more_runs(*args, **kwargs):
+        raise AssertionError("a joined run was run again")
+
+    monkeypatch.setattr(rules, "suite_rows", no_more_runs)
+    both = tmp_path / "both.json"
+    argv = [*base, "--seeds", "0,1", "--json", str(both), "--join", *map(str, per_seed)]
+    capsys.readouterr()
+    assert rule_selection.main(argv) == 0
+    assert "joined default, detached_snap over seeds 0,1" in capsys.readouterr().err
+    stored = json.loads(both.read_text())
+    for name in ("default", "detached_snap"):
+        rows = stored["runs"][name]["rows"]
+        assert sorted({r["seed"] for r in rows}) == [0, 1] and len(rows) == 4
+        singles = [json.loads(p.read_text())["runs"][name]["rows"] for p in per_seed]
+        assert rows == singles[0] + singles[1]
+    assert stored["selection"]["rules"]["detached_snap"] is not None
+    # Seeds that overlap, or do not make up --seeds, are a message and exit 2.
+    overlap = [*base, "--seeds", "0,1", "--json", str(both), "--join", str(per_seed[0])]
+    assert rule_selection.main([*overlap, str(per_seed[0])]) == 2
+    assert "each seed once" in capsys.readouterr().err
+    assert rule_selection.main([*base, "--seeds", "0,1,2", "--json", str(both), "--join",
+                                *map(str, per_seed)]) == 2  # fmt: skip
+    assert rule_selection.main([*argv[:-2], str(tmp_path / "absent.json")]) == 2
+    assert "absent.json" in capsys.readouterr().err
+
+
 def test_script_bad_input_is_a_message_and_exit_2(tmp_path: Path, capsys) -> None:
     out = str(tmp_path / "x.json")
     assert rule_selection.main(["--method", "region-transformer", "--rules", "nope",

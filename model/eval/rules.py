@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -364,6 +364,37 @@ def adopt(
             store.setdefault("runs", {})[name] = found
             return name
     raise RuleError(f"{path}: its method, seeds, split or options match no planned run")
+
+
+def join_seeds(
+    spec: SuiteSpec, runs: dict[str, Toggle | None], store: dict[str, Any], paths: list[Path]
+) -> list[str]:
+    """Put into `store` each planned run that the selection JSONs at `paths` hold once per
+    seed (the same method, split, sources and options, each file other seeds, together
+    spec.seeds): its rows are the files' rows together. Return the names of the runs joined.
+    RuleError when the files' seeds overlap or do not make up spec.seeds."""
+    files = [json.loads(Path(p).read_text()) for p in paths]
+    seeds = [s for f in files for s in f.get("seeds", [])]
+    if len(set(seeds)) != len(seeds) or set(seeds) != set(spec.seeds):
+        raise RuleError(
+            f"the files' seeds {sorted(seeds)} must be {sorted(spec.seeds)}, each seed once"
+        )
+    joined = []
+    for name, toggle in runs.items():
+        options = toggle.options if toggle else {}
+        parts = []
+        for found in files:
+            one_seed = replace(spec, seeds=tuple(found["seeds"]))
+            part = found.get("runs", {}).get(name)
+            if reusable(one_seed, part, options):
+                parts.append(part)
+        if len(parts) == len(files):
+            rows = [row for part in parts for row in part["rows"]]
+            store.setdefault("runs", {})[name] = record(spec, toggle, rows) | {
+                "joined_from": [str(p) for p in paths]
+            }
+            joined.append(name)
+    return joined
 
 
 # --- the report ----------------------------------------------------------------------------------
