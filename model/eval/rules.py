@@ -379,16 +379,13 @@ def join_seeds(
         raise RuleError(
             f"the files' seeds {sorted(seeds)} must be {sorted(spec.seeds)}, each seed once"
         )
+    per_seed = [(replace(spec, seeds=tuple(f["seeds"])), f.get("runs", {})) for f in files]
     joined = []
     for name, toggle in runs.items():
         options = toggle.options if toggle else {}
-        parts = []
-        for found in files:
-            one_seed = replace(spec, seeds=tuple(found["seeds"]))
-            part = found.get("runs", {}).get(name)
-            if reusable(one_seed, part, options):
-                parts.append(part)
-        if len(parts) == len(files):
+        parts = [found.get(name) for _, found in per_seed]
+        pairs = zip(per_seed, parts, strict=True)
+        if all(reusable(one, part, options) for (one, _), part in pairs):
             rows = [row for part in parts for row in part["rows"]]
             store.setdefault("runs", {})[name] = record(spec, toggle, rows) | {
                 "joined_from": [str(p) for p in paths]

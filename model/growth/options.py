@@ -365,9 +365,7 @@ DEFAULT_TILE_EXTENT = 10.0
 CARRY_FRACTION = 0.2
 
 
-def _learned_options(
-    unit_seeds: bool, seed_fragments: int, tile_extent: float, surface_snap: bool
-) -> tuple:
+def _learned_options(unit_seeds: bool, tile_extent: float, surface_snap: bool) -> tuple:
     b, u, gu = (BATCHED,), (UNITS,), (GROW_UNITS,)
     return (
         Option("weights", "text", None, "run", "weights file; none: the shipped file",
@@ -403,7 +401,8 @@ def _learned_options(
         Option("unit_seed_radius", "int", UNIT_SEED_RADIUS, "seed",
                "a unit seed keeps its unit's points within this many voxels; 0: all",
                minimum=0, requires=(UNIT_SEEDS,)),
-        Option("seed_fragments", "int", seed_fragments, "seed",
+        # Off for both learned methods (see SEED_FRAGMENT_POINTS for the value to turn it on).
+        Option("seed_fragments", "int", 0, "seed",
                "a unit seed also takes the units of at most this many points on its smooth surface",
                minimum=0, requires=(UNIT_SEEDS,)),
         Option("skip_fragments", "bool", None, "seed",
@@ -509,14 +508,14 @@ _METHODS: dict[str, MethodOptions] = {
         # surface_snap off: it lowered the robustness suite's mean on the held-out rooms, all
         # three folds agreeing; seed_fragments off: it lowered two families by more than 0.005
         # (docs/accuracy.md, "Rule selection")
-        _learned_options(True, 0, DEFAULT_TILE_EXTENT, surface_snap=False),
+        _learned_options(True, DEFAULT_TILE_EXTENT, surface_snap=False),
         LEARNED_VOXEL_DOC,
         unit_options=True,
         derive=_derive_learned,
     ),
     "lrgnet": MethodOptions(
         "lrgnet",
-        _learned_options(False, 0, 0.0, surface_snap=True),
+        _learned_options(False, 0.0, surface_snap=True),
         LEARNED_VOXEL_DOC,
         True,
         _derive_learned,
