@@ -150,16 +150,22 @@ def main(argv: list[str] | None = None) -> int:
                 "segment_seconds": summary.get("seconds"),
                 "peak_rss_mib": round(rss_kib / 1024),
                 **{k: summary.get(k) for k in ("instances", "tiles", "ari", "ami", "miou")},
+                "tile_seconds": summary.get("tile_seconds"),
             }
             print(json.dumps(row), flush=True)
             rows.append(row)
-    print("| method | options | workers | wall s | points/s | segment s | peak MiB | tiles | ARI |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(
+        "| method | options | workers | wall s | points/s | segment s | peak MiB | tiles"
+        " | tile s (sum / slowest) | ARI |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        spent = r["tile_seconds"] or []
+        tile_time = f"{sum(spent):.1f} / {max(spent):.1f}" if spent else "-"
         print(
             f"| {r['method']} | {r['options'] or '-'} | {r['workers']} | {r['wall_seconds']}"
             f" | {r['points_per_second']:,} | {r['segment_seconds']} | {r['peak_rss_mib']}"
-            f" | {r['tiles'] or '-'} | {r['ari']} |"
+            f" | {r['tiles'] or '-'} | {tile_time} | {r['ari']} |"
         )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

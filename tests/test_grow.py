@@ -615,6 +615,9 @@ def test_tiles_grow_in_parallel_processes_with_the_serial_labels() -> None:
     assert len(np.unique(serial.labels)) > 3
     np.testing.assert_array_equal(serial.labels, parallel.labels)
     assert parallel.stats["network_calls"] == serial.stats["network_calls"]
+    for run in (serial, parallel):  # the tiles' wall times, where the pool's time went
+        assert len(run.stats["tile_seconds"]) == run.stats["tiles"]
+        assert min(run.stats["tile_seconds"]) > 0
     # A given policy runs its tiles in turn unless asked; one that cannot be sent to another
     # process always does.
     oracle = ColourOracle()

@@ -63,6 +63,7 @@ def test_cli_segments_in_tiles_over_local_workers(hall, tmp_path: Path, capsys) 
     summary = json.loads(capsys.readouterr().out)
     assert code == 0
     assert summary["tiles"] > 1
+    assert len(summary["tile_seconds"]) == summary["tiles"]  # the slowest bounds the pool
     assert summary["ari"] > 0.5
     assert len(read_labels(out)) == len(hall.xyz)
 

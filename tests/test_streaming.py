@@ -147,6 +147,7 @@ def test_cli_streams_above_the_threshold_and_refuses_npz(hall_files, tmp_path: P
     code = main([*args, "-o", str(tmp_path / "o.ply"), "--ground-truth-field", "gt"])
     summary = json.loads(capsys.readouterr().out)
     assert code == 0 and summary["streamed"] and summary["tiles"] > 1
+    assert len(summary["tile_seconds"]) == summary["tiles"]
     assert summary["ari"] > 0.5
     assert len(read_point_cloud(tmp_path / "o.ply")) == 60_000
     code = main([*args, "-o", str(tmp_path / "o.npz")])

@@ -251,6 +251,10 @@ def test_parallel_tiles_give_the_sequential_result_and_progress_sums_over_tiles(
     )
     assert np.array_equal(sequential.labels, parallel.labels)
     assert parallel_seen[-1] == pytest.approx(1.0) and len(parallel_seen) == 4
+    for result in (sequential, parallel):  # each tile's wall time, timed where it ran
+        spent = result.stats["tile_seconds"]
+        assert len(spent) == result.stats["tiles"] and all(s > 0 for s in spent)
+        assert sum(spent) <= result.stats["seconds"] * result.stats["workers"]
 
 
 def test_progress_can_cancel() -> None:

@@ -266,6 +266,8 @@ def run_summary(args: argparse.Namespace, stats: dict[str, Any]) -> dict[str, An
     }
     if "tiles" in stats:
         summary["tiles"] = int(stats["tiles"])
+    if "tile_seconds" in stats:  # where the tiled time went: the slowest tile bounds a pool
+        summary["tile_seconds"] = [round(float(t), 3) for t in stats["tile_seconds"]]
     if stats.get("intensity_as_grey"):
         summary["intensity_as_grey"] = True
     return summary

@@ -1131,6 +1131,7 @@ def _grow_in_tiles(
         "batch_regions": per_tile[0].get("batch_regions") if per_tile else None,
         "tiles": result.stats["tiles"],
         "tile_workers": result.stats["workers"],
+        "tile_seconds": result.stats["tile_seconds"],
         "tile_size": tile,
         "joined_instances": result.stats["joined_instances"],
         "threads": _summed_counts(t.get("threads", {}) for t in per_tile),

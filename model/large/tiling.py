@@ -486,8 +486,12 @@ def run_tile(
     """Segment one tile's points with `method` (where they lie); returns the method's result.
 
     Every executor runs its tiles through this function: in this process, in a process
-    pool, and in the service's Celery tile tasks (`worker.tiled.run_tile`)."""
-    return method.run(xyz, rgb, **options)
+    pool, and in the service's Celery tile tasks (`worker.tiled.run_tile`). The result's
+    stats gain `tile_seconds`, the tile's wall time where it ran."""
+    started = time.perf_counter()
+    result = method.run(xyz, rgb, **options)
+    result.stats["tile_seconds"] = time.perf_counter() - started
+    return result
 
 
 TileInput = Callable[[Tile], tuple[np.ndarray, np.ndarray | None]]
@@ -653,8 +657,8 @@ def segment_tiled(
     `method` is `model.methods.tile_method(name)` or a method function; `options` go to it
     (see `plan_for`). `progress` receives the fraction of all tile points done (the sum over
     tiles); returning True cancels (SegmentationCancelled). stats: tiles, workers,
-    tile_size, overlap, tile_points, tile_instances, joined_instances, seconds, and
-    `per_tile` (each tile's own stats).
+    tile_size, overlap, tile_points, tile_seconds (each tile's wall time, in tile order),
+    tile_instances, joined_instances, seconds, and `per_tile` (each tile's own stats).
     """
     started = time.perf_counter()
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -691,6 +695,7 @@ def segment_tiled(
         "tile_size": plan.tile_size,
         "overlap": plan.overlap,
         "tile_points": [len(t) for t in plan.tiles],
+        "tile_seconds": [float(r.stats.get("tile_seconds", 0.0)) for r in results],
         "tile_instances": instances_before,
         "joined_instances": instances_before - instances,
         "per_tile": [r.stats for r in results],
