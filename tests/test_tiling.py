@@ -335,6 +335,33 @@ def test_a_method_that_tiles_by_itself_gets_tiles_of_its_own_extent_never_tiled_
     assert plain.tile_size == 20.0 and plain.options == {"seed": 3}
 
 
+def test_the_pool_cuts_a_tile_only_when_a_process_is_about_to_need_it() -> None:
+    from model.large.tiling import ProcessPoolTileExecutor, TileMethod, plan_for
+
+    xyz, _ = _scene()
+    plan = plan_for(xyz, TileMethod(run=connected_components_method), 5.0, 1.0, {})
+    assert len(plan.tiles) >= 8
+    cut: list[int] = []
+    cut_when_done: list[int] = []
+
+    def tile_input(tile):
+        cut.append(tile.index)
+        return xyz[tile.points], None
+
+    def progress(fraction: float, info: dict) -> None:
+        cut_when_done.append(len(cut))
+
+    results = ProcessPoolTileExecutor(2).run(
+        TileMethod(run=connected_components_method), plan.tiles, tile_input, {}, progress
+    )
+    # two running and one waiting: the first finished tile finds three cut, never all
+    assert cut_when_done[0] == 3 and cut_when_done == sorted(cut_when_done)
+    assert sorted(cut) == list(range(len(plan.tiles)))
+    sizes = [len(t) for t in plan.tiles]
+    assert [sizes[i] for i in cut] == sorted(sizes, reverse=True)  # biggest first
+    assert [len(r.labels) for r in results] == sizes
+
+
 def test_every_executor_gives_the_same_labels() -> None:
     from model.large.tiling import InProcessExecutor, ProcessPoolTileExecutor, local_executor
 

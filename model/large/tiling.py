@@ -546,7 +546,7 @@ class InProcessExecutor:
 
 class ProcessPoolTileExecutor:
     """Runs the tiles in `workers` spawned processes, biggest first, each process limited to
-    its share of the CPU threads."""
+    its share of the CPU threads; a tile's input is cut when a process is about to need it."""
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
@@ -565,7 +565,8 @@ class ProcessPoolTileExecutor:
         sizes = np.array([len(t) for t in tiles], dtype=np.float64)
         total = float(sizes.sum()) or 1.0
         results: list[SegmentResult | None] = [None] * len(tiles)
-        done = 0.0
+        done, tiles_done = 0.0, 0
+        order = iter(np.argsort(-sizes, kind="stable").tolist())
         with ProcessPoolExecutor(
             max_workers=workers,
             mp_context=get_context("spawn"),  # fork after torch/OpenMP threads can deadlock
@@ -573,9 +574,18 @@ class ProcessPoolTileExecutor:
             initargs=(threads,),
         ) as pool:
             pending: dict[Future, int] = {}
-            for i in np.argsort(-sizes, kind="stable").tolist():
-                future = pool.submit(run_tile, method, *tile_input(tiles[i]), dict(options))
-                pending[future] = i
+
+            def submit_next() -> None:
+                i = next(order, None)
+                if i is not None:
+                    future = pool.submit(run_tile, method, *tile_input(tiles[i]), dict(options))
+                    pending[future] = i
+
+            # One tile waiting beyond the running ones keeps every process busy; the rest
+            # are cut from the cloud only when a process frees, so their copies are not
+            # all held (and sent) at once.
+            for _ in range(workers + 1):
+                submit_next()
             try:
                 while pending:
                     finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -583,10 +593,12 @@ class ProcessPoolTileExecutor:
                         i = pending.pop(future)
                         results[i] = future.result()
                         done += sizes[i]
+                        tiles_done += 1
                         if progress is not None and progress(
-                            done / total, {"tiles_done": len(tiles) - len(pending)}
+                            done / total, {"tiles_done": tiles_done}
                         ):
                             raise SegmentationCancelled("cancelled between tiles")
+                        submit_next()
             except BaseException:
                 for future in pending:
                     future.cancel()
