@@ -162,13 +162,21 @@ def test_toggling_a_prerequisite_off_turns_its_dependants_off() -> None:
     toggle = plan_toggle("region-transformer", "surface_snap")
     assert toggle.options == {"surface_snap": True} and not toggle.on_by_default
     votes = plan_toggle("region-transformer", "unit_votes")
-    assert {"unit_seeds", "unit_settle", "skip_declined", "join_shared_units"} <= set(votes.implied)
+    assert {"unit_seeds", "skip_declined", "join_shared_units"} <= set(votes.implied)
+    assert "unit_settle" not in votes.implied  # off by default: nothing to turn off
+    settle = plan_toggle("region-transformer", "unit_settle")  # the toggle turns it on
+    assert settle.options == {"unit_settle": True} and not settle.on_by_default
 
 
 def test_derived_options_that_follow_a_rule_are_held_at_their_defaults() -> None:
     toggle = plan_toggle("region-transformer", "unit_seeds")
-    assert toggle.options == {"unit_seeds": False, "stall_on_best": True, "join_shared_units": True}
-    assert toggle.pinned == ("stall_on_best", "join_shared_units")
+    assert toggle.options == {
+        "unit_seeds": False,
+        "single_seed_inliers": False,
+        "stall_on_best": True,
+        "join_shared_units": True,
+    }
+    assert toggle.pinned == ("single_seed_inliers", "stall_on_best", "join_shared_units")
 
 
 def test_rules_that_cannot_be_toggled_are_errors() -> None:

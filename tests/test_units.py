@@ -545,6 +545,23 @@ def test_seed_fragments_are_off_by_default_and_can_be_turned_on() -> None:
             growth_config({}, None, learned_options("lrgnet", {"seed_fragments": bad}), False, 8)
 
 
+def test_settled_units_and_one_point_inlier_sets_are_off_beside_unit_seeds() -> None:
+    from model.growth.grow import growth_config, learned_options
+
+    # The region-transformer's rule selection removed it (docs/accuracy.md); lrgnet keeps it.
+    rt = learned_options("region-transformer", {})
+    assert rt["unit_settle"] is False and not growth_config({}, None, rt, False, 8).unit_settle
+    assert growth_config({}, None, learned_options("lrgnet", {}), False, 8).unit_settle
+    turned_on = learned_options("region-transformer", {"unit_settle": True})
+    assert growth_config({}, None, turned_on, False, 8).unit_settle
+    # One-point inlier sets follow the one-point seeds: off beside the unit seeds.
+    assert learned_options("region-transformer", {})["single_seed_inliers"] is False
+    assert learned_options("lrgnet", {})["single_seed_inliers"] is True
+    assert learned_options("lrgnet", {"unit_seeds": True})["single_seed_inliers"] is False
+    given = learned_options("region-transformer", {"single_seed_inliers": True})
+    assert growth_config({}, None, given, False, 8).single_seed_inliers
+
+
 def test_a_stray_piece_of_a_surface_joins_the_region_holding_most_of_it() -> None:
     # Surface 0 is a table (10 points), surface 1 a box face (6), surface 2 a second box
     # face (4). Region 0 is built on the table but took two points of the box face; region 1

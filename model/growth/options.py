@@ -365,7 +365,9 @@ DEFAULT_TILE_EXTENT = 10.0
 CARRY_FRACTION = 0.2
 
 
-def _learned_options(unit_seeds: bool, tile_extent: float, surface_snap: bool) -> tuple:
+def _learned_options(
+    unit_seeds: bool, tile_extent: float, surface_snap: bool, unit_settle: bool
+) -> tuple:
     b, u, gu = (BATCHED,), (UNITS,), (GROW_UNITS,)
     return (
         Option("weights", "text", None, "run", "weights file; none: the shipped file",
@@ -435,11 +437,12 @@ def _learned_options(unit_seeds: bool, tile_extent: float, surface_snap: bool) -
                "decisions spread in (xyz, this many voxels x |normal|); 0: xyz only", minimum=0),
         Option("unit_votes", "bool", True, "grow", "decisions are averaged over surface units",
                requires=u),
-        Option("unit_settle", "bool", True, "grow",
+        Option("unit_settle", "bool", unit_settle, "grow",
                "a unit mostly held by one finished region is settled: its points are no seeds",
                requires=gu),
-        Option("single_seed_inliers", "bool", True, "grow",
-               "a one-point seed is evaluated with a one-point inlier set (CPU only)"),
+        Option("single_seed_inliers", "bool", None, "grow",
+               "a one-point seed is evaluated with a one-point inlier set (CPU only); "
+               "none: on without unit seeds", nullable=True),
         Option("skip_declined", "bool", True, "grow",
                "a region whose next neighbours are only units it declined finishes",
                requires=(*b, *gu)),
@@ -467,7 +470,7 @@ def _learned_options(unit_seeds: bool, tile_extent: float, surface_snap: bool) -
 
 def _derive_learned(o: dict[str, Any]) -> None:
     """Fill the learned methods' derived values: unit_source, skip_fragments, the margins'
-    loop defaults, stall_on_best and join_shared_units."""
+    loop defaults, stall_on_best, join_shared_units and single_seed_inliers."""
     reference = bool(o["reference"])
     units = o["units"]
     if units == "auto":
@@ -482,6 +485,10 @@ def _derive_learned(o: dict[str, Any]) -> None:
     for name in ("stall_on_best", "join_shared_units"):
         if o[name] is None:
             o[name] = bool(o["unit_seeds"])
+    if o["single_seed_inliers"] is None:
+        # The same labels either way; beside unit seeds the extra calls cost more than the
+        # one-point sets save (docs/benchmarks.md, "What the rules that bound the work save").
+        o["single_seed_inliers"] = not o["unit_seeds"]
 
 
 LEARNED_VOXEL_DOC = "metres, or auto: 1/40 of the largest extent, 0.025..0.1 m"
@@ -506,16 +513,17 @@ _METHODS: dict[str, MethodOptions] = {
     "region-transformer": MethodOptions(
         "region-transformer",
         # surface_snap off: it lowered the robustness suite's mean on the held-out rooms, all
-        # three folds agreeing; seed_fragments off: it lowered two families by more than 0.005
-        # (docs/accuracy.md, "Rule selection")
-        _learned_options(True, DEFAULT_TILE_EXTENT, surface_snap=False),
+        # three folds agreeing; seed_fragments off: it lowered two families by more than 0.005;
+        # unit_settle off: it lowered families by more than 0.005 and saves 3% of the network
+        # evaluations beside the unit seeds (docs/accuracy.md, "Rule selection")
+        _learned_options(True, DEFAULT_TILE_EXTENT, surface_snap=False, unit_settle=False),
         LEARNED_VOXEL_DOC,
         unit_options=True,
         derive=_derive_learned,
     ),
     "lrgnet": MethodOptions(
         "lrgnet",
-        _learned_options(False, 0.0, surface_snap=True),
+        _learned_options(False, 0.0, surface_snap=True, unit_settle=True),
         LEARNED_VOXEL_DOC,
         True,
         _derive_learned,
