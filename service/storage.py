@@ -222,7 +222,7 @@ class LocalStorage(Storage):
         directory = self.path(prefix.rstrip("/"))
         if not directory.is_dir():
             return 0
-        count = sum(1 for p in directory.rglob("*") if p.is_file())
+        count = sum(1 for _ in _files_under(directory))
         shutil.rmtree(directory, ignore_errors=True)
         return count
 
@@ -233,9 +233,20 @@ class LocalStorage(Storage):
             return []
         return sorted(
             p.relative_to(self.root).as_posix()
-            for p in directory.rglob("*")
-            if p.is_file() and not p.name.startswith(".partial-")
+            for p in _files_under(directory)
+            if not p.name.startswith(".partial-")
         )
+
+
+def _files_under(directory: Path) -> Iterator[Path]:
+    """Yield the files below `directory`, skipping folders that vanish while it looks (a
+    worker deleting a job's tiles as the API lists them): os.walk ignores those, where
+    Path.rglob raises FileNotFoundError."""
+    for folder, _, names in os.walk(directory):
+        for name in names:
+            path = Path(folder) / name
+            if path.is_file():
+                yield path
 
 
 class S3Storage(Storage):

@@ -142,3 +142,28 @@ def test_move_between_keys(storage: Storage) -> None:
         assert handle.read() == b"laz bytes"
     with pytest.raises(ObjectNotFoundError):
         storage.move("uploads/u5/scan.laz", "jobs/j5/again.laz")
+
+
+def test_listing_survives_a_folder_deleted_while_it_looks(tmp_path: Path, monkeypatch) -> None:
+    import os
+    import shutil
+
+    from service.storage import LocalStorage
+
+    storage = LocalStorage(tmp_path)
+    for name in ("input.ply", "tiles/parts/0.npy", "tiles/parts/1.npy"):
+        storage.put_bytes(f"jobs/j1/{name}", b"1")
+    real_walk, tiles = os.walk, tmp_path / "jobs" / "j1" / "tiles"
+
+    def walk_while_a_worker_deletes(top, *args, **kwargs):
+        # the worker's clean-up removes the tiles between the listing of jobs/j1 and the
+        # descent into it, as it did under load in CI (Path.rglob raised there)
+        for step in real_walk(top, *args, **kwargs):
+            yield step
+            shutil.rmtree(tiles, ignore_errors=True)
+
+    monkeypatch.setattr(os, "walk", walk_while_a_worker_deletes)
+    assert storage.list_keys("jobs/j1") == ["jobs/j1/input.ply"]
+    storage.put_bytes("jobs/j1/tiles/parts/0.npy", b"1")
+    assert storage.delete_prefix("jobs/j1") == 1  # the tiles went before they were counted
+    assert storage.list_keys("jobs/j1") == []

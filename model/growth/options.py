@@ -440,9 +440,8 @@ def _learned_options(
         Option("unit_settle", "bool", unit_settle, "grow",
                "a unit mostly held by one finished region is settled: its points are no seeds",
                requires=gu),
-        Option("single_seed_inliers", "bool", None, "grow",
-               "a one-point seed is evaluated with a one-point inlier set (CPU only); "
-               "none: on without unit seeds", nullable=True),
+        Option("single_seed_inliers", "bool", None, "grow", "a one-point seed is evaluated "
+               "with a one-point inlier set (CPU only); none: without unit seeds", nullable=True),
         Option("skip_declined", "bool", True, "grow",
                "a region whose next neighbours are only units it declined finishes",
                requires=(*b, *gu)),
