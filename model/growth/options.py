@@ -485,8 +485,8 @@ def _derive_learned(o: dict[str, Any]) -> None:
         if o[name] is None:
             o[name] = bool(o["unit_seeds"])
     if o["single_seed_inliers"] is None:
-        # The same labels either way; beside unit seeds the extra calls cost more than the
-        # one-point sets save (docs/benchmarks.md, "What the rules that bound the work save").
+        # The same labels either way; beside unit seeds its extra calls made it no faster in
+        # one run each (docs/benchmarks.md, "What the rules that bound the work save").
         o["single_seed_inliers"] = not o["unit_seeds"]
 
 
