@@ -198,3 +198,20 @@ def _wrap_split_parts() -> None:
 
 
 _wrap_split_parts()
+
+
+def _register_marker_task() -> None:
+    from worker.celery_app import app
+
+    @app.task(name="regiontx-test.mark")
+    def mark(path: str, seconds: float = 0.0) -> None:
+        """Append "start", sleep `seconds`, append "end" to the file at `path`; returns None.
+        The redelivery test counts the lines to see that each task ran exactly once."""
+        with open(path, "a") as out:
+            out.write("start\n")
+        time.sleep(seconds)
+        with open(path, "a") as out:
+            out.write("end\n")
+
+
+_register_marker_task()

@@ -10,6 +10,9 @@ Why each setting:
   attempt counter in the job record (`worker.pipeline`) stops a job that kills its worker
   every time after `REGIONTX_MAX_ATTEMPTS` tries instead of looping forever.
 - `worker_prefetch_multiplier = 1`: a worker busy with a long GPU job holds no other job hostage.
+- `RestoreDroppedDeliveries` (a consumer bootstep, `worker.redelivery`): the tasks a worker had
+  received but not started when its Redis connection dropped go back on their queues when it
+  reconnects, instead of waiting out the visibility timeout.
 - `visibility_timeout` (broker and result backend): Redis redelivers an unacknowledged task
   after this many seconds, so it must be longer than the longest job (the hard time limit).
 """
@@ -35,6 +38,7 @@ from worker.queues import (
     WRITING_FAILED_TASK,
     WRITTEN_TASK,
 )
+from worker.redelivery import RestoreDroppedDeliveries
 
 # Without REDIS_URL (e.g. the API started by hand) this is where a local Redis usually is.
 FALLBACK_REDIS_URL = "redis://127.0.0.1:6379/0"
@@ -92,6 +96,7 @@ def make_celery(settings: Settings | None = None) -> Celery:
             },
         },
     )
+    celery.steps["consumer"].add(RestoreDroppedDeliveries)
     return celery
 
 
