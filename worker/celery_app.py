@@ -71,6 +71,9 @@ def make_celery(settings: Settings | None = None) -> Celery:
         task_acks_late=True,
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,
+        # A task running when Redis drops waits for it and goes on (worker.tasks); its
+        # message moves to the new connection (worker.redelivery). Celery 6 would cancel it.
+        worker_cancel_long_running_tasks_on_connection_loss=False,
         task_soft_time_limit=settings.task_soft_time_limit,
         task_time_limit=settings.task_time_limit,
         task_default_queue=SEGMENT_QUEUE,
