@@ -17,7 +17,9 @@ which then ran twice.
   their queues through the new connection, except those still running: their messages move
   to the new channel, so they are acknowledged there when they end.
 Only this worker's own deliveries are touched, so a task another worker runs is never sent
-twice.
+twice. A task that ended while Redis was gone could not be acknowledged, so it is put back
+too and runs once more; every task of ours returns at once for work already done (a job
+already final, a tile whose labels are stored).
 """
 
 from __future__ import annotations
