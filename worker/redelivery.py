@@ -18,8 +18,9 @@ which then ran twice.
   to the new channel, so they are acknowledged there when they end.
 Only this worker's own deliveries are touched, so a task another worker runs is never sent
 twice. A task that ended while Redis was gone could not be acknowledged, so it is put back
-too and runs once more; every task of ours returns at once for work already done (a job
-already final, a tile whose labels are stored).
+too and runs once more: the segmentation tasks return at once for work already done (a job
+already final, a tile whose labels are stored), and a webhook is posted again under the same
+delivery id, which receivers drop as a duplicate (webhooks are at least once).
 """
 
 from __future__ import annotations
