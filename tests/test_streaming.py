@@ -17,6 +17,7 @@ from model.geometry.features import voxelize
 from model.io import PointCloud, read_labels, read_point_cloud, write_point_cloud
 from model.large.streaming import (
     StreamingError,
+    searchsorted_unordered,
     stream_labels,
     stream_point_labels,
     stream_working_set,
@@ -217,3 +218,15 @@ def test_laz_larger_than_the_memory_limit_still_segments(tmp_path: Path) -> None
         voxel_size=0.25,
     )
     np.testing.assert_array_equal(read_labels(out), reference.labels)
+
+
+def test_the_lookup_of_unordered_codes_gives_numpys_searchsorted() -> None:
+    rng = np.random.default_rng(3)
+    table = np.unique(rng.integers(0, 1_000_000, 50_000))
+    # table members, repeats, values between, below and above the table, and -1 (no voxel)
+    values = np.concatenate([
+        rng.choice(table, 20_000), rng.integers(-5, 1_000_005, 20_000), [-1, -1, 10**9]
+    ])  # fmt: skip
+    rng.shuffle(values)
+    assert np.array_equal(searchsorted_unordered(table, values), np.searchsorted(table, values))
+    assert len(searchsorted_unordered(table, values[:0])) == 0
