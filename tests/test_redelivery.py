@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from service.embedded_redis import EmbeddedRedis
 from service.settings import Settings
@@ -45,6 +46,20 @@ def _restart_redis(server: EmbeddedRedis, down_s: float) -> EmbeddedRedis:
     return EmbeddedRedis(server.directory).start()
 
 
+def _lose_redis_while_it_runs(
+    app: Any, server: EmbeddedRedis, path: Path, seconds: float
+) -> EmbeddedRedis:
+    """Send a task that marks `path` over `seconds`, restart Redis while it runs, wait until
+    it ended and was acknowledged; returns the new server."""
+    app.send_task("regiontx-test.mark", args=[str(path), seconds], queue=QUEUE)
+    wait_until(lambda: _lines(path) == ["start"], 30, f"{path.stem} to start")
+    server = _restart_redis(server, 2.0)
+    wait_until(lambda: _lines(path) == ["start", "end"], 30, f"{path.stem} to end")
+    client = server.client()
+    wait_until(lambda: client.hlen("unacked") == 0, 20, f"{path.stem}'s acknowledgement")
+    return server
+
+
 def test_a_worker_that_lost_redis_runs_each_task_it_held_once(tmp_path: Path) -> None:
     server = EmbeddedRedis(tmp_path / "redis").start()
     app = make_celery(Settings(redis_url=server.url, data_dir=str(tmp_path / "data")))
@@ -68,12 +83,8 @@ def test_a_worker_that_lost_redis_runs_each_task_it_held_once(tmp_path: Path) ->
     try:
         wait_until(lambda: bool(app.control.ping(timeout=0.5)), 60, "the worker to answer")
         # 1. Redis lost while the task runs: it ends once and is acknowledged
-        app.send_task("regiontx-test.mark", args=[str(running), 5.0], queue=QUEUE)
-        wait_until(lambda: _lines(running) == ["start"], 30, "the running task to start")
-        server = _restart_redis(server, 2.0)
-        wait_until(lambda: _lines(running) == ["start", "end"], 30, "the running task to end")
+        server = _lose_redis_while_it_runs(app, server, running, 5.0)
         client = server.client()
-        wait_until(lambda: client.hlen("unacked") == 0, 20, "the running task's acknowledgement")
         assert worker.poll() is None, worker_log.read_text()[-3000:]
         assert PUT_BACK not in worker_log.read_text()
         # 2. Redis lost while the worker holds a task waiting for its countdown
@@ -86,12 +97,7 @@ def test_a_worker_that_lost_redis_runs_each_task_it_held_once(tmp_path: Path) ->
         assert f"{PUT_BACK} 1 task(s)" in worker_log.read_text()
         # 3. once more while a task runs: after the first loss, the old channel's own
         # acknowledgement fails (kombu), so the running task's message moved to the new one
-        app.send_task("regiontx-test.mark", args=[str(again), 4.0], queue=QUEUE)
-        wait_until(lambda: _lines(again) == ["start"], 30, "the third task to start")
-        server = _restart_redis(server, 2.0)
-        wait_until(lambda: _lines(again) == ["start", "end"], 30, "the third task to end")
-        client = server.client()
-        wait_until(lambda: client.hlen("unacked") == 0, 20, "the third task's acknowledgement")
+        server = _lose_redis_while_it_runs(app, server, again, 4.0)
         time.sleep(2.0)  # a second run of any would start about now
         for path in (running, waiting, again):
             assert _lines(path) == ["start", "end"], path.name
