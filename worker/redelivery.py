@@ -34,20 +34,16 @@ from celery.worker import state
 logger = logging.getLogger(__name__)
 
 
-def _running_tags() -> set[str]:
-    """Return the delivery tags of the tasks this worker's pool is running now."""
-    tags = set()
+def _held(qos: Any) -> tuple[list[str], list[str]]:
+    """Return (running, idle): the delivery tags `qos` holds unacknowledged, split by whether
+    this worker's pool is running their task now."""
+    running = set()
     for request in tuple(state.active_requests):
         message = getattr(request, "message", None)
         if message is not None and message.delivery_tag is not None:
-            tags.add(str(message.delivery_tag))
-    return tags
-
-
-def _idle_tags(qos: Any) -> list[str]:
-    """Return the tags `qos` holds unacknowledged whose tasks are not running here."""
-    running = _running_tags()
-    return [tag for tag in qos._delivered if str(tag) not in running]
+            running.add(str(message.delivery_tag))
+    tags = list(qos._delivered)
+    return [t for t in tags if str(t) in running], [t for t in tags if str(t) not in running]
 
 
 def restore_idle(qos: Any, through: Any) -> int:
@@ -57,7 +53,7 @@ def restore_idle(qos: Any, through: Any) -> int:
     A task acknowledged in Redis meanwhile has no `unacked` entry left and is skipped by
     kombu itself, so repeating this is safe. Raises the connection's error when Redis is gone.
     """
-    idle = _idle_tags(qos)
+    _, idle = _held(qos)
     if idle:
         with through.conn_or_acquire() as client:
             for tag in idle:
@@ -66,17 +62,14 @@ def restore_idle(qos: Any, through: Any) -> int:
     return len(idle)
 
 
-def move_running(qos: Any, to: Any) -> int:
+def move_running(qos: Any, to: Any) -> None:
     """Move the deliveries `qos` holds of tasks running here to channel `to`, so their
-    acknowledgements go through it; returns how many moved."""
-    running = _running_tags()
-    moved = 0
-    for tag in [t for t in qos._delivered if str(t) in running]:
+    acknowledgements go through it."""
+    running, _ = _held(qos)
+    for tag in running:
         message = qos._delivered.pop(tag)
         message.channel = to
         to.qos._delivered[tag] = message
-        moved += 1
-    return moved
 
 
 def guard_channel_close(channel: Any) -> None:
@@ -90,7 +83,7 @@ def guard_channel_close(channel: Any) -> None:
             logger.warning(
                 "could not put back %d task(s) as the broker connection closed (%r); "
                 "they go back when it is open again",
-                len(_idle_tags(qos)),
+                len(_held(qos)[1]),
                 exc,
             )
 
