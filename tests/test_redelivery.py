@@ -5,7 +5,7 @@ their countdown) when the broker connection drops, and Redis redelivers an unack
 task only after the visibility timeout (12 hours): a tile task caught like that left its
 tiled job `running` (seen in tests/test_faults.py). Here a real worker (the arguments of
 `regiontx worker`, one pool process) loses a real Redis, SIGKILLed and restarted on its
-append-only file, once while it runs a task (that task must run once and be acknowledged)
+append-only file: once while it runs a task (that task must run once and be acknowledged),
 once while it holds a task waiting for its countdown (that task must run once after Redis
 is back), and once more while a task runs. worker/redelivery.py.
 """
