@@ -20,6 +20,7 @@ from model.training.train import (
     COLOUR_COLUMNS,
     DecisionCounts,
     TrainError,
+    _initial_network,
     augment,
     configure_parser,
     drop_colour,
@@ -307,3 +308,21 @@ def test_colour_dropout_out_of_range_is_refused(
 ) -> None:
     with pytest.raises(TrainError, match="colour-dropout"):
         run_training(train_args(*shard_dirs, tmp_path, colour_dropout=1.5))
+
+
+def test_init_takes_a_file_of_another_config_with_the_same_widths(
+    shard_dirs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # The shipped `small` file starts a `small-k8` run (only the attention's k differs) ...
+    shipped = REPO / "model" / "weights" / "region-transformer.pt"
+    args = train_args(*shard_dirs, tmp_path, config="small-k8", init=str(shipped))
+    net, extra = _initial_network(args, torch.device("cpu"))
+    reference, _meta = load_weights(shipped, arch="region-transformer")
+    assert net.cfg.k == 8 and reference.cfg.k == 16
+    for key, value in reference.state_dict().items():
+        assert torch.equal(net.state_dict()[key], value), key
+    assert extra["initialized_from"]["path"] == str(shipped)
+    # ... while a file of other widths is refused with a plain message.
+    args = train_args(*shard_dirs, tmp_path, config="tiny", init=str(shipped))
+    with pytest.raises(TrainError, match="widths differ"):
+        _initial_network(args, torch.device("cpu"))

@@ -74,6 +74,17 @@ CONFIGS: dict[str, NetConfig] = {
         inlier_points=128,
         neighbour_points=128,
     ),
+    # the small widths with 8 attention neighbours instead of 16: the same parameters, half
+    # the (batch, points, k, channels) work of every attention layer (docs/benchmarks.md)
+    "small-k8": NetConfig(
+        b1=(32, 32),
+        b2=(32, 64, 128),
+        b3=(64, 32),
+        k=8,
+        head=64,
+        inlier_points=128,
+        neighbour_points=128,
+    ),
     # for tests and smoke runs
     "tiny": NetConfig(
         b1=(16,), b2=(16, 32), b3=(16,), share=4, head=16, inlier_points=64, neighbour_points=64

@@ -500,9 +500,15 @@ def _initial_network(args: argparse.Namespace, device: torch.device) -> tuple[nn
             init_net, init_meta = load_weights(args.init, arch=args.arch)
         except WeightsError as exc:
             raise TrainError(str(exc)) from None
-        if init_meta.get("config") != args.config:
-            raise TrainError(f"--init {args.init} holds config {init_meta.get('config')!r}")
-        net.load_state_dict(init_net.state_dict())
+        # Another config of the same parameter shapes is fine (`small` into `small-k8`:
+        # only the attention neighbourhood differs); other widths are refused.
+        try:
+            net.load_state_dict(init_net.state_dict())
+        except RuntimeError:
+            raise TrainError(
+                f"--init {args.init} holds config {init_meta.get('config')!r}, whose widths "
+                f"differ from --config {args.config!r}"
+            ) from None
         extra["initialized_from"] = {
             "path": str(args.init),
             "training": init_meta.get("training", {}),
