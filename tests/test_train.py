@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.nn.network import load_weights
+from model.nn.network import build_network, load_weights, save_weights
 from model.training.shard_reader import SampleSource, ShardError, open_shard_dirs, open_shards
 from model.training.train import (
     COLOUR_COLUMNS,
@@ -313,8 +313,9 @@ def test_colour_dropout_out_of_range_is_refused(
 def test_init_takes_a_file_of_another_config_with_the_same_widths(
     shard_dirs: tuple[Path, Path], tmp_path: Path
 ) -> None:
-    # The shipped `small` file starts a `small-k8` run (only the attention's k differs) ...
-    shipped = REPO / "model" / "weights" / "region-transformer.pt"
+    # A `small` file starts a `small-k8` run (only the attention's k differs) ...
+    shipped = tmp_path / "small.pt"
+    save_weights(shipped, build_network("region-transformer", "small"), {"config": "small"})
     args = train_args(*shard_dirs, tmp_path, config="small-k8", init=str(shipped))
     net, extra = _initial_network(args, torch.device("cpu"))
     reference, _meta = load_weights(shipped, arch="region-transformer")
