@@ -80,9 +80,10 @@ def oracle_policy(xyz, instances, voxel_size: float):
     """Return a growth policy answering from ground truth on the working set of `xyz` at
     `voxel_size` (every voxel takes its points' majority instance)."""
     from model.geometry.features import voxelize
+    from model.methods import own_frame
     from model.training.onpolicy import row_majority, voxel_majority
 
-    vox = voxelize(xyz, voxel_size)
+    vox = voxelize(own_frame(xyz), voxel_size)  # the grid the methods grow on
     truth = voxel_majority(vox.inverse, instances, len(vox))
 
     def policy(inliers, neighbours, inlier_index, neighbour_index):
