@@ -10,7 +10,7 @@ with travel in its weights file's meta.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -74,22 +74,16 @@ CONFIGS: dict[str, NetConfig] = {
         inlier_points=128,
         neighbour_points=128,
     ),
-    # the small widths with 8 attention neighbours instead of 16: the same parameters, half
-    # the (batch, points, k, channels) work of every attention layer (docs/benchmarks.md)
-    "small-k8": NetConfig(
-        b1=(32, 32),
-        b2=(32, 64, 128),
-        b3=(64, 32),
-        k=8,
-        head=64,
-        inlier_points=128,
-        neighbour_points=128,
-    ),
     # for tests and smoke runs
     "tiny": NetConfig(
         b1=(16,), b2=(16, 32), b3=(16,), share=4, head=16, inlier_points=64, neighbour_points=64
     ),
 }
+
+# The small widths with 8 attention neighbours instead of 16: the same parameters, half the
+# (batch, points, k, channels) work of every attention layer (tried for speed and not shipped:
+# model/weights/README.md, "Tried and not kept").
+CONFIGS["small-k8"] = replace(CONFIGS["small"], k=8)
 
 LRGNET_CONFIGS: dict[str, NetConfig] = {
     # LRGNet's own widths: MLP (64, 64 | 64, 128, 512), heads 1088-256-128
