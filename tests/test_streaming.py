@@ -17,7 +17,6 @@ from model.geometry.features import voxelize
 from model.io import PointCloud, read_labels, read_point_cloud, write_point_cloud
 from model.large.streaming import (
     StreamingError,
-    VoxelTables,
     searchsorted_unordered,
     stream_labels,
     stream_point_labels,
@@ -231,35 +230,3 @@ def test_the_lookup_of_unordered_codes_gives_numpys_searchsorted() -> None:
     rng.shuffle(values)
     assert np.array_equal(searchsorted_unordered(table, values), np.searchsorted(table, values))
     assert len(searchsorted_unordered(table, values[:0])) == 0
-
-
-def test_voxel_tables_fold_chunks_exactly_as_inserting_each_chunk_does(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    # The reference: every chunk's new voxels inserted straight into one sorted table.
-    def fold(chunks: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
-        keys, sums, counts = np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.int64)
-        for k, s, c in chunks:
-            pos = np.searchsorted(keys, k)
-            found = pos < len(keys)
-            found[found] = keys[pos[found]] == k[found]
-            sums[pos[found]] += s[found]
-            counts[pos[found]] += c[found]
-            at = pos[~found]
-            keys = np.insert(keys, at, k[~found])
-            sums = np.insert(sums, at, s[~found], axis=0)
-            counts = np.insert(counts, at, c[~found])
-        return keys, sums, counts
-
-    rng = np.random.default_rng(5)
-    chunks = []
-    for i in range(40):  # voxels revisited across chunks, and new ones all along
-        keys = np.unique(rng.integers(0, 3_000 + 500 * i, rng.integers(1, 900)))
-        chunks.append((keys, rng.normal(size=(len(keys), 3)), rng.integers(1, 9, len(keys))))
-    monkeypatch.setattr(VoxelTables, "_SIDE_MIN", 64)  # many side-table merges
-    tables = VoxelTables()
-    for chunk in chunks:
-        tables.add(*chunk)
-    for got, expected in zip(tables.tables(), fold(chunks), strict=True):
-        assert got.dtype == expected.dtype and np.array_equal(got, expected)
-    assert len(VoxelTables().tables()[0]) == 0

@@ -256,68 +256,25 @@ def streamed_units_and_voxel(
     return units_and_voxel(method, units, voxel_size, sample, total)
 
 
-def _lookup(keys: np.ndarray, new_keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return (insert positions of sorted `new_keys` in sorted `keys`, which of them are there)."""
+def _merge_sorted(
+    keys: np.ndarray, tables: list[np.ndarray], new_keys: np.ndarray, new_tables: list[np.ndarray]
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Add per-voxel `new_tables` (at sorted unique `new_keys`) into the running tables."""
     pos = np.searchsorted(keys, new_keys)
     found = pos < len(keys)
     found[found] = keys[pos[found]] == new_keys[found]
-    return pos, found
-
-
-class VoxelTables:
-    """Per-voxel sums of offsets and point counts, folded in chunk by chunk.
-
-    Each chunk's sums are added to its voxels' running sums in chunk order, so the totals do
-    not depend on how the tables are stored. Voxels not seen before go to a side table, which
-    is merged into the main one only once it holds a quarter as many voxels: inserting every
-    chunk's new voxels into the main table copied all of it per chunk (10M voxels, 64 times
-    on a 32M-point file).
-    """
-
-    _SIDE_MIN = 1 << 16
-
-    def __init__(self) -> None:
-        self._keys = np.empty(0, dtype=np.int64)
-        self._sums = np.empty((0, 3), dtype=np.float64)
-        self._counts = np.empty(0, dtype=np.int64)
-        self._side_keys = self._keys
-        self._side_sums = self._sums
-        self._side_counts = self._counts
-
-    def add(self, keys: np.ndarray, sums: np.ndarray, counts: np.ndarray) -> None:
-        """Add one chunk's tables (sorted unique `keys`, (V, 3) `sums`, `counts`)."""
-        pos, found = _lookup(self._keys, keys)
-        self._sums[pos[found]] += sums[found]
-        self._counts[pos[found]] += counts[found]
-        rest = ~found
-        if not rest.any():
-            return
-        keys, sums, counts = keys[rest], sums[rest], counts[rest]
-        pos, found = _lookup(self._side_keys, keys)
-        self._side_sums[pos[found]] += sums[found]
-        self._side_counts[pos[found]] += counts[found]
-        fresh = ~found
-        at = pos[fresh]
-        self._side_keys = np.insert(self._side_keys, at, keys[fresh])
-        self._side_sums = np.insert(self._side_sums, at, sums[fresh], axis=0)
-        self._side_counts = np.insert(self._side_counts, at, counts[fresh])
-        if len(self._side_keys) > max(self._SIDE_MIN, len(self._keys) // 4):
-            self._merge_side()
-
-    def _merge_side(self) -> None:
-        at = np.searchsorted(self._keys, self._side_keys)  # the two hold no key in common
-        self._keys = np.insert(self._keys, at, self._side_keys)
-        self._sums = np.insert(self._sums, at, self._side_sums, axis=0)
-        self._counts = np.insert(self._counts, at, self._side_counts)
-        self._side_keys = self._keys[:0]
-        self._side_sums = self._sums[:0]
-        self._side_counts = self._counts[:0]
-
-    def tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return (sorted unique keys, (V, 3) sums, counts) of everything added so far."""
-        if len(self._side_keys):
-            self._merge_side()
-        return self._keys, self._sums, self._counts
+    for table, add in zip(tables, new_tables, strict=True):
+        table[pos[found]] += add[found]
+    fresh = ~found
+    if not fresh.any():
+        return keys, tables
+    at = pos[fresh]
+    keys = np.insert(keys, at, new_keys[fresh])
+    tables = [
+        np.insert(table, at, add[fresh], axis=0)
+        for table, add in zip(tables, new_tables, strict=True)
+    ]
+    return keys, tables
 
 
 def _voxel_sums(codes: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -351,7 +308,9 @@ def stream_working_set(
     """
     voxel_size = _check_voxel_size(voxel_size)
     origin: np.ndarray | None = None
-    folded = VoxelTables()
+    keys = np.empty(0, dtype=np.int64)
+    sums = np.empty((0, 3), dtype=np.float64)
+    counts = np.empty(0, dtype=np.int64)
     low = np.full(3, np.inf)
     high = np.full(3, -np.inf)
     total = invalid = 0
@@ -367,12 +326,16 @@ def stream_working_set(
             high = np.maximum(high, xyz.max(axis=0))
             if origin is None:
                 origin = _origin_of(xyz, voxel_size)
-            folded.add(*_voxel_sums(*_codes_and_offsets(path, xyz, voxel_size, origin)))
+            unique, chunk_sums, chunk_counts = _voxel_sums(
+                *_codes_and_offsets(path, xyz, voxel_size, origin)
+            )
+            keys, (sums, counts) = _merge_sorted(
+                keys, [sums, counts], unique, [chunk_sums, chunk_counts]
+            )
         if progress is not None:
             progress(total, None)
     if origin is None:
         raise StreamingError(f"{path}: none of its {total:,} points has finite coordinates")
-    keys, sums, counts = folded.tables()
     centroid = sums / counts[:, None].astype(np.float64)
     del sums
     picks = _Picks.empty(len(keys), has_rgb, has_intensity)
@@ -692,16 +655,24 @@ def _blocks(part: VoxelSums) -> list[tuple[int, tuple[np.ndarray, ...]]]:
     return sorted(blocks, key=lambda block: block[0])
 
 
-class _Fold(VoxelTables):
+class _Fold:
     """The running per-voxel tables of pass 1, folded chunk by chunk in file order."""
 
-    def add_block(self, block: tuple[np.ndarray, ...]) -> None:
+    def __init__(self) -> None:
+        self.keys = np.empty(0, dtype=np.int64)
+        self.sums = np.empty((0, 3), dtype=np.float64)
+        self.counts = np.empty(0, dtype=np.int64)
+
+    def add(self, block: tuple[np.ndarray, ...]) -> None:
         """Fold one chunk's table in: (keys, sums, counts) or its raw (codes, offsets)."""
-        self.add(*(block if len(block) == 3 else _voxel_sums(*block)))
+        unique, chunk_sums, chunk_counts = block if len(block) == 3 else _voxel_sums(*block)
+        self.keys, (self.sums, self.counts) = _merge_sorted(
+            self.keys, [self.sums, self.counts], unique, [chunk_sums, chunk_counts]
+        )
 
     def add_pieces(self, pieces: list[tuple[np.ndarray, ...]]) -> None:
         """Fold in a chunk cut between parts: its pieces' points joined, then summed."""
-        self.add_block(tuple(np.concatenate(column) for column in zip(*pieces, strict=True)))
+        self.add(tuple(np.concatenate(column) for column in zip(*pieces, strict=True)))
 
 
 def merge_voxel_sums(
@@ -734,20 +705,19 @@ def merge_voxel_sums(
             for done in sorted(c for c in pending if c < index):  # no later part holds it
                 fold.add_pieces(pending.pop(done))
             if len(block) == 3:
-                fold.add_block(block)
+                fold.add(block)
             else:
                 pending.setdefault(index, []).append(block)
     for done in sorted(pending):
         fold.add_pieces(pending.pop(done))
-    keys, sums, counts = fold.tables()
-    if not len(keys):
+    if not len(fold.keys):
         raise StreamingError(f"{source}: none of its {total:,} points has finite coordinates")
     return VoxelCentroids(
         voxel_size=float(voxel_size),
         origin=np.asarray(origin),
-        keys=keys,
-        centroid=sums / counts[:, None].astype(np.float64),
-        counts=counts,
+        keys=fold.keys,
+        centroid=fold.sums / fold.counts[:, None].astype(np.float64),
+        counts=fold.counts,
         points=total,
         invalid_points=invalid,
         low=low,
