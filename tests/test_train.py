@@ -314,16 +314,16 @@ def test_init_takes_a_file_of_another_config_with_the_same_widths(
     shard_dirs: tuple[Path, Path], tmp_path: Path
 ) -> None:
     # A `small` file starts a `small-k8` run (only the attention's k differs) ...
-    shipped = tmp_path / "small.pt"
-    save_weights(shipped, build_network("region-transformer", "small"), {"config": "small"})
-    args = train_args(*shard_dirs, tmp_path, config="small-k8", init=str(shipped))
+    small_file = tmp_path / "small.pt"
+    save_weights(small_file, build_network("region-transformer", "small"), {"config": "small"})
+    args = train_args(*shard_dirs, tmp_path, config="small-k8", init=str(small_file))
     net, extra = _initial_network(args, torch.device("cpu"))
-    reference, _meta = load_weights(shipped, arch="region-transformer")
+    reference, _meta = load_weights(small_file, arch="region-transformer")
     assert net.cfg.k == 8 and reference.cfg.k == 16
     for key, value in reference.state_dict().items():
         assert torch.equal(net.state_dict()[key], value), key
-    assert extra["initialized_from"]["path"] == str(shipped)
+    assert extra["initialized_from"]["path"] == str(small_file)
     # ... while a file of other widths is refused with a plain message.
-    args = train_args(*shard_dirs, tmp_path, config="tiny", init=str(shipped))
+    args = train_args(*shard_dirs, tmp_path, config="tiny", init=str(small_file))
     with pytest.raises(TrainError, match="widths differ"):
         _initial_network(args, torch.device("cpu"))
